@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Set up everything vcrl needs on a fresh Debian 12 or 13 machine (run as root):
+# the software Vulkan driver SAPIEN renders with, a venv at .venv, and the package.
+# Idempotent: a second run only checks and returns.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+STAMP=.venv/.vcrl-setup-stamp
+
+need_vulkan() {
+  [ -f /usr/share/vulkan/icd.d/lvp_icd.json ] || return 0
+  local v
+  v=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null || echo 0)
+  dpkg --compare-versions "$v" ge 24.3 && return 1 || return 0
+}
+
+if need_vulkan; then
+  echo "[setup] installing the software Vulkan driver (Mesa >= 24.3)"
+  . /etc/os-release
+  export DEBIAN_FRONTEND=noninteractive
+  if [ "${VERSION_CODENAME:-}" = "bookworm" ]; then
+    if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+      echo "deb http://deb.debian.org/debian bookworm-backports main" > /etc/apt/sources.list.d/vcrl-backports.list
+    fi
+    apt-get update -qq
+    apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1 >/dev/null
+  else
+    apt-get update -qq
+    apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+  fi
+fi
+
+# The venv is rebuilt only when the dependency files change.
+want=$(cat pyproject.toml requirements/constraints.txt | sha256sum | cut -c1-16)
+if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x .venv/bin/vcrl ]; then
+  exit 0
+fi
+if [ ! -x .venv/bin/python ]; then
+  PY=${PYTHON:-python3}
+  "$PY" -m venv .venv || { apt-get install -y -qq python3-venv >/dev/null && "$PY" -m venv .venv; }
+fi
+echo "[setup] installing vcrl and its dependencies into .venv (first time: a few minutes)"
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q -c requirements/constraints.txt -e ".[test]"
+echo "$want" > "$STAMP"
+echo "[setup] done: $ROOT/.venv"

@@ -1,0 +1,84 @@
+"""Reaching: touch a hovering black disk with the end effector.
+
+Task sheet (thesis 4.1.4, SPEC section 1)
+-----------------------------------------
+- Initial joint angles: joint 4 = 90 deg, all others 0 (the arm stands upright).
+- Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow); the others are held.
+- Target: a black disk, 10 cm diameter, parallel to the floor, no gravity, visual only,
+  at ``(r sin a, r cos a, 0.5)`` with ``a ~ U(-pi, pi)``, ``r ~ U(0.5, 1)`` m.
+- Reward: ``1 - d + 1[d < 0.1] - 1[a robot link touches the floor]``,
+  ``d = |p_tip - p_target|`` in metres (thesis eq. 4.1); no clipping.
+- Success: ``d < 0.1`` m. Episodes always last 250 steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vcrl.envs.robot import VELOCITY_MULTIPLIER_RAD_S
+
+NAME = "reaching"
+INITIAL_ANGLES_DEG = (0.0, 0.0, 0.0, 0.0, 90.0, 0.0, 0.0)
+CONTROLLED_JOINTS = (0, 1, 3)
+TARGET_DIAMETER_M = 0.10
+TARGET_HEIGHT_M = 0.5
+TARGET_RADIUS_RANGE_M = (0.5, 1.0)
+SUCCESS_DISTANCE_M = 0.1
+TARGET_COLOR = [0.02, 0.02, 0.02, 1.0]
+
+# Planar arm model for the scripted controller (URDF link lengths).
+SHOULDER_HEIGHT_M = 0.36
+UPPER_ARM_M = 0.42
+FOREARM_TO_TIP_M = 0.4 + 0.081 + 0.045
+
+
+class Reaching:
+    """The reaching task: props, spawn, reward and a scripted solver."""
+
+    name = NAME
+    initial_angles_deg = INITIAL_ANGLES_DEG
+    controlled_joints = CONTROLLED_JOINTS
+    has_object = False
+
+    def build_props(self, sapien, scene):
+        """The target disk (a thin visual cylinder turned upright); no object."""
+        builder = scene.create_actor_builder()
+        upright = sapien.Pose(q=[np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0])  # cylinder axis x -> z
+        builder.add_cylinder_visual(upright, radius=TARGET_DIAMETER_M / 2, half_length=0.002, material=TARGET_COLOR)
+        return builder.build_kinematic(name="target"), None
+
+    def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, None]:
+        """(n, 3) target positions relative to the base."""
+        alpha = rng.uniform(-np.pi, np.pi, n)
+        radius = rng.uniform(*TARGET_RADIUS_RANGE_M, n)
+        target = np.stack([radius * np.sin(alpha), radius * np.cos(alpha), np.full(n, TARGET_HEIGHT_M)], axis=1)
+        return target, None
+
+    def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
+        """(N,) tip-to-target distance in metres."""
+        return np.linalg.norm(raw["tip_pos"] - raw["target_pos"], axis=1)
+
+    def reward(self, raw: dict[str, np.ndarray], floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,), from the raw state (thesis eq. 4.1)."""
+        d = self.distance(raw)
+        success = d < SUCCESS_DISTANCE_M
+        return 1.0 - d + success - floor_contact.astype(np.float64), success
+
+    def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
+        """(N, 3) actions of a proportional controller toward an inverse-kinematics pose.
+
+        No learning: it proves the initial pose, the controlled joints and the velocity
+        multiplier make the task solvable.
+        """
+        target = raw["target_pos"]
+        azimuth = np.arctan2(target[:, 0], target[:, 1])  # from +y toward +x
+        dx = np.linalg.norm(target[:, :2], axis=1)
+        dz = target[:, 2] - SHOULDER_HEIGHT_M
+        reach = np.minimum(np.hypot(dx, dz), UPPER_ARM_M + FOREARM_TO_TIP_M - 1e-3)
+        cos_a = (UPPER_ARM_M**2 + reach**2 - FOREARM_TO_TIP_M**2) / (2 * UPPER_ARM_M * reach)
+        tilt_upper = np.arctan2(dx, dz) - np.arccos(np.clip(cos_a, -1.0, 1.0))  # from vertical, elbow up
+        tilt_fore = np.arctan2(dx - UPPER_ARM_M * np.sin(tilt_upper), dz - UPPER_ARM_M * np.cos(tilt_upper))
+        desired = np.stack([-azimuth, -tilt_upper, tilt_fore - tilt_upper], axis=1)
+        current = raw["qpos"][:, list(CONTROLLED_JOINTS)]
+        error = np.angle(np.exp(1j * (desired - current)))
+        return np.clip(gain_per_s * error / VELOCITY_MULTIPLIER_RAD_S, -1.0, 1.0)

@@ -1,0 +1,106 @@
+"""Gymnasium front ends: ``vcrl/Reaching-v0`` and ``vcrl/Pushing-v0``.
+
+``gym.make("vcrl/Reaching-v0", obs_mode="image")`` gives one instance;
+``gym.make_vec("vcrl/Reaching-v0", num_envs=16)`` gives a batched gymnasium ``VectorEnv``
+(one process, all instances in lockstep); ``vcrl.envs.make_vec_env`` gives the SB3 form.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from vcrl.envs.vec import IiwaBatch
+
+
+class IiwaEnv(gym.Env):
+    """One instance of a task as a gymnasium ``Env`` (no termination; truncation at 250 steps)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, task: str, obs_mode: str = "numeric", render_mode: str | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
+        self.render_mode = render_mode
+        self.batch = IiwaBatch(task, 1, obs_mode if render_mode is None else _rendering_mode(obs_mode))
+        self.obs_mode = obs_mode
+        self.observation_space = _single_space(obs_mode)
+        self.action_space = self.batch.action_space
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        _, info = self.batch.reset(seed)
+        return self._obs(info), _first(info)
+
+    def step(self, action):
+        _, reward, episode_over, info = self.batch.step(action)
+        return self._obs(info), float(reward[0]), False, episode_over, _first(info)
+
+    def render(self):
+        return self.batch.world.render_images()[0] if self.render_mode == "rgb_array" else None
+
+    def close(self):
+        self.batch.close()
+
+    def _obs(self, info):
+        return info["state"][0] if self.obs_mode == "numeric" else self.batch.world.render_images()[0]
+
+
+class IiwaVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` instances as one gymnasium ``VectorEnv``; resets in the same step."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", **_ignored):
+        self.batch = IiwaBatch(task, num_envs, obs_mode)
+        self.num_envs = self.batch.num_envs
+        self.single_observation_space = self.batch.observation_space
+        self.single_action_space = self.batch.action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if isinstance(seed, (list, tuple)):
+            seed = seed[0]
+        return self.batch.reset(seed)
+
+    def step(self, actions):
+        obs, rewards, episode_over, info = self.batch.step(actions)
+        terminations = np.zeros(self.num_envs, dtype=bool)
+        truncations = np.full(self.num_envs, episode_over)
+        if episode_over:
+            info = dict(info, final_obs=obs, final_info=dict(info))
+            obs, _ = self.batch.reset()
+        return obs, rewards, terminations, truncations, info
+
+    def close_extras(self, **kwargs):
+        self.batch.close()
+
+
+def _single_space(obs_mode: str):
+    from vcrl.envs.vec import observation_space
+
+    return observation_space(obs_mode)
+
+
+def _rendering_mode(obs_mode: str) -> str:
+    _single_space(obs_mode)  # validates
+    return "image"
+
+
+def _first(info: dict) -> dict:
+    return {key: value[0] for key, value in info.items()}
+
+
+def register() -> None:
+    """Register the two task ids with gymnasium (idempotent)."""
+    for env_id, task in (("vcrl/Reaching-v0", "reaching"), ("vcrl/Pushing-v0", "pushing")):
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point="vcrl.envs.registration:IiwaEnv",
+                vector_entry_point="vcrl.envs.registration:IiwaVectorEnv",
+                kwargs={"task": task},
+            )

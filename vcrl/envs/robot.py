@@ -1,0 +1,328 @@
+"""The simulated KUKA LBR iiwa: SAPIEN scenes, joint drives, floor contact and the top-down camera.
+
+Every constant of the simulation lives here, with its source. A *task* (``reaching.py``,
+``pushing.py``) says which joints move, where things spawn and what is rewarded; this
+module builds the scenes and reads the 32-entry numeric state out of them, for a whole
+batch of instances at once.
+
+Coordinates are SAPIEN's: z is up, the robot base stands at each instance's origin.
+The base is turned by -90 deg about z so that the arm's initial horizontal direction in
+the pushing pose is +y, the thesis's ``alpha = 0`` axis (SPEC section 1).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# --- simulation constants (SPEC section 1, thesis section 4.1) -----------------------------
+CONTROL_DT_S = 0.02  # thesis 4.1.1: one control step is 20 ms
+PHYSICS_SUBSTEPS = 5  # ours: 4 ms physics steps keep the box contacts in pushing stable
+EPISODE_STEPS = 250  # thesis 4.1.1: 250 steps, no reset on collision or success
+NUM_JOINTS = 7
+# Ours (the thesis's Unity value, 200, has other units): |a_i| = 1 commands 2 rad/s, so
+# joint 0 turns half a circle in ~80 steps. The scripted-policy tests prove both tasks
+# are solvable with it.
+VELOCITY_MULTIPLIER_RAD_S = 2.0
+TIP_OFFSET_M = 0.045  # the tool point: this far along link 7's z axis beyond its origin
+BASE_YAW_RAD = -np.pi / 2  # turns the arm's initial direction from -x to +y (see above)
+
+# Drives. Robot links ignore gravity, so a velocity drive tracks its target without sag;
+# uncontrolled joints are held at their initial angles by a stiff position drive.
+VELOCITY_DRIVE_DAMPING = 2_000.0
+HOLD_DRIVE_STIFFNESS = 20_000.0
+HOLD_DRIVE_DAMPING = 2_000.0
+DRIVE_FORCE_LIMIT_NM = 300.0  # the URDF's effort limit
+
+# Camera (thesis 4.1.3): 224x224 RGB, 3 m above the base, looking straight down. The field
+# of view is ours: 65 deg shows the whole reachable disc (~1.3 m) at every height.
+IMAGE_SIZE = 224
+CAMERA_HEIGHT_M = 3.0
+CAMERA_FOV_RAD = np.deg2rad(65.0)
+
+# Numeric observation normalisation (thesis Table 4.1).
+POSITION_RANGE_M = 2.0
+EVEN_JOINT_RANGE_RAD = np.pi  # joints 0, 2, 4, 6: +-180 deg
+ODD_JOINT_RANGE_RAD = np.deg2rad(126.0)  # joints 1, 3, 5: +-126 deg
+JOINT_VELOCITY_RANGE_RAD_S = 10.0
+JOINT_RANGES_RAD = np.array([EVEN_JOINT_RANGE_RAD if i % 2 == 0 else ODD_JOINT_RANGE_RAD for i in range(7)])
+STATE_DIM = 32
+STATE_LAYOUT = {  # entry slices of the numeric observation (thesis Table 4.1)
+    "ee_pos": slice(0, 3),
+    "ee_dir": slice(3, 6),
+    "joint_pos": slice(6, 13),
+    "joint_vel": slice(13, 20),
+    "target_pos": slice(20, 23),
+    "target_dir": slice(23, 26),
+    "object_pos": slice(26, 29),
+    "object_dir": slice(29, 32),
+}
+
+# Instances sharing one physics scene stand this far apart (never touch, never in view).
+INSTANCE_SPACING_M = 10.0
+FLOOR_COLOR = [0.55, 0.55, 0.55, 1.0]
+
+LVP_ICD = "/usr/share/vulkan/icd.d/lvp_icd.json"
+SETUP_COMMAND = "bash scripts/setup.sh"
+
+
+class VulkanUnavailableError(RuntimeError):
+    """SAPIEN found no Vulkan device to render with."""
+
+
+def iiwa_urdf_path() -> Path:
+    """The KUKA LBR iiwa URDF shipped in the pybullet package (BSD licence)."""
+    import pybullet_data
+
+    path = Path(pybullet_data.getDataPath()) / "kuka_iiwa" / "model.urdf"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: reinstall pybullet ({SETUP_COMMAND})")
+    return path
+
+
+def configure_vulkan() -> None:
+    """Use Mesa's software Vulkan driver (lavapipe) where no GPU driver is installed.
+
+    Must run before ``import sapien``. On NVIDIA machines SAPIEN finds the NVIDIA driver
+    itself, and setting the lavapipe ICD there would force the slow CPU path.
+    """
+    if "VK_ICD_FILENAMES" in os.environ or "VK_DRIVER_FILES" in os.environ:
+        return
+    icd_dir = Path("/usr/share/vulkan/icd.d")
+    gpu_icds = [p for p in icd_dir.glob("*.json") if "lvp" not in p.name] if icd_dir.is_dir() else []
+    gpu_icds += list(Path("/etc/vulkan/icd.d").glob("nvidia*.json")) if Path("/etc/vulkan/icd.d").is_dir() else []
+    if not any("nvidia" in p.name for p in gpu_icds) and Path(LVP_ICD).is_file():
+        os.environ["VK_ICD_FILENAMES"] = LVP_ICD
+
+
+def import_sapien():
+    """Import SAPIEN with the right Vulkan driver and the fast camera shader."""
+    configure_vulkan()
+    import sapien
+
+    return sapien
+
+
+def _rotation_quat(matrix: np.ndarray) -> np.ndarray:
+    """A unit quaternion (w, x, y, z) of a 3x3 rotation matrix."""
+    sapien = import_sapien()
+    t = np.eye(4)
+    t[:3, :3] = matrix
+    return sapien.Pose(t).q
+
+
+def camera_quat() -> np.ndarray:
+    """Camera orientation looking straight down; image up is world +y, image right is +x."""
+    forward, up = np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0])
+    left = np.cross(up, forward)
+    return _rotation_quat(np.stack([forward, left, up], axis=1))
+
+
+@dataclass
+class Instance:
+    """One robot with its props, inside some scene, at a world offset."""
+
+    scene: object
+    origin: np.ndarray  # (3,) world position of the robot base
+    robot: object  # PhysxArticulation
+    joints: list
+    tip_link: object
+    link_entities: set
+    target: object  # sapien.Entity, visual only
+    obj: object | None  # sapien.Entity with a rigid body (pushing), or None
+    camera: object | None
+
+
+class IiwaWorld:
+    """A batch of iiwa instances and their props, built once and reset in place.
+
+    Numeric-only batches share one physics scene (one ``scene.step`` for all, ~1.7x faster);
+    batches that render get one scene per instance, because a camera in a shared scene
+    would draw every robot of the batch.
+    """
+
+    def __init__(self, task, num_envs: int, render: bool):
+        sapien = import_sapien()
+        self.task, self.num_envs, self.render = task, num_envs, render
+        try:
+            sapien.render.set_camera_shader_dir("minimal")
+            built = [_new_scene(sapien) for _ in range(num_envs if render else 1)]
+        except RuntimeError as err:
+            if "device" in str(err).lower() or "vulkan" in str(err).lower():
+                raise VulkanUnavailableError(
+                    f"SAPIEN found no Vulkan rendering device ({err}); run `{SETUP_COMMAND}` as root "
+                    "to install Mesa's software Vulkan driver"
+                ) from err
+            raise
+        scenes = [scene for scene, _ in built]
+        self.scenes = scenes
+        urdf = str(iiwa_urdf_path())
+        self.instances: list[Instance] = []
+        for i in range(num_envs):
+            scene = scenes[i] if render else scenes[0]
+            origin = np.zeros(3) if render else np.array([INSTANCE_SPACING_M * i, 0.0, 0.0])
+            self.instances.append(self._build_instance(sapien, scene, origin, urdf))
+        self.origins = np.stack([inst.origin for inst in self.instances])
+        # contact filtering by entity identity: robot link -> its instance, minus the base
+        self._owner_of_link = {id(e): k for k, inst in enumerate(self.instances) for e in inst.link_entities}
+        for inst in self.instances:
+            del self._owner_of_link[id(inst.robot.get_links()[0].entity)]
+        self._ground_ids = {id(ground) for _, ground in built}
+        self.controlled = np.asarray(task.controlled_joints)
+        self.initial_qpos = np.deg2rad(np.asarray(task.initial_angles_deg, dtype=np.float64))
+
+    # --- building ------------------------------------------------------------------------
+    def _build_instance(self, sapien, scene, origin: np.ndarray, urdf: str) -> Instance:
+        loader = scene.create_urdf_loader()
+        loader.fix_root_link = True
+        robot = loader.load(urdf)
+        robot.set_root_pose(sapien.Pose(origin, _rotation_quat(_yaw_matrix(BASE_YAW_RAD))))
+        for link in robot.get_links():
+            link.disable_gravity = True
+        joints = robot.get_active_joints()
+        for k, joint in enumerate(joints):
+            if k in self.task.controlled_joints:
+                joint.set_drive_property(0.0, VELOCITY_DRIVE_DAMPING, DRIVE_FORCE_LIMIT_NM, "force")
+            else:
+                joint.set_drive_property(HOLD_DRIVE_STIFFNESS, HOLD_DRIVE_DAMPING, DRIVE_FORCE_LIMIT_NM, "force")
+        target, obj = self.task.build_props(sapien, scene)
+        camera = None
+        if self.render:
+            camera = scene.add_camera("top_down", IMAGE_SIZE, IMAGE_SIZE, CAMERA_FOV_RAD, 0.05, 10.0)
+            camera.entity.set_pose(sapien.Pose(origin + [0.0, 0.0, CAMERA_HEIGHT_M], camera_quat()))
+        links = {link.entity for link in robot.get_links()}
+        return Instance(scene, origin, robot, joints, robot.get_links()[-1], links, target, obj, camera)
+
+    # --- state ---------------------------------------------------------------------------
+    def reset(self, target_pos: np.ndarray, object_pos: np.ndarray | None) -> None:
+        """Put every robot in its initial pose and the props at the given (N, 3) positions."""
+        sapien = import_sapien()
+        qpos = self.initial_qpos.astype(np.float32)
+        zeros = np.zeros(NUM_JOINTS, dtype=np.float32)
+        for k, inst in enumerate(self.instances):
+            inst.robot.set_qpos(qpos)
+            inst.robot.set_qvel(zeros)
+            for j, joint in enumerate(inst.joints):
+                joint.set_drive_target(float(qpos[j]))
+                joint.set_drive_velocity_target(0.0)
+            inst.target.set_pose(sapien.Pose(inst.origin + target_pos[k]))
+            if inst.obj is not None and object_pos is not None:
+                # the box turns one face to the base, so the sweeping arm meets it flat
+                facing = _rotation_quat(_yaw_matrix(-np.arctan2(object_pos[k, 0], object_pos[k, 1])))
+                inst.obj.set_pose(sapien.Pose(inst.origin + object_pos[k], facing))
+                body = inst.obj.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+                body.set_linear_velocity([0.0, 0.0, 0.0])
+                body.set_angular_velocity([0.0, 0.0, 0.0])
+
+    def apply_actions(self, actions: np.ndarray) -> None:
+        """Set joint velocity targets from (N, 3) actions in [-1, 1]."""
+        velocities = actions.astype(np.float64) * VELOCITY_MULTIPLIER_RAD_S
+        for inst, v in zip(self.instances, velocities):
+            for joint_index, vel in zip(self.controlled, v):
+                inst.joints[joint_index].set_drive_velocity_target(float(vel))
+
+    def step_physics(self) -> None:
+        for _ in range(PHYSICS_SUBSTEPS):
+            for scene in self.scenes:
+                scene.step()
+
+    def read(self) -> dict[str, np.ndarray]:
+        """Raw (unnormalised) state of every instance, positions relative to its base.
+
+        Returns arrays: qpos, qvel (N, 7); tip_pos, tip_dir, target_pos, target_dir,
+        object_pos, object_dir (N, 3).
+        """
+        n = self.num_envs
+        qpos, qvel = np.empty((n, NUM_JOINTS)), np.empty((n, NUM_JOINTS))
+        tip_pose = np.empty((n, 4, 4))
+        target_pose = np.empty((n, 4, 4))
+        object_pose = np.zeros((n, 4, 4))
+        for k, inst in enumerate(self.instances):
+            qpos[k] = inst.robot.get_qpos()
+            qvel[k] = inst.robot.get_qvel()
+            tip_pose[k] = inst.tip_link.entity_pose.to_transformation_matrix()
+            target_pose[k] = inst.target.pose.to_transformation_matrix()
+            if inst.obj is not None:
+                object_pose[k] = inst.obj.pose.to_transformation_matrix()
+        tip_dir = tip_pose[:, :3, 2]
+        has_object = self.instances[0].obj is not None
+        return {
+            "qpos": qpos,
+            "qvel": qvel,
+            "tip_pos": tip_pose[:, :3, 3] + TIP_OFFSET_M * tip_dir - self.origins,
+            "tip_dir": tip_dir,
+            "target_pos": target_pose[:, :3, 3] - self.origins,
+            "target_dir": target_pose[:, :3, 0],
+            "object_pos": object_pose[:, :3, 3] - self.origins if has_object else np.zeros((n, 3)),
+            "object_dir": object_pose[:, :3, 0],
+        }
+
+    def floor_contact(self) -> np.ndarray:
+        """(N,) bool: a robot link touched the floor in the last physics step.
+
+        The base link stands on the floor by design and is not counted.
+        """
+        touching = np.zeros(self.num_envs, dtype=bool)
+        for scene in self.scenes:
+            for contact in scene.get_contacts():
+                e0, e1 = contact.bodies[0].entity, contact.bodies[1].entity
+                if id(e0) in self._ground_ids:
+                    e0, e1 = e1, e0
+                elif id(e1) not in self._ground_ids:
+                    continue
+                owner = self._owner_of_link.get(id(e0))
+                if owner is None:
+                    continue
+                if any(p.separation < 1e-3 for p in contact.points):
+                    touching[owner] = True
+        return touching
+
+    def render_images(self) -> np.ndarray:
+        """(N, 224, 224, 3) uint8 camera frames of every instance."""
+        if not self.render:
+            raise RuntimeError("this world was built without cameras (obs_mode='numeric')")
+        frames = np.empty((self.num_envs, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+        for scene in self.scenes:
+            scene.update_render()
+        for k, inst in enumerate(self.instances):
+            inst.camera.take_picture()
+            rgba = inst.camera.get_picture("Color")
+            frames[k] = np.clip(rgba[..., :3] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return frames
+
+    def close(self) -> None:
+        self.instances.clear()
+        self.scenes.clear()
+
+
+def _new_scene(sapien):
+    """A scene with a grey floor and soft light; returns (scene, ground entity)."""
+    scene = sapien.Scene()
+    scene.set_timestep(CONTROL_DT_S / PHYSICS_SUBSTEPS)
+    ground = scene.add_ground(0.0, render_material=sapien.render.RenderMaterial(base_color=FLOOR_COLOR))
+    scene.set_ambient_light([0.6, 0.6, 0.6])
+    scene.add_directional_light([0.3, 0.2, -1.0], [0.8, 0.8, 0.8])
+    return scene, ground
+
+
+def _yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def normalise_state(raw: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, 32) float32 numeric observation in [-1, 1] (thesis Table 4.1)."""
+    parts = [
+        raw["tip_pos"] / POSITION_RANGE_M,
+        raw["tip_dir"],
+        raw["qpos"] / JOINT_RANGES_RAD,
+        raw["qvel"] / JOINT_VELOCITY_RANGE_RAD_S,
+        raw["target_pos"] / POSITION_RANGE_M,
+        raw["target_dir"],
+        raw["object_pos"] / POSITION_RANGE_M,
+        raw["object_dir"],
+    ]
+    return np.clip(np.concatenate(parts, axis=1), -1.0, 1.0).astype(np.float32)

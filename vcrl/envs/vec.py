@@ -1,0 +1,178 @@
+"""Many iiwa instances stepped in lockstep in one process, as one Stable-Baselines3 ``VecEnv``.
+
+Two cores cannot run 100 subprocesses, so the batch lives in one process: one SAPIEN
+scene for numeric batches, one scene per instance when cameras render (see
+``robot.IiwaWorld``). All episodes start together and last exactly 250 steps, so every
+instance ends its episode on the same step and is reset together.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from vcrl.envs.pushing import Pushing
+from vcrl.envs.reaching import Reaching
+from vcrl.envs.robot import EPISODE_STEPS, IMAGE_SIZE, STATE_DIM, IiwaWorld, normalise_state
+
+TASKS = {"reaching": Reaching, "pushing": Pushing}
+OBS_MODES = ("numeric", "image")
+ACTION_DIM = 3
+
+
+def make_task(name: str):
+    """The task object for ``name`` ('reaching' or 'pushing')."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}: choose one of {', '.join(TASKS)}")
+    return TASKS[name]()
+
+
+def observation_space(obs_mode: str) -> gym.spaces.Box:
+    """The space of one instance's observation in ``obs_mode``."""
+    if obs_mode == "numeric":
+        return gym.spaces.Box(-1.0, 1.0, (STATE_DIM,), np.float32)
+    if obs_mode == "image":
+        return gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+    raise ValueError(f"unknown obs_mode {obs_mode!r}: choose one of {', '.join(OBS_MODES)}")
+
+
+ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+
+
+class IiwaBatch:
+    """``num_envs`` instances of one task, observed as numeric states or camera images.
+
+    ``step`` returns batched arrays; it never resets by itself (the adapters do).
+    """
+
+    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None):
+        if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.task = make_task(task)
+        self.observation_space = observation_space(obs_mode)
+        self.action_space = ACTION_SPACE
+        self.num_envs, self.obs_mode = int(num_envs), obs_mode
+        self.world = IiwaWorld(self.task, self.num_envs, render=obs_mode == "image")
+        self.rng = np.random.default_rng(seed)
+        self.elapsed_steps = 0
+
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Start a new episode in every instance; returns (observations, info)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        target, obj = self.task.sample_spawn(self.rng, self.num_envs)
+        self.world.reset(target, obj)
+        self.elapsed_steps = 0
+        obs, _, info = self._observe()
+        return obs, info
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool, dict[str, np.ndarray]]:
+        """Apply (N, 3) actions for one 20 ms control step.
+
+        Returns (observations, rewards (N,), episode_over, info) where info holds
+        ``state`` (N, 32), ``distance_m``, ``success`` and ``floor_contact`` (N,).
+        """
+        actions = self._check_actions(actions)
+        self.world.apply_actions(actions)
+        self.world.step_physics()
+        self.elapsed_steps += 1
+        obs, reward, info = self._observe()
+        return obs, reward, self.elapsed_steps >= EPISODE_STEPS, info
+
+    def _observe(self):
+        raw = self.world.read()
+        contact = self.world.floor_contact() if self.task.name == "reaching" else np.zeros(self.num_envs, bool)
+        reward, success = self.task.reward(raw, contact)
+        state = normalise_state(raw)
+        info = {"state": state, "distance_m": self.task.distance(raw), "success": success, "floor_contact": contact}
+        obs = self.world.render_images() if self.obs_mode == "image" else state
+        return obs, reward.astype(np.float32), info
+
+    def _check_actions(self, actions) -> np.ndarray:
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.shape == (ACTION_DIM,) and self.num_envs == 1:
+            actions = actions[None]
+        if actions.shape != (self.num_envs, ACTION_DIM):
+            raise ValueError(
+                f"actions must have shape ({self.num_envs}, {ACTION_DIM}) for {self.num_envs} instance(s), "
+                f"got {actions.shape}"
+            )
+        if not np.all(np.isfinite(actions)):
+            bad = sorted({int(i) for i in np.argwhere(~np.isfinite(actions))[:, 0]})
+            raise ValueError(f"actions contain NaN or infinity (instances {bad}): check the policy's outputs")
+        return np.clip(actions, -1.0, 1.0)
+
+    def raw_state(self) -> dict[str, np.ndarray]:
+        """Unnormalised state of every instance (see ``IiwaWorld.read``)."""
+        return self.world.read()
+
+    def close(self) -> None:
+        self.world.close()
+
+
+class IiwaVecEnv(VecEnv):
+    """A Stable-Baselines3 ``VecEnv`` over one ``IiwaBatch``.
+
+    Follows SB3's conventions: auto-reset at the episode's end, with the last observation
+    in ``info["terminal_observation"]`` and ``info["TimeLimit.truncated"] = True`` (episodes
+    end by the time limit only, so PPO bootstraps from the value of the last state).
+    """
+
+    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None):
+        self.batch = IiwaBatch(task, num_envs, obs_mode, seed)
+        self.render_mode = None
+        super().__init__(num_envs, self.batch.observation_space, self.batch.action_space)
+        self.task_name, self.obs_mode = task, obs_mode
+        self._actions: np.ndarray | None = None
+        self._pending_seed = seed
+
+    def reset(self) -> np.ndarray:
+        seed = self._seeds[0] if getattr(self, "_seeds", None) and self._seeds[0] is not None else None
+        if seed is None and self._pending_seed is not None:
+            seed, self._pending_seed = self._pending_seed, None
+        obs, _ = self.batch.reset(seed)
+        self._reset_seeds()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self):
+        obs, rewards, episode_over, info = self.batch.step(self._actions)
+        infos = [
+            {key: value[k] for key, value in info.items()} | {"TimeLimit.truncated": episode_over}
+            for k in range(self.num_envs)
+        ]
+        dones = np.full(self.num_envs, episode_over)
+        if episode_over:
+            for k in range(self.num_envs):
+                infos[k]["terminal_observation"] = obs[k]
+            obs, _ = self.batch.reset()
+        return obs, rewards, dones, infos
+
+    def close(self) -> None:
+        self.batch.close()
+
+    def get_images(self) -> Sequence[np.ndarray]:
+        return list(self.batch.world.render_images())
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False] * len(self._get_indices(indices))
+
+
+def make_vec_env(task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None) -> IiwaVecEnv:
+    """``num_envs`` instances of ``task`` as one SB3 ``VecEnv`` (the study uses 100)."""
+    return IiwaVecEnv(task, num_envs, obs_mode, seed)
