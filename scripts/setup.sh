@@ -40,7 +40,10 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv || { apt-get install -y -qq python3-venv >/dev/null && "$PY" -m venv .venv; }
 fi
 echo "[setup] installing vcrl and its dependencies into .venv (first time: a few minutes)"
-.venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -c requirements/constraints.txt -e ".[test]"
+pip_install() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v -e "is ignored: it is neither" -e "^ *$" || true; }
+pip_install --upgrade pip
+pip_install -c requirements/constraints.txt -e ".[test]"
+.venv/bin/python -c "import vcrl, sapien, torch, stable_baselines3, lightning, rerun" \
+  || { echo "[setup] the venv at .venv is incomplete; remove it and run scripts/setup.sh again" >&2; exit 1; }
 echo "$want" > "$STAMP"
 echo "[setup] done: $ROOT/.venv"

@@ -1,0 +1,69 @@
+"""The ``vcrl`` command line: each command parses options, calls one library function, prints a summary."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from vcrl.checkpoints import DEFAULT_RUNS_DIR, write_json
+from vcrl.rerun_io import SINK_HELP, parse_sink
+
+TASK_CHOICES = ["reaching", "pushing", "all"]
+
+
+class _RerunSinkType(click.ParamType):
+    name = "SINK"
+
+    def convert(self, value, param, ctx):
+        try:
+            return parse_sink(value)
+        except ValueError as err:
+            self.fail(str(err), param, ctx)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="vcrl")
+def main() -> None:
+    """vcrl: vision-based continual RL on a simulated KUKA LBR iiwa (SAPIEN 3)."""
+
+
+@main.command()
+@click.option("--task", type=click.Choice(TASK_CHOICES), default="all", show_default=True, help="Task to roll out; 'all' runs reaching then pushing.")
+@click.option("--policy", type=click.Choice(["random", "scripted"]), default="random", show_default=True, help="random: uniform actions (the study's floor); scripted: the task's hand-written controller.")
+@click.option("--episodes", type=click.IntRange(min=1), default=1, show_default=True, help="Episodes per task (250 steps of 20 ms each).")
+@click.option("--num-envs", type=click.IntRange(min=1), default=1, show_default=True, help="Instances simulated side by side.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed for spawns and random actions.")
+@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default=f"save:{DEFAULT_RUNS_DIR}/rollout/rollout.rrd", show_default=True, help=f"Where to stream camera frames, states, actions and rewards: {SINK_HELP}.")
+@click.option("--contact-sheet", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "rollout" / "contact_sheet.png", show_default=True, help="PNG grid of camera frames of the first episode (every 0.5 s).")
+@click.option("--summary", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "rollout" / "summary.json", show_default=True, help="JSON file with the per-task results.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, summary, quiet) -> None:
+    """Roll a policy out on a task and stream it to Rerun, so you can look at the task."""
+    from vcrl.rollout import rollout as run_rollout
+    from vcrl.rollout import summaries_json, summary_table
+
+    tasks = ["reaching", "pushing"] if task == "all" else [task]
+    summaries = run_rollout(tasks, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, progress=not quiet)
+    write_json(summary, summaries_json(summaries))
+    click.echo(summary_table(summaries))
+    if rerun_sink.kind == "save":
+        click.echo(f"Rerun recording: {rerun_sink.target}  (open it with: rerun {rerun_sink.target})")
+    click.echo(f"contact sheet:   {contact_sheet}")
+    click.echo(f"summary:         {summary}")
+
+
+def run() -> None:
+    """Entry point that turns known user errors into one-line messages."""
+    from vcrl.envs.robot import VulkanUnavailableError
+
+    try:
+        main(standalone_mode=True)
+    except (ValueError, FileNotFoundError, VulkanUnavailableError) as err:
+        click.echo(f"error: {err}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    run()
