@@ -166,11 +166,12 @@ class IiwaWorld:
             origin = np.zeros(3) if render else np.array([INSTANCE_SPACING_M * i, 0.0, 0.0])
             self.instances.append(self._build_instance(sapien, scene, origin, urdf))
         self.origins = np.stack([inst.origin for inst in self.instances])
-        # contact filtering by entity identity: robot link -> its instance, minus the base
-        self._owner_of_link = {id(e): k for k, inst in enumerate(self.instances) for e in inst.link_entities}
+        # contact filtering by entity id (Python wrappers are new objects on every call):
+        # robot link -> its instance, minus the base, which stands on the floor by design
+        self._owner_of_link = {e.global_id: k for k, inst in enumerate(self.instances) for e in inst.link_entities}
         for inst in self.instances:
-            del self._owner_of_link[id(inst.robot.get_links()[0].entity)]
-        self._ground_ids = {id(ground) for _, ground in built}
+            del self._owner_of_link[inst.robot.get_links()[0].entity.global_id]
+        self._ground_ids = {ground.global_id for _, ground in built}
         self.controlled = np.asarray(task.controlled_joints)
         self.initial_qpos = np.deg2rad(np.asarray(task.initial_angles_deg, dtype=np.float64))
 
@@ -268,12 +269,12 @@ class IiwaWorld:
         touching = np.zeros(self.num_envs, dtype=bool)
         for scene in self.scenes:
             for contact in scene.get_contacts():
-                e0, e1 = contact.bodies[0].entity, contact.bodies[1].entity
-                if id(e0) in self._ground_ids:
-                    e0, e1 = e1, e0
-                elif id(e1) not in self._ground_ids:
+                id0, id1 = contact.bodies[0].entity.global_id, contact.bodies[1].entity.global_id
+                if id0 in self._ground_ids:
+                    id0, id1 = id1, id0
+                elif id1 not in self._ground_ids:
                     continue
-                owner = self._owner_of_link.get(id(e0))
+                owner = self._owner_of_link.get(id0)
                 if owner is None:
                     continue
                 if any(p.separation < 1e-3 for p in contact.points):
@@ -308,13 +309,24 @@ def _new_scene(sapien):
     return scene, ground
 
 
+def project_to_pixel(points: np.ndarray) -> np.ndarray:
+    """(n, 2) (row, column) pixel coordinates of (n, 3) points relative to a base."""
+    focal_px = (IMAGE_SIZE / 2) / np.tan(CAMERA_FOV_RAD / 2)
+    depth = CAMERA_HEIGHT_M - points[:, 2]
+    centre = (IMAGE_SIZE - 1) / 2
+    return np.stack([centre - focal_px * points[:, 1] / depth, centre + focal_px * points[:, 0] / depth], axis=1)
+
+
 def _yaw_matrix(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def normalise_state(raw: dict[str, np.ndarray]) -> np.ndarray:
-    """(N, 32) float32 numeric observation in [-1, 1] (thesis Table 4.1)."""
+def normalise_state(raw: dict[str, np.ndarray], clip: bool = True) -> np.ndarray:
+    """(N, 32) float32 numeric observation in [-1, 1] (thesis Table 4.1).
+
+    ``clip`` guards against a collision's velocity spike; tests check it is rarely needed.
+    """
     parts = [
         raw["tip_pos"] / POSITION_RANGE_M,
         raw["tip_dir"],
@@ -325,4 +337,5 @@ def normalise_state(raw: dict[str, np.ndarray]) -> np.ndarray:
         raw["object_pos"] / POSITION_RANGE_M,
         raw["object_dir"],
     ]
-    return np.clip(np.concatenate(parts, axis=1), -1.0, 1.0).astype(np.float32)
+    state = np.concatenate(parts, axis=1)
+    return (np.clip(state, -1.0, 1.0) if clip else state).astype(np.float32)

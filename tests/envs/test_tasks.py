@@ -1,0 +1,114 @@
+"""Spawn distributions, rewards at constructed states and scripted solvers of both tasks."""
+
+import numpy as np
+import pytest
+import sapien
+
+from vcrl.envs.pushing import BOX_HALF_SIZE_M, SPAWN_ANGLE_RANGE_RAD, SPAWN_RADIUS_M, Pushing
+from vcrl.envs.reaching import Reaching
+from vcrl.envs.robot import EPISODE_STEPS
+from vcrl.envs.vec import IiwaBatch
+
+
+def test_reaching_spawns_inside_the_spec_ranges_over_many_seeds():
+    for seed in range(50):
+        target, obj = Reaching().sample_spawn(np.random.default_rng(seed), 200)
+        radius = np.linalg.norm(target[:, :2], axis=1)
+        assert obj is None
+        assert np.all((radius >= 0.5) & (radius <= 1.0))
+        np.testing.assert_allclose(target[:, 2], 0.5)
+    angles = np.arctan2(target[:, 0], target[:, 1])
+    assert angles.min() < -2.5 and angles.max() > 2.5  # the whole circle is used
+
+
+def test_pushing_spawns_box_between_arm_and_target_on_both_sides():
+    sides = []
+    for seed in range(50):
+        target, box = Pushing().sample_spawn(np.random.default_rng(seed), 200)
+        for points in (target, box):
+            np.testing.assert_allclose(np.linalg.norm(points[:, :2], axis=1), SPAWN_RADIUS_M)
+            np.testing.assert_allclose(points[:, 2], BOX_HALF_SIZE_M)
+        target_angle = np.arctan2(target[:, 0], target[:, 1])  # from the arm's initial direction (+y)
+        box_angle = np.arctan2(box[:, 0], box[:, 1])
+        side = np.sign(target_angle)
+        low, high = SPAWN_ANGLE_RANGE_RAD
+        assert np.all((np.abs(target_angle) >= low - 1e-9) & (np.abs(target_angle) <= high + 1e-9))
+        np.testing.assert_allclose(target_angle - box_angle, side * 0.25 * np.pi, atol=1e-9)
+        assert np.all(np.abs(box_angle) < np.abs(target_angle))  # the box lies between arm and target
+        sides.append(side)
+    assert set(np.concatenate(sides)) == {-1.0, 1.0}
+
+
+@pytest.mark.parametrize("task", ["reaching", "pushing"])
+def test_simulated_props_stand_where_they_were_spawned(task):
+    batch = IiwaBatch(task, num_envs=6, seed=11)
+    batch.reset()
+    expected_target, expected_obj = batch.task.sample_spawn(np.random.default_rng(11), 6)
+    raw = batch.raw_state()
+    np.testing.assert_allclose(raw["target_pos"], expected_target, atol=1e-5)
+    if expected_obj is not None:
+        np.testing.assert_allclose(raw["object_pos"], expected_obj, atol=2e-3)
+
+
+def _place(entity, origin, position):
+    entity.set_pose(sapien.Pose(origin + position))
+
+
+def test_reaching_reward_at_constructed_states():
+    batch = IiwaBatch("reaching", num_envs=1, seed=0)
+    batch.reset()
+    inst = batch.world.instances[0]
+    tip = batch.raw_state()["tip_pos"][0]
+    no_contact = np.zeros(1, bool)
+
+    _place(inst.target, inst.origin, tip)  # end effector on the target: 1 - 0 + 1
+    reward, success = batch.task.reward(batch.raw_state(), no_contact)
+    assert reward[0] == pytest.approx(2.0, abs=1e-4) and success[0]
+
+    _place(inst.target, inst.origin, tip + [0.6, 0.8, 0.0])  # 1 m away: 1 - 1 + 0
+    reward, success = batch.task.reward(batch.raw_state(), no_contact)
+    assert reward[0] == pytest.approx(0.0, abs=1e-4) and not success[0]
+
+    reward_contact, _ = batch.task.reward(batch.raw_state(), np.ones(1, bool))  # floor contact: -1
+    assert reward_contact[0] == pytest.approx(-1.0, abs=1e-4)
+
+
+def test_pushing_reward_at_constructed_states():
+    batch = IiwaBatch("pushing", num_envs=1, seed=0)
+    batch.reset()
+    inst = batch.world.instances[0]
+    target = batch.raw_state()["target_pos"][0]
+    no_contact = np.zeros(1, bool)
+
+    _place(inst.obj, inst.origin, target)  # box on the target: max(1 - 0, -1) + 1
+    reward, success = batch.task.reward(batch.raw_state(), no_contact)
+    assert reward[0] == pytest.approx(2.0, abs=1e-4) and success[0]
+
+    _place(inst.obj, inst.origin, target + [0.3, 0.0, 0.0])  # 0.3 m: 1 - 0.6
+    reward, _ = batch.task.reward(batch.raw_state(), no_contact)
+    assert reward[0] == pytest.approx(0.4, abs=1e-4)
+
+    _place(inst.obj, inst.origin, target + [1.5, 0.0, 0.0])  # 1.5 m: 1 - 3 clipped at -1
+    reward, success = batch.task.reward(batch.raw_state(), no_contact)
+    assert reward[0] == pytest.approx(-1.0) and not success[0]
+
+
+@pytest.mark.parametrize("task", ["reaching", "pushing"])
+def test_scripted_controller_solves_most_of_20_seeded_episodes(task):
+    batch = IiwaBatch(task, num_envs=20, seed=2024)
+    batch.reset()
+    for _ in range(EPISODE_STEPS):
+        _, _, over, info = batch.step(batch.task.scripted_action(batch.raw_state()))
+    assert over
+    print(f"{task}: {info['success'].sum()}/20 solved, final distances {np.round(info['distance_m'], 3)}")
+    assert info["success"].sum() >= 16
+
+
+def test_random_actions_rarely_solve_pushing():
+    """The floor the scripted controller is measured against: random pushing mostly fails."""
+    batch = IiwaBatch("pushing", num_envs=20, seed=2024)
+    batch.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(EPISODE_STEPS):
+        _, _, _, info = batch.step(rng.uniform(-1, 1, (20, 3)))
+    assert info["success"].sum() <= 4
