@@ -14,19 +14,30 @@ need_vulkan() {
   dpkg --compare-versions "$v" ge 24.3 && return 1 || return 0
 }
 
+apt_updated=""
+apt_install() {
+  export DEBIAN_FRONTEND=noninteractive
+  [ -n "$apt_updated" ] || { apt-get update -qq; apt_updated=1; }
+  apt-get install -y -qq "$@" >/dev/null
+}
+
+# A minimal Debian may lack Python's venv module (Debian 12: 3.11, Debian 13: 3.13).
+if ! command -v python3 >/dev/null || ! python3 -c "import venv, ensurepip" 2>/dev/null; then
+  echo "[setup] installing python3 and its venv module"
+  apt_install python3 python3-venv python3-pip ca-certificates
+fi
+
 if need_vulkan; then
   echo "[setup] installing the software Vulkan driver (Mesa >= 24.3)"
   . /etc/os-release
-  export DEBIAN_FRONTEND=noninteractive
   if [ "${VERSION_CODENAME:-}" = "bookworm" ]; then
     if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
       echo "deb http://deb.debian.org/debian bookworm-backports main" > /etc/apt/sources.list.d/vcrl-backports.list
+      apt_updated=""
     fi
-    apt-get update -qq
-    apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1 >/dev/null
+    apt_install -t bookworm-backports mesa-vulkan-drivers libvulkan1
   else
-    apt-get update -qq
-    apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+    apt_install mesa-vulkan-drivers libvulkan1
   fi
 fi
 
@@ -36,8 +47,7 @@ if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x .venv/bin/vcrl ]; 
   exit 0
 fi
 if [ ! -x .venv/bin/python ]; then
-  PY=${PYTHON:-python3}
-  "$PY" -m venv .venv || { apt-get install -y -qq python3-venv >/dev/null && "$PY" -m venv .venv; }
+  "${PYTHON:-python3}" -m venv .venv
 fi
 echo "[setup] installing vcrl and its dependencies into .venv (first time: a few minutes)"
 pip_install() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v -e "is ignored: it is neither" -e "^ *$" || true; }
