@@ -106,3 +106,10 @@ def test_bad_actions_are_refused_with_a_clear_message():
     with pytest.raises(ValueError, match=r"NaN or infinity \(instances \[1\]\)"):
         batch.step(np.array([[0.0, 0.0, 0.0], [0.0, np.nan, 0.0]]))
     batch.step(np.zeros((2, 3)))  # the batch still works afterwards
+
+
+def test_rgb_array_rendering_beside_numeric_observations():
+    env = gym.make("vcrl/Reaching-v0", obs_mode="numeric", render_mode="rgb_array")
+    obs, _ = env.reset(seed=0)
+    frame = env.render()
+    assert obs.shape == (STATE_DIM,) and frame.shape == (224, 224, 3) and frame.dtype == np.uint8

@@ -12,7 +12,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from vcrl.envs.vec import IiwaBatch
+from vcrl.envs.vec import IiwaBatch, observation_space
 
 
 class IiwaEnv(gym.Env):
@@ -24,9 +24,10 @@ class IiwaEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
         self.render_mode = render_mode
-        self.batch = IiwaBatch(task, 1, obs_mode if render_mode is None else _rendering_mode(obs_mode))
+        self.observation_space = observation_space(obs_mode)
+        # rgb_array rendering needs the camera even when the agent observes numbers
+        self.batch = IiwaBatch(task, 1, "image" if render_mode == "rgb_array" else obs_mode)
         self.obs_mode = obs_mode
-        self.observation_space = _single_space(obs_mode)
         self.action_space = self.batch.action_space
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -77,17 +78,6 @@ class IiwaVectorEnv(gym.vector.VectorEnv):
 
     def close_extras(self, **kwargs):
         self.batch.close()
-
-
-def _single_space(obs_mode: str):
-    from vcrl.envs.vec import observation_space
-
-    return observation_space(obs_mode)
-
-
-def _rendering_mode(obs_mode: str) -> str:
-    _single_space(obs_mode)  # validates
-    return "image"
 
 
 def _first(info: dict) -> dict:

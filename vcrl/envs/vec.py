@@ -127,13 +127,11 @@ class IiwaVecEnv(VecEnv):
         super().__init__(num_envs, self.batch.observation_space, self.batch.action_space)
         self.task_name, self.obs_mode = task, obs_mode
         self._actions: np.ndarray | None = None
-        self._pending_seed = seed
+        if seed is not None:
+            self.seed(seed)  # SB3's way: applied by the next reset
 
     def reset(self) -> np.ndarray:
-        seed = self._seeds[0] if getattr(self, "_seeds", None) and self._seeds[0] is not None else None
-        if seed is None and self._pending_seed is not None:
-            seed, self._pending_seed = self._pending_seed, None
-        obs, _ = self.batch.reset(seed)
+        obs, _ = self.batch.reset(self._seeds[0])  # None: the batch's random stream goes on
         self._reset_seeds()
         return obs
 
