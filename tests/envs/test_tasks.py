@@ -50,47 +50,35 @@ def test_simulated_props_stand_where_they_were_spawned(task):
         np.testing.assert_allclose(raw["object_pos"], expected_obj, atol=2e-3)
 
 
-def _place(entity, origin, position):
-    entity.set_pose(sapien.Pose(origin + position))
+def _reward_with(batch, entity, position, floor_contact=False):
+    """(reward, success) of instance 0 after moving ``entity`` to ``position`` (base frame)."""
+    entity.set_pose(sapien.Pose(batch.world.instances[0].origin + position))
+    distance = batch.task.distance(batch.raw_state())
+    reward, success = batch.task.reward(distance, np.array([floor_contact]))
+    return float(reward[0]), bool(success[0])
 
 
 def test_reaching_reward_at_constructed_states():
     batch = IiwaBatch("reaching", num_envs=1, seed=0)
     batch.reset()
-    inst = batch.world.instances[0]
+    target = batch.world.instances[0].target
     tip = batch.raw_state()["tip_pos"][0]
-    no_contact = np.zeros(1, bool)
-
-    _place(inst.target, inst.origin, tip)  # end effector on the target: 1 - 0 + 1
-    reward, success = batch.task.reward(batch.raw_state(), no_contact)
-    assert reward[0] == pytest.approx(2.0, abs=1e-4) and success[0]
-
-    _place(inst.target, inst.origin, tip + [0.6, 0.8, 0.0])  # 1 m away: 1 - 1 + 0
-    reward, success = batch.task.reward(batch.raw_state(), no_contact)
-    assert reward[0] == pytest.approx(0.0, abs=1e-4) and not success[0]
-
-    reward_contact, _ = batch.task.reward(batch.raw_state(), np.ones(1, bool))  # floor contact: -1
-    assert reward_contact[0] == pytest.approx(-1.0, abs=1e-4)
+    assert _reward_with(batch, target, tip) == (pytest.approx(2.0, abs=1e-4), True)  # on the target: 1 - 0 + 1
+    assert _reward_with(batch, target, tip + [0.6, 0.8, 0.0]) == (pytest.approx(0.0, abs=1e-4), False)  # 1 m away
+    # the floor contact costs 1
+    assert _reward_with(batch, target, tip + [0.6, 0.8, 0.0], floor_contact=True)[0] == pytest.approx(-1.0, abs=1e-4)
 
 
 def test_pushing_reward_at_constructed_states():
     batch = IiwaBatch("pushing", num_envs=1, seed=0)
     batch.reset()
-    inst = batch.world.instances[0]
+    box = batch.world.instances[0].obj
     target = batch.raw_state()["target_pos"][0]
-    no_contact = np.zeros(1, bool)
-
-    _place(inst.obj, inst.origin, target)  # box on the target: max(1 - 0, -1) + 1
-    reward, success = batch.task.reward(batch.raw_state(), no_contact)
-    assert reward[0] == pytest.approx(2.0, abs=1e-4) and success[0]
-
-    _place(inst.obj, inst.origin, target + [0.3, 0.0, 0.0])  # 0.3 m: 1 - 0.6
-    reward, _ = batch.task.reward(batch.raw_state(), no_contact)
-    assert reward[0] == pytest.approx(0.4, abs=1e-4)
-
-    _place(inst.obj, inst.origin, target + [1.5, 0.0, 0.0])  # 1.5 m: 1 - 3 clipped at -1
-    reward, success = batch.task.reward(batch.raw_state(), no_contact)
-    assert reward[0] == pytest.approx(-1.0) and not success[0]
+    assert _reward_with(batch, box, target) == (pytest.approx(2.0, abs=1e-4), True)  # max(1 - 0, -1) + 1
+    assert _reward_with(batch, box, target + [0.3, 0.0, 0.0]) == (pytest.approx(0.4, abs=1e-4), False)  # 1 - 0.6
+    assert _reward_with(batch, box, target + [1.5, 0.0, 0.0]) == (pytest.approx(-1.0), False)  # 1 - 3, clipped
+    # pushing has no floor-contact penalty
+    assert _reward_with(batch, box, target, floor_contact=True)[0] == pytest.approx(2.0, abs=1e-4)
 
 
 @pytest.mark.parametrize("task", ["reaching", "pushing"])

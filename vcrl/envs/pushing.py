@@ -88,11 +88,10 @@ class Pushing:
         """(N,) box-to-target distance in metres."""
         return np.linalg.norm(raw["object_pos"] - raw["target_pos"], axis=1)
 
-    def reward(self, raw: dict[str, np.ndarray], floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(reward, success), each (N,), from the raw state (thesis eq. 4.2)."""
-        d = self.distance(raw)
-        success = d < SUCCESS_DISTANCE_M
-        return np.maximum(1.0 - 2.0 * d, -1.0) + success, success
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,), from ``distance``; no contact penalty (thesis eq. 4.2)."""
+        success = distance_m < SUCCESS_DISTANCE_M
+        return np.maximum(1.0 - 2.0 * distance_m, -1.0) + success, success
 
     def scripted_action(self, raw: dict[str, np.ndarray], speed: float = 0.3) -> np.ndarray:
         """(N, 3) actions that turn the base until the box's angle reaches the target's.

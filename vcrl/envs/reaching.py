@@ -58,11 +58,10 @@ class Reaching:
         """(N,) tip-to-target distance in metres."""
         return np.linalg.norm(raw["tip_pos"] - raw["target_pos"], axis=1)
 
-    def reward(self, raw: dict[str, np.ndarray], floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(reward, success), each (N,), from the raw state (thesis eq. 4.1)."""
-        d = self.distance(raw)
-        success = d < SUCCESS_DISTANCE_M
-        return 1.0 - d + success - floor_contact.astype(np.float64), success
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,), from ``distance`` and floor contact (thesis eq. 4.1)."""
+        success = distance_m < SUCCESS_DISTANCE_M
+        return 1.0 - distance_m + success - floor_contact.astype(np.float64), success
 
     def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
         """(N, 3) actions of a proportional controller toward an inverse-kinematics pose.

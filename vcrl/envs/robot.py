@@ -36,6 +36,10 @@ VELOCITY_DRIVE_DAMPING = 2_000.0
 HOLD_DRIVE_STIFFNESS = 20_000.0
 HOLD_DRIVE_DAMPING = 2_000.0
 DRIVE_FORCE_LIMIT_NM = 300.0  # the URDF's effort limit
+# PhysX TGS solver iterations for the robot and the box (SAPIEN's default: 10). Measured:
+# 4 doubles the steps/s of a 16-instance batch, and both scripted controllers still solve
+# their tasks (tests/envs/test_tasks.py).
+SOLVER_POSITION_ITERATIONS = 4
 
 # Camera (thesis 4.1.3): 224x224 RGB, 3 m above the base, looking straight down. The field
 # of view is ours: 65 deg shows the whole reachable disc (~1.3 m) at every height.
@@ -181,6 +185,7 @@ class IiwaWorld:
         loader.fix_root_link = True
         robot = loader.load(urdf)
         robot.set_root_pose(sapien.Pose(origin, _rotation_quat(_yaw_matrix(BASE_YAW_RAD))))
+        robot.set_solver_position_iterations(SOLVER_POSITION_ITERATIONS)
         for link in robot.get_links():
             link.disable_gravity = True
         joints = robot.get_active_joints()
@@ -190,6 +195,9 @@ class IiwaWorld:
             else:
                 joint.set_drive_property(HOLD_DRIVE_STIFFNESS, HOLD_DRIVE_DAMPING, DRIVE_FORCE_LIMIT_NM, "force")
         target, obj = self.task.build_props(sapien, scene)
+        if obj is not None:
+            body = obj.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+            body.set_solver_position_iterations(SOLVER_POSITION_ITERATIONS)
         camera = None
         if self.render:
             camera = scene.add_camera("top_down", IMAGE_SIZE, IMAGE_SIZE, CAMERA_FOV_RAD, 0.05, 10.0)

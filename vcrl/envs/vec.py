@@ -85,9 +85,10 @@ class IiwaBatch:
     def _observe(self):
         raw = self.world.read()
         contact = self.world.floor_contact() if self.task.name == "reaching" else np.zeros(self.num_envs, bool)
-        reward, success = self.task.reward(raw, contact)
+        distance = self.task.distance(raw)
+        reward, success = self.task.reward(distance, contact)
         state = normalise_state(raw)
-        info = {"state": state, "distance_m": self.task.distance(raw), "success": success, "floor_contact": contact}
+        info = {"state": state, "distance_m": distance, "success": success, "floor_contact": contact}
         obs = self.world.render_images() if self.obs_mode == "image" else state
         return obs, reward.astype(np.float32), info
 
