@@ -54,6 +54,27 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     click.echo(f"summary:         {summary}")
 
 
+@main.command()
+@click.option("--task", type=click.Choice(["reaching", "pushing"]), required=True, help="Task to learn.")
+@click.option("--obs", type=click.Choice(["numeric"]), default="numeric", show_default=True, help="Observation input of the agent (image-based inputs arrive with the vision stage).")
+@click.option("--steps", type=click.IntRange(min=1), default=1_000_000, show_default=True, help="Environment steps in all (the study: 1,000,000).")
+@click.option("--num-envs", type=click.IntRange(min=1), default=100, show_default=True, help="Instances simulated in lockstep (the study: 100).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the network, PPO and the spawns.")
+@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory; the agent goes to RUN/ppo/TASK-OBS-seedS.")
+@click.option("--snapshot-every", type=click.IntRange(min=1), default=100_000, show_default=True, help="Steps between snapshots (a multiple of num-envs x 250); the initial agent is snapshot too.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
+@click.option("--force", is_flag=True, help="Delete an existing agent of the same task, obs and seed and start over.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, resume, force, quiet) -> None:
+    """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5)."""
+    from vcrl.ppo import PPOConfig, train_ppo
+
+    config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=num_envs, seed=seed, snapshot_every=snapshot_every, device=device)
+    directory = train_ppo(run_dir, config, resume=resume, force=force, progress=not quiet)
+    click.echo(f"agent: {directory}  (snapshots in {directory / 'snapshots'}, logs in {directory / 'logs'})")
+
+
 def run() -> None:
     """Entry point that turns known user errors into one-line messages."""
     from vcrl.envs.robot import VulkanUnavailableError

@@ -1,0 +1,1 @@
+"""Neural networks of vcrl, one file per concept."""

@@ -1,0 +1,239 @@
+"""Train the study's PPO agents with Stable-Baselines3: ``vcrl ppo`` calls ``train_ppo``.
+
+Hyperparameters are thesis Table 4.5. Every rollout is one whole 250-step episode of every
+instance (n_steps = episode length), so snapshots and resumes fall on episode boundaries.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vcrl.checkpoints import (
+    MANIFEST,
+    RunError,
+    agent_dir,
+    atomic_path,
+    package_versions,
+    read_manifest,
+    snapshot_path,
+    snapshots,
+    write_json,
+)
+from vcrl.envs.robot import EPISODE_STEPS
+from vcrl.envs.vec import TASKS, make_vec_env
+
+# --- thesis Table 4.5 ------------------------------------------------------------------
+LEARNING_RATE = 1e-3
+LR_DECAY_FACTOR = 5.0  # exponential decay: lr = 1e-3 * exp(-5 * fraction of training done)
+MAX_GRAD_NORM = 0.5
+N_STEPS = EPISODE_STEPS  # one update per episode
+BATCH_SIZE = 250
+N_EPOCHS = 10
+NUM_ENVS = 100
+TOTAL_STEPS = 1_000_000
+SNAPSHOT_EVERY = 100_000  # 11 snapshots with the initial one
+OBS_INPUTS = ("numeric",)  # image-based inputs (features, srl, csrl) come with the vision issue
+
+
+class ExponentialDecay:
+    """SB3 learning-rate schedule ``lr0 * exp(-factor * (1 - progress_remaining))`` (picklable)."""
+
+    def __init__(self, initial: float = LEARNING_RATE, factor: float = LR_DECAY_FACTOR):
+        self.initial, self.factor = initial, factor
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * math.exp(-self.factor * (1.0 - progress_remaining))
+
+
+@dataclass
+class PPOConfig:
+    """Everything that decides a PPO run; stored in its manifest."""
+
+    task: str
+    obs: str = "numeric"
+    steps: int = TOTAL_STEPS
+    num_envs: int = NUM_ENVS
+    seed: int = 0
+    snapshot_every: int = SNAPSHOT_EVERY
+    device: str = "auto"
+    hyperparameters: dict = field(
+        default_factory=lambda: {
+            "learning_rate": LEARNING_RATE,
+            "lr_decay_factor": LR_DECAY_FACTOR,
+            "max_grad_norm": MAX_GRAD_NORM,
+            "n_steps": N_STEPS,
+            "batch_size": BATCH_SIZE,
+            "n_epochs": N_EPOCHS,
+        }
+    )
+
+    @property
+    def rollout_steps(self) -> int:
+        return self.num_envs * N_STEPS
+
+    def validate(self) -> None:
+        if self.task not in TASKS:
+            raise RunError(f"unknown task {self.task!r}: choose one of {', '.join(TASKS)}")
+        if self.obs not in OBS_INPUTS:
+            raise RunError(f"--obs {self.obs!r} is not available yet: choose one of {', '.join(OBS_INPUTS)}")
+        if self.num_envs < 1:
+            raise RunError(f"--num-envs must be positive, got {self.num_envs}")
+        if self.steps < self.rollout_steps:
+            raise RunError(
+                f"--steps {self.steps} is smaller than one rollout ({self.num_envs} instances x {N_STEPS} steps "
+                f"= {self.rollout_steps}); ask for at least that many"
+            )
+        if self.snapshot_every < 1 or self.snapshot_every % self.rollout_steps:
+            raise RunError(
+                f"--snapshot-every {self.snapshot_every} must be a positive multiple of one rollout ({self.rollout_steps} steps)"
+            )
+
+    def same_run_as(self, other: dict) -> bool:
+        mine = asdict(self)
+        return all(mine[key] == other.get(key) for key in ("task", "obs", "steps", "num_envs", "seed", "snapshot_every", "hyperparameters"))
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RunError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    return device
+
+
+def load_snapshot(path: str | Path, env=None, device: str = "cpu"):
+    """An SB3 PPO model from a snapshot zip; RunError naming the file if it is not one."""
+    from stable_baselines3 import PPO
+
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"snapshot {path} does not exist")
+    try:
+        return PPO.load(path, env=env, device=device)
+    except Exception as err:  # SB3 raises many kinds for a foreign or truncated zip
+        raise RunError(f"{path} is not a readable PPO snapshot ({type(err).__name__}: {err}); delete it or rerun with --force") from err
+
+
+def save_snapshot(model, directory: Path) -> Path:
+    """Save the SB3 zip and a plain ``state_dict`` (.pt) of the policy, both atomically."""
+    path = snapshot_path(directory, model.num_timesteps)
+    with atomic_path(path) as tmp:
+        model.save(tmp)
+    with atomic_path(path.with_suffix(".pt")) as tmp:
+        torch.save(model.policy.state_dict(), tmp)
+    return path
+
+
+def _callbacks(directory: Path, config: PPOConfig, progress: bool):
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class SnapshotsAndProgress(BaseCallback):
+        """Snapshots every ``snapshot_every`` steps, a progress bar, and the rollout's mean distance."""
+
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=config.steps, initial=self.model.num_timesteps, unit="step",
+                            desc=f"ppo {config.task}/{config.obs} seed {config.seed}", disable=not progress,
+                            mininterval=2.0)
+            self.distances: list[float] = []
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            self.distances.append(float(np.mean([info["distance_m"] for info in self.locals["infos"]])))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            self.logger.record("rollout/mean_distance_m", float(np.mean(self.distances)))
+            self.distances = []
+            if self.model.num_timesteps % config.snapshot_every == 0:
+                save_snapshot(self.model, directory)
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return SnapshotsAndProgress()
+
+
+def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: bool = False, progress: bool = True) -> Path:
+    """Train (or resume) one PPO agent in ``run``; returns its directory.
+
+    An existing agent is never overwritten unless ``force``; ``resume`` continues from its
+    last snapshot with the same configuration.
+    """
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from vcrl.models.policy import StudyActorCritic
+
+    config.validate()
+    device = resolve_device(config.device)
+    if device == "cpu":
+        torch.set_num_threads(1)  # measured: the small MLP updates as fast, and stepping the scenes gets the other core
+    directory = agent_dir(run, config.task, config.obs, config.seed)
+    existing = (directory / MANIFEST).exists()
+    if existing and force:
+        shutil.rmtree(directory)
+        existing = False
+    if existing and not resume:
+        raise RunError(f"{directory} already holds an agent: pass --resume to continue it or --force to start over")
+    if resume and not existing:
+        raise RunError(f"nothing to resume: {directory} holds no agent (drop --resume to start one)")
+
+    env = VecMonitor(make_vec_env(config.task, config.num_envs, config.obs, seed=config.seed))
+    if existing:
+        manifest = read_manifest(directory)
+        if not config.same_run_as(manifest["config"]):
+            raise RunError(f"{directory} was trained with another configuration ({manifest['config']}); use --force to start over")
+        taken = snapshots(directory)
+        if not taken:
+            raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
+        model = load_snapshot(taken[-1][1], env=env, device=device)
+        env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
+    else:
+        directory.mkdir(parents=True, exist_ok=True)
+        model = PPO(
+            StudyActorCritic,
+            env,
+            learning_rate=ExponentialDecay(),
+            n_steps=N_STEPS,
+            batch_size=BATCH_SIZE,
+            n_epochs=N_EPOCHS,
+            max_grad_norm=MAX_GRAD_NORM,
+            seed=config.seed,
+            device=device,
+            verbose=0,
+        )
+        manifest = {"stage": "ppo", "config": asdict(config), "versions": package_versions(), "status": "running",
+                    "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        write_json(directory / MANIFEST, manifest)
+        save_snapshot(model, directory)  # the initial, untrained agent
+    formats = ["csv"] + (["tensorboard"] if _has_tensorboard() else [])
+    model.set_logger(configure(str(directory / "logs"), formats))
+    remaining = config.steps - model.num_timesteps
+    started = time.perf_counter()
+    if remaining > 0:
+        model.learn(remaining, callback=_callbacks(directory, config, progress), reset_num_timesteps=False)
+    if snapshots(directory)[-1][0] != model.num_timesteps:
+        save_snapshot(model, directory)  # the final agent, where steps is not a multiple of snapshot_every
+    manifest.update(status="finished", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
+                    num_timesteps=model.num_timesteps)
+    write_json(directory / MANIFEST, manifest)
+    env.close()
+    return directory
+
+
+def _has_tensorboard() -> bool:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
