@@ -59,6 +59,11 @@ class IiwaBatch:
         self.rng = np.random.default_rng(seed)
         self.elapsed_steps = 0
 
+    @staticmethod
+    def observation_shape(obs_mode: str) -> tuple[int, ...]:
+        """The shape of one instance's observation in ``obs_mode``."""
+        return observation_space(obs_mode).shape
+
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Start a new episode in every instance; returns (observations, info)."""
         if seed is not None:
