@@ -1,0 +1,176 @@
+"""`vcrl ppo` and `vcrl eval`: the study's network, a tiny run end to end, resume, bad input."""
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from stable_baselines3 import PPO
+
+from vcrl.checkpoints import RunError, agent_dir, snapshots
+from vcrl.cli import main
+from vcrl.evaluate import evaluate_run
+from vcrl.models.policy import StudyActorCritic, parameter_count
+from vcrl.ppo import ExponentialDecay, PPOConfig, train_ppo
+
+TINY = dict(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000)  # 2 rollouts of 4 x 250
+
+
+@pytest.mark.parametrize("width, expected", [(32, 115_719), (1024, 369_671), (128, 140_295)])
+def test_actor_critic_has_the_studys_parameter_count(width, expected):
+    policy = StudyActorCritic(gym.spaces.Box(-1, 1, (width,), np.float32), gym.spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3)
+    assert parameter_count(policy) == expected
+    latent_pi, latent_vf = policy.mlp_extractor(torch.zeros(5, width))
+    assert latent_pi.shape == latent_vf.shape == (5, 64)
+
+
+def test_learning_rate_decays_exponentially_with_factor_5():
+    schedule = ExponentialDecay()
+    assert schedule(1.0) == pytest.approx(1e-3)
+    assert schedule(0.5) == pytest.approx(1e-3 * math.exp(-2.5))
+    assert schedule(0.0) == pytest.approx(1e-3 * math.exp(-5))
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    directory = train_ppo(run, PPOConfig(**TINY), progress=False)
+    return run, directory
+
+
+def test_tiny_run_writes_snapshots_manifest_and_logs(tiny_run):
+    run, directory = tiny_run
+    assert [step for step, _ in snapshots(directory)] == [0, 1_000, 2_000]
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["status"] == "finished" and manifest["num_timesteps"] == 2_000
+    assert manifest["config"]["hyperparameters"]["batch_size"] == 250
+    with open(directory / "logs" / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 and "rollout/mean_distance_m" in rows[0]
+    model = PPO.load(snapshots(directory)[-1][1], device="cpu")  # loadable by SB3 itself
+    assert (model.n_steps, model.batch_size, model.n_epochs, model.max_grad_norm) == (250, 250, 10, 0.5)
+    # the plain state_dict matches the policy of the zip: the hypernetwork's input later
+    state = torch.load(snapshots(directory)[-1][1].with_suffix(".pt"))
+    for name, tensor in model.policy.state_dict().items():
+        torch.testing.assert_close(state[name], tensor)
+    first = torch.load(snapshots(directory)[0][1].with_suffix(".pt"))
+    assert not torch.equal(first["mlp_extractor.shared.0.weight"], state["mlp_extractor.shared.0.weight"])  # it trained
+
+
+def test_eval_scores_every_snapshot_and_writes_its_files(tiny_run):
+    run, directory = tiny_run
+    report = evaluate_run(run, episodes=4, progress=False)
+    out = run / "eval" / "ppo"
+    rows = list(csv.DictReader(open(out / "ppo_eval.csv")))
+    assert [int(r["step"]) for r in rows] == [0, 1_000, 2_000]
+    final = report["final"][0]
+    assert final["task"] == "reaching" and final["step"] == 2_000 and 0 < final["mean_distance_m"] < 2
+    assert 0.8 < report["random"]["reaching"]["mean_distance_m"] < 1.4  # uniform actions stay far
+    assert json.loads((out / "ppo_eval.json").read_text())["final"] == report["final"]
+    assert (out / "learning_curves.png").stat().st_size > 10_000
+    assert "| reaching | numeric | 1 | 2,000 |" in (out / "table.md").read_text()
+    again = evaluate_run(run, episodes=4, progress=False)  # cached: same numbers
+    assert again["final"] == report["final"]
+
+
+def test_existing_agent_is_never_overwritten_without_force(tiny_run):
+    run, directory = tiny_run
+    before = {p: p.stat().st_mtime_ns for p in directory.rglob("*.zip")}
+    with pytest.raises(RunError, match="already holds an agent: pass --resume .* or --force"):
+        train_ppo(run, PPOConfig(**TINY), progress=False)
+    with pytest.raises(RunError, match="another configuration"):
+        train_ppo(run, PPOConfig(**(TINY | {"steps": 3_000})), resume=True, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in directory.rglob("*.zip")} == before
+
+
+def test_killed_run_resumes_from_its_last_snapshot(tmp_path):
+    args = [sys.executable, "-m", "vcrl.cli", "ppo", "--task", "pushing", "--steps", "4000", "--num-envs", "4",
+            "--snapshot-every", "1000", "--run", str(tmp_path), "--quiet", "--device", "cpu"]
+    directory = agent_dir(tmp_path, "pushing", "numeric", 0)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 240
+    while not any(step == 1_000 for step, _ in snapshots(directory)) and time.time() < deadline:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    taken = [step for step, _ in snapshots(directory)]
+    assert 1_000 in taken and 4_000 not in taken
+    assert json.loads((directory / "manifest.json").read_text())["status"] == "running"
+
+    assert subprocess.run(args, capture_output=True, text=True).returncode == 2  # refuses to overwrite
+    done = subprocess.run(args + ["--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert [step for step, _ in snapshots(directory)] == [0, 1_000, 2_000, 3_000, 4_000]
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["status"] == "finished" and manifest["num_timesteps"] == 4_000
+    assert not list(directory.rglob(".*partial*"))
+
+
+def test_bad_ppo_options_give_one_line_errors(tmp_path):
+    runner = CliRunner()
+    result = runner.invoke(main, ["ppo", "--task", "reaching", "--steps", "500", "--num-envs", "4", "--run", str(tmp_path)])
+    assert isinstance(result.exception, RunError) and "smaller than one rollout (4 instances x 250 steps = 1000)" in str(result.exception)
+    result = runner.invoke(main, ["ppo", "--task", "reaching", "--steps", "2000", "--num-envs", "4", "--snapshot-every", "1500", "--run", str(tmp_path)])
+    assert "must be a positive multiple of one rollout (1000 steps)" in str(result.exception)
+    result = runner.invoke(main, ["ppo", "--task", "stacking"])
+    assert result.exit_code == 2 and "'stacking' is not one of" in result.output
+    result = runner.invoke(main, ["ppo", "--task", "reaching", "--obs", "pixels"])
+    assert result.exit_code == 2 and "Invalid value for '--obs': 'pixels'" in result.output
+    result = runner.invoke(main, ["ppo", "--task", "reaching", "--resume", "--run", str(tmp_path)])
+    assert "nothing to resume" in str(result.exception)
+
+
+def test_eval_refuses_a_directory_that_is_not_a_run(tmp_path):
+    with pytest.raises(RunError, match="holds no PPO agents"):
+        evaluate_run(tmp_path, episodes=2, progress=False)
+
+
+def test_eval_names_a_corrupt_or_foreign_snapshot(tiny_run, tmp_path):
+    import shutil
+
+    run, directory = tiny_run
+    copy = tmp_path / "run"
+    shutil.copytree(run / "ppo", copy / "ppo")
+    victim = snapshots(agent_dir(copy, "reaching", "numeric", 0))[1][1]
+    victim.write_bytes(victim.read_bytes()[:300])  # truncated
+    with pytest.raises(RunError, match=f"{victim.name} is not a readable PPO snapshot"):
+        evaluate_run(copy, episodes=2, progress=False)
+
+    foreign = snapshots(agent_dir(copy, "reaching", "numeric", 0))[2][1]
+    wide = PPO(StudyActorCritic, _FakeWideEnv(), n_steps=8, batch_size=8, device="cpu")
+    wide.save(foreign)
+    victim.unlink()
+    with pytest.raises(RunError, match="expects observations of shape \\(40,\\).*belongs to another agent"):
+        evaluate_run(copy, episodes=2, progress=False)
+
+
+class _FakeWideEnv(gym.Env):
+    """A stand-in with 40-entry observations, only to build a snapshot of the wrong width."""
+
+    observation_space = gym.spaces.Box(-1, 1, (40,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(40, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(40, np.float32), 0.0, False, False, {}
+
+
+@pytest.mark.slow
+def test_numeric_reaching_agent_beats_the_random_agent_by_far(tmp_path):
+    directory = train_ppo(tmp_path, PPOConfig(task="reaching", steps=300_000, snapshot_every=100_000), progress=False)
+    report = evaluate_run(tmp_path, episodes=100, progress=False)
+    final, floor = report["final"][0], report["random"]["reaching"]["mean_distance_m"]
+    print(f"reaching after 300k steps: {final['mean_distance_m']:.3f} m vs random {floor:.3f} m")
+    assert final["mean_distance_m"] < 0.5 * floor
