@@ -26,7 +26,7 @@ TINY = dict(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000)  # 2
 
 
 @pytest.mark.parametrize("width, expected", [(32, 115_719), (1024, 369_671), (128, 140_295)])
-def test_actor_critic_has_the_studys_parameter_count(width, expected):
+def test_actor_critic_has_the_study_parameter_count(width, expected):
     policy = StudyActorCritic(gym.spaces.Box(-1, 1, (width,), np.float32), gym.spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3)
     assert parameter_count(policy) == expected
     latent_pi, latent_vf = policy.mlp_extractor(torch.zeros(5, width))
