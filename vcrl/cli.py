@@ -90,6 +90,52 @@ def evaluate(run_dir, episodes, seed, quiet) -> None:
     click.echo(f"written: {out}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
 
 
+@main.command()
+@click.option("--task", type=click.Choice(["reaching", "pushing"]), required=True, help="Task to record.")
+@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory; the dataset goes to RUN/data/TASK.")
+@click.option("--policy", default="random", show_default=True, help="'random' (uniform actions) or the path of a numeric PPO snapshot (.zip) of this task, which samples its actions.")
+@click.option("--points", type=click.IntRange(min=1), default=250_000, show_default=True, help="Points to record, rounded up to whole batch-episodes of num-envs x 249 points (the study: ~250,000).")
+@click.option("--num-envs", type=click.IntRange(min=2), default=100, show_default=True, help="Instances in lockstep (even: half act, half copy).")
+@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Fraction of episodes in the validation split.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of spawns, action sampling and the split.")
+@click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default="efficientnet-lite0", show_default=True, help="Frozen ImageNet backbone for the features.")
+@click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone (e.g. torchvision's densenet121-a639ec97.pth).")
+@click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
+@click.option("--keep-images/--no-keep-images", default=None, help="Keep the uint8 frames (default: only up to 50,000 points).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
+@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream a subsample of frames, actions and rewards: {SINK_HELP}.")
+@click.option("--resume", is_flag=True, help="Continue an interrupted recording.")
+@click.option("--force", is_flag=True, help="Delete an existing dataset of this task and record anew.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def record(task, run_dir, policy, points, num_envs, val_fraction, seed, backbone, backbone_weights, untrained_backbone,
+           keep_images, device, rerun_sink, resume, force, quiet) -> None:
+    """Record the SRL dataset of a task: actions, features, rewards, numeric states (thesis 4.2)."""
+    from vcrl.record import RecordConfig
+    from vcrl.record import record as run_record
+
+    config = RecordConfig(task=task, policy=policy, points=points, num_envs=num_envs, val_fraction=val_fraction, seed=seed,
+                          backbone=backbone, backbone_weights=backbone_weights, untrained_backbone=untrained_backbone,
+                          keep_images=keep_images, device=device)
+    directory = run_record(run_dir, config, resume=resume, force=force, rerun=rerun_sink, progress=not quiet)
+    click.echo(f"dataset: {directory}  ({config.num_shards} shards, {config.num_shards * config.points_per_shard:,} points)")
+
+
+@main.command()
+@click.option("--task", type=click.Choice(["reaching", "pushing"]), required=True, help="Task whose dataset gets new features.")
+@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory holding RUN/data/TASK.")
+@click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), required=True, help="Backbone of the new feature set.")
+@click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone.")
+@click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def features(task, run_dir, backbone, backbone_weights, untrained_backbone, device, quiet) -> None:
+    """Recompute features from a dataset's kept images, into a new feature set beside the old one."""
+    from vcrl.record import recompute_features
+
+    directory = recompute_features(run_dir, task, backbone, backbone_weights, untrained_backbone, device, progress=not quiet)
+    click.echo(f"features {backbone}: {directory}")
+
+
 def run() -> None:
     """Entry point that turns known user errors into one-line messages."""
     from vcrl.envs.robot import VulkanUnavailableError

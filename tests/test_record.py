@@ -1,0 +1,161 @@
+"""`vcrl record` and the dataset: schema, same-action partners, episode alignment, split, resume, bad input."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from vcrl.checkpoints import RunError
+from vcrl.cli import main
+from vcrl.dataset import Dataset, DatasetError, feature_path, shard_path
+from vcrl.envs.robot import EPISODE_STEPS, STATE_LAYOUT
+from vcrl.record import RecordConfig, record
+
+E = 4  # instances: two act, two copy
+SMALL = dict(task="reaching", points=2 * E * (EPISODE_STEPS - 1), num_envs=E, seed=5, keep_images=True)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    record(run, RecordConfig(**SMALL), progress=False)
+    return run, Dataset(run, "reaching")
+
+
+def test_schema_shapes_and_manifest(recorded):
+    run, data = recorded
+    assert len(data) == 2 * E * 249 and data.feature_dim == 1280
+    points = data.points(np.arange(len(data)))
+    assert points.features.shape == points.prev_features.shape == (len(data), 1280)
+    assert points.action.shape == points.prev_action.shape == (len(data), 3)
+    assert points.state.shape == points.prev_state.shape == (len(data), 32) and points.reward.shape == (len(data),)
+    assert np.all(np.abs(points.action) <= 1) and np.all(np.isfinite(points.features))
+    manifest = json.loads((data.directory / "manifest.json").read_text())
+    assert manifest["status"] == "finished" and manifest["shards"] == [0, 1]
+    assert manifest["backbone"]["name"] == "efficientnet-lite0" and manifest["backbone"]["pretrained"]
+    assert {"torch", "sapien"} <= set(manifest["versions"]) and "features" in manifest["schema"]
+
+
+def test_every_point_of_the_shared_half_has_a_same_action_partner(recorded):
+    _, data = recorded
+    sources = data.action_sources()  # (shards, E, T)
+    assert np.all(sources[:, : E // 2] == np.arange(E // 2)[None, :, None])  # the first half acts itself
+    assert np.all(sources[:, E // 2 :] < E // 2)  # the second half copies the first
+    points = data.points(np.arange(len(data)))
+    per_episode = points.action.reshape(2, E, 249, 3)
+    states = points.state.reshape(2, E, 249, 32)
+    src = sources[:, :, 1:250]
+    for shard in range(2):
+        for env in range(E // 2, E):
+            partner = src[shard, env]
+            same = per_episode[shard, partner, np.arange(249)]
+            np.testing.assert_array_equal(per_episode[shard, env], same)
+            # ... at another state: the copying instance has its own spawn
+            assert np.abs(states[shard, env] - states[shard, partner, np.arange(249)]).max() > 0.01
+
+
+def test_previous_fields_line_up_within_each_episode(recorded):
+    _, data = recorded
+    idx = np.arange(len(data))
+    points = data.points(idx)
+    later = points.step >= 2
+    earlier = data.points(idx[later] - 1)
+    np.testing.assert_array_equal(points.prev_state[later], earlier.state)
+    np.testing.assert_array_equal(points.prev_features[later], earlier.features)
+    np.testing.assert_array_equal(points.prev_action[later], earlier.action)
+    assert np.all(earlier.episode == points.episode[later])
+    # the first point of every episode looks back at that episode's own start, never the last episode's end
+    first = points.step == 1
+    joints = points.prev_state[first][:, STATE_LAYOUT["joint_pos"]]
+    np.testing.assert_allclose(joints[:, 4], 0.5, atol=1e-3)  # joint 4 at 90 deg of its +-180 deg range
+    np.testing.assert_allclose(joints[:, [0, 1, 2, 3, 5, 6]], 0.0, atol=1e-3)
+
+
+def test_split_fraction_is_by_episode(recorded):
+    _, data = recorded
+    val, train = data.split_indices(True), data.split_indices(False)
+    assert len(val) + len(train) == len(data) and not set(val) & set(train)
+    assert abs(len(val) / len(data) - 0.2) <= 1 / E
+    assert np.all(data.points(val).validation) and not np.any(data.points(train).validation)
+
+
+def test_kept_images_give_back_the_recorded_features(recorded):
+    from vcrl.models.backbone import Backbone
+
+    _, data = recorded
+    frame = data.images(1, 2, 100)
+    point = data.points([1 * E * 249 + 2 * 249 + 99])  # shard 1, env 2, t = 100
+    np.testing.assert_allclose(Backbone()(frame[None])[0], point.features[0], rtol=1e-5, atol=1e-5)
+
+
+def test_interrupted_recording_resumes_to_the_same_points(recorded, tmp_path):
+    _, reference = recorded
+    args = [sys.executable, "-m", "vcrl.cli", "record", "--task", "reaching", "--run", str(tmp_path), "--points",
+            str(SMALL["points"]), "--num-envs", str(E), "--seed", "5", "--keep-images", "--quiet"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    directory = tmp_path / "data" / "reaching"
+    deadline = time.time() + 300
+    while not shard_path(directory, 0).exists() and time.time() < deadline:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.2)
+    time.sleep(1.0)  # into the second shard
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not shard_path(directory, 1).exists()
+    assert json.loads((directory / "manifest.json").read_text())["status"] == "recording"
+    refused = subprocess.run(args, capture_output=True, text=True)
+    assert refused.returncode == 2 and "pass --resume" in refused.stderr
+    done = subprocess.run(args + ["--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    resumed = Dataset(tmp_path, "reaching")
+    a, b = reference.points(np.arange(len(reference))), resumed.points(np.arange(len(resumed)))
+    for name in ("action", "prev_action", "features", "reward", "state", "validation"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert not list(directory.glob(".*partial*"))
+
+
+def test_truncated_shard_is_named_in_the_error(recorded, tmp_path):
+    import shutil
+
+    run, _ = recorded
+    shutil.copytree(run / "data", tmp_path / "data")
+    victim = feature_path(tmp_path / "data" / "reaching", 1, "efficientnet-lite0")
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    with pytest.raises(DatasetError, match=f"{victim.name} is truncated"):
+        Dataset(tmp_path, "reaching")
+
+
+def test_bad_record_input_gives_one_line_errors(recorded, tmp_path):
+    run, _ = recorded
+    runner = CliRunner()
+
+    def fails(args, message):
+        result = runner.invoke(main, ["record", "--quiet"] + args)
+        error = result.exception if isinstance(result.exception, (RunError, ValueError)) else None
+        text = str(error) if error else result.output
+        assert message in text, text
+
+    fails(["--task", "pushing", "--run", str(tmp_path), "--policy", str(tmp_path / "nope.zip")], "nope.zip does not exist")
+    fails(["--task", "stacking"], "'stacking' is not one of")
+    fails(["--task", "pushing", "--backbone", "resnet9000"], "'resnet9000' is not one of")
+    fails(["--task", "pushing", "--run", str(tmp_path), "--backbone-weights", str(tmp_path / "w.pth")], "does not exist")
+    fails(["--task", "reaching", "--run", str(run), "--num-envs", str(E)], "already holds a dataset: pass --resume")
+    (tmp_path / "data" / "pushing").mkdir(parents=True)
+    manifest = json.loads((run / "data" / "reaching" / "manifest.json").read_text())
+    (tmp_path / "data" / "pushing" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="holds a reaching dataset, not pushing"):
+        Dataset(tmp_path, "pushing")
+
+
+def test_policy_for_another_task_or_width_is_refused(tmp_path):
+    from vcrl.ppo import PPOConfig, train_ppo
+
+    agent = train_ppo(tmp_path, PPOConfig(task="pushing", steps=1_000, num_envs=4, snapshot_every=1_000), progress=False)
+    snapshot = agent / "snapshots" / "step_000000000.zip"
+    with pytest.raises(RunError, match="was trained on pushing, not reaching"):
+        record(tmp_path, RecordConfig(task="reaching", policy=str(snapshot), points=10, num_envs=2), progress=False)

@@ -1,0 +1,230 @@
+"""Record the SRL dataset of one task: ``vcrl record`` calls ``record``; ``vcrl features`` calls ``recompute_features``.
+
+The study's protocol (thesis 4.2, SPEC section 2): a numeric PPO agent (or uniform random
+actions where none exists) samples stochastic actions. The first half of the instances act
+on their own samples; each instance of the second half is given the action of a random
+instance of the first half, so every point has a same-action partner at another state.
+Each shard is one batch-episode, recorded from its own seed, so a resumed recording gives
+exactly the points of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vcrl.checkpoints import MANIFEST, RunError, package_versions, write_json
+from vcrl.dataset import SCHEMA, SCHEMA_VERSION, Dataset, DatasetError, data_dir, shard_path, write_features, write_shard
+from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
+from vcrl.envs.vec import ACTION_DIM, TASKS, IiwaBatch
+from vcrl.rerun_io import RerunSink, open_recording
+
+VAL_FRACTION = 0.2  # thesis: ~200k training and ~50k validation points per task
+POINTS = 250_000
+NUM_ENVS = 100
+KEEP_IMAGES_UP_TO_POINTS = 50_000  # images cost ~15 kB a frame compressed: kept by default below this
+RERUN_EVERY_STEPS = 5
+
+
+@dataclass
+class RecordConfig:
+    """Everything that decides a recording; stored in its manifest."""
+
+    task: str
+    policy: str = "random"  # "random" or the path of a numeric PPO snapshot
+    points: int = POINTS
+    num_envs: int = NUM_ENVS
+    val_fraction: float = VAL_FRACTION
+    seed: int = 0
+    backbone: str = "efficientnet-lite0"
+    backbone_weights: str | None = None
+    untrained_backbone: bool = False
+    keep_images: bool | None = None  # None: kept up to KEEP_IMAGES_UP_TO_POINTS
+    device: str = "cpu"
+
+    @property
+    def points_per_shard(self) -> int:
+        return self.num_envs * (EPISODE_STEPS - 1)
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.points / self.points_per_shard)
+
+    def validate(self) -> None:
+        if self.task not in TASKS:
+            raise RunError(f"unknown task {self.task!r}: choose one of {', '.join(TASKS)}")
+        if self.num_envs < 2 or self.num_envs % 2:
+            raise RunError(f"--num-envs must be an even number >= 2 (half act, half copy their actions), got {self.num_envs}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise RunError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
+        if self.points < 1:
+            raise RunError(f"--points must be positive, got {self.points}")
+        if self.keep_images is None:
+            self.keep_images = self.points <= KEEP_IMAGES_UP_TO_POINTS
+
+    def same_recording_as(self, other: dict) -> bool:
+        mine = asdict(self)
+        return all(mine[k] == other.get(k) for k in ("task", "policy", "num_envs", "val_fraction", "seed", "backbone", "keep_images"))
+
+
+def _policy(config: RecordConfig):
+    """A function (numeric states (E, 32), generator) -> sampled actions (E, 3)."""
+    if config.policy == "random":
+        return lambda states, rng: rng.uniform(-1.0, 1.0, (len(states), ACTION_DIM))
+    from vcrl.ppo import load_snapshot
+
+    model = load_snapshot(config.policy, device="cpu")
+    if tuple(model.observation_space.shape) != (STATE_DIM,):
+        raise RunError(f"{config.policy} is not a numeric agent (it observes {model.observation_space.shape}); "
+                       "record with a numeric PPO snapshot or --policy random")
+    agent_manifest = Path(config.policy).parent.parent / MANIFEST
+    if agent_manifest.is_file():
+        trained_on = json.loads(agent_manifest.read_text())["config"]["task"]
+        if trained_on != config.task:
+            raise RunError(f"{config.policy} was trained on {trained_on}, not {config.task}: pick a {config.task} agent")
+    return lambda states, rng: model.predict(states, deterministic=False)[0]
+
+
+def record(run: str | Path, config: RecordConfig, resume: bool = False, force: bool = False,
+           rerun: RerunSink = RerunSink("none"), progress: bool = True) -> Path:
+    """Record ``config.points`` points (rounded up to whole batch-episodes) into RUN/data/TASK."""
+    from tqdm import tqdm
+
+    from vcrl.models.backbone import Backbone
+
+    config.validate()
+    directory = data_dir(run, config.task)
+    manifest_path = directory / MANIFEST
+    if manifest_path.exists() and force:
+        shutil.rmtree(directory)
+    if manifest_path.exists() and not resume:
+        raise RunError(f"{directory} already holds a dataset: pass --resume to continue it or --force to record anew")
+    if resume and not manifest_path.exists():
+        raise RunError(f"nothing to resume: {directory} holds no dataset (drop --resume to start one)")
+    act = _policy(config)
+    backbone = Backbone(config.backbone, config.backbone_weights, config.device, allow_untrained=config.untrained_backbone)
+    if manifest_path.exists():
+        manifest = json.loads(manifest_path.read_text())
+        if manifest.get("task") != config.task:
+            raise RunError(f"{directory} holds a {manifest.get('task')} dataset, not {config.task}")
+        if not config.same_recording_as(manifest["config"]):
+            raise RunError(f"{directory} was recorded with another configuration ({manifest['config']}); use --force to record anew")
+    else:
+        directory.mkdir(parents=True, exist_ok=True)
+        manifest = {"stage": "record", "task": config.task, "config": asdict(config), "schema_version": SCHEMA_VERSION,
+                    "schema": SCHEMA, "num_envs": config.num_envs, "frames_per_episode": EPISODE_STEPS + 1,
+                    "backbone": backbone.describe(), "feature_sets": {config.backbone: backbone.describe()},
+                    "versions": package_versions(), "shards": [], "status": "recording"}
+        write_json(manifest_path, manifest)
+    manifest["config"]["points"] = config.points  # more points may be asked for on resume
+    todo = [k for k in range(config.num_shards) if k not in manifest["shards"]]
+    bar = tqdm(total=config.num_shards * config.points_per_shard, initial=(config.num_shards - len(todo)) * config.points_per_shard,
+               unit="point", desc=f"record {config.task}", disable=not progress, mininterval=2.0)
+    started = time.perf_counter()
+    with open_recording(rerun, "vcrl-record") as rec:
+        for shard in todo:
+            steps, images, features = _record_shard(config, shard, act, backbone, rec, bar)
+            write_features(directory, shard, config.backbone, features)
+            write_shard(directory, shard, steps, images if config.keep_images else None)
+            manifest["shards"] = sorted(manifest["shards"] + [shard])
+            manifest["record_seconds"] = manifest.get("record_seconds", 0.0) + (time.perf_counter() - started)
+            started = time.perf_counter()
+            write_json(manifest_path, manifest)  # the shard counts only once its files are in place
+    bar.close()
+    manifest["status"] = "finished"
+    write_json(manifest_path, manifest)
+    return directory
+
+
+def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
+    """Run one batch-episode; returns (step arrays, uint8 images, features)."""
+    e, half, t_max = config.num_envs, config.num_envs // 2, EPISODE_STEPS
+    shard_seed = config.seed * 100_003 + shard
+    rng = np.random.default_rng(shard_seed)
+    torch.manual_seed(shard_seed)  # the PPO agent samples with torch's generator
+    batch = IiwaBatch(config.task, e, "image", seed=shard_seed)
+    frames, info = batch.reset()
+    images = np.empty((e, t_max + 1) + frames.shape[1:], np.uint8) if config.keep_images else None
+    features = np.empty((e, t_max + 1, backbone.feature_dim), np.float32)
+    actions = np.empty((e, t_max, ACTION_DIM), np.float32)
+    source = np.empty((e, t_max), np.int16)
+    rewards = np.zeros((e, t_max + 1), np.float32)
+    states = np.empty((e, t_max + 1, STATE_DIM), np.float32)
+    distance = np.empty((e, t_max + 1), np.float32)
+
+    pending: list[tuple[int, np.ndarray]] = []  # frames wait for a full backbone batch
+
+    def encode_pending():
+        if pending:
+            features[:, [t for t, _ in pending]] = backbone(np.concatenate([f for _, f in pending])).reshape(
+                len(pending), e, -1).transpose(1, 0, 2)
+            pending.clear()
+
+    def keep(t, frames, info):
+        pending.append((t, frames))
+        if len(pending) * e >= backbone.batch_size:
+            encode_pending()
+        if images is not None:
+            images[:, t] = frames
+        states[:, t], distance[:, t] = info["state"], info["distance_m"]
+
+    keep(0, frames, info)
+    for t in range(t_max):
+        sampled = np.asarray(act(info["state"], rng), dtype=np.float64)
+        source[:, t] = np.concatenate([np.arange(half), rng.integers(0, half, e - half)])
+        actions[:, t] = np.clip(sampled[source[:, t]], -1.0, 1.0)
+        frames, reward, _, info = batch.step(actions[:, t])
+        rewards[:, t + 1] = reward
+        keep(t + 1, frames, info)
+        if rec is not None and t % RERUN_EVERY_STEPS == 0:
+            _log(rec, config.task, shard * t_max + t, frames[0], actions[0, t], reward[0])
+        bar.update(e if t < t_max - 1 else 0)
+    encode_pending()
+    batch.close()
+    validation = np.zeros(e, bool)
+    val_episodes = int(round(config.val_fraction * e)) or (1 if config.val_fraction > 0 else 0)
+    validation[rng.permutation(e)[:val_episodes]] = True
+    steps = {"actions": actions, "action_source": source, "rewards": rewards, "states": states,
+             "distance_m": distance, "validation": validation}
+    return steps, images, features
+
+
+def _log(rec, task, step, frame, action, reward):
+    import rerun as rr
+
+    rec.set_time("step", sequence=step)
+    rec.log(f"record/{task}/camera", rr.Image(frame))
+    rec.log(f"record/{task}/action", rr.Scalars(np.asarray(action, dtype=np.float64)))
+    rec.log(f"record/{task}/reward", rr.Scalars(float(reward)))
+
+
+def recompute_features(run: str | Path, task: str, backbone_name: str, weights: str | None = None,
+                       untrained: bool = False, device: str = "cpu", progress: bool = True) -> Path:
+    """Compute another backbone's features from a dataset's kept images, beside the old ones."""
+    import h5py
+    from tqdm import tqdm
+
+    from vcrl.dataset import _open, feature_path
+    from vcrl.models.backbone import Backbone
+
+    dataset = Dataset(run, task)
+    if not dataset.manifest["config"].get("keep_images"):
+        raise DatasetError(f"{dataset.directory} was recorded without images: record it again with --keep-images")
+    backbone = Backbone(backbone_name, weights, device, allow_untrained=untrained)
+    for shard in tqdm(dataset.shards, desc=f"features {backbone_name}", disable=not progress, unit="shard"):
+        if feature_path(dataset.directory, shard, backbone_name).is_file():
+            continue  # resumable: finished shards are kept
+        with _open(shard_path(dataset.directory, shard)) as f:
+            frames: h5py.Dataset = f["images"]
+            features = np.stack([backbone(frames[env]) for env in range(frames.shape[0])])
+        write_features(dataset.directory, shard, backbone_name, features)
+    dataset.manifest["feature_sets"][backbone_name] = backbone.describe()
+    write_json(dataset.directory / MANIFEST, dataset.manifest)
+    return dataset.directory
