@@ -69,8 +69,8 @@ def main() -> None:
         kwargs = {"weights": args.densenet_weights, "allow_untrained": args.densenet_weights is None} if name == "densenet121" else {}
         shipped = Backbone(name, **kwargs)
         naive = Backbone(name, fast=False, **kwargs).net  # same weights, plain fp32 NCHW
-        fast_s = measure(lambda: shipped(frames), args.repeats)
-        naive_s = measure(lambda: naive_features(naive, frames), args.repeats)
+        fast_s = measure(lambda shipped=shipped: shipped(frames), args.repeats)
+        naive_s = measure(lambda naive=naive: naive_features(naive, frames), args.repeats)
         f_fast, f_naive = shipped(frames), naive_features(naive, frames)
         report["backbones"][name] = {
             "shipped_images_per_s": len(frames) / fast_s,

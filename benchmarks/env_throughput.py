@@ -78,7 +78,7 @@ def run_pybullet(obs: str, n: int, steps: int) -> float:
         for _ in range(5):
             for c in worlds:
                 c.stepSimulation()
-        for c, robot, offset in robots:
+        for c, robot, _offset in robots:
             c.getJointStates(robot, range(7))
             c.getLinkState(robot, 6, computeForwardKinematics=True)
             if obs == "image":

@@ -59,7 +59,7 @@ def main() -> None:
     import gymnasium as gym
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    import vcrl.envs
+    import vcrl.envs  # noqa: F401  (registers vcrl/Reaching-v0)
     from vcrl.envs import IiwaBatch, make_vec_env
 
     n, steps_per_iter = args.num_envs, 250 * args.num_envs

@@ -3,7 +3,6 @@
 import csv
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -169,7 +168,7 @@ class _FakeWideEnv(gym.Env):
 
 @pytest.mark.slow
 def test_numeric_reaching_agent_beats_the_random_agent_by_far(tmp_path):
-    directory = train_ppo(tmp_path, PPOConfig(task="reaching", steps=300_000, snapshot_every=100_000), progress=False)
+    train_ppo(tmp_path, PPOConfig(task="reaching", steps=300_000, snapshot_every=100_000), progress=False)
     report = evaluate_run(tmp_path, episodes=100, progress=False)
     final, floor = report["final"][0], report["random"]["reaching"]["mean_distance_m"]
     print(f"reaching after 300k steps: {final['mean_distance_m']:.3f} m vs random {floor:.3f} m")

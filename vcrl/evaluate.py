@@ -121,7 +121,7 @@ def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int) -> dict
             "mean_return": float(np.mean([r["mean_return"] for r in group])),
         })
     final = []
-    for (task, obs), curve in sorted(curves.items()):
+    for task, obs in sorted(curves):
         last_step = max(r["step"] for r in rows if r["task"] == task and r["obs"] == obs)
         last = [r for r in rows if r["task"] == task and r["obs"] == obs and r["step"] == last_step]
         d = np.array([r["mean_distance_m"] for r in last])
