@@ -7,9 +7,12 @@ The relative error is ||f_shipped - f_naive|| / ||f_naive|| over the batch.
 
     .venv/bin/python benchmarks/encode_throughput.py [--batch 64] [--repeats 2]
 
-Goal (issue 4, 2 cores): >= 4x for DenseNet121 at <= 1 % relative error. DenseNet121 runs
-with untrained weights when no ImageNet file is at hand (--densenet-weights FILE): speed
-does not depend on the weights' values, the error does a little.
+Goal (issue 4, 2 cores): >= 4x for DenseNet121 at <= 1 % relative error. Without an
+ImageNet file for DenseNet121 (--densenet-weights FILE) the benchmark uses random weights
+whose batch-norm statistics are re-estimated on the camera frames: speed does not depend
+on the weights' values, and calibrated statistics keep the activations at the scale of a
+trained net (raw random statistics let them grow through 121 layers, and then bf16's error
+says nothing about the real backbone).
 """
 
 from __future__ import annotations
@@ -45,6 +48,25 @@ def naive_features(net, frames: np.ndarray) -> np.ndarray:
         return net(x).numpy()
 
 
+def calibrated_random_densenet(frames: np.ndarray, path: str) -> str:
+    """Save a random DenseNet121 whose batch-norm statistics are those of ``frames``."""
+    from torchvision.models import densenet121
+
+    from vcrl.models.backbone import preprocess
+
+    net = densenet121(weights=None)
+    for module in net.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.reset_running_stats()
+            module.momentum = None  # cumulative average over the calibration batches
+    net.train()
+    with torch.no_grad():
+        for chunk in np.array_split(frames, 4):
+            net(preprocess(torch.from_numpy(chunk)))
+    torch.save(net.state_dict(), path)
+    return path
+
+
 def measure(fn, repeats: int) -> float:
     fn()  # warm-up (oneDNN picks its kernels on the first call)
     best = float("inf")
@@ -63,10 +85,14 @@ def main() -> None:
     args = parser.parse_args()
     from vcrl.models.backbone import Backbone
 
+    import tempfile
+
     frames = camera_frames(args.batch)
     report = {"batch": args.batch, "threads": torch.get_num_threads(), "backbones": {}}
+    tmp = tempfile.TemporaryDirectory()
+    densenet_weights = args.densenet_weights or calibrated_random_densenet(frames, f"{tmp.name}/densenet121.pth")
     for name in ("efficientnet-lite0", "densenet121"):
-        kwargs = {"weights": args.densenet_weights, "allow_untrained": args.densenet_weights is None} if name == "densenet121" else {}
+        kwargs = {"weights": densenet_weights} if name == "densenet121" else {}
         shipped = Backbone(name, **kwargs)
         naive = Backbone(name, fast=False, **kwargs).net  # same weights, plain fp32 NCHW
         fast_s = measure(lambda shipped=shipped: shipped(frames), args.repeats)
@@ -78,7 +104,7 @@ def main() -> None:
             "speedup": naive_s / fast_s,
             "relative_feature_error": float(np.linalg.norm(f_fast - f_naive) / np.linalg.norm(f_naive)),
             "precision": shipped.precision,
-            "pretrained": shipped.pretrained,
+            "weights": "ImageNet" if name == "efficientnet-lite0" or args.densenet_weights else "random, BN calibrated on the frames",
         }
     report["goals"] = {"densenet121_speedup_min": 4.0, "densenet121_relative_error_max": 0.01}
     print(json.dumps(report, indent=2))

@@ -134,6 +134,14 @@ def test_eval_refuses_a_directory_that_is_not_a_run(tmp_path):
         evaluate_run(tmp_path, episodes=2, progress=False)
 
 
+def test_eval_refuses_a_task_or_input_the_run_does_not_have(tiny_run):
+    run, _ = tiny_run
+    with pytest.raises(RunError, match="has no agents with task pushing \\(it has reaching\\)"):
+        evaluate_run(run, episodes=2, progress=False, tasks=["pushing"])
+    with pytest.raises(RunError, match="has no agents with obs csrl \\(it has numeric\\)"):
+        evaluate_run(run, episodes=2, progress=False, obs=["csrl"])
+
+
 def test_eval_names_a_corrupt_or_foreign_snapshot(tiny_run, tmp_path):
     import shutil
 

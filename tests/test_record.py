@@ -14,7 +14,8 @@ from vcrl.checkpoints import RunError
 from vcrl.cli import main
 from vcrl.dataset import Dataset, DatasetError, feature_path, shard_path
 from vcrl.envs.robot import EPISODE_STEPS, STATE_LAYOUT
-from vcrl.record import RecordConfig, record
+from vcrl.record import RERUN_EVERY_STEPS, RecordConfig, record
+from vcrl.rerun_io import RerunSink
 
 E = 4  # instances: two act, two copy
 SMALL = dict(task="reaching", points=2 * E * (EPISODE_STEPS - 1), num_envs=E, seed=5, keep_images=True)
@@ -23,7 +24,7 @@ SMALL = dict(task="reaching", points=2 * E * (EPISODE_STEPS - 1), num_envs=E, se
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    record(run, RecordConfig(**SMALL), progress=False)
+    record(run, RecordConfig(**SMALL), rerun=RerunSink("save", str(run / "record.rrd")), progress=False)
     return run, Dataset(run, "reaching")
 
 
@@ -39,6 +40,19 @@ def test_schema_shapes_and_manifest(recorded):
     assert manifest["status"] == "finished" and manifest["shards"] == [0, 1]
     assert manifest["backbone"]["name"] == "efficientnet-lite0" and manifest["backbone"]["pretrained"]
     assert {"torch", "sapien"} <= set(manifest["versions"]) and "features" in manifest["schema"]
+
+
+def test_recording_streams_frames_actions_and_rewards_to_rerun(recorded):
+    from collections import Counter
+
+    from rerun.chunk import RrdReader
+
+    run, _ = recorded
+    rows = Counter()
+    for chunk in RrdReader(str(run / "record.rrd")).stream().to_chunks():
+        rows[chunk.entity_path] += chunk.num_rows
+    for name in ("camera", "action", "reward"):
+        assert rows[f"/record/reaching/{name}"] == 2 * EPISODE_STEPS // RERUN_EVERY_STEPS
 
 
 def test_every_point_of_the_shared_half_has_a_same_action_partner(recorded):

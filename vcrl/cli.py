@@ -79,12 +79,15 @@ def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, resum
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory whose PPO agents (RUN/ppo/*) are evaluated.")
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True, help="Evaluation episodes per snapshot (the study: 100).")
 @click.option("--seed", type=int, default=None, help="Evaluation seed (default: the fixed vcrl evaluation seed, never a training seed).")
+@click.option("--task", "tasks", multiple=True, type=click.Choice(["reaching", "pushing"]), help="Only agents of this task (repeatable; default: all).")
+@click.option("--obs", "obs", multiple=True, help="Only agents with this input (repeatable; default: all).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def evaluate(run_dir, episodes, seed, quiet) -> None:
+def evaluate(run_dir, episodes, seed, tasks, obs, quiet) -> None:
     """Score every snapshot of every agent: mean distance, success, return; random agent as the floor."""
     from vcrl.evaluate import EVAL_SEED, evaluate_run, final_table
 
-    report = evaluate_run(run_dir, episodes, EVAL_SEED if seed is None else seed, progress=not quiet)
+    report = evaluate_run(run_dir, episodes, EVAL_SEED if seed is None else seed, progress=not quiet,
+                          tasks=list(tasks) or None, obs=list(obs) or None)
     click.echo(final_table(report))
     out = run_dir / "eval" / "ppo"
     click.echo(f"written: {out}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")

@@ -69,8 +69,10 @@ def snapshot_actor(model):
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 
-def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED, progress: bool = True) -> dict:
-    """Score every snapshot of every agent in ``run``; write RUN/eval/ppo/*; return the report."""
+def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED, progress: bool = True,
+                 tasks: list[str] | None = None, obs: list[str] | None = None) -> dict:
+    """Score every snapshot of every agent in ``run`` (optionally only some tasks or inputs);
+    write RUN/eval/ppo/*; return the report."""
     from tqdm import tqdm
 
     from vcrl.ppo import load_snapshot
@@ -83,7 +85,15 @@ def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVA
     cache_path = out_dir / "cache.json"
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     rows, floors = [], {}
-    work = [(a, read_manifest(a)["config"], step, path) for a in agents for step, path in snapshots(a)]
+    configs = {a: read_manifest(a)["config"] for a in agents}
+    for wanted, key in ((tasks, "task"), (obs, "obs")):
+        if wanted:
+            have = sorted({c[key] for c in configs.values()})
+            missing = [w for w in wanted if w not in have]
+            if missing:
+                raise RunError(f"{run} has no agents with {key} {', '.join(missing)} (it has {', '.join(have)})")
+            configs = {a: c for a, c in configs.items() if c[key] in wanted}
+    work = [(a, cfg, step, path) for a, cfg in configs.items() for step, path in snapshots(a)]
     for task in sorted({cfg["task"] for _, cfg, _, _ in work}):
         key = f"random|{task}|{episodes}|{seed}"
         if key not in cache:

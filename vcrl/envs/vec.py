@@ -146,14 +146,16 @@ class IiwaVecEnv(VecEnv):
 
     def step_wait(self):
         obs, rewards, episode_over, info = self.batch.step(self._actions)
-        infos = [
-            {key: value[k] for key, value in info.items()} | {"TimeLimit.truncated": episode_over}
-            for k in range(self.num_envs)
-        ]
+        if self.obs_mode == "numeric":
+            info = {key: value for key, value in info.items() if key != "state"}  # the observation already is the state
+        # one Python value per instance and key, built column-wise: this runs every step
+        columns = [value.tolist() if value.ndim == 1 else list(value) for value in info.values()]
+        infos = [dict(zip(info, values)) for values in zip(*columns)]
         dones = np.full(self.num_envs, episode_over)
         if episode_over:
             for k in range(self.num_envs):
                 infos[k]["terminal_observation"] = obs[k]
+                infos[k]["TimeLimit.truncated"] = True
             obs, _ = self.batch.reset()
         return obs, rewards, dones, infos
 
