@@ -86,7 +86,7 @@ class Pushing:
 
     def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N,) box-to-target distance in metres."""
-        return np.linalg.norm(raw["object_pos"] - raw["target_pos"], axis=1)
+        return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
 
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,), from ``distance``; no contact penalty (thesis eq. 4.2)."""

@@ -56,7 +56,7 @@ class Reaching:
 
     def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N,) tip-to-target distance in metres."""
-        return np.linalg.norm(raw["tip_pos"] - raw["target_pos"], axis=1)
+        return np.sqrt(np.square(raw["tip_pos"] - raw["target_pos"]).sum(axis=1))
 
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,), from ``distance`` and floor contact (thesis eq. 4.1)."""

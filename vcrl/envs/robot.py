@@ -163,6 +163,7 @@ class IiwaWorld:
             raise
         scenes = [scene for scene, _ in built]
         self.scenes = scenes
+        self._physx = [scene.physx_system for scene in scenes]  # looked up once: stepped 5x per control step
         urdf = str(iiwa_urdf_path())
         self.instances: list[Instance] = []
         for i in range(num_envs):
@@ -235,8 +236,8 @@ class IiwaWorld:
 
     def step_physics(self) -> None:
         for _ in range(PHYSICS_SUBSTEPS):
-            for scene in self.scenes:
-                scene.step()
+            for physx in self._physx:
+                physx.step()
 
     def read(self) -> dict[str, np.ndarray]:
         """Raw (unnormalised) state of every instance, positions relative to its base.
@@ -304,6 +305,7 @@ class IiwaWorld:
 
     def close(self) -> None:
         self.instances.clear()
+        self._physx.clear()
         self.scenes.clear()
 
 
@@ -315,6 +317,13 @@ def _new_scene(sapien):
     scene.set_ambient_light([0.6, 0.6, 0.6])
     scene.add_directional_light([0.3, 0.2, -1.0], [0.8, 0.8, 0.8])
     return scene, ground
+
+
+_STATE_ORDER = ("tip_pos", "tip_dir", "qpos", "qvel", "target_pos", "target_dir", "object_pos", "object_dir")
+_STATE_SCALE = 1.0 / np.concatenate([  # per entry, in the order of STATE_LAYOUT (thesis Table 4.1)
+    np.full(3, POSITION_RANGE_M), np.ones(3), JOINT_RANGES_RAD, np.full(7, JOINT_VELOCITY_RANGE_RAD_S),
+    np.full(3, POSITION_RANGE_M), np.ones(3), np.full(3, POSITION_RANGE_M), np.ones(3),
+])
 
 
 def project_to_pixel(points: np.ndarray) -> np.ndarray:
@@ -335,15 +344,7 @@ def normalise_state(raw: dict[str, np.ndarray], clip: bool = True) -> np.ndarray
 
     ``clip`` guards against a collision's velocity spike; tests check it is rarely needed.
     """
-    parts = [
-        raw["tip_pos"] / POSITION_RANGE_M,
-        raw["tip_dir"],
-        raw["qpos"] / JOINT_RANGES_RAD,
-        raw["qvel"] / JOINT_VELOCITY_RANGE_RAD_S,
-        raw["target_pos"] / POSITION_RANGE_M,
-        raw["target_dir"],
-        raw["object_pos"] / POSITION_RANGE_M,
-        raw["object_dir"],
-    ]
+    parts = [raw[name] for name in _STATE_ORDER]
     state = np.concatenate(parts, axis=1)
+    state *= _STATE_SCALE
     return (np.clip(state, -1.0, 1.0) if clip else state).astype(np.float32)
