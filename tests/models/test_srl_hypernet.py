@@ -1,0 +1,99 @@
+"""The encoder on weights it does not own, the hypernetwork's size, and the look-ahead regulariser."""
+
+import copy
+
+import torch
+
+from vcrl.models.hypernet import HyperNetwork, adam_candidate_step, output_regulariser
+from vcrl.models.srl import Encoder, InverseModel, RewardModel, srl_loss
+
+
+def test_hypernetwork_output_size_is_the_encoders_parameter_count():
+    for feature_dim, expected in ((1024, 296_064), (1280, 361_600)):
+        encoder = Encoder(feature_dim)
+        assert encoder.num_params == expected == sum(p.numel() for p in encoder.parameters())
+        assert HyperNetwork(encoder.param_shapes).num_outputs == expected
+
+
+def test_encoder_on_generated_weights_equals_one_with_those_weights_loaded():
+    torch.manual_seed(0)
+    shell = Encoder(16, own_weights=False)
+    hnet = HyperNetwork(shell.param_shapes)
+    task = hnet.add_task()
+    generated = hnet(task)
+    owner = Encoder(16)
+    with torch.no_grad():
+        for p, w in zip(owner.weights, generated):
+            p.copy_(w)
+    features, prev_action = torch.randn(5, 16), torch.rand(5, 3) * 2 - 1
+    torch.testing.assert_close(shell(features, prev_action, weights=generated), owner(features, prev_action))
+    assert shell(features, prev_action, weights=generated).shape == (5, 128)
+
+
+def test_srl_loss_logs_every_term_and_flows_into_the_encoder():
+    torch.manual_seed(0)
+    encoder, inverse, reward = Encoder(8), InverseModel(), RewardModel()
+    f_prev, f = torch.randn(6, 8), torch.randn(6, 8)
+    a_prev_prev, a_prev = torch.zeros(6, 3), torch.rand(6, 3)
+    pairs = {"random": (torch.arange(6), torch.arange(6).flip(0)), "same_action": (torch.tensor([0]), torch.tensor([1])),
+             "same_action_other_reward": (torch.tensor([0]), torch.tensor([1]))}
+    total, terms = srl_loss(encoder(f_prev, a_prev_prev), encoder(f, a_prev), a_prev, torch.rand(6), inverse, reward, pairs)
+    assert {"prior/slowness", "prior/causality", "priors", "inverse", "reward", "total"} <= set(terms)
+    total.backward()
+    assert all(p.grad is not None and torch.any(p.grad != 0) for p in encoder.parameters())
+
+
+def _fit(hnet, optimizer, task, target_fn, steps, targets=None, lookahead=True):
+    """Regress the generated linear map of ``task`` onto ``target_fn``; optionally protect ``targets``."""
+    x = torch.randn(64, 4)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        w, b = hnet(task)
+        loss = torch.mean((x @ w.T + b - target_fn(x)) ** 2)
+        if targets:
+            loss.backward(retain_graph=True)
+            delta = adam_candidate_step(optimizer, hnet.theta()) if lookahead else None
+            output_regulariser(hnet, targets, delta).backward()
+        else:
+            loss.backward()
+        optimizer.step()
+    return loss.item()
+
+
+def test_output_regulariser_keeps_the_first_task_while_learning_the_second():
+    drift = {}
+    for protect in (False, True):
+        torch.manual_seed(0)
+        hnet = HyperNetwork([(2, 4), (2,)], hidden=(64, 64))
+        first, second = hnet.add_task(), hnet.add_task()
+        optimizer = torch.optim.Adam(hnet.parameters(), lr=3e-3)
+        w1, w2 = torch.randn(2, 4), torch.randn(2, 4)
+        assert _fit(hnet, optimizer, first, lambda x: x @ w1.T, 600) < 0.05
+        before = hnet.frozen_targets([first])
+        theta_before = torch.cat([p.detach().flatten().clone() for p in hnet.theta().values()])
+        final = _fit(hnet, optimizer, second, lambda x: x @ w2.T, 600, targets=before if protect else None)
+        assert final < 0.1  # the second task is learnt either way
+        theta_after = torch.cat([p.detach().flatten() for p in hnet.theta().values()])
+        assert torch.norm(theta_after - theta_before) > 0.05  # the hypernetwork's own weights moved, not just e_2
+        drift[protect] = torch.norm(hnet.flat(first) - before[first]).item()
+    ratio = drift[True] / drift[False]
+    print(f"first-task drift with / without the regulariser: {drift[True]:.2e} / {drift[False]:.2e} = {ratio:.2e}")
+    assert ratio < 0.2
+
+
+def test_adam_candidate_step_is_the_step_adam_then_takes():
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 2)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-2)
+    for _ in range(3):  # give Adam some history
+        optimizer.zero_grad()
+        net(torch.randn(4, 3)).pow(2).sum().backward()
+        optimizer.step()
+    optimizer.zero_grad()
+    net(torch.randn(4, 3)).pow(2).sum().backward()
+    params = dict(net.named_parameters())
+    delta = adam_candidate_step(optimizer, params)
+    before = copy.deepcopy({k: v.detach().clone() for k, v in params.items()})
+    optimizer.step()
+    for name, p in params.items():
+        torch.testing.assert_close(p.detach() - before[name], delta[name], rtol=1e-4, atol=1e-7)

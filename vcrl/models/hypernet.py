@@ -1,0 +1,112 @@
+"""A task-conditioned hypernetwork and its output regulariser with look-ahead (von Oswald et al. 2019).
+
+``HyperNetwork(target_shapes)`` maps a learnable task embedding ``e_t`` (32-d, a new one
+~N(0, 1) per task) through 256 -> 256 ReLU layers to every weight of a target network
+(thesis Table 4.4). Continual learning protects earlier tasks with
+
+    L = L_task(h(e_T)) + beta / (T - 1) * sum_{t<T} || h*(e_t) - h(e_t; Theta + dTheta) ||^2
+
+where ``h*`` are the outputs frozen at the start of task T and ``dTheta`` is the candidate
+Adam step on ``L_task``, held fixed (``adam_candidate_step``). The same class generates the
+SRL encoder (CSRL) and, later, the PPO actor-critic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.func import functional_call
+
+EMBEDDING_DIM = 32  # thesis Table 4.4
+HIDDEN = (256, 256)
+BETA = 1.0  # SPEC section 4
+
+
+class HyperNetwork(nn.Module):
+    """Task embedding -> the weights of a target network, as tensors of ``target_shapes``."""
+
+    def __init__(self, target_shapes: list[tuple[int, ...]], embedding_dim: int = EMBEDDING_DIM, hidden: tuple[int, ...] = HIDDEN):
+        super().__init__()
+        self.target_shapes = [tuple(s) for s in target_shapes]
+        self.num_outputs = sum(math.prod(s) for s in self.target_shapes)
+        widths = [embedding_dim, *hidden]
+        layers: list[nn.Module] = []
+        for a, b in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        layers.append(nn.Linear(widths[-1], self.num_outputs))
+        self.net = nn.Sequential(*layers)
+        self.embeddings = nn.ParameterList()
+        self.embedding_dim = embedding_dim
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.embeddings)
+
+    def add_task(self, generator: torch.Generator | None = None) -> int:
+        """A new embedding ~N(0, 1); returns its task index."""
+        device = self.net[0].weight.device
+        self.embeddings.append(nn.Parameter(torch.randn(self.embedding_dim, generator=generator).to(device)))
+        return self.num_tasks - 1
+
+    def theta(self) -> dict[str, torch.Tensor]:
+        """The hypernetwork's own weights (not the embeddings), by name."""
+        return {name: p for name, p in self.net.named_parameters()}
+
+    def flat(self, task: int, theta: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """(num_outputs,) generated weights of ``task``; ``theta`` overrides the hypernetwork's weights."""
+        e = self.embeddings[task]
+        return self.net(e) if theta is None else functional_call(self.net, theta, (e,))
+
+    def forward(self, task: int, theta: dict[str, torch.Tensor] | None = None) -> list[torch.Tensor]:
+        """The generated target weights of ``task``, shaped as ``target_shapes``."""
+        flat, out, start = self.flat(task, theta), [], 0
+        for shape in self.target_shapes:
+            size = math.prod(shape)
+            out.append(flat[start : start + size].view(shape))
+            start += size
+        return out
+
+    @torch.no_grad()
+    def frozen_targets(self, tasks: range | list[int]) -> dict[int, torch.Tensor]:
+        """h*(e_t): the current outputs of ``tasks``, detached (taken at the start of a new task)."""
+        return {t: self.flat(t).detach().clone() for t in tasks}
+
+
+def adam_candidate_step(optimizer: torch.optim.Adam, params: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The update Adam *would* apply to ``params`` from their current gradients, without applying it.
+
+    Reads the optimizer's moments (zero before its first step) and returns ``dTheta`` detached.
+    """
+    group = next(g for g in optimizer.param_groups if any(p is q for p in params.values() for q in g["params"]))
+    lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
+    delta = {}
+    for name, p in params.items():
+        if p.grad is None:
+            delta[name] = torch.zeros_like(p)
+            continue
+        state = optimizer.state.get(p, {})
+        m = state.get("exp_avg", torch.zeros_like(p))
+        v = state.get("exp_avg_sq", torch.zeros_like(p))
+        step = float(state.get("step", 0)) + 1
+        g = p.grad.detach()
+        m_new = beta1 * m + (1 - beta1) * g
+        v_new = beta2 * v + (1 - beta2) * g * g
+        m_hat, v_hat = m_new / (1 - beta1**step), v_new / (1 - beta2**step)
+        delta[name] = (-lr * m_hat / (v_hat.sqrt() + eps)).detach()
+    return delta
+
+
+def output_regulariser(hnet: HyperNetwork, targets: dict[int, torch.Tensor], delta: dict[str, torch.Tensor] | None = None,
+                       beta: float = BETA) -> torch.Tensor:
+    """beta / (T-1) * sum_t ||h*(e_t) - h(e_t; Theta + dTheta)||^2 over the earlier tasks in ``targets``."""
+    if not targets:
+        return hnet.net[0].weight.new_zeros(())
+    theta = hnet.theta()
+    if delta is not None:
+        theta = {name: p + delta[name] for name, p in theta.items()}
+    # earlier embeddings stay as they were learnt: only Theta is pulled back toward h*
+    outputs = {t: functional_call(hnet.net, theta, (hnet.embeddings[t].detach(),)) for t in targets}
+    total = sum(torch.sum((outputs[t] - target) ** 2) for t, target in targets.items())
+    return beta / len(targets) * total
