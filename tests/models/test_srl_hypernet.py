@@ -68,10 +68,10 @@ def test_output_regulariser_keeps_the_first_task_while_learning_the_second():
         first, second = hnet.add_task(), hnet.add_task()
         optimizer = torch.optim.Adam(hnet.parameters(), lr=3e-3)
         w1, w2 = torch.randn(2, 4), torch.randn(2, 4)
-        assert _fit(hnet, optimizer, first, lambda x: x @ w1.T, 600) < 0.05
+        assert _fit(hnet, optimizer, first, lambda x, w=w1: x @ w.T, 600) < 0.05
         before = hnet.frozen_targets([first])
         theta_before = torch.cat([p.detach().flatten().clone() for p in hnet.theta().values()])
-        final = _fit(hnet, optimizer, second, lambda x: x @ w2.T, 600, targets=before if protect else None)
+        final = _fit(hnet, optimizer, second, lambda x, w=w2: x @ w.T, 600, targets=before if protect else None)
         assert final < 0.1  # the second task is learnt either way
         theta_after = torch.cat([p.detach().flatten() for p in hnet.theta().values()])
         assert torch.norm(theta_after - theta_before) > 0.05  # the hypernetwork's own weights moved, not just e_2
