@@ -139,6 +139,29 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, devi
     click.echo(f"features {backbone}: {directory}")
 
 
+@main.command()
+@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory with the recorded datasets (RUN/data/TASK); results go to RUN/encode.")
+@click.option("--mode", type=click.Choice(["oracle", "forgetting", "csrl", "all"]), default="all", show_default=True, help="Which SRL learner(s) to train.")
+@click.option("--tasks", default="reaching,pushing", show_default=True, help="Task sequence, comma-separated, learnt in this order.")
+@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5).")
+@click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50).")
+@click.option("--backbone", default=None, help="Feature set of the datasets to train on (default: the one they were recorded with).")
+@click.option("--force", is_flag=True, help="Train again even where a task's checkpoint exists.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def encode(run_dir, mode, tasks, seeds, epochs, backbone, force, quiet) -> None:
+    """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
+    import logging
+
+    from vcrl.encode import train_encoders
+
+    if quiet:
+        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
+    modes = ["oracle", "forgetting", "csrl"] if mode == "all" else [mode]
+    out = train_encoders(run_dir, modes, [t.strip() for t in tasks.split(",") if t.strip()], seeds, epochs, backbone,
+                         progress=not quiet, force=force)
+    click.echo(f"encoders: {out}  (checkpoints per learner and task, probe_errors.csv, forgetting.png)")
+
+
 def run() -> None:
     """Entry point that turns known user errors into one-line messages."""
     from vcrl.envs.robot import VulkanUnavailableError

@@ -113,6 +113,7 @@ def _memmap(path: Path, name: str) -> np.ndarray:
 class Points:
     """A batch of dataset points (thesis Table 4.2); every array has the batch first."""
 
+    prev_prev_action: np.ndarray  # (B, 3) a_{t-2}, which led to o_{t-1} (zeros at t = 1)
     prev_action: np.ndarray  # (B, 3)
     prev_features: np.ndarray  # (B, D)
     action: np.ndarray  # (B, 3)
@@ -174,12 +175,13 @@ class Dataset:
         """The points at ``indices`` (any order), assembled from their episodes' steps."""
         shard, env, step, episode = self._locate(indices)
         n, dim = len(shard), self.feature_dim
-        out = {k: np.empty(s, np.float32) for k, s in (("prev_action", (n, 3)), ("action", (n, 3)), ("prev_features", (n, dim)),
+        out = {k: np.empty(s, np.float32) for k, s in (("prev_prev_action", (n, 3)), ("prev_action", (n, 3)), ("action", (n, 3)), ("prev_features", (n, dim)),
                                                         ("features", (n, dim)), ("reward", n), ("prev_state", (n, 32)), ("state", (n, 32)))}
         validation = np.empty(n, bool)
         for k in np.unique(shard):
             sel = np.nonzero(shard == k)[0]
             e, t, arrays, feats = env[sel], step[sel], self._steps[k], self._features[k]
+            out["prev_prev_action"][sel] = np.where((t >= 2)[:, None], arrays["actions"][e, np.maximum(t - 2, 0)], 0.0)
             out["prev_action"][sel] = arrays["actions"][e, t - 1]
             out["action"][sel] = arrays["actions"][e, t]
             out["prev_features"][sel] = feats[e, t - 1]
@@ -195,6 +197,17 @@ class Dataset:
         flags = np.concatenate([a["validation"] for a in self._steps])  # per episode
         episodes = np.nonzero(flags == validation)[0]
         return (episodes[:, None] * self.points_per_episode + np.arange(self.points_per_episode)).ravel()
+
+    def transition_groups(self, indices) -> np.ndarray:
+        """(B,) a label per point: equal labels <=> the same action a_{t-1} caused o_{t-1} -> o_t.
+
+        The recording copied actions only between instances of one batch-episode at one
+        step, so partners never come from another episode's step.
+        """
+        shard, env, step, _ = self._locate(indices)
+        sources = np.stack([a["action_source"] for a in self._steps])  # (shards, E, T)
+        source = sources[shard, env, step - 1].astype(np.int64)
+        return (shard * self.manifest["frames_per_episode"] + step) * self.num_envs + source
 
     def action_sources(self) -> np.ndarray:
         """(shards, E, T) instance whose sampled action each instance applied."""

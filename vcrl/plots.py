@@ -56,3 +56,34 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
+
+
+def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLike) -> None:
+    """Probe error on each task's validation data through the task sequence, per learner (like thesis Figure 5.2)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(tasks), 1, figsize=(7, 3 * len(tasks)), squeeze=False)
+    learners = sorted({r["learner"] for r in rows})
+    for ax, eval_task in zip(axes[:, 0], tasks):
+        for learner in learners:
+            mine = sorted((r for r in rows if r["learner"] == learner and r["eval_task"] == eval_task), key=lambda r: r["order"])
+            if not mine:
+                continue
+            seeds = sorted({r["seed"] for r in mine})
+            curve = [r for r in mine if r["seed"] == seeds[0]]  # x positions from the first seed
+            errors = np.array([[r["mean_abs_error"] for r in mine if r["seed"] == s][: len(curve)] for s in seeds])
+            x = np.arange(errors.shape[1])
+            ax.plot(x, errors.mean(0), marker="o", ms=3, label=f"{learner} ({len(seeds)} seeds)")
+            boundaries = [i for i in range(1, len(curve)) if curve[i]["training_task"] != curve[i - 1]["training_task"]]
+            for b in boundaries:
+                ax.axvline(b - 0.5, color="grey", ls=":", lw=1)
+        ax.set(title=f"probe error on {eval_task} validation data", xlabel="probe evaluations through the task sequence",
+               ylabel="mean absolute error (normalised state)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)

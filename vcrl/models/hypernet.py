@@ -27,7 +27,12 @@ BETA = 1.0  # SPEC section 4
 class HyperNetwork(nn.Module):
     """Task embedding -> the weights of a target network, as tensors of ``target_shapes``."""
 
-    def __init__(self, target_shapes: list[tuple[int, ...]], embedding_dim: int = EMBEDDING_DIM, hidden: tuple[int, ...] = HIDDEN):
+    def __init__(self, target_shapes: list[tuple[int, ...]], embedding_dim: int = EMBEDDING_DIM, hidden: tuple[int, ...] = HIDDEN,
+                 target_init: torch.Tensor | None = None, output_scale: float = 0.01):
+        """``target_init`` (num_outputs,): a usual initialisation of the target network. When given, the
+        output layer's bias starts there and its weights are scaled by ``output_scale``, so the first
+        generated weights have the scale of a normally initialised network instead of exploding
+        through the 256-wide sum (the role of hyperfan init in hypnettorch)."""
         super().__init__()
         self.target_shapes = [tuple(s) for s in target_shapes]
         self.num_outputs = sum(math.prod(s) for s in self.target_shapes)
@@ -37,6 +42,10 @@ class HyperNetwork(nn.Module):
             layers += [nn.Linear(a, b), nn.ReLU()]
         layers.append(nn.Linear(widths[-1], self.num_outputs))
         self.net = nn.Sequential(*layers)
+        if target_init is not None:
+            with torch.no_grad():
+                self.net[-1].weight.mul_(output_scale)
+                self.net[-1].bias.copy_(target_init)
         self.embeddings = nn.ParameterList()
         self.embedding_dim = embedding_dim
 

@@ -55,6 +55,17 @@ class Encoder(nn.Module):
         hidden = F.leaky_relu(F.linear(torch.cat([features, prev_action], dim=-1), w1, b1), LEAKY_SLOPE)
         return F.linear(hidden, w2, b2)
 
+    def initial_flat(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(num_params,) a freshly initialised set of this encoder's weights, flattened."""
+        if generator is not None:
+            with torch.random.fork_rng():
+                torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
+                return Encoder(self.feature_dim).flat_weights()
+        return Encoder(self.feature_dim).flat_weights()
+
+    def flat_weights(self) -> torch.Tensor:
+        return torch.cat([w.detach().flatten() for w in self.weights])
+
     def unflatten(self, flat: torch.Tensor) -> list[torch.Tensor]:
         """Split a (num_params,) vector into tensors of ``param_shapes``."""
         out, start = [], 0

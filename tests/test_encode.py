@@ -1,0 +1,96 @@
+"""`vcrl encode`: the three learners over reaching -> pushing, checkpoints, forgetting, bad input."""
+
+import numpy as np
+import pytest
+import torch
+
+from vcrl.checkpoints import RunError
+from vcrl.encode import TaskData, checkpoint_path, load_encoder, load_learner, train_encoders
+from vcrl.models.srl import InverseModel, RewardModel, srl_loss
+from vcrl.record import RecordConfig, record
+
+TASKS = ["reaching", "pushing"]
+
+
+@pytest.fixture(scope="module")
+def encoded(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    for task in TASKS:  # one batch-episode of 4 instances per task
+        record(run, RecordConfig(task=task, points=1, num_envs=4, seed=1), progress=False)
+    out = train_encoders(run, ["oracle", "forgetting", "csrl"], TASKS, seeds=1, epochs=3, progress=False)
+    return run, out
+
+
+def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
+    run, out = encoded
+    for mode in ("oracle", "forgetting", "csrl"):
+        for k, task in enumerate(TASKS):
+            assert checkpoint_path(run, mode, 0, k, task).is_file()
+    lines = (out / "probe_errors.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    assert {"learner", "eval_task", "entry_0", "entry_31", "mean_abs_error"} <= set(header)
+    rows = [dict(zip(header, line.split(","))) for line in lines[1:]]
+    # reaching's probe is scored through the pushing phase too: that is the forgetting curve
+    assert any(r["training_task"] == "pushing" and r["eval_task"] == "reaching" for r in rows)
+    assert (out / "forgetting.png").stat().st_size > 10_000
+
+
+def test_checkpoint_reloads_alone_and_gives_identical_latents(encoded):
+    run, _ = encoded
+    data = TaskData.load(run, "reaching")
+    for mode in ("oracle", "csrl"):
+        path = checkpoint_path(run, mode, 0, 1, "pushing")
+        encode = load_encoder(path)
+        again = load_learner(path)
+        features, prev_action = data.val["features"][:50], data.val["prev_action"][:50]
+        latent = encode(features.numpy(), prev_action.numpy(), "reaching")
+        assert latent.shape == (50, 128)
+        with torch.no_grad():
+            np.testing.assert_array_equal(latent, again.encode(features, prev_action, "reaching").numpy())
+
+
+def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encoded):
+    run, _ = encoded
+    data = TaskData.load(run, "reaching")
+    features, prev_action = data.val["features"], data.val["prev_action"]
+    drift = {}
+    for mode in ("forgetting", "csrl"):
+        before, after = load_learner(checkpoint_path(run, mode, 0, 0, "reaching")), load_learner(checkpoint_path(run, mode, 0, 1, "pushing"))
+        with torch.no_grad():
+            w0 = torch.cat([w.flatten() for w in before.encoder_weights("reaching")])
+            w1 = torch.cat([w.flatten() for w in after.encoder_weights("reaching")])
+            z0, z1 = before.encode(features, prev_action, "reaching"), after.encode(features, prev_action, "reaching")
+        drift[mode] = ((w1 - w0).norm() / w0.norm()).item(), ((z1 - z0).norm() / z0.norm()).item()
+    weight_ratio = drift["csrl"][0] / drift["forgetting"][0]
+    latent_ratio = drift["csrl"][1] / drift["forgetting"][1]
+    print(f"reaching encoder drift after pushing, csrl / forgetting: weights {weight_ratio:.4f}, latents {latent_ratio:.4f}")
+    assert weight_ratio < 0.3 and latent_ratio < 0.3  # well below 1: at least 3x closer
+
+
+def test_finished_tasks_are_not_trained_again(encoded):
+    run, _ = encoded
+    path = checkpoint_path(run, "csrl", 0, 1, "pushing")
+    stamp = path.stat().st_mtime_ns
+    train_encoders(run, ["csrl"], TASKS, seeds=1, epochs=3, progress=False)
+    assert path.stat().st_mtime_ns == stamp
+
+
+def test_bad_encode_input_is_named(encoded):
+    run, _ = encoded
+    encode = load_encoder(checkpoint_path(run, "oracle", 0, 0, "reaching"))
+    with pytest.raises(ValueError, match="trained on 1280-d features"):
+        encode(np.zeros((2, 1024), np.float32), np.zeros((2, 3), np.float32), "reaching")
+    with pytest.raises(ValueError, match="knows the tasks \\['reaching', 'pushing'\\], not 'stacking'"):
+        encode(np.zeros((2, 1280), np.float32), np.zeros((2, 3), np.float32), "stacking")
+    with pytest.raises(RunError, match="unknown --mode 'ewc'"):
+        train_encoders(run, ["ewc"], TASKS)
+    with pytest.raises(RunError, match="no dataset for pushing"):
+        train_encoders(run / "elsewhere", ["oracle"], ["pushing"])
+
+
+def test_nan_in_a_batch_stops_with_the_term_that_produced_it():
+    s = torch.zeros(4, 128)
+    pairs = {k: (torch.tensor([0]), torch.tensor([1])) for k in ("random", "same_action", "same_action_other_reward")}
+    reward = torch.tensor([0.0, float("nan"), 0.0, 0.0])
+    with pytest.raises(FloatingPointError, match="'reward' is nan"):
+        srl_loss(s, s + 1, torch.zeros(4, 3), reward, InverseModel(), RewardModel(), pairs)

@@ -1,0 +1,222 @@
+"""Train the SRL learners over the task sequence: ``vcrl encode`` calls ``train_encoders``.
+
+For each learner (oracle, forgetting, csrl) and seed, the tasks are learnt in order from
+their recorded datasets (RUN/data/TASK); after each task the learner is checkpointed
+(``RUN/encode/MODE-seedS/task-K-TASK.ckpt``), and the ground-truth probes are scored on
+every task's validation data at regular intervals through the whole sequence
+(``probe_errors.csv``, ``forgetting.png`` like thesis Figure 5.2). Later stages load an
+encoder with ``load_encoder``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vcrl.checkpoints import RunError, atomic_path, package_versions, write_json
+from vcrl.dataset import Dataset, DatasetError
+from vcrl.models.learners import MODES, SRLLearner
+from vcrl.models.priors import PairSampler
+from vcrl.models.probe import per_entry_error
+
+BATCH_SIZE = 256  # thesis Table 4.3
+EPOCHS = 50
+PROBE_EVALS_PER_TASK = 10
+MAX_VAL_POINTS = 4096  # probe scoring uses at most this many validation points per task
+
+
+@dataclass
+class TaskData:
+    """One task's points in memory as tensors, its pair sampler and normalisation statistics."""
+
+    train: dict[str, torch.Tensor]
+    val: dict[str, torch.Tensor]
+    sampler: PairSampler
+    stats: dict[str, torch.Tensor]
+
+    @classmethod
+    def load(cls, run: str | Path, task: str, backbone: str | None = None) -> "TaskData":
+        data = Dataset(run, task, backbone)
+        train_idx, val_idx = data.split_indices(False), data.split_indices(True)
+        if len(val_idx) == 0:
+            raise DatasetError(f"{data.directory} has no validation episodes: record it with --val-fraction > 0")
+        train, val = _tensors(data, train_idx), _tensors(data, val_idx[:MAX_VAL_POINTS])
+        sampler = PairSampler(data.transition_groups(train_idx), train["reward"].numpy())
+        if len(sampler.pairs(np.random.default_rng(0))["same_action"][0]) == 0:
+            raise DatasetError(f"{data.directory} has no same-action pairs in its training split: record it with "
+                               "`vcrl record` (half the instances copy the others' actions) and at least 2 instances")
+        f, a, r = train["features"], train["prev_action"], train["reward"]
+        # mean normalisation: (x - mean) / (max - min), per entry
+        stats = {"feature_mean": f.mean(0), "feature_scale": (f.max(0).values - f.min(0).values).clamp_min(1e-6),
+                 "action_mean": a.mean(0), "action_scale": (a.max(0).values - a.min(0).values).clamp_min(1e-6),
+                 "reward_mean": r.mean(), "reward_scale": (r.max() - r.min()).clamp_min(1e-6)}
+        return cls(train, val, sampler, stats)
+
+    def batches(self, rng: np.random.Generator, batch_size: int = BATCH_SIZE):
+        """One epoch of batches: anchors, each with a same-action partner where it has one."""
+        n = len(self.train["reward"])
+        for _ in range(max(1, n // batch_size)):
+            pairs = self.sampler.pairs(rng)
+            anchors = rng.integers(0, n, batch_size)
+            same_a, same_b = pairs["same_action"]
+            partner_of = np.full(n, -1)
+            partner_of[same_a] = same_b
+            other = np.zeros(n, bool)
+            other[pairs["same_action_other_reward"][0]] = True
+            with_partner = anchors[partner_of[anchors] >= 0]
+            idx = np.concatenate([anchors, partner_of[with_partner]])
+            a = np.nonzero(partner_of[anchors] >= 0)[0]
+            b = batch_size + np.arange(len(with_partner))
+            keep = other[with_partner]
+            batch = {k: v[idx] for k, v in self.train.items()}
+            perm = rng.permutation(len(idx))
+            batch["pairs"] = {"random": (torch.from_numpy(np.arange(len(idx))), torch.from_numpy(perm)),
+                              "same_action": (torch.from_numpy(a), torch.from_numpy(b)),
+                              "same_action_other_reward": (torch.from_numpy(a[keep]), torch.from_numpy(b[keep]))}
+            yield batch
+
+
+def _tensors(data: Dataset, indices: np.ndarray) -> dict[str, torch.Tensor]:
+    p = data.points(indices)
+    return {name: torch.from_numpy(np.ascontiguousarray(getattr(p, name))) for name in
+            ("prev_features", "features", "prev_prev_action", "prev_action", "reward", "state")}
+
+
+class _EpochLoader:
+    """A re-iterable loader of one epoch of ``TaskData.batches`` (Lightning iterates it once per epoch)."""
+
+    def __init__(self, data: TaskData, rng: np.random.Generator):
+        self.data, self.rng = data, rng
+        self.length = max(1, len(data.train["reward"]) // BATCH_SIZE)
+
+    def __iter__(self):
+        return self.data.batches(self.rng)
+
+    def __len__(self) -> int:
+        return self.length
+
+
+def probe_errors(learner: SRLLearner, datas: dict[str, TaskData], upto: int) -> dict[str, np.ndarray]:
+    """(32,) per-entry probe error on each task's validation data, for the tasks started so far."""
+    out = {}
+    learner.eval()
+    with torch.no_grad():
+        for k, task in enumerate(learner.tasks[: upto + 1]):
+            val = datas[task].val
+            latent = learner.encode(val["features"], val["prev_action"], k)
+            out[task] = per_entry_error(learner.probes[k], latent, val["state"]).numpy()
+    learner.train()
+    return out
+
+
+def _probe_callback(datas, rows, label, seed, every):
+    import lightning.pytorch as pl
+
+    class ProbeCurve(pl.Callback):
+        def on_train_batch_end(self, trainer, learner, outputs, batch, batch_idx):
+            if trainer.global_step % every == 0:
+                self.record(trainer, learner)
+
+        def on_train_end(self, trainer, learner):
+            self.record(trainer, learner)
+
+        def record(self, trainer, learner):
+            step = learner.current * 10**9 + trainer.global_step  # ordered across tasks, rewritten below
+            for task, error in probe_errors(learner, datas, learner.current).items():
+                rows.append({"learner": label, "seed": seed, "training_task": learner.tasks[learner.current],
+                             "phase_step": trainer.global_step, "order": step, "eval_task": task,
+                             **{f"entry_{i}": float(e) for i, e in enumerate(error)}, "mean_abs_error": float(error.mean())})
+
+    return ProbeCurve()
+
+
+def checkpoint_path(run: str | Path, mode: str, seed: int, k: int, task: str) -> Path:
+    return Path(run) / "encode" / f"{mode}-seed{seed}" / f"task-{k}-{task}.ckpt"
+
+
+def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: int = 1, epochs: int = EPOCHS,
+                   backbone: str | None = None, progress: bool = True, force: bool = False) -> Path:
+    """Train every learner of ``modes`` over ``tasks`` for ``seeds`` seeds; returns RUN/encode."""
+    import lightning.pytorch as pl
+
+    for mode in modes:
+        if mode not in MODES:
+            raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(MODES)} or all")
+    if len(set(tasks)) != len(tasks) or not tasks:
+        raise RunError(f"--tasks must name each task once, got {tasks}")
+    datas = {task: TaskData.load(run, task, backbone) for task in tasks}
+    feature_dim = next(iter(datas.values())).train["features"].shape[1]
+    out = Path(run) / "encode"
+    rows: list[dict] = []
+    started = time.perf_counter()
+    for mode in modes:
+        for seed in range(seeds):
+            pl.seed_everything(seed, verbose=False)
+            learner = SRLLearner(feature_dim, tasks, mode, seed=seed)
+            rng = np.random.default_rng(seed)
+            for k, task in enumerate(tasks):
+                path = checkpoint_path(run, mode, seed, k, task)
+                if path.is_file() and not force:
+                    learner = load_learner(path)  # resume: this task is done
+                    learner.start_task(k)
+                    continue
+                learner.set_normalisation(k, datas[task].stats)
+                learner.start_task(k)
+                steps_per_epoch = len(_EpochLoader(datas[task], rng))
+                every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
+                trainer = pl.Trainer(max_epochs=epochs, accelerator="cpu", logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
+                                     enable_checkpointing=False, enable_progress_bar=progress, enable_model_summary=False,
+                                     callbacks=[_probe_callback(datas, rows, mode, seed, every)])
+                trainer.fit(learner, train_dataloaders=_EpochLoader(datas[task], rng))
+                with atomic_path(path) as tmp:
+                    trainer.save_checkpoint(tmp)
+    _write_probe_outputs(out, rows, tasks)
+    write_json(out / "manifest.json", {"stage": "encode", "modes": modes, "tasks": tasks, "seeds": seeds, "epochs": epochs,
+                                       "feature_dim": feature_dim, "versions": package_versions(),
+                                       "train_seconds": time.perf_counter() - started})
+    return out
+
+
+def load_learner(path: str | Path) -> SRLLearner:
+    """An SRL learner from its checkpoint; RunError naming the file if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"SRL checkpoint {path} does not exist: train it with `vcrl encode`")
+    try:
+        learner = SRLLearner.load_from_checkpoint(path, map_location="cpu")
+    except Exception as err:
+        raise RunError(f"{path} is not a readable SRL checkpoint ({type(err).__name__}: {err})") from err
+    return learner.eval()
+
+
+def load_encoder(path: str | Path):
+    """``encode(features (B, D), prev_action (B, 3), task) -> (B, 128)`` numpy, from a checkpoint."""
+    learner = load_learner(path)
+
+    def encode(features, prev_action, task):
+        with torch.no_grad():
+            return learner.encode(torch.as_tensor(features, dtype=torch.float32),
+                                  torch.as_tensor(prev_action, dtype=torch.float32), task).numpy()
+
+    encode.learner = learner
+    return encode
+
+
+def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str]) -> None:
+    if not rows:
+        return
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    with atomic_path(out / "probe_errors.csv") as tmp:
+        tmp.write_text(buffer.getvalue())
+    from vcrl.plots import forgetting_curves
+
+    forgetting_curves(rows, tasks, out / "forgetting.png")

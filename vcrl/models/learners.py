@@ -1,0 +1,178 @@
+"""The three SRL learners over a task sequence, as one Lightning module (thesis 4.2, SPEC section 4).
+
+- ``oracle``: a separate encoder per task, frozen after its task;
+- ``forgetting``: one encoder trained on every task in turn, unprotected;
+- ``csrl``: a hypernetwork generates the encoder from the task's embedding, and the output
+  regulariser with look-ahead protects the earlier tasks.
+
+All three share the maths (``srl_loss``) and differ only in where the encoder's weights come
+from (``encoder_weights``). Each task gets its own inverse and reward models (auxiliary,
+not needed after training) and its own ground-truth probe. Training is manual optimisation
+for all learners (the look-ahead needs two backward passes before one step). Per task:
+Adam lr 0.003, step decay (5 epochs, gamma 0.25), gradient clip 5 (thesis Tables 4.3, 4.4).
+``save_hyperparameters`` makes a checkpoint reload with ``load_from_checkpoint`` alone.
+"""
+
+from __future__ import annotations
+
+import lightning.pytorch as pl
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser
+from vcrl.models.probe import Probe
+from vcrl.models.srl import INVERSE_WEIGHT_DECAY, Encoder, InverseModel, RewardModel, srl_loss
+
+MODES = ("oracle", "forgetting", "csrl")
+LEARNING_RATE = 3e-3
+STEP_EPOCHS, STEP_GAMMA = 5, 0.25
+GRADIENT_CLIP = 5.0
+
+
+class SRLLearner(pl.LightningModule):
+    """An SRL learner (``mode``) over ``tasks``; ``start_task(k)`` moves it to the k-th task."""
+
+    def __init__(self, feature_dim: int, tasks: list[str], mode: str, lr: float = LEARNING_RATE,
+                 beta: float = BETA, seed: int = 0):
+        super().__init__()
+        if mode not in MODES:
+            raise ValueError(f"unknown SRL mode {mode!r}: choose one of {', '.join(MODES)}")
+        self.save_hyperparameters()
+        self.automatic_optimization = False
+        self.tasks, self.mode = list(tasks), mode
+        n = len(self.tasks)
+        self.shell = Encoder(feature_dim, own_weights=False)
+        if mode == "oracle":
+            self.encoders = nn.ModuleList([Encoder(feature_dim) for _ in range(n)])
+        elif mode == "forgetting":
+            self.encoder = Encoder(feature_dim)
+        else:
+            generator = torch.Generator().manual_seed(seed)
+            self.hnet = HyperNetwork(self.shell.param_shapes, target_init=self.shell.initial_flat(generator))
+            for _ in range(n):
+                self.hnet.add_task(generator)
+        self.inverse = nn.ModuleList([InverseModel() for _ in range(n)])
+        self.reward_models = nn.ModuleList([RewardModel() for _ in range(n)])
+        self.probes = nn.ModuleList([Probe() for _ in range(n)])
+        # mean normalisation of features, actions and rewards, per task, from training data only
+        for k in range(n):
+            self.register_buffer(f"feature_mean_{k}", torch.zeros(feature_dim))
+            self.register_buffer(f"feature_scale_{k}", torch.ones(feature_dim))
+            self.register_buffer(f"action_mean_{k}", torch.zeros(3))
+            self.register_buffer(f"action_scale_{k}", torch.ones(3))
+            self.register_buffer(f"reward_mean_{k}", torch.zeros(()))
+            self.register_buffer(f"reward_scale_{k}", torch.ones(()))
+        self.current = 0
+        self.targets: dict[int, torch.Tensor] = {}  # h*(e_t) for t < current (csrl)
+
+    # --- weights and encoding ----------------------------------------------------------
+    def task_index(self, task: str | int) -> int:
+        if isinstance(task, int):
+            return task
+        if task not in self.tasks:
+            raise ValueError(f"this checkpoint knows the tasks {self.tasks}, not {task!r}")
+        return self.tasks.index(task)
+
+    def encoder_weights(self, task: str | int) -> list[torch.Tensor]:
+        """The encoder weights used for ``task`` (generated for csrl)."""
+        k = self.task_index(task)
+        if self.mode == "oracle":
+            return list(self.encoders[k].weights)
+        if self.mode == "forgetting":
+            return list(self.encoder.weights)
+        return self.hnet(k)
+
+    def normalise(self, k: int, features: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f = (features - getattr(self, f"feature_mean_{k}")) / getattr(self, f"feature_scale_{k}")
+        return f, self.normalise_action(k, action)
+
+    def normalise_action(self, k: int, action: torch.Tensor) -> torch.Tensor:
+        return (action - getattr(self, f"action_mean_{k}")) / getattr(self, f"action_scale_{k}")
+
+    def encode(self, features: torch.Tensor, prev_action: torch.Tensor, task: str | int,
+               weights: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """Latent states (batch, 128) of raw ``features`` (batch, D) and previous actions (batch, 3)."""
+        k = self.task_index(task)
+        if features.shape[-1] != self.hparams.feature_dim:
+            raise ValueError(f"features have width {features.shape[-1]}, but this SRL checkpoint was trained on "
+                             f"{self.hparams.feature_dim}-d features: use the backbone it was trained with")
+        f, a = self.normalise(k, features, prev_action)
+        return self.shell(f, a, self.encoder_weights(k) if weights is None else weights)
+
+    # --- task sequence -----------------------------------------------------------------
+    def set_normalisation(self, k: int, stats: dict[str, torch.Tensor]) -> None:
+        for name, value in stats.items():
+            getattr(self, f"{name}_{k}").copy_(value)
+
+    def start_task(self, k: int) -> None:
+        """Move to task ``k``: freeze what belongs to earlier tasks, take h* for csrl."""
+        self.current = k
+        for j in range(len(self.tasks)):
+            train = j == k
+            for module in (self.inverse[j], self.reward_models[j], self.probes[j]):
+                module.requires_grad_(train)
+            if self.mode == "oracle":
+                self.encoders[j].requires_grad_(train)
+        if self.mode == "csrl":
+            for j, embedding in enumerate(self.hnet.embeddings):
+                embedding.requires_grad_(j == k)
+            self.targets = self.hnet.frozen_targets(range(k))
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["srl_current_task"] = self.current
+        checkpoint["csrl_targets"] = {t: v.cpu() for t, v in self.targets.items()}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.current = checkpoint.get("srl_current_task", 0)
+        self.targets = dict(checkpoint.get("csrl_targets", {}))
+
+    # --- training ----------------------------------------------------------------------
+    def configure_optimizers(self):
+        k = self.current
+        if self.mode == "oracle":
+            encoder_params = list(self.encoders[k].parameters())
+        elif self.mode == "forgetting":
+            encoder_params = list(self.encoder.parameters())
+        else:
+            encoder_params = list(self.hnet.net.parameters()) + [self.hnet.embeddings[k]]
+        groups = [
+            {"params": encoder_params + list(self.reward_models[k].parameters()) + list(self.probes[k].parameters())},
+            {"params": list(self.inverse[k].parameters()), "weight_decay": INVERSE_WEIGHT_DECAY},
+        ]
+        optimizer = torch.optim.Adam(groups, lr=self.hparams.lr)
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=STEP_EPOCHS, gamma=STEP_GAMMA)
+        return [optimizer], [scheduler]
+
+    def task_loss(self, batch: dict[str, torch.Tensor], weights: list[torch.Tensor] | None = None):
+        """(SRL loss, probe loss, terms) of one batch of the current task."""
+        k = self.current
+        s_prev = self.encode(batch["prev_features"], batch["prev_prev_action"], k, weights)
+        s = self.encode(batch["features"], batch["prev_action"], k, weights)
+        action = self.normalise_action(k, batch["prev_action"])  # caused s_prev -> s
+        reward = (batch["reward"] - getattr(self, f"reward_mean_{k}")) / getattr(self, f"reward_scale_{k}")
+        loss, terms = srl_loss(s_prev, s, action, reward, self.inverse[k], self.reward_models[k], batch["pairs"])
+        probe_loss = F.l1_loss(self.probes[k](s.detach()), batch["state"])
+        terms["probe"] = probe_loss
+        return loss, probe_loss, terms
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        optimizer = self.optimizers()
+        optimizer.zero_grad()
+        loss, probe_loss, terms = self.task_loss(batch)
+        if self.mode == "csrl" and self.targets:
+            self.manual_backward(loss + probe_loss, retain_graph=True)
+            theta = self.hnet.theta()
+            delta = adam_candidate_step(optimizer.optimizer, theta)
+            regulariser = output_regulariser(self.hnet, self.targets, delta, self.hparams.beta)
+            self.manual_backward(regulariser)
+            terms["regulariser"] = regulariser.detach()
+        else:
+            self.manual_backward(loss + probe_loss)
+        self.clip_gradients(optimizer, gradient_clip_val=GRADIENT_CLIP, gradient_clip_algorithm="norm")
+        optimizer.step()
+        task = self.tasks[self.current]
+        self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
+
+    def on_train_epoch_end(self) -> None:
+        self.lr_schedulers().step()

@@ -1,0 +1,32 @@
+"""The ground-truth probe: latent -> the 32 numeric state entries (thesis 5.2, Figure 5.2).
+
+Trained alongside each encoder on *detached* latents, so it reads the representation
+without shaping it; one probe per task, task 1's frozen once task 1 ends. Its absolute
+error per entry on each task's validation data, over the whole task sequence, is the
+forgetting figure.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from vcrl.envs.robot import STATE_DIM
+from vcrl.models.srl import LATENT, LEAKY_SLOPE
+
+
+class Probe(nn.Module):
+    """(batch, 128) latents -> (batch, 32) predicted normalised numeric states."""
+
+    def __init__(self, hidden: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(LATENT, hidden), nn.LeakyReLU(LEAKY_SLOPE), nn.Linear(hidden, STATE_DIM))
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        return self.net(latent)
+
+
+def per_entry_error(probe: Probe, latent: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    """(32,) mean absolute error of each numeric entry."""
+    with torch.no_grad():
+        return torch.mean(torch.abs(probe(latent) - state), dim=0)
