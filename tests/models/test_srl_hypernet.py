@@ -97,3 +97,17 @@ def test_adam_candidate_step_is_the_step_adam_then_takes():
     optimizer.step()
     for name, p in params.items():
         torch.testing.assert_close(p.detach() - before[name], delta[name], rtol=1e-4, atol=1e-7)
+
+
+def test_shifted_output_equals_the_hypernetwork_on_shifted_weights():
+    from torch.func import functional_call
+
+    from vcrl.models.hypernet import _shifted_output
+
+    torch.manual_seed(0)
+    hnet = HyperNetwork([(3, 5), (3,)], hidden=(8, 8))
+    task = hnet.add_task()
+    delta = {name: 0.1 * torch.randn_like(p) for name, p in hnet.theta().items()}
+    shifted = {name: p + delta[name] for name, p in hnet.theta().items()}
+    expected = functional_call(hnet.net, shifted, (hnet.embeddings[task],))
+    torch.testing.assert_close(_shifted_output(hnet, hnet.embeddings[task], delta), expected)

@@ -60,8 +60,8 @@ class HyperNetwork(nn.Module):
         return self.num_tasks - 1
 
     def theta(self) -> dict[str, torch.Tensor]:
-        """The hypernetwork's own weights (not the embeddings), by name."""
-        return {name: p for name, p in self.net.named_parameters()}
+        """The hypernetwork's own weights (not the embeddings), by name ("0.weight", ...)."""
+        return dict(self.net.named_parameters())
 
     def flat(self, task: int, theta: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
         """(num_outputs,) generated weights of ``task``; ``theta`` overrides the hypernetwork's weights."""
@@ -100,10 +100,9 @@ def adam_candidate_step(optimizer: torch.optim.Adam, params: dict[str, torch.Ten
         v = state.get("exp_avg_sq", torch.zeros_like(p))
         step = float(state.get("step", 0)) + 1
         g = p.grad.detach()
-        m_new = beta1 * m + (1 - beta1) * g
-        v_new = beta2 * v + (1 - beta2) * g * g
-        m_hat, v_hat = m_new / (1 - beta1**step), v_new / (1 - beta2**step)
-        delta[name] = (-lr * m_hat / (v_hat.sqrt() + eps)).detach()
+        # two temporaries of the parameter's size, updated in place: the output layer is ~93 M entries
+        denom = v.mul(beta2).addcmul_(g, g, value=1 - beta2).sqrt_().div_(math.sqrt(1 - beta2**step)).add_(eps)
+        delta[name] = m.mul(beta1).add_(g, alpha=1 - beta1).div_(denom).mul_(-lr / (1 - beta1**step))
     return delta
 
 
@@ -112,10 +111,23 @@ def output_regulariser(hnet: HyperNetwork, targets: dict[int, torch.Tensor], del
     """beta / (T-1) * sum_t ||h*(e_t) - h(e_t; Theta + dTheta)||^2 over the earlier tasks in ``targets``."""
     if not targets:
         return hnet.net[0].weight.new_zeros(())
-    theta = hnet.theta()
-    if delta is not None:
-        theta = {name: p + delta[name] for name, p in theta.items()}
     # earlier embeddings stay as they were learnt: only Theta is pulled back toward h*
-    outputs = {t: functional_call(hnet.net, theta, (hnet.embeddings[t].detach(),)) for t in targets}
-    total = sum(torch.sum((outputs[t] - target) ** 2) for t, target in targets.items())
+    total = sum(torch.sum((_shifted_output(hnet, hnet.embeddings[t].detach(), delta) - target) ** 2) for t, target in targets.items())
     return beta / len(targets) * total
+
+
+def _shifted_output(hnet: HyperNetwork, embedding: torch.Tensor, delta: dict[str, torch.Tensor] | None) -> torch.Tensor:
+    """h(e; Theta + dTheta) without materialising Theta + dTheta for the (huge) output layer."""
+    x, last = embedding, len(hnet.net) - 1
+    for i, layer in enumerate(hnet.net):
+        if not isinstance(layer, nn.Linear):
+            x = layer(x)
+            continue
+        dw, db = (delta[f"{i}.weight"], delta[f"{i}.bias"]) if delta is not None else (None, None)
+        if dw is None:
+            x = layer(x)
+        elif i == last:
+            x = layer(x) + nn.functional.linear(x, dw, db)
+        else:
+            x = nn.functional.linear(x, layer.weight + dw, layer.bias + db)
+    return x
