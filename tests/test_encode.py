@@ -8,6 +8,7 @@ from vcrl.checkpoints import RunError
 from vcrl.encode import TaskData, checkpoint_path, load_encoder, load_learner, train_encoders
 from vcrl.models.srl import InverseModel, RewardModel, srl_loss
 from vcrl.record import RecordConfig, record
+from vcrl.rerun_io import RerunSink
 
 TASKS = ["reaching", "pushing"]
 
@@ -17,7 +18,8 @@ def encoded(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
     for task in TASKS:  # one batch-episode of 4 instances per task
         record(run, RecordConfig(task=task, points=1, num_envs=4, seed=1), progress=False)
-    out = train_encoders(run, ["oracle", "forgetting", "csrl"], TASKS, seeds=1, epochs=3, progress=False)
+    out = train_encoders(run, ["oracle", "forgetting", "csrl"], TASKS, seeds=1, epochs=3, progress=False,
+                         rerun=RerunSink("save", str(run / "encode.rrd")))
     return run, out
 
 
@@ -33,6 +35,21 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
     # reaching's probe is scored through the pushing phase too: that is the forgetting curve
     assert any(r["training_task"] == "pushing" and r["eval_task"] == "reaching" for r in rows)
     assert (out / "forgetting.png").stat().st_size > 10_000
+
+
+def test_probe_errors_latents_and_losses_stream_to_rerun(encoded):
+    from collections import Counter
+
+    from rerun.chunk import RrdReader
+
+    run, _ = encoded
+    rows = Counter()
+    for chunk in RrdReader(str(run / "encode.rrd")).stream().to_chunks():
+        rows[chunk.entity_path] += chunk.num_rows
+    for mode in ("oracle", "forgetting", "csrl"):
+        assert rows[f"/encode/{mode}-seed0/probe_error/reaching"] > rows[f"/encode/{mode}-seed0/probe_error/pushing"] > 0
+        assert rows[f"/encode/{mode}-seed0/latents/reaching"] > 0
+    assert any("/loss/pushing/inverse" in path for path in rows)
 
 
 def test_checkpoint_reloads_alone_and_gives_identical_latents(encoded):

@@ -147,8 +147,9 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, devi
 @click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50).")
 @click.option("--backbone", default=None, help="Feature set of the datasets to train on (default: the one they were recorded with).")
 @click.option("--force", is_flag=True, help="Train again even where a task's checkpoint exists.")
+@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream probe errors, latents and loss terms: {SINK_HELP}.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def encode(run_dir, mode, tasks, seeds, epochs, backbone, force, quiet) -> None:
+def encode(run_dir, mode, tasks, seeds, epochs, backbone, force, rerun_sink, quiet) -> None:
     """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
     import logging
 
@@ -158,7 +159,7 @@ def encode(run_dir, mode, tasks, seeds, epochs, backbone, force, quiet) -> None:
         logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     modes = ["oracle", "forgetting", "csrl"] if mode == "all" else [mode]
     out = train_encoders(run_dir, modes, [t.strip() for t in tasks.split(",") if t.strip()], seeds, epochs, backbone,
-                         progress=not quiet, force=force)
+                         progress=not quiet, force=force, rerun=rerun_sink)
     click.echo(f"encoders: {out}  (checkpoints per learner and task, probe_errors.csv, forgetting.png)")
 
 

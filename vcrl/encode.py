@@ -24,6 +24,7 @@ from vcrl.dataset import Dataset, DatasetError
 from vcrl.models.learners import MODES, SRLLearner
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
+from vcrl.rerun_io import RerunSink, open_recording
 
 BATCH_SIZE = 256  # thesis Table 4.3
 EPOCHS = 50
@@ -102,20 +103,23 @@ class _EpochLoader:
         return self.length
 
 
-def probe_errors(learner: SRLLearner, datas: dict[str, TaskData], upto: int) -> dict[str, np.ndarray]:
-    """(32,) per-entry probe error on each task's validation data, for the tasks started so far."""
+def probe_errors(learner: SRLLearner, datas: dict[str, TaskData], upto: int) -> dict[str, tuple[np.ndarray, torch.Tensor]]:
+    """Per task started so far: ((32,) per-entry probe error on its validation data, the latents)."""
     out = {}
     learner.eval()
     with torch.no_grad():
         for k, task in enumerate(learner.tasks[: upto + 1]):
             val = datas[task].val
             latent = learner.encode(val["features"], val["prev_action"], k)
-            out[task] = per_entry_error(learner.probes[k], latent, val["state"]).numpy()
+            out[task] = per_entry_error(learner.probes[k], latent, val["state"]).numpy(), latent
     learner.train()
     return out
 
 
-def _probe_callback(datas, rows, label, seed, every):
+RERUN_LATENTS = 64  # latents of this many validation points go to Rerun at each probe evaluation
+
+
+def _probe_callback(datas, rows, label, seed, every, rec=None):
     import lightning.pytorch as pl
 
     class ProbeCurve(pl.Callback):
@@ -127,11 +131,25 @@ def _probe_callback(datas, rows, label, seed, every):
             self.record(trainer, learner)
 
         def record(self, trainer, learner):
-            step = learner.current * 10**9 + trainer.global_step  # ordered across tasks, rewritten below
-            for task, error in probe_errors(learner, datas, learner.current).items():
+            step = learner.current * 10**9 + trainer.global_step  # orders the rows across the task sequence
+            for task, (error, latent) in probe_errors(learner, datas, learner.current).items():
                 rows.append({"learner": label, "seed": seed, "training_task": learner.tasks[learner.current],
                              "phase_step": trainer.global_step, "order": step, "eval_task": task,
                              **{f"entry_{i}": float(e) for i, e in enumerate(error)}, "mean_abs_error": float(error.mean())})
+                if rec is not None:
+                    self.log_rerun(learner, task, error, latent)
+
+        def log_rerun(self, learner, task, error, latent):
+            import rerun as rr
+
+            prefix = f"encode/{label}-seed{seed}"
+            self.tick = getattr(self, "tick", -1) + 1
+            rec.set_time("probe_eval", sequence=self.tick)
+            rec.log(f"{prefix}/probe_error/{task}", rr.Scalars(float(error.mean())))
+            rec.log(f"{prefix}/latents/{task}", rr.Tensor(latent[:RERUN_LATENTS].numpy(), dim_names=["point", "latent"]))
+            metrics = learner.trainer.callback_metrics if learner._trainer is not None else {}
+            for name, value in metrics.items():
+                rec.log(f"{prefix}/loss/{name}", rr.Scalars(float(value)))
 
     return ProbeCurve()
 
@@ -141,8 +159,17 @@ def checkpoint_path(run: str | Path, mode: str, seed: int, k: int, task: str) ->
 
 
 def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: int = 1, epochs: int = EPOCHS,
-                   backbone: str | None = None, progress: bool = True, force: bool = False) -> Path:
-    """Train every learner of ``modes`` over ``tasks`` for ``seeds`` seeds; returns RUN/encode."""
+                   backbone: str | None = None, progress: bool = True, force: bool = False,
+                   rerun: RerunSink = RerunSink("none")) -> Path:
+    """Train every learner of ``modes`` over ``tasks`` for ``seeds`` seeds; returns RUN/encode.
+
+    Probe errors, latents and loss terms stream to ``rerun`` at every probe evaluation.
+    """
+    with open_recording(rerun, "vcrl-encode") as rec:
+        return _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec)
+
+
+def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec) -> Path:
     import lightning.pytorch as pl
 
     for mode in modes:
@@ -172,7 +199,7 @@ def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: i
                 every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
                 trainer = pl.Trainer(max_epochs=epochs, accelerator="cpu", logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
                                      enable_checkpointing=False, enable_progress_bar=progress, enable_model_summary=False,
-                                     callbacks=[_probe_callback(datas, rows, mode, seed, every)])
+                                     callbacks=[_probe_callback(datas, rows, mode, seed, every, rec)])
                 trainer.fit(learner, train_dataloaders=_EpochLoader(datas[task], rng))
                 with atomic_path(path) as tmp:
                     trainer.save_checkpoint(tmp)
