@@ -92,6 +92,37 @@ def test_finished_tasks_are_not_trained_again(encoded):
     assert path.stat().st_mtime_ns == stamp
 
 
+def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
+    import json
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    args = [sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "csrl", "--epochs", "4", "--quiet"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    last = checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
+    deadline = time.time() + 300
+    while not last.is_file() and time.time() < deadline:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    epoch_at_kill = torch.load(last, weights_only=False)["epoch"]
+    assert not checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").exists()
+    done = subprocess.run(args, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    final = torch.load(checkpoint_path(tmp_path, "csrl", 0, 1, "pushing"), weights_only=False)
+    first = torch.load(checkpoint_path(tmp_path, "csrl", 0, 0, "reaching"), weights_only=False)
+    assert epoch_at_kill < 4 and first["epoch"] == 4 and final["epoch"] == 4  # the reaching phase went on, not over
+    assert not last.parent.exists()  # the partial checkpoint is cleaned up once the task is done
+    rows = json.loads(checkpoint_path(tmp_path, "csrl", 0, 1, "pushing").with_suffix(".probe.json").read_text())
+    assert rows and all(r["training_task"] == "pushing" for r in rows)
+
+
 def test_bad_encode_input_is_named(encoded):
     run, _ = encoded
     encode = load_encoder(checkpoint_path(run, "oracle", 0, 0, "reaching"))

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import csv
 import io
+import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -189,25 +191,41 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
             rng = np.random.default_rng(seed)
             for k, task in enumerate(tasks):
                 path = checkpoint_path(run, mode, seed, k, task)
-                if path.is_file() and not force:
-                    learner = load_learner(path)  # resume: this task is done
+                rows_path = path.with_suffix(".probe.json")
+                partial = path.with_suffix(".partial")  # Lightning's last.ckpt while the task trains
+                if force:
+                    shutil.rmtree(partial, ignore_errors=True)
+                elif path.is_file():
+                    learner = load_learner(path)  # this task is done: not trained again
                     learner.start_task(k)
+                    rows += json.loads(rows_path.read_text()) if rows_path.is_file() else []
                     continue
                 learner.set_normalisation(k, datas[task].stats)
                 learner.start_task(k)
+                phase_rows: list[dict] = []
                 steps_per_epoch = len(_EpochLoader(datas[task], rng))
                 every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
+                last = partial / "last.ckpt"
                 trainer = pl.Trainer(max_epochs=epochs, accelerator="cpu", logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
-                                     enable_checkpointing=False, enable_progress_bar=progress, enable_model_summary=False,
-                                     callbacks=[_probe_callback(datas, rows, mode, seed, every, rec)])
-                trainer.fit(learner, train_dataloaders=_EpochLoader(datas[task], rng))
+                                     enable_progress_bar=progress, enable_model_summary=False,
+                                     callbacks=[_probe_callback(datas, phase_rows, mode, seed, every, rec),
+                                                pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1)])
+                trainer.fit(learner, train_dataloaders=_EpochLoader(datas[task], rng), ckpt_path=last if last.is_file() else None)
                 with atomic_path(path) as tmp:
-                    trainer.save_checkpoint(tmp)
+                    trainer.save_checkpoint(tmp, weights_only=True)  # each task starts a fresh optimizer
+                write_json_list(rows_path, phase_rows)
+                shutil.rmtree(partial, ignore_errors=True)
+                rows += phase_rows
     _write_probe_outputs(out, rows, tasks)
     write_json(out / "manifest.json", {"stage": "encode", "modes": modes, "tasks": tasks, "seeds": seeds, "epochs": epochs,
                                        "feature_dim": feature_dim, "versions": package_versions(),
                                        "train_seconds": time.perf_counter() - started})
     return out
+
+
+def write_json_list(path: Path, rows: list[dict]) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(rows))
 
 
 def load_learner(path: str | Path) -> SRLLearner:
