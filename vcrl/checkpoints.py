@@ -30,10 +30,22 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
-def write_json(path: str | os.PathLike, data: dict) -> Path:
+def write_json(path: str | os.PathLike, data: dict | list) -> Path:
     """Write ``data`` as indented JSON, atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    return Path(path)
+
+
+def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
+    """Write ``rows`` (dicts with the keys of the first) as CSV with a header, atomically."""
+    import csv
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
     return Path(path)
 
 

@@ -10,8 +10,6 @@ encoder with ``load_encoder``.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import shutil
 import time
@@ -21,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, atomic_path, package_versions, write_json
+from vcrl.checkpoints import RunError, atomic_path, package_versions, write_csv, write_json
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.models.learners import MODES, SRLLearner
 from vcrl.models.priors import PairSampler
@@ -213,7 +211,7 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                 trainer.fit(learner, train_dataloaders=_EpochLoader(datas[task], rng), ckpt_path=last if last.is_file() else None)
                 with atomic_path(path) as tmp:
                     trainer.save_checkpoint(tmp, weights_only=True)  # each task starts a fresh optimizer
-                write_json_list(rows_path, phase_rows)
+                write_json(rows_path, phase_rows)
                 shutil.rmtree(partial, ignore_errors=True)
                 rows += phase_rows
     _write_probe_outputs(out, rows, tasks)
@@ -221,11 +219,6 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                                        "feature_dim": feature_dim, "versions": package_versions(),
                                        "train_seconds": time.perf_counter() - started})
     return out
-
-
-def write_json_list(path: Path, rows: list[dict]) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(rows))
 
 
 def load_learner(path: str | Path) -> SRLLearner:
@@ -256,12 +249,7 @@ def load_encoder(path: str | Path):
 def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str]) -> None:
     if not rows:
         return
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    with atomic_path(out / "probe_errors.csv") as tmp:
-        tmp.write_text(buffer.getvalue())
+    write_csv(out / "probe_errors.csv", rows)
     from vcrl.plots import forgetting_curves
 
     forgetting_curves(rows, tasks, out / "forgetting.png")

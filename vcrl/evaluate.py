@@ -9,8 +9,6 @@ actions) is the floor.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 from collections import defaultdict
 from dataclasses import asdict, dataclass
@@ -18,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import RunError, agent_dirs, atomic_path, read_manifest, snapshots, write_json
+from vcrl.checkpoints import RunError, agent_dirs, atomic_path, read_manifest, snapshots, write_csv, write_json
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
 
@@ -160,12 +158,7 @@ def final_table(report: dict) -> str:
 
 def _write_outputs(out_dir: Path, rows: list[dict], report: dict) -> None:
     write_json(out_dir / "ppo_eval.json", report | {"snapshots": rows})
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    with atomic_path(out_dir / "ppo_eval.csv") as tmp:
-        tmp.write_text(buffer.getvalue())
+    write_csv(out_dir / "ppo_eval.csv", rows)
     with atomic_path(out_dir / "table.md") as tmp:
         tmp.write_text(final_table(report) + "\n")
     from vcrl.plots import learning_curves
