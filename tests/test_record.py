@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
 from vcrl.checkpoints import RunError
@@ -173,3 +174,27 @@ def test_policy_for_another_task_or_width_is_refused(tmp_path):
     snapshot = agent / "snapshots" / "step_000000000.zip"
     with pytest.raises(RunError, match="was trained on pushing, not reaching"):
         record(tmp_path, RecordConfig(task="reaching", policy=str(snapshot), points=10, num_envs=2), progress=False)
+
+
+def test_features_recomputes_another_backbone_beside_the_old_one(recorded, tmp_path):
+    import shutil
+
+    from vcrl.models.backbone import Backbone
+
+    run, original = recorded
+    shutil.copytree(run / "data", tmp_path / "data")
+    torch.manual_seed(0)  # the untrained backbone's random weights: the same again below
+    result = CliRunner().invoke(main, ["features", "--task", "reaching", "--run", str(tmp_path), "--backbone", "densenet121",
+                                       "--untrained-backbone", "--quiet"])
+    assert result.exit_code == 0, result.output
+    old, new = Dataset(tmp_path, "reaching"), Dataset(tmp_path, "reaching", backbone="densenet121")
+    assert old.feature_dim == 1280 and new.feature_dim == 1024
+    manifest = json.loads((tmp_path / "data" / "reaching" / "manifest.json").read_text())
+    assert manifest["feature_sets"]["densenet121"]["pretrained"] is False  # flagged, never silent
+    np.testing.assert_array_equal(old.points([5]).features, original.points([5]).features)  # the old set is untouched
+    torch.manual_seed(0)
+    expected = Backbone("densenet121", allow_untrained=True)(new.images(0, 1, 7)[None])
+    point = new.points([1 * 249 + 6])  # shard 0, env 1, t = 7: the features of that kept frame
+    np.testing.assert_allclose(point.features, expected, rtol=0.05, atol=0.05 * np.abs(expected).max())
+    with pytest.raises(DatasetError, match="has no resnet features"):
+        Dataset(tmp_path, "reaching", backbone="resnet")
