@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import rerun_rows
 from vcrl.checkpoints import RunError
 from vcrl.encode import TaskData, checkpoint_path, load_encoder, load_learner, train_encoders
 from vcrl.models.srl import InverseModel, RewardModel, srl_loss
@@ -38,14 +39,8 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
 
 
 def test_probe_errors_latents_and_losses_stream_to_rerun(encoded):
-    from collections import Counter
-
-    from rerun.chunk import RrdReader
-
     run, _ = encoded
-    rows = Counter()
-    for chunk in RrdReader(str(run / "encode.rrd")).stream().to_chunks():
-        rows[chunk.entity_path] += chunk.num_rows
+    rows = rerun_rows(run / "encode.rrd")
     for mode in ("oracle", "forgetting", "csrl"):
         assert rows[f"/encode/{mode}-seed0/probe_error/reaching"] > rows[f"/encode/{mode}-seed0/probe_error/pushing"] > 0
         assert rows[f"/encode/{mode}-seed0/latents/reaching"] > 0

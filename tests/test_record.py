@@ -11,6 +11,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from tests.conftest import rerun_rows
 from vcrl.checkpoints import RunError
 from vcrl.cli import main
 from vcrl.dataset import Dataset, DatasetError, feature_path, shard_path
@@ -44,14 +45,8 @@ def test_schema_shapes_and_manifest(recorded):
 
 
 def test_recording_streams_frames_actions_and_rewards_to_rerun(recorded):
-    from collections import Counter
-
-    from rerun.chunk import RrdReader
-
     run, _ = recorded
-    rows = Counter()
-    for chunk in RrdReader(str(run / "record.rrd")).stream().to_chunks():
-        rows[chunk.entity_path] += chunk.num_rows
+    rows = rerun_rows(run / "record.rrd")
     for name in ("camera", "action", "reward"):
         assert rows[f"/record/reaching/{name}"] == 2 * EPISODE_STEPS // RERUN_EVERY_STEPS
 

@@ -4,25 +4,16 @@ import json
 import os
 import subprocess
 import sys
-from collections import Counter
-from pathlib import Path
 
 import numpy as np
 from click.testing import CliRunner
 from PIL import Image
-from rerun.chunk import RrdReader
 
+from tests.conftest import rerun_rows
 from vcrl.cli import main
 from vcrl.envs.robot import EPISODE_STEPS, STATE_LAYOUT
 
 VCRL = [sys.executable, "-m", "vcrl.cli"]
-
-
-def _rows_per_entity(path: Path) -> Counter:
-    rows = Counter()
-    for chunk in RrdReader(str(path)).stream().to_chunks():
-        rows[chunk.entity_path] += chunk.num_rows
-    return rows
 
 
 def test_rollout_writes_a_recording_with_camera_and_state_entities(tmp_path):
@@ -33,7 +24,7 @@ def test_rollout_writes_a_recording_with_camera_and_state_entities(tmp_path):
          "--contact-sheet", str(sheet), "--summary", str(summary), "--quiet"],
     )
     assert result.exit_code == 0, result.output
-    rows = _rows_per_entity(rrd)
+    rows = rerun_rows(rrd)
     assert rows["/reaching/env0/camera"] == EPISODE_STEPS
     for name in STATE_LAYOUT:
         assert rows[f"/reaching/env0/state/{name}"] == EPISODE_STEPS

@@ -205,8 +205,7 @@ class Dataset:
         step, so partners never come from another episode's step.
         """
         shard, env, step, _ = self._locate(indices)
-        sources = np.stack([a["action_source"] for a in self._steps])  # (shards, E, T)
-        source = sources[shard, env, step - 1].astype(np.int64)
+        source = self.action_sources()[shard, env, step - 1].astype(np.int64)
         return (shard * self.manifest["frames_per_episode"] + step) * self.num_envs + source
 
     def action_sources(self) -> np.ndarray:
