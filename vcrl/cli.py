@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -169,7 +170,14 @@ def run() -> None:
 
     try:
         main(standalone_mode=True)
-    except (ValueError, FileNotFoundError, VulkanUnavailableError) as err:  # RunError is a ValueError
+    except VulkanUnavailableError as err:
+        click.echo(f"error: {err}", err=True)
+        # SAPIEN's half-initialised renderer can crash in its destructors at interpreter
+        # shutdown; nothing was written yet, so leave without running them.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(2)
+    except (ValueError, FileNotFoundError) as err:  # RunError is a ValueError
         click.echo(f"error: {err}", err=True)
         sys.exit(2)
 
