@@ -67,13 +67,25 @@ def snapshot_actor(model):
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 
+def evaluate_snapshot(run: str | Path, config: dict, path: str | Path, episodes: int = EVAL_EPISODES,
+                      seed: int = EVAL_SEED) -> Score:
+    """Score one agent snapshot on ``config["task"]`` with the observations of ``config``
+    (an agent manifest's config: its ``obs`` and, for image inputs, where they come from)."""
+    from vcrl.ppo import load_snapshot
+
+    model = load_snapshot(path, device="cpu")
+    expected = IiwaBatch.observation_shape(config["obs"])
+    if tuple(model.observation_space.shape) != expected:
+        raise RunError(f"{path} expects observations of shape {model.observation_space.shape}, "
+                       f"but {config['obs']} observations have shape {expected}: the snapshot belongs to another agent")
+    return evaluate_policy(config["task"], config["obs"], snapshot_actor(model), episodes, seed)
+
+
 def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED, progress: bool = True,
                  tasks: list[str] | None = None, obs: list[str] | None = None) -> dict:
     """Score every snapshot of every agent in ``run`` (optionally only some tasks or inputs);
     write RUN/eval/ppo/*; return the report."""
     from tqdm import tqdm
-
-    from vcrl.ppo import load_snapshot
 
     run = Path(run)
     agents = agent_dirs(run)
@@ -101,12 +113,7 @@ def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVA
         stat = path.stat()
         key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{episodes}|{seed}"
         if key not in cache:
-            model = load_snapshot(path, device="cpu")
-            expected = IiwaBatch.observation_shape(cfg["obs"])
-            if tuple(model.observation_space.shape) != expected:
-                raise RunError(f"{path} expects observations of shape {model.observation_space.shape}, "
-                               f"but {cfg['obs']} observations have shape {expected}: the snapshot belongs to another agent")
-            cache[key] = asdict(evaluate_policy(cfg["task"], cfg["obs"], snapshot_actor(model), episodes, seed))
+            cache[key] = asdict(evaluate_snapshot(run, cfg, path, episodes, seed))
             write_json(cache_path, cache)  # an interrupted evaluation keeps what it scored
         rows.append({"agent": agent.name, "task": cfg["task"], "obs": cfg["obs"], "seed": cfg["seed"], "step": step} | cache[key])
     write_json(cache_path, cache)
