@@ -57,21 +57,26 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 
 @main.command()
 @click.option("--task", type=click.Choice(["reaching", "pushing"]), required=True, help="Task to learn.")
-@click.option("--obs", type=click.Choice(["numeric"]), default="numeric", show_default=True, help="Observation input of the agent (image-based inputs arrive with the vision stage).")
+@click.option("--obs", type=click.Choice(["numeric", "features", "srl", "csrl"]), default="numeric", show_default=True, help="Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode.")
 @click.option("--steps", type=click.IntRange(min=1), default=1_000_000, show_default=True, help="Environment steps in all (the study: 1,000,000).")
 @click.option("--num-envs", type=click.IntRange(min=1), default=100, show_default=True, help="Instances simulated in lockstep (the study: 100).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the network, PPO and the spawns.")
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory; the agent goes to RUN/ppo/TASK-OBS-seedS.")
 @click.option("--snapshot-every", type=click.IntRange(min=1), default=100_000, show_default=True, help="Steps between snapshots (a multiple of num-envs x 250); the initial agent is snapshot too.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks.")
+@click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default=None, help="Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 for features).")
+@click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Image-based inputs: a local weights file for the backbone.")
+@click.option("--encoder-seed", type=click.IntRange(min=0), default=0, show_default=True, help="srl / csrl: the seed of the `vcrl encode` learner to observe through.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
 @click.option("--force", is_flag=True, help="Delete an existing agent of the same task, obs and seed and start over.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, resume, force, quiet) -> None:
+def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, backbone, backbone_weights, encoder_seed,
+        resume, force, quiet) -> None:
     """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5)."""
     from vcrl.ppo import PPOConfig, train_ppo
 
-    config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=num_envs, seed=seed, snapshot_every=snapshot_every, device=device)
+    config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=num_envs, seed=seed, snapshot_every=snapshot_every, device=device,
+                       backbone=backbone, backbone_weights=backbone_weights, encoder_seed=encoder_seed)
     directory = train_ppo(run_dir, config, resume=resume, force=force, progress=not quiet)
     click.echo(f"agent: {directory}  (snapshots in {directory / 'snapshots'}, logs in {directory / 'logs'})")
 

@@ -40,6 +40,7 @@ class TaskData:
     val: dict[str, torch.Tensor]
     sampler: PairSampler
     stats: dict[str, torch.Tensor]
+    backbone: dict  # the dataset manifest's description of the feature set's backbone
 
     @classmethod
     def load(cls, run: str | Path, task: str, backbone: str | None = None) -> "TaskData":
@@ -57,7 +58,7 @@ class TaskData:
         stats = {"feature_mean": f.mean(0), "feature_scale": (f.max(0).values - f.min(0).values).clamp_min(1e-6),
                  "action_mean": a.mean(0), "action_scale": (a.max(0).values - a.min(0).values).clamp_min(1e-6),
                  "reward_mean": r.mean(), "reward_scale": (r.max() - r.min()).clamp_min(1e-6)}
-        return cls(train, val, sampler, stats)
+        return cls(train, val, sampler, stats, data.manifest["feature_sets"][data.backbone])
 
     def batches(self, rng: np.random.Generator, batch_size: int = BATCH_SIZE):
         """One epoch of batches: anchors, each with a same-action partner where it has one."""
@@ -179,13 +180,17 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
         raise RunError(f"--tasks must name each task once, got {tasks}")
     datas = {task: TaskData.load(run, task, backbone) for task in tasks}
     feature_dim = next(iter(datas.values())).train["features"].shape[1]
+    backbones = {task: d.backbone["name"] for task, d in datas.items()}
+    if len(set(backbones.values())) > 1:
+        raise RunError(f"the datasets hold features of different backbones ({backbones}): pass --backbone to pick one")
+    backbone_info = datas[tasks[0]].backbone
     out = Path(run) / "encode"
     rows: list[dict] = []
     started = time.perf_counter()
     for mode in modes:
         for seed in range(seeds):
             pl.seed_everything(seed, verbose=False)
-            learner = SRLLearner(feature_dim, tasks, mode, seed=seed)
+            learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info)
             rng = np.random.default_rng(seed)
             for k, task in enumerate(tasks):
                 path = checkpoint_path(run, mode, seed, k, task)
@@ -216,7 +221,7 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                 rows += phase_rows
     _write_probe_outputs(out, rows, tasks)
     write_json(out / "manifest.json", {"stage": "encode", "modes": modes, "tasks": tasks, "seeds": seeds, "epochs": epochs,
-                                       "feature_dim": feature_dim, "versions": package_versions(),
+                                       "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),
                                        "train_seconds": time.perf_counter() - started})
     return out
 

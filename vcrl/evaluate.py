@@ -38,10 +38,12 @@ class Score:
     mean_return: float
 
 
-def evaluate_policy(task: str, obs_mode: str, act, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> Score:
-    """Score ``act`` ((N, ...) observations -> (N, 3) actions) over ``episodes`` episodes."""
+def evaluate_policy(task: str, obs_mode: str, act, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED,
+                    observer=None) -> Score:
+    """Score ``act`` ((N, ...) observations -> (N, 3) actions) over ``episodes`` episodes
+    (image-based inputs observe through ``observer``)."""
     instances = min(episodes, MAX_INSTANCES)
-    batch = IiwaBatch(task, instances, obs_mode, seed=seed)
+    batch = IiwaBatch(task, instances, obs_mode, seed=seed, observer=observer)
     distances, successes, returns = [], [], []
     while len(returns) < episodes:
         obs, _ = batch.reset()
@@ -71,14 +73,15 @@ def evaluate_snapshot(run: str | Path, config: dict, path: str | Path, episodes:
                       seed: int = EVAL_SEED) -> Score:
     """Score one agent snapshot on ``config["task"]`` with the observations of ``config``
     (an agent manifest's config: its ``obs`` and, for image inputs, where they come from)."""
-    from vcrl.ppo import load_snapshot
+    from vcrl.ppo import agent_observer, load_snapshot, resolve_device
 
     model = load_snapshot(path, device="cpu")
-    expected = IiwaBatch.observation_shape(config["obs"])
+    observer = agent_observer(run, config, resolve_device("auto"))
+    expected = IiwaBatch.observation_shape(config["obs"], observer)
     if tuple(model.observation_space.shape) != expected:
         raise RunError(f"{path} expects observations of shape {model.observation_space.shape}, "
                        f"but {config['obs']} observations have shape {expected}: the snapshot belongs to another agent")
-    return evaluate_policy(config["task"], config["obs"], snapshot_actor(model), episodes, seed)
+    return evaluate_policy(config["task"], config["obs"], snapshot_actor(model), episodes, seed, observer)
 
 
 def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED, progress: bool = True,

@@ -39,7 +39,7 @@ N_EPOCHS = 10
 NUM_ENVS = 100
 TOTAL_STEPS = 1_000_000
 SNAPSHOT_EVERY = 100_000  # 11 snapshots with the initial one
-OBS_INPUTS = ("numeric",)  # image-based inputs (features, srl, csrl) come with the vision issue
+OBS_INPUTS = ("numeric", "features", "srl", "csrl")  # thesis 5.1; image-based ones via envs/vision.py
 
 
 class ExponentialDecay:
@@ -63,6 +63,9 @@ class PPOConfig:
     seed: int = 0
     snapshot_every: int = SNAPSHOT_EVERY
     device: str = "auto"
+    backbone: str | None = None  # image-based inputs: None = the encoder's backbone (or the default one)
+    backbone_weights: str | None = None
+    encoder_seed: int = 0  # srl / csrl: which `vcrl encode` seed's encoder the agent observes through
     hyperparameters: dict = field(
         default_factory=lambda: {
             "learning_rate": LEARNING_RATE,
@@ -97,7 +100,21 @@ class PPOConfig:
 
     def same_run_as(self, other: dict) -> bool:
         mine = asdict(self)
-        return all(mine[key] == other.get(key) for key in ("task", "obs", "steps", "num_envs", "seed", "snapshot_every", "hyperparameters"))
+        keys = ["task", "obs", "steps", "num_envs", "seed", "snapshot_every", "hyperparameters"]
+        if self.obs != "numeric":
+            keys += ["backbone", "backbone_weights", "encoder_seed"]
+        return all(mine[key] == other.get(key) for key in keys)
+
+
+def agent_observer(run: str | Path, config: dict, device: str = "cpu"):
+    """The ``VisionObserver`` an agent with manifest ``config`` acts through (None for numeric)."""
+    from vcrl.envs.vision import ENCODER_MODES, ObservationSource, encoder_checkpoint, make_observer
+
+    if config["obs"] == "numeric":
+        return None
+    encoder = encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_MODES else None
+    return make_observer(ObservationSource(config["obs"], config["task"], config.get("backbone"),
+                                           config.get("backbone_weights"), str(encoder) if encoder else None, device))
 
 
 def resolve_device(device: str) -> str:
@@ -175,7 +192,7 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
 
     config.validate()
     device = resolve_device(config.device)
-    if device == "cpu":
+    if device == "cpu" and config.obs == "numeric":
         torch.set_num_threads(1)  # measured: the small MLP updates as fast, and stepping the scenes gets the other core
     directory = agent_dir(run, config.task, config.obs, config.seed)
     existing = (directory / MANIFEST).exists()
@@ -187,7 +204,8 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
     if resume and not existing:
         raise RunError(f"nothing to resume: {directory} holds no agent (drop --resume to start one)")
 
-    env = VecMonitor(make_vec_env(config.task, config.num_envs, config.obs, seed=config.seed))
+    observer = agent_observer(run, asdict(config), device)  # before touching the directory: a missing encoder is an error
+    env = VecMonitor(make_vec_env(config.task, config.num_envs, config.obs, seed=config.seed, observer=observer))
     if existing:
         manifest = read_manifest(directory)
         if not config.same_run_as(manifest["config"]):

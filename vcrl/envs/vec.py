@@ -20,6 +20,7 @@ from vcrl.envs.robot import EPISODE_STEPS, IMAGE_SIZE, STATE_DIM, IiwaWorld, nor
 
 TASKS = {"reaching": Reaching, "pushing": Pushing}
 OBS_MODES = ("numeric", "image")
+IMAGE_INPUTS = ("features", "srl", "csrl")  # rendered, then turned into vectors by a vision.VisionObserver
 ACTION_DIM = 3
 
 
@@ -30,13 +31,17 @@ def make_task(name: str):
     return TASKS[name]()
 
 
-def observation_space(obs_mode: str) -> gym.spaces.Box:
-    """The space of one instance's observation in ``obs_mode``."""
+def observation_space(obs_mode: str, observer=None) -> gym.spaces.Box:
+    """The space of one instance's observation in ``obs_mode`` (image-based inputs: ``observer``'s width)."""
     if obs_mode == "numeric":
         return gym.spaces.Box(-1.0, 1.0, (STATE_DIM,), np.float32)
     if obs_mode == "image":
         return gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
-    raise ValueError(f"unknown obs_mode {obs_mode!r}: choose one of {', '.join(OBS_MODES)}")
+    if obs_mode in IMAGE_INPUTS:
+        if observer is None:
+            raise ValueError(f"obs_mode {obs_mode!r} needs an observer (vcrl.envs.vision.make_observer)")
+        return gym.spaces.Box(-np.inf, np.inf, (observer.dim,), np.float32)
+    raise ValueError(f"unknown obs_mode {obs_mode!r}: choose one of {', '.join(OBS_MODES + IMAGE_INPUTS)}")
 
 
 ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -48,21 +53,25 @@ class IiwaBatch:
     ``step`` returns batched arrays; it never resets by itself (the adapters do).
     """
 
-    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None):
+    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None, observer=None):
+        """``observer`` (a ``vision.VisionObserver``) turns frames and previous actions into the
+        observations of the image-based inputs ``features``, ``srl`` and ``csrl``."""
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.task = make_task(task)
-        self.observation_space = observation_space(obs_mode)
+        self.observation_space = observation_space(obs_mode, observer)
         self.action_space = ACTION_SPACE
         self.num_envs, self.obs_mode = int(num_envs), obs_mode
-        self.world = IiwaWorld(self.task, self.num_envs, render=obs_mode == "image")
+        self.observer = observer if obs_mode in IMAGE_INPUTS else None
+        self.prev_action = np.zeros((self.num_envs, ACTION_DIM), np.float32)
+        self.world = IiwaWorld(self.task, self.num_envs, render=obs_mode != "numeric")
         self.rng = np.random.default_rng(seed)
         self.elapsed_steps = 0
 
     @staticmethod
-    def observation_shape(obs_mode: str) -> tuple[int, ...]:
+    def observation_shape(obs_mode: str, observer=None) -> tuple[int, ...]:
         """The shape of one instance's observation in ``obs_mode``."""
-        return observation_space(obs_mode).shape
+        return observation_space(obs_mode, observer).shape
 
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Start a new episode in every instance; returns (observations, info)."""
@@ -71,6 +80,7 @@ class IiwaBatch:
         target, obj = self.task.sample_spawn(self.rng, self.num_envs)
         self.world.reset(target, obj)
         self.elapsed_steps = 0
+        self.prev_action[:] = 0.0
         obs, _, info = self._observe()
         return obs, info
 
@@ -84,6 +94,7 @@ class IiwaBatch:
         self.world.apply_actions(actions)
         self.world.step_physics()
         self.elapsed_steps += 1
+        self.prev_action[:] = actions
         obs, reward, info = self._observe()
         return obs, reward, self.elapsed_steps >= EPISODE_STEPS, info
 
@@ -94,7 +105,12 @@ class IiwaBatch:
         reward, success = self.task.reward(distance, contact)
         state = normalise_state(raw)
         info = {"state": state, "distance_m": distance, "success": success, "floor_contact": contact}
-        obs = self.world.render_images() if self.obs_mode == "image" else state
+        if self.obs_mode == "numeric":
+            obs = state
+        elif self.observer is None:
+            obs = self.world.render_images()
+        else:
+            obs = self.observer(self.world.render_images(), self.prev_action)
         return obs, reward.astype(np.float32), info
 
     def _check_actions(self, actions) -> np.ndarray:
@@ -127,8 +143,8 @@ class IiwaVecEnv(VecEnv):
     end by the time limit only, so PPO bootstraps from the value of the last state).
     """
 
-    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None):
-        self.batch = IiwaBatch(task, num_envs, obs_mode, seed)
+    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None, observer=None):
+        self.batch = IiwaBatch(task, num_envs, obs_mode, seed, observer)
         self.render_mode = None
         super().__init__(num_envs, self.batch.observation_space, self.batch.action_space)
         self.task_name, self.obs_mode = task, obs_mode
@@ -179,6 +195,8 @@ class IiwaVecEnv(VecEnv):
         return [False] * len(self._get_indices(indices))
 
 
-def make_vec_env(task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None) -> IiwaVecEnv:
-    """``num_envs`` instances of ``task`` as one SB3 ``VecEnv`` (the study uses 100)."""
-    return IiwaVecEnv(task, num_envs, obs_mode, seed)
+def make_vec_env(task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None,
+                 observer=None) -> IiwaVecEnv:
+    """``num_envs`` instances of ``task`` as one SB3 ``VecEnv`` (the study uses 100); image-based
+    inputs (features, srl, csrl) need ``observer`` (``vision.make_observer``)."""
+    return IiwaVecEnv(task, num_envs, obs_mode, seed, observer)

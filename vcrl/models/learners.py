@@ -34,7 +34,9 @@ class SRLLearner(pl.LightningModule):
     """An SRL learner (``mode``) over ``tasks``; ``start_task(k)`` moves it to the k-th task."""
 
     def __init__(self, feature_dim: int, tasks: list[str], mode: str, lr: float = LEARNING_RATE,
-                 beta: float = BETA, seed: int = 0):
+                 beta: float = BETA, seed: int = 0, backbone: dict | None = None):
+        """``backbone``: the description (name, weights, ...) of the backbone whose features the
+        datasets hold, so an environment can check it renders through the same one."""
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"unknown SRL mode {mode!r}: choose one of {', '.join(MODES)}")

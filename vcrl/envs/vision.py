@@ -1,0 +1,114 @@
+"""Image-based observations for PPO: backbone features and (C)SRL latents of the camera frames.
+
+Every step, ``IiwaBatch`` renders all instances and hands the frames, with each instance's
+previous action, to a ``VisionObserver``, which turns the whole batch into observations at
+once (thesis 5.1, SPEC section 5):
+
+- ``features``: the frozen backbone's feature vector of the frame, (N, D);
+- ``srl``: the latent (N, 128) of the SRL oracle's encoder for the task, on ``[f_t, a_{t-1}]``;
+- ``csrl``: the latent (N, 128) of the CSRL hypernetwork's encoder, generated from the task's
+  embedding.
+
+The encoder comes from an ``vcrl encode`` checkpoint; the backbone must be the one whose
+features it was trained on. ``a_{t-1}`` is zero on the first step of an episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vcrl.envs.vec import IMAGE_INPUTS
+
+ENCODER_MODES = {"srl": "oracle", "csrl": "csrl"}  # which `vcrl encode` learner serves each input
+
+
+@dataclass
+class ObservationSource:
+    """Where an image-based input comes from; stored in the agent's manifest.
+
+    ``encoder``: the SRL checkpoint (for ``srl`` / ``csrl``); ``backbone``: None means the
+    encoder's backbone, or the default backbone for ``features``.
+    """
+
+    obs: str
+    task: str
+    backbone: str | None = None
+    backbone_weights: str | None = None
+    encoder: str | None = None
+    device: str = "cpu"
+
+
+class VisionObserver:
+    """``observer(frames (N, H, W, 3) uint8, prev_action (N, 3)) -> (N, dim) float32``."""
+
+    def __init__(self, obs: str, task: str, backbone, learner=None):
+        self.obs, self.task, self.backbone, self.learner = obs, task, backbone, learner
+        self.task_index = learner.task_index(task) if learner is not None else None
+        self.dim = backbone.feature_dim if learner is None else learner.shell.param_shapes[-1][0]
+        if learner is not None:
+            with torch.no_grad():  # generated once: the task's encoder weights do not change while acting
+                self.weights = [w.detach() for w in learner.encoder_weights(self.task_index)]
+
+    def __call__(self, frames: np.ndarray, prev_action: np.ndarray) -> np.ndarray:
+        features = self.backbone(frames)
+        if self.learner is None:
+            return features
+        with torch.no_grad():
+            latent = self.learner.encode(torch.from_numpy(features), torch.as_tensor(prev_action, dtype=torch.float32),
+                                         self.task_index, self.weights)
+        return latent.numpy()
+
+
+def make_observer(source: ObservationSource) -> VisionObserver:
+    """The observer of ``source``, with its backbone and encoder loaded; RunError on a mismatch."""
+    from vcrl.checkpoints import RunError
+    from vcrl.models.backbone import DEFAULT_BACKBONE, Backbone
+
+    if source.obs not in IMAGE_INPUTS:
+        raise RunError(f"{source.obs!r} is not an image-based input: choose one of {', '.join(IMAGE_INPUTS)}")
+    learner = None
+    backbone_name = source.backbone or DEFAULT_BACKBONE
+    if source.obs in ENCODER_MODES:
+        from vcrl.encode import load_learner
+
+        if source.encoder is None:
+            raise RunError(f"--obs {source.obs} needs an SRL checkpoint: train one with `vcrl encode`")
+        learner = load_learner(source.encoder)
+        want = ENCODER_MODES[source.obs]
+        if learner.mode != want:
+            raise RunError(f"{source.encoder} is a {learner.mode} checkpoint, but --obs {source.obs} needs a {want} one")
+        if source.task not in learner.tasks:
+            raise RunError(f"{source.encoder} was trained on {', '.join(learner.tasks)}, not {source.task}: "
+                           f"train an encoder over a sequence that includes {source.task}")
+        if learner.task_index(source.task) > learner.current:
+            raise RunError(f"{source.encoder} has not learnt {source.task} yet (it stopped after "
+                           f"{learner.tasks[learner.current]}): finish it with `vcrl encode`")
+        trained_on = (learner.hparams.get("backbone") or {}).get("name")
+        if source.backbone is None:
+            backbone_name = trained_on or DEFAULT_BACKBONE
+        elif trained_on is not None and trained_on != source.backbone:
+            raise RunError(f"{source.encoder} was trained on {trained_on} features, but the environment uses "
+                           f"{source.backbone}: pass --backbone {trained_on} or train an encoder on {source.backbone} features")
+    backbone = Backbone(backbone_name, source.backbone_weights, source.device)
+    if learner is not None and learner.hparams.feature_dim != backbone.feature_dim:
+        raise RunError(f"{source.encoder} expects {learner.hparams.feature_dim}-d features, but {backbone_name} gives "
+                       f"{backbone.feature_dim}-d ones: use the backbone the encoder was trained with")
+    return VisionObserver(source.obs, source.task, backbone, learner)
+
+
+def encoder_checkpoint(run: str | Path, obs: str, seed: int = 0) -> Path:
+    """The SRL checkpoint an ``srl`` / ``csrl`` agent observes through: the encoder learner's
+    checkpoint after the last task of its sequence (it holds every task's encoder)."""
+    from vcrl.checkpoints import RunError
+
+    mode = ENCODER_MODES[obs]
+    directory = Path(run) / "encode" / f"{mode}-seed{seed}"
+    done = sorted(directory.glob("task-*-*.ckpt"), key=lambda p: int(p.name.split("-")[1]))
+    if not done:
+        raise RunError(f"no {mode} encoder in {directory}: train one with `vcrl encode --run {run} --mode {mode}`"
+                       + (f" --seeds {seed + 1}" if seed else ""))
+    return done[-1]
