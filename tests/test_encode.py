@@ -4,24 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import rerun_rows
+from tests.conftest import TASKS, rerun_rows
 from vcrl.checkpoints import RunError
 from vcrl.encode import TaskData, checkpoint_path, load_encoder, load_learner, train_encoders
 from vcrl.models.srl import InverseModel, RewardModel, srl_loss
-from vcrl.record import RecordConfig, record
-from vcrl.rerun_io import RerunSink
-
-TASKS = ["reaching", "pushing"]
-
-
-@pytest.fixture(scope="module")
-def encoded(tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    for task in TASKS:  # one batch-episode of 4 instances per task
-        record(run, RecordConfig(task=task, points=1, num_envs=4, seed=1), progress=False)
-    out = train_encoders(run, ["oracle", "forgetting", "csrl"], TASKS, seeds=1, epochs=3, progress=False,
-                         rerun=RerunSink("save", str(run / "encode.rrd")))
-    return run, out
 
 
 def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):

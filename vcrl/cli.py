@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import sys
 from pathlib import Path
@@ -157,16 +158,42 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, devi
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def encode(run_dir, mode, tasks, seeds, epochs, backbone, force, rerun_sink, quiet) -> None:
     """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
-    import logging
-
     from vcrl.encode import train_encoders
 
-    if quiet:
-        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     modes = ["oracle", "forgetting", "csrl"] if mode == "all" else [mode]
     out = train_encoders(run_dir, modes, [t.strip() for t in tasks.split(",") if t.strip()], seeds, epochs, backbone,
                          progress=not quiet, force=force, rerun=rerun_sink)
     click.echo(f"encoders: {out}  (checkpoints per learner and task, probe_errors.csv, forgetting.png)")
+
+
+@main.command("run")
+@click.option("--scale", type=click.Choice(["smoke", "demo", "paper"]), default="demo", show_default=True, help="smoke: every stage in minutes (a check); demo: the README's main job, under 20 min on 2 cores; paper: the study's full setting, for a GPU (its cost is printed first).")
+@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "demo", show_default=True, help="Run directory for every stage's outputs, the report and the recording.")
+@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default=None, help=f"Where the run's recording goes (default: save:RUN/run.rrd): {SINK_HELP}.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks and the backbone.")
+@click.option("--force", is_flag=True, help="Delete a run directory made with another scale, other numbers or another vcrl version, and start over.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def run_command(scale, run_dir, rerun_sink, device, force, quiet) -> None:
+    """Run the whole study: ppo (numeric) -> record -> encode -> ppo (vision) -> hyperfit -> eval -> report.
+
+    Finished stages are skipped, so an interrupted run continues where it stopped.
+    """
+    from vcrl.pipeline import run_pipeline
+
+    run_pipeline(run_dir, scale, device, rerun_sink, force=force, progress=not quiet, echo=click.echo)
+    click.echo(f"report:    {run_dir / 'report.md'}  and  {run_dir / 'report.html'}")
+    if (run_dir / "run.rrd").is_file():
+        click.echo(f"recording: {run_dir / 'run.rrd'}  (open it with: rerun {run_dir / 'run.rrd'})")
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+def report(run_dir) -> None:
+    """Rebuild RUN_DIR/report.md and report.html from what the stages wrote."""
+    from vcrl.report import build_report
+
+    md_path, html_path = build_report(run_dir)
+    click.echo(f"report: {md_path}  and  {html_path}")
 
 
 def run() -> None:
@@ -184,6 +211,15 @@ def run() -> None:
         os._exit(2)
     except (ValueError, FileNotFoundError) as err:  # RunError is a ValueError
         click.echo(f"error: {err}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        click.echo("interrupted: what was finished is kept; run the same command again to continue", err=True)
+        sys.exit(130)
+    except OSError as err:
+        if err.errno != errno.ENOSPC:
+            raise
+        click.echo(f"error: the disk is full ({err.filename or err}); nothing half-written counts as finished: "
+                   "free some space and run the same command again to continue", err=True)
         sys.exit(2)
 
 

@@ -171,7 +171,14 @@ def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: i
 
 
 def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec) -> Path:
+    import logging
+    import warnings
+
     import lightning.pytorch as pl
+
+    if not progress:  # after the import: Lightning sets its own level when first imported
+        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")  # Lightning's, not ours
 
     for mode in modes:
         if mode not in MODES:
@@ -209,7 +216,7 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                 steps_per_epoch = len(_EpochLoader(datas[task], rng))
                 every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
                 last = partial / "last.ckpt"
-                trainer = pl.Trainer(max_epochs=epochs, accelerator="cpu", logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
+                trainer = pl.Trainer(max_epochs=epochs, accelerator="cpu", log_every_n_steps=min(50, steps_per_epoch), logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
                                      enable_progress_bar=progress, enable_model_summary=False,
                                      callbacks=[_probe_callback(datas, phase_rows, mode, seed, every, rec),
                                                 pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1)])

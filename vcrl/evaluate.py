@@ -70,13 +70,18 @@ def snapshot_actor(model):
 
 
 def evaluate_snapshot(run: str | Path, config: dict, path: str | Path, episodes: int = EVAL_EPISODES,
-                      seed: int = EVAL_SEED) -> Score:
+                      seed: int = EVAL_SEED, observers: dict | None = None) -> Score:
     """Score one agent snapshot on ``config["task"]`` with the observations of ``config``
-    (an agent manifest's config: its ``obs`` and, for image inputs, where they come from)."""
+    (an agent manifest's config: its ``obs`` and, for image inputs, where they come from).
+    ``observers``: a cache of loaded observers (backbone + encoder) shared between calls."""
     from vcrl.ppo import agent_observer, load_snapshot, resolve_device
 
     model = load_snapshot(path, device="cpu")
-    observer = agent_observer(run, config, resolve_device("auto"))
+    key = tuple(config.get(k) for k in ("obs", "task", "backbone", "backbone_weights", "encoder_seed"))
+    observers = {} if observers is None else observers
+    if key not in observers:
+        observers[key] = agent_observer(run, config, resolve_device("auto"))
+    observer = observers[key]
     expected = IiwaBatch.observation_shape(config["obs"], observer)
     if tuple(model.observation_space.shape) != expected:
         raise RunError(f"{path} expects observations of shape {model.observation_space.shape}, "
@@ -85,9 +90,10 @@ def evaluate_snapshot(run: str | Path, config: dict, path: str | Path, episodes:
 
 
 def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED, progress: bool = True,
-                 tasks: list[str] | None = None, obs: list[str] | None = None) -> dict:
+                 tasks: list[str] | None = None, obs: list[str] | None = None, vision_episodes: int | None = None) -> dict:
     """Score every snapshot of every agent in ``run`` (optionally only some tasks or inputs);
-    write RUN/eval/ppo/*; return the report."""
+    write RUN/eval/ppo/*; return the report. ``vision_episodes``: fewer episodes for the
+    image-based agents, whose every step renders and runs the backbone (default: ``episodes``)."""
     from tqdm import tqdm
 
     run = Path(run)
@@ -107,6 +113,7 @@ def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVA
                 raise RunError(f"{run} has no agents with {key} {', '.join(missing)} (it has {', '.join(have)})")
             configs = {a: c for a, c in configs.items() if c[key] in wanted}
     work = [(a, cfg, step, path) for a, cfg in configs.items() for step, path in snapshots(a)]
+    observers: dict = {}  # one backbone and encoder per input source, not one per snapshot
     for task in sorted({cfg["task"] for _, cfg, _, _ in work}):
         key = f"random|{task}|{episodes}|{seed}"
         if key not in cache:
@@ -114,9 +121,10 @@ def evaluate_run(run: str | Path, episodes: int = EVAL_EPISODES, seed: int = EVA
         floors[task] = cache[key]
     for agent, cfg, step, path in tqdm(work, desc="eval snapshots", disable=not progress, unit="snapshot"):
         stat = path.stat()
-        key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{episodes}|{seed}"
+        n = episodes if cfg["obs"] == "numeric" or vision_episodes is None else vision_episodes
+        key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{n}|{seed}"
         if key not in cache:
-            cache[key] = asdict(evaluate_snapshot(run, cfg, path, episodes, seed))
+            cache[key] = asdict(evaluate_snapshot(run, cfg, path, n, seed, observers))
             write_json(cache_path, cache)  # an interrupted evaluation keeps what it scored
         rows.append({"agent": agent.name, "task": cfg["task"], "obs": cfg["obs"], "seed": cfg["seed"], "step": step} | cache[key])
     write_json(cache_path, cache)

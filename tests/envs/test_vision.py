@@ -7,25 +7,19 @@ import numpy as np
 import pytest
 
 from vcrl.checkpoints import RunError, agent_dir, snapshots
-from vcrl.encode import load_encoder, train_encoders
+from vcrl.encode import load_encoder
 from vcrl.envs.vec import IiwaBatch, make_vec_env
 from vcrl.envs.vision import ObservationSource, encoder_checkpoint, make_observer
 from vcrl.evaluate import evaluate_snapshot
 from vcrl.models.backbone import Backbone
 from vcrl.ppo import PPOConfig, train_ppo
-from vcrl.record import RecordConfig, record
 
-TASKS = ["reaching", "pushing"]
 VCRL = [sys.executable, "-m", "vcrl.cli"]
 
 
-@pytest.fixture(scope="module")
-def encoded_run(tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    for task in TASKS:
-        record(run, RecordConfig(task=task, points=1, num_envs=4, seed=2), progress=False)
-    train_encoders(run, ["oracle", "csrl"], TASKS, seeds=1, epochs=1, progress=False)
-    return run
+@pytest.fixture
+def encoded_run(encoded):
+    return encoded[0]
 
 
 @pytest.mark.parametrize("obs", ["srl", "csrl"])
@@ -62,8 +56,8 @@ def test_csrl_and_srl_latents_differ_per_task(encoded_run):
         assert not all(np.allclose(a.numpy(), b.numpy()) for a, b in zip(reaching.weights, pushing.weights))
 
 
-def test_image_agents_train_resume_and_evaluate(encoded_run):
-    config = PPOConfig(task="reaching", obs="csrl", steps=500, num_envs=2, seed=0, snapshot_every=500)
+def test_image_agents_train_and_evaluate(encoded_run):
+    config = PPOConfig(task="reaching", obs="srl", steps=500, num_envs=2, seed=0, snapshot_every=500)
     directory = train_ppo(encoded_run, config, progress=False)
     assert [s for s, _ in snapshots(directory)] == [0, 500]
     from stable_baselines3 import PPO

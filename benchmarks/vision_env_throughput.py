@@ -1,0 +1,128 @@
+"""Steps/s of the image-based environments (features, csrl) vs a naive loop and vs the backbone alone.
+
+For 1, 16 and 100 instances, in one run:
+- ``vcrl``: ``make_vec_env(..., obs_mode, observer=...)``: all instances rendered, the batch
+  through the backbone (bf16 channels-last on CPU), then the CSRL encoder for ``csrl``;
+- ``naive``: the same instances stepped one at a time, each frame through an fp32 backbone
+  (and the encoder, regenerated from the hypernetwork every step for ``csrl``), the way a
+  per-environment gym wrapper would do it;
+- ``backbone``: the shipped backbone alone on batches of the same size (the limit).
+
+The CSRL encoder is a freshly initialised full-size hypernetwork (speed does not depend on
+its training). Goals (issue 6, 2 cores): vcrl >= 8x naive, and >= 80 % of the backbone alone.
+
+    .venv/bin/python benchmarks/vision_env_throughput.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+INSTANCES = (1, 16, 100)
+RESULTS = Path(__file__).parent / "results" / "vision_env_throughput.json"
+
+
+def make_learner():
+    from vcrl.models.backbone import DEFAULT_BACKBONE, FEATURE_DIMS
+    from vcrl.models.learners import SRLLearner
+
+    learner = SRLLearner(FEATURE_DIMS[DEFAULT_BACKBONE], ["reaching", "pushing"], "csrl", backbone={"name": DEFAULT_BACKBONE})
+    learner.current = 1
+    return learner.eval()
+
+
+def vcrl_steps_per_s(obs: str, n: int, steps: int, learner) -> float:
+    from vcrl.envs.vec import make_vec_env
+    from vcrl.envs.vision import VisionObserver
+    from vcrl.models.backbone import Backbone
+
+    observer = VisionObserver(obs, "reaching", Backbone(), learner if obs == "csrl" else None)
+    env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
+    env.reset()
+    rng = np.random.default_rng(0)
+    env.step(rng.uniform(-1, 1, (n, 3)))  # first frame compiles shaders: not timed
+    started = time.perf_counter()
+    for _ in range(steps):
+        env.step(rng.uniform(-1, 1, (n, 3)))
+    rate = n * steps / (time.perf_counter() - started)
+    env.close()
+    return rate
+
+
+def naive_steps_per_s(obs: str, n: int, steps: int, learner) -> float:
+    from vcrl.envs.vec import IiwaBatch
+    from vcrl.models.backbone import Backbone
+
+    backbone = Backbone(fast=False)
+    envs = [IiwaBatch("reaching", 1, "image", seed=k) for k in range(n)]
+    for env in envs:
+        env.reset()
+    rng = np.random.default_rng(0)
+
+    def step_all():
+        for env in envs:
+            action = rng.uniform(-1, 1, (1, 3))
+            frame, *_ = env.step(action)
+            features = backbone(frame)
+            if obs == "csrl":
+                with torch.no_grad():
+                    learner.encode(torch.from_numpy(features), torch.as_tensor(action, dtype=torch.float32), "reaching")
+
+    step_all()
+    started = time.perf_counter()
+    for _ in range(steps):
+        step_all()
+    rate = n * steps / (time.perf_counter() - started)
+    for env in envs:
+        env.close()
+    return rate
+
+
+def backbone_images_per_s(n: int, steps: int) -> float:
+    from vcrl.models.backbone import Backbone
+
+    backbone = Backbone()
+    frames = np.random.default_rng(0).integers(0, 256, (n, 224, 224, 3), dtype=np.uint8)
+    backbone(frames)
+    started = time.perf_counter()
+    for _ in range(steps):
+        backbone(frames)
+    return n * steps / (time.perf_counter() - started)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer frames per configuration")
+    parser.add_argument("--instances", default=",".join(map(str, INSTANCES)), help="comma-separated instance counts")
+    args = parser.parse_args()
+    frames = 100 if args.quick else 300
+    learner = make_learner()
+    results = []
+    for n in [int(x) for x in args.instances.split(",")]:
+        steps = max(3, frames // n)
+        limit = backbone_images_per_s(n, steps)
+        for obs in ("features", "csrl"):
+            ours = vcrl_steps_per_s(obs, n, steps, learner)
+            naive = naive_steps_per_s(obs, n, max(2, steps // 3), learner)
+            results.append({"obs": obs, "instances": n, "vcrl_steps_per_s": ours, "naive_steps_per_s": naive,
+                            "backbone_images_per_s": limit, "speedup_vs_naive": ours / naive,
+                            "fraction_of_backbone": ours / limit})
+            print(json.dumps(results[-1]), flush=True)
+    report = {"threads": torch.get_num_threads(), "results": results,
+              "goals": {"speedup_vs_naive_min": 8.0, "fraction_of_backbone_min": 0.8}}
+    RESULTS.parent.mkdir(exist_ok=True)
+    RESULTS.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"\n{'obs':9} {'instances':>9} {'vcrl/s':>8} {'naive/s':>8} {'x naive':>8} {'backbone/s':>10} {'of backbone':>11}")
+    for r in results:
+        print(f"{r['obs']:9} {r['instances']:9d} {r['vcrl_steps_per_s']:8.1f} {r['naive_steps_per_s']:8.1f} "
+              f"{r['speedup_vs_naive']:8.2f} {r['backbone_images_per_s']:10.1f} {r['fraction_of_backbone']:11.0%}")
+
+
+if __name__ == "__main__":
+    main()

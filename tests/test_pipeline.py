@@ -1,0 +1,116 @@
+"""`vcrl run --scale smoke` end to end: killed mid-stage, resumed, report, recording, bad input."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import rerun_rows
+from vcrl.checkpoints import RunError
+from vcrl.pipeline import SCALES, STAGES, run_pipeline
+from vcrl.report import build_report
+
+VCRL = [sys.executable, "-m", "vcrl.cli"]
+
+
+def _files(run):
+    """Every artefact of a run, without logs whose names carry a time or a version number."""
+    return sorted(str(p.relative_to(run)) for p in run.rglob("*") if p.is_file() and "logs" not in p.parts)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """A smoke run killed while its record stage runs, then started again to the end."""
+    run = tmp_path_factory.mktemp("smoke") / "run"
+    args = VCRL + ["run", "--scale", "smoke", "--run", str(run), "--quiet"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    marker = run / "data" / "reaching" / "manifest.json"
+    deadline = time.time() + 600
+    while not marker.is_file() and time.time() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)  # Ctrl-C
+    out, err = proc.communicate(timeout=120)
+    interrupted = json.loads((run / "pipeline.json").read_text())
+    done = subprocess.run(args, capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return run, proc.returncode, err, interrupted, done.stdout
+
+
+def test_ctrl_c_exits_cleanly_and_the_run_continues_where_it_stopped(smoke_run):
+    run, code, err, interrupted, stdout = smoke_run
+    assert code == 130 and "run the same command again to continue" in err
+    assert interrupted["stages"]["ppo-numeric"]["status"] == "finished"
+    assert interrupted["stages"]["record"]["status"] == "interrupted"
+    assert "[ppo-numeric] finished before" in stdout  # not trained again
+    manifest = json.loads((run / "pipeline.json").read_text())
+    assert [manifest["stages"][s]["status"] for s in STAGES] == ["finished"] * len(STAGES)
+
+
+def test_every_stage_left_its_artefacts(smoke_run):
+    run = smoke_run[0]
+    files = set(_files(run))
+    for task in ("reaching", "pushing"):
+        assert f"data/{task}/manifest.json" in files and f"data/{task}/shard_00000.h5" in files
+        assert f"ppo/{task}-numeric-seed0/step_000001000.zip" in files
+        assert f"ppo/{task}-csrl-seed0/step_000000500.zip" in files
+        for mode in ("oracle", "forgetting", "csrl"):
+            assert any(f.startswith(f"encode/{mode}-seed0/task-") and f.endswith(f"-{task}.ckpt") for f in files)
+    for name in ("eval/ppo/ppo_eval.json", "eval/ppo/table.md", "eval/ppo/learning_curves.png", "encode/forgetting.png",
+                 "encode/probe_errors.csv", "report.md", "report.html", "run.rrd"):
+        assert name in files, name
+    assert any(f.startswith("hyperfit/numeric-seed0/") for f in files) and any(f.startswith("hyperfit/csrl-seed0/") for f in files)
+
+
+def test_report_holds_every_table_and_plot_and_no_placeholder(smoke_run):
+    run = smoke_run[0]
+    report = (run / "report.md").read_text()
+    for heading in ("PPO agents", "hypernetwork continual RL", "continual state representation learning",
+                    "Configuration", "Timings", "Rerun recording", "Package versions"):
+        assert heading in report, heading
+    for image in ("eval/ppo/learning_curves.png", "encode/forgetting.png", "eval/comparison.png"):
+        assert f"]({image})" in report, image
+    for stage in STAGES[:-1]:
+        assert f"| {stage} | finished |" in report
+    assert f"| numeric_steps | {SCALES['smoke'].numeric_steps} |" in report
+    assert "| reaching | csrl |" in report and "| pushing | numeric |" in report
+    for placeholder in ("TODO", "nan", "None", "{", "placeholder"):
+        assert placeholder not in report, placeholder
+    page = (run / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == report.count("![") and "<table>" in page
+    before = report
+    (run / "report.md").unlink()
+    build_report(run)  # `vcrl report` rebuilds it from the artefacts alone
+    assert (run / "report.md").read_text() == before
+
+
+def test_recording_holds_camera_latent_and_metric_entities(smoke_run):
+    rows = rerun_rows(smoke_run[0] / "run.rrd")
+    for task in ("reaching", "pushing"):
+        assert rows[f"/episode/{task}/camera"] == 251 and rows[f"/episode/{task}/latent"] == 251
+        assert rows[f"/episode/{task}/metrics/distance_m"] == 250
+    assert any(p.startswith("/encode/csrl-seed0/probe_error/") for p in rows)
+    assert any(p.startswith("/encode/forgetting-seed0/loss/") for p in rows)
+    assert any(p.startswith("/ppo/") for p in rows) and any(p.startswith("/eval/") for p in rows)
+
+
+def test_a_run_of_another_scale_or_version_is_refused(smoke_run, tmp_path):
+    run = smoke_run[0]
+    with pytest.raises(RunError, match="holds a smoke-scale run, not demo.*--force"):
+        run_pipeline(run, "demo", progress=False, echo=lambda _: None)
+    manifest = json.loads((run / "pipeline.json").read_text())
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "pipeline.json").write_text(json.dumps(manifest | {"vcrl_version": "0.0.1"}))
+    with pytest.raises(RunError, match="was made by vcrl 0.0.1"):
+        run_pipeline(other, "smoke", progress=False, echo=lambda _: None)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(RunError, match="not empty and was not made by `vcrl run`"):
+        run_pipeline(tmp_path / "mine", "smoke", progress=False, echo=lambda _: None)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+    proc = subprocess.run(VCRL + ["run", "--scale", "huge", "--run", str(tmp_path / "x")], capture_output=True, text=True)
+    assert proc.returncode == 2 and "'huge' is not one of" in proc.stderr

@@ -1,0 +1,261 @@
+"""The whole study in one run directory: ``vcrl run`` calls ``run_pipeline``.
+
+Stages, in order (each reads its inputs from the run directory and writes its outputs there):
+
+1. ``ppo-numeric`` — numeric PPO agents per task and seed (they also record the datasets);
+2. ``record``      — the SRL dataset of every task, sampled from the task's numeric agent;
+3. ``encode``      — SRL oracle, forgetting model and CSRL hypernetwork over the task sequence;
+4. ``ppo-vision``  — PPO agents on backbone features, SRL and CSRL latents;
+5. ``hyperfit``    — per input type, the hypernetwork that regenerates every task's agent;
+6. ``eval``        — every agent and regenerated agent, the comparison tables and figures;
+7. ``rerun``       — one Rerun recording of the run, with a blueprint;
+8. ``report``      — report.md and report.html.
+
+``RUN/pipeline.json`` records the scale, its numbers, the vcrl version and each finished stage
+with its duration. A finished stage is skipped; an interrupted one continues from what its own
+resume logic kept (snapshots, shards, per-task checkpoints, the evaluation cache). Every number
+of a scale is in ``SCALES`` below and printed into the report.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from vcrl.checkpoints import RunError, package_versions, read_manifest, write_json
+from vcrl.rerun_io import RerunSink
+
+PIPELINE_MANIFEST = "pipeline.json"
+STAGES = ("ppo-numeric", "record", "encode", "ppo-vision", "hyperfit", "eval", "rerun", "report")
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Every number of one scale of the study (thesis values in the ``paper`` scale)."""
+
+    name: str
+    description: str
+    tasks: tuple[str, ...] = ("reaching", "pushing")
+    seeds: int = 1  # PPO seeds per task and input
+    numeric_steps: int = 1_000_000
+    numeric_envs: int = 100
+    numeric_snapshot_every: int = 100_000
+    record_points: int = 250_000  # per task (train + validation)
+    record_envs: int = 100
+    encode_epochs: int = 50
+    encode_seeds: int = 5
+    vision_obs: tuple[str, ...] = ("features", "srl", "csrl")
+    vision_steps: int = 1_000_000
+    vision_envs: int = 100
+    vision_snapshot_every: int = 100_000
+    hyperfit_obs: tuple[str, ...] = ("numeric", "features", "srl", "csrl")
+    hyperfit_steps: int | None = None  # per task; None: the hyperfit stage's default
+    eval_episodes: int = 100
+    vision_eval_episodes: int = 100
+
+
+SCALES = {
+    "smoke": Scale(
+        "smoke", "every stage on a few hundred points: a check that the pipeline runs (minutes on 2 cores)",
+        seeds=1, numeric_steps=1_000, numeric_envs=4, numeric_snapshot_every=1_000,
+        record_points=1, record_envs=2, encode_epochs=1, encode_seeds=1,
+        vision_obs=("csrl",), vision_steps=500, vision_envs=2, vision_snapshot_every=500,
+        hyperfit_obs=("numeric", "csrl"), hyperfit_steps=200, eval_episodes=2, vision_eval_episodes=1),
+    "demo": Scale(
+        "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
+        seeds=2, numeric_steps=100_000, numeric_envs=100, numeric_snapshot_every=25_000,
+        record_points=2_000, record_envs=8, encode_epochs=5, encode_seeds=1,
+        vision_obs=("features", "srl", "csrl"), vision_steps=1_000, vision_envs=4, vision_snapshot_every=1_000,
+        hyperfit_obs=("numeric", "csrl"), hyperfit_steps=None, eval_episodes=20, vision_eval_episodes=2),
+    "paper": Scale(
+        "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
+        "meant for a GPU machine"),
+}
+
+# measured on 2 CPU cores (benchmarks/): used only for the paper scale's cost estimate
+NUMERIC_STEPS_PER_S_CPU = 3_100
+IMAGE_FRAMES_PER_S_CPU = 40
+IMAGE_FRAMES_PER_S_GPU = 1_500  # assumption for one modern GPU (rendering + fp16 backbone); not measured here
+
+
+def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
+    """Rough hours per stage of ``scale`` (numeric PPO on the CPU either way)."""
+    frames = IMAGE_FRAMES_PER_S_GPU if gpu else IMAGE_FRAMES_PER_S_CPU
+    n_tasks = len(scale.tasks)
+    numeric = n_tasks * scale.seeds * scale.numeric_steps / NUMERIC_STEPS_PER_S_CPU
+    record = n_tasks * scale.record_points / frames
+    vision = n_tasks * scale.seeds * len(scale.vision_obs) * scale.vision_steps / frames
+    snapshots = scale.vision_steps // scale.vision_snapshot_every + 1
+    evaluation = n_tasks * scale.seeds * len(scale.vision_obs) * snapshots * scale.vision_eval_episodes * 250 / frames
+    return {"ppo-numeric": numeric / 3600, "record": record / 3600, "ppo-vision": vision / 3600, "eval": evaluation / 3600}
+
+
+# --- the stages ---------------------------------------------------------------------------
+def _ppo_agents(run: Path, scale: Scale, obs_list, steps, envs, every, device, progress) -> None:
+    from vcrl.checkpoints import MANIFEST, agent_dir
+    from vcrl.ppo import PPOConfig, train_ppo
+
+    for obs in obs_list:
+        for task in scale.tasks:
+            for seed in range(scale.seeds):
+                config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=envs, seed=seed, snapshot_every=every, device=device,
+                                   encoder_seed=seed % scale.encode_seeds)
+                manifest = agent_dir(run, task, obs, seed) / MANIFEST
+                state = read_manifest(manifest.parent)["status"] if manifest.is_file() else None
+                if state == "finished" and config.same_run_as(read_manifest(manifest.parent)["config"]):
+                    continue
+                train_ppo(run, config, resume=state is not None, progress=progress)
+
+
+def stage_ppo_numeric(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    _ppo_agents(run, scale, ["numeric"], scale.numeric_steps, scale.numeric_envs, scale.numeric_snapshot_every, device, progress)
+
+
+def stage_record(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    from vcrl.checkpoints import agent_dir, snapshots
+    from vcrl.dataset import data_dir
+    from vcrl.record import RecordConfig, record
+
+    for task in scale.tasks:
+        policy = snapshots(agent_dir(run, task, "numeric", 0))[-1][1]
+        config = RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs,
+                              device="cuda" if device == "cuda" else "cpu")
+        manifest = data_dir(run, task) / "manifest.json"
+        state = read_manifest(manifest.parent)["status"] if manifest.is_file() else None
+        if state == "finished":
+            continue
+        record(run, config, resume=state is not None, progress=progress)
+
+
+def stage_encode(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    from vcrl.encode import train_encoders
+
+    train_encoders(run, ["oracle", "forgetting", "csrl"], list(scale.tasks), scale.encode_seeds, scale.encode_epochs, progress=progress)
+
+
+def stage_ppo_vision(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    _ppo_agents(run, scale, scale.vision_obs, scale.vision_steps, scale.vision_envs, scale.vision_snapshot_every, device, progress)
+
+
+def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    from vcrl.evaluate import evaluate_run
+    from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork, regenerate
+
+    # hyperfit picks the best agent per task by its evaluation
+    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes)
+    for obs in scale.hyperfit_obs:
+        config = HyperfitConfig(obs=obs, tasks=list(scale.tasks))
+        if scale.hyperfit_steps is not None:
+            config = replace(config, steps_per_task=scale.hyperfit_steps)
+        fit_hypernetwork(run, config, resume=True, progress=progress)
+        regenerate(run, obs)
+
+
+def stage_eval(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    from vcrl.evaluate import evaluate_run
+
+    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes)
+
+
+def stage_rerun(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    from vcrl.run_recording import write_run_recording
+
+    write_run_recording(run, rerun)
+
+
+def stage_report(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+    from vcrl.report import build_report
+
+    build_report(run)
+
+
+STAGE_FUNCTIONS = {"ppo-numeric": stage_ppo_numeric, "record": stage_record, "encode": stage_encode,
+                   "ppo-vision": stage_ppo_vision, "hyperfit": stage_hyperfit, "eval": stage_eval,
+                   "rerun": stage_rerun, "report": stage_report}
+
+
+def default_recording(run: Path) -> RerunSink:
+    return RerunSink("save", str(Path(run) / "run.rrd"))
+
+
+def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: RerunSink | None = None,
+                 force: bool = False, progress: bool = True, echo=print) -> dict:
+    """Run (or continue) every stage of ``scale_name`` in ``run``; returns the pipeline manifest."""
+    import vcrl
+    from vcrl.ppo import resolve_device
+
+    if scale_name not in SCALES:
+        raise RunError(f"unknown --scale {scale_name!r}: choose one of {', '.join(SCALES)}")
+    scale = SCALES[scale_name]
+    run = Path(run)
+    device = resolve_device(device)
+    path = run / PIPELINE_MANIFEST
+    if path.is_file():
+        manifest = read_manifest_file(path)
+        problem = _mismatch(manifest, scale, vcrl.__version__)
+        if problem and not force:
+            raise RunError(f"{run} {problem}: use another --run directory, or --force to delete it and start over")
+        if problem:
+            shutil.rmtree(run)
+    elif run.is_dir() and any(run.iterdir()):
+        if not force:
+            raise RunError(f"{run} is not empty and was not made by `vcrl run`: use another --run directory, or --force to delete it")
+        shutil.rmtree(run)
+    if not path.is_file():
+        run.mkdir(parents=True, exist_ok=True)
+        manifest = {"stage": "pipeline", "vcrl_version": vcrl.__version__, "scale": scale.name, "config": asdict(scale),
+                    "device": device, "versions": package_versions(), "stages": {}}
+        write_json(path, manifest)
+    if scale.name == "paper":
+        cost = estimated_cost(scale, device == "cuda")
+        echo(f"paper scale: estimated {sum(cost.values()):.1f} h on this machine ({device}); "
+             + ", ".join(f"{k} {v:.1f} h" for k, v in cost.items()))
+    sink = rerun if rerun is not None else default_recording(run)
+    for name in STAGES:
+        done = manifest["stages"].get(name, {})
+        if done.get("status") == "finished":
+            echo(f"[{name}] finished before ({done['seconds']:.0f} s): skipped")
+            continue
+        echo(f"[{name}] ...")
+        started = time.perf_counter()
+        previous = done.get("seconds", 0.0)
+        manifest["stages"][name] = {"status": "running", "seconds": previous}
+        write_json(path, manifest)
+        try:
+            STAGE_FUNCTIONS[name](run, scale, device, progress, sink)
+        except BaseException as err:
+            status = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
+            manifest["stages"][name] = {"status": status, "seconds": previous + time.perf_counter() - started}
+            write_json(path, manifest)
+            raise
+        manifest["stages"][name] = {"status": "finished", "seconds": previous + time.perf_counter() - started}
+        write_json(path, manifest)
+        echo(f"[{name}] done in {manifest['stages'][name]['seconds']:.0f} s")
+    return manifest
+
+
+def read_manifest_file(path: Path) -> dict:
+    import json
+
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise RunError(f"{path} is unreadable ({err}): delete the run directory or pass --force") from err
+
+
+def _mismatch(manifest: dict, scale: Scale, version: str) -> str | None:
+    if manifest.get("vcrl_version") != version:
+        return f"was made by vcrl {manifest.get('vcrl_version')}, this is vcrl {version}"
+    if manifest.get("scale") != scale.name:
+        return f"holds a {manifest.get('scale')}-scale run, not {scale.name}"
+    if manifest.get("config") != _jsonable(asdict(scale)):
+        return f"was run with other {scale.name}-scale numbers ({manifest.get('config')})"
+    return None
+
+
+def _jsonable(value):
+    import json
+
+    return json.loads(json.dumps(value))

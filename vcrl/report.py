@@ -1,0 +1,155 @@
+"""The run report: ``report.md`` and a self-contained ``report.html`` (plots embedded).
+
+Built only from what the stages wrote into the run directory, so ``vcrl report RUN`` can
+rebuild it at any time. Sections appear for the stages that ran; the configuration, the
+timings and the package versions come from ``pipeline.json``.
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import json
+import re
+from pathlib import Path
+
+from vcrl.checkpoints import RunError, atomic_path
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _image(run: Path, relative: str, caption: str) -> str | None:
+    return f"![{caption}]({relative})" if (run / relative).is_file() else None
+
+
+def forgetting_summary(run: Path) -> list[dict]:
+    """Per learner: the first task's probe error at the end of its own phase and at the end of the sequence."""
+    path = run / "encode" / "probe_errors.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    tasks = list(dict.fromkeys(r["training_task"] for r in sorted(rows, key=lambda r: int(r["order"]))))
+    first, last = tasks[0], tasks[-1]
+    out = []
+    for learner in dict.fromkeys(r["learner"] for r in rows):
+        mine = [r for r in rows if r["learner"] == learner and r["eval_task"] == first]
+
+        def final_error(phase, mine=mine):
+            phase_rows = [r for r in mine if r["training_task"] == phase]
+            if not phase_rows:
+                return None
+            top = max(int(r["order"]) for r in phase_rows)
+            values = [float(r["mean_abs_error"]) for r in phase_rows if int(r["order"]) == top]
+            return sum(values) / len(values)
+
+        after_own, after_all = final_error(first), final_error(last)
+        if after_own is not None and after_all is not None:
+            out.append({"learner": learner, "task": first, "after_own": after_own, "after_sequence": after_all,
+                        "increase": after_all - after_own, "last_task": last})
+    return out
+
+
+def report_markdown(run: str | Path) -> str:
+    """The report of ``run`` as markdown (images as paths relative to the run directory)."""
+    run = Path(run)
+    path = run / "pipeline.json"
+    if not path.is_file():
+        raise RunError(f"{run} has no pipeline.json: it was not made by `vcrl run` (run `vcrl run --run {run}` first)")
+    pipeline = json.loads(path.read_text())
+    scale = pipeline["config"]
+    parts = [f"# vcrl run report: {run.name}",
+             f"Scale **{pipeline['scale']}**: {scale['description']}. Device: {pipeline.get('device', 'cpu')}; "
+             f"vcrl {pipeline['vcrl_version']}."]
+
+    parts.append("## Results: PPO agents (thesis 5.1)")
+    table = run / "eval" / "ppo" / "table.md"
+    if table.is_file():
+        parts.append("Mean distance over the episode (lower is better), final snapshot, mean ± std over seeds; "
+                     "the random agent is the floor and the thesis column is the study's value at full scale.")
+        parts.append(table.read_text().strip())
+    parts.append(_image(run, "eval/ppo/learning_curves.png", "learning curves") or "")
+
+    comparison = [p for p in ("eval/comparison.md", "eval/ratios.md") if (run / p).is_file()]
+    if comparison or (run / "eval" / "comparison.png").is_file():
+        parts.append("## Results: hypernetwork continual RL (thesis 5.3, Tables 5.1 and 5.2)")
+        for p in comparison:
+            parts.append((run / p).read_text().strip())
+        parts.append(_image(run, "eval/comparison.png", "baseline vs hypernetwork vs random") or "")
+
+    summary = forgetting_summary(run)
+    if summary:
+        parts.append("## Results: continual state representation learning (thesis 5.2)")
+        parts.append("Ground-truth probe error (mean absolute error over the 32 state entries, validation data) of the "
+                     "first task's latents, at the end of its own training and after the whole sequence. The oracle is "
+                     "frozen after its task; CSRL should stay close to it while the forgetting model drifts.")
+        parts.append(_table(["learner", "task", "after its own phase", f"after {summary[0]['last_task']}", "increase"],
+                            [[s["learner"], s["task"], f"{s['after_own']:.4f}", f"{s['after_sequence']:.4f}",
+                              f"{s['increase']:+.4f}"] for s in summary]))
+        parts.append(_image(run, "encode/forgetting.png", "probe errors through the task sequence") or "")
+
+    parts.append("## Configuration")
+    parts.append(_table(["setting", "value"], [[k, v] for k, v in scale.items() if k not in ("name", "description")]))
+    parts.append("## Timings")
+    from vcrl.pipeline import STAGES
+
+    stages = {name: pipeline["stages"][name] for name in STAGES if name in pipeline.get("stages", {})}
+    parts.append(_table(["stage", "status", "seconds"], [[k, v["status"], f"{v['seconds']:.0f}"] for k, v in stages.items()]
+                        + [["total", "", f"{sum(v['seconds'] for v in stages.values()):.0f}"]]))
+    if (run / "run.rrd").is_file():
+        parts.append("## Rerun recording")
+        parts.append(f"`{run / 'run.rrd'}` — open it with `rerun {run / 'run.rrd'}`: camera frames beside the latents of "
+                     "one episode per task, probe errors, SRL losses, PPO rewards and learning curves.")
+    parts.append("## Package versions")
+    parts.append(_table(["package", "version"], sorted(pipeline.get("versions", {}).items())))
+    return "\n\n".join(p for p in parts if p) + "\n"
+
+
+def markdown_to_html(markdown: str, run: Path, title: str) -> str:
+    """The report's markdown subset (headings, paragraphs, tables, images, **bold**, `code`) as one HTML page."""
+
+    def inline(text: str) -> str:
+        text = html.escape(text)
+        text = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
+        return re.sub(r"`(.+?)`", r"<code>\1</code>", text)
+
+    body = []
+    for block in markdown.strip().split("\n\n"):
+        lines = block.splitlines()
+        if block.startswith("#"):
+            level = len(block) - len(block.lstrip("#"))
+            body.append(f"<h{level}>{inline(block.lstrip('#').strip())}</h{level}>")
+        elif block.startswith("!["):
+            caption, relative = re.match(r"!\[(.*?)\]\((.*?)\)", block).groups()
+            data = base64.b64encode((run / relative).read_bytes()).decode()
+            body.append(f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(caption)}">'
+                        f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+        elif lines[0].startswith("|"):
+            rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in lines if not re.match(r"^\|[-|: ]+\|$", line)]
+            head = "".join(f"<th>{inline(c)}</th>" for c in rows[0])
+            cells = "".join("<tr>" + "".join(f"<td>{inline(c)}</td>" for c in row) + "</tr>" for row in rows[1:])
+            body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>")
+        else:
+            body.append(f"<p>{inline(' '.join(lines))}</p>")
+    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
+             "th{background:#f3f3f3}img{max-width:100%}figcaption{color:#666;font-size:90%}code{background:#f3f3f3}")
+    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n")
+
+
+def build_report(run: str | Path) -> tuple[Path, Path]:
+    """Write RUN/report.md and RUN/report.html; returns their paths."""
+    run = Path(run)
+    markdown = report_markdown(run)
+    md_path, html_path = run / "report.md", run / "report.html"
+    with atomic_path(md_path) as tmp:
+        tmp.write_text(markdown)
+    with atomic_path(html_path) as tmp:
+        tmp.write_text(markdown_to_html(markdown, run, f"vcrl report: {run.name}"))
+    return md_path, html_path
