@@ -75,7 +75,7 @@ def test_report_holds_every_table_and_plot_and_no_placeholder(smoke_run):
         assert f"]({image})" in report, image
     for stage in STAGES[:-1]:
         assert f"| {stage} | finished |" in report
-    assert f"| numeric_steps | {SCALES['smoke'].numeric_steps} |" in report
+    assert f"| numeric_steps | {SCALES['smoke'].numeric_steps:,} |" in report
     assert "| reaching | csrl |" in report and "| pushing | numeric |" in report
     for placeholder in ("TODO", "nan", "None", "{", "placeholder"):
         assert placeholder not in report, placeholder

@@ -51,7 +51,7 @@ class Scale:
     vision_envs: int = 100
     vision_snapshot_every: int = 100_000
     hyperfit_obs: tuple[str, ...] = ("numeric", "features", "srl", "csrl")
-    hyperfit_steps: int | None = None  # per task; None: the hyperfit stage's default
+    hyperfit_epochs: int | None = None  # per task; None: the hyperfit stage's default
     eval_episodes: int = 100
     vision_eval_episodes: int = 100
 
@@ -62,13 +62,13 @@ SCALES = {
         seeds=1, numeric_steps=1_000, numeric_envs=4, numeric_snapshot_every=1_000,
         record_points=1, record_envs=2, encode_epochs=1, encode_seeds=1,
         vision_obs=("csrl",), vision_steps=500, vision_envs=2, vision_snapshot_every=500,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_steps=200, eval_episodes=2, vision_eval_episodes=1),
+        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=2, eval_episodes=2, vision_eval_episodes=1),
     "demo": Scale(
         "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
         seeds=2, numeric_steps=100_000, numeric_envs=100, numeric_snapshot_every=25_000,
         record_points=2_000, record_envs=8, encode_epochs=5, encode_seeds=1,
         vision_obs=("features", "srl", "csrl"), vision_steps=1_000, vision_envs=4, vision_snapshot_every=1_000,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_steps=None, eval_episodes=20, vision_eval_episodes=2),
+        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=None, eval_episodes=20, vision_eval_episodes=2),
     "paper": Scale(
         "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
         "meant for a GPU machine"),
@@ -146,10 +146,10 @@ def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: 
     # hyperfit picks the best agent per task by its evaluation
     evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes)
     for obs in scale.hyperfit_obs:
-        config = HyperfitConfig(obs=obs, tasks=list(scale.tasks))
-        if scale.hyperfit_steps is not None:
-            config = replace(config, steps_per_task=scale.hyperfit_steps)
-        fit_hypernetwork(run, config, resume=True, progress=progress)
+        config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), device=device)
+        if scale.hyperfit_epochs is not None:
+            config = replace(config, epochs=scale.hyperfit_epochs)
+        fit_hypernetwork(run, config, progress=progress)  # continues a fit interrupted between tasks
         regenerate(run, obs)
 
 

@@ -94,7 +94,12 @@ def report_markdown(run: str | Path) -> str:
         parts.append(_image(run, "encode/forgetting.png", "probe errors through the task sequence") or "")
 
     parts.append("## Configuration")
-    parts.append(_table(["setting", "value"], [[k, v] for k, v in scale.items() if k not in ("name", "description")]))
+    def shown(value):
+        if isinstance(value, list):
+            return ", ".join(map(str, value))
+        return f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else ("default" if value is None else value)
+
+    parts.append(_table(["setting", "value"], [[k, shown(v)] for k, v in scale.items() if k not in ("name", "description")]))
     parts.append("## Timings")
     from vcrl.pipeline import STAGES
 
