@@ -1,4 +1,4 @@
-"""Pictures of a run: contact sheets of camera frames (and, later, learning curves)."""
+"""Pictures of a run: contact sheets of camera frames, learning curves, forgetting curves, the continual-RL comparison."""
 
 from __future__ import annotations
 
@@ -84,6 +84,49 @@ def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLik
                ylabel="mean absolute error (normalised state)")
         ax.legend(fontsize=8)
     fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def comparison_bars(report: dict, path: str | os.PathLike) -> None:
+    """Baseline, hypernetwork and random agents per input type, one panel per task (like thesis Figure 5.3).
+
+    Bars are the mean distance over seeds, error bars one std (``report["comparison"]``).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = report["comparison"]
+    tasks = list(dict.fromkeys(g["task"] for g in groups))
+    kinds = list(dict.fromkeys(g["kind"] for g in groups)) + ["random"]
+    names = {"baseline": "baseline (PPO per task)", "hypernetwork": "hypernetwork (continual)",
+             "hypernetwork-noreg": "hypernetwork, no regulariser", "random": "random agent"}
+    colours = {"baseline": "tab:blue", "hypernetwork": "tab:orange", "hypernetwork-noreg": "tab:red", "random": "tab:grey"}
+    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(5.5 * max(1, len(tasks)), 4), squeeze=False)
+    width = 0.8 / len(kinds)
+    for ax, task in zip(axes[0], tasks):
+        inputs = list(dict.fromkeys(g["obs"] for g in groups if g["task"] == task))
+        floor = report["random"][task]["mean_distance_m"]
+        for i, kind in enumerate(kinds):
+            x, mean, std = [], [], []
+            for j, obs in enumerate(inputs):
+                found = [g for g in groups if g["task"] == task and g["obs"] == obs and g["kind"] == kind]
+                if kind == "random":
+                    found = [{"mean_distance_m": floor, "std_distance_m": 0.0}]
+                if found:
+                    x.append(j + (i - (len(kinds) - 1) / 2) * width)
+                    mean.append(found[0]["mean_distance_m"])
+                    std.append(found[0]["std_distance_m"])
+            ax.bar(x, mean, width, yerr=None if kind == "random" else std, capsize=3, color=colours.get(kind),
+                   label=names.get(kind, kind))
+        ax.set_xticks(range(len(inputs)), inputs)
+        ax.set(title=task, xlabel="input", ylabel="mean distance over the episode (m)", ylim=(0, None))
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(kinds), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)

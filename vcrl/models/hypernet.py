@@ -68,6 +68,10 @@ class HyperNetwork(nn.Module):
         e = self.embeddings[task]
         return self.net(e) if theta is None else functional_call(self.net, theta, (e,))
 
+    def flat_tasks(self, tasks: list[int]) -> torch.Tensor:
+        """(len(tasks), num_outputs) generated weights of several tasks in one pass."""
+        return self.net(torch.stack([self.embeddings[t] for t in tasks]))
+
     def forward(self, task: int, theta: dict[str, torch.Tensor] | None = None) -> list[torch.Tensor]:
         """The generated target weights of ``task``, shaped as ``target_shapes``."""
         flat, out, start = self.flat(task, theta), [], 0

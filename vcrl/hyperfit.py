@@ -1,0 +1,322 @@
+"""Continual RL with a hypernetwork: ``vcrl hyperfit`` calls ``fit_hypernetwork`` and ``regenerate``.
+
+After PPO, the best agent of each task for one input type (lowest mean distance of its final
+snapshot in ``RUN/eval/ppo/ppo_eval.json``, written by ``vcrl eval``) is the target. One
+hypernetwork (``AgentHyperNet``) learns the tasks in order, each from its own task embedding;
+the output regulariser keeps the earlier tasks' generated weights where they were (thesis
+4.3.3, eq. 4.13). It stores only its own weights and the embeddings:
+
+    RUN/hyperfit/OBS-seedS/        (OBS-noreg-seedS: fitted without the regulariser)
+        hypernet.ckpt              Lightning checkpoint, weights only, rewritten after each task
+        manifest.json              config, target agent and snapshot per task, weight match, timings
+        losses.csv                 every step's task loss, regulariser and learning rate
+        agents/TASK/               after ``regenerate``: an agent-like directory per task
+            manifest.json          the source agent's config, plus "regenerated"
+            snapshots/step_N.zip   SB3-loadable, the generated weights in the source agent's model
+
+An interrupted fit resumes at the task it stopped in (the checkpoint knows how many tasks are
+done, and each task starts a fresh optimizer, so the result equals an uninterrupted fit).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from vcrl.checkpoints import (
+    MANIFEST,
+    RunError,
+    agent_dir,
+    agent_dirs,
+    atomic_path,
+    hyperfit_dir,
+    package_versions,
+    read_manifest,
+    snapshot_path,
+    snapshots,
+    write_csv,
+    write_json,
+)
+from vcrl.envs.vec import TASKS
+from vcrl.models.agent_hypernet import (
+    EPOCHS,
+    GRADIENT_CLIP,
+    HUBER_DELTA,
+    LEARNING_RATE,
+    STEP_EPOCHS,
+    STEP_GAMMA,
+    STEPS_PER_EPOCH,
+    AgentHyperNet,
+    weight_match,
+)
+from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
+
+CHECKPOINT = "hypernet.ckpt"
+LOSSES = "losses.csv"
+TIMING_KEYS = ("started", "finished", "fit_seconds", "seconds_per_step")  # differ between identical fits
+
+
+@dataclass
+class HyperfitConfig:
+    """Everything that decides a hypernetwork fit; stored in its manifest."""
+
+    obs: str = "numeric"
+    tasks: list[str] = field(default_factory=lambda: ["reaching", "pushing"])
+    seed: int = 0
+    regulariser: bool = True
+    epochs: int = EPOCHS
+    steps_per_epoch: int = STEPS_PER_EPOCH
+    hidden: tuple[int, ...] = HIDDEN
+    embedding_dim: int = EMBEDDING_DIM
+    device: str = "cpu"
+
+    def validate(self) -> None:
+        if not self.tasks or len(set(self.tasks)) != len(self.tasks):
+            raise RunError(f"--tasks must name each task once, got {','.join(self.tasks)}")
+        unknown = [t for t in self.tasks if t not in TASKS]
+        if unknown:
+            raise RunError(f"unknown task {unknown[0]!r} in --tasks: choose from {', '.join(TASKS)}")
+        if self.epochs < 1 or self.steps_per_epoch < 1:
+            raise RunError(f"--epochs and --steps-per-epoch must be positive, got {self.epochs} and {self.steps_per_epoch}")
+        if not self.hidden or min(self.hidden) < 1 or self.embedding_dim < 1:
+            raise RunError(f"--hidden must be positive widths like 256,256, got {','.join(map(str, self.hidden))}")
+
+    def fingerprint(self) -> dict:
+        """The fields that make two fits the same (the device does not)."""
+        mine = asdict(self)
+        mine.pop("device")
+        mine["hidden"] = list(mine["hidden"])
+        return mine
+
+
+@dataclass
+class Target:
+    """The agent whose weights the hypernetwork learns for one task."""
+
+    task: str
+    agent: str
+    seed: int
+    step: int
+    snapshot: str  # relative to the run directory
+    mean_distance_m: float
+
+
+def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
+    """Per task, the agent of input ``obs`` whose final snapshot scored the lowest mean distance."""
+    run = Path(run)
+    configs = {d: read_manifest(d)["config"] for d in agent_dirs(run)}
+    for task in tasks:
+        if not any(c["task"] == task and c["obs"] == obs for c in configs.values()):
+            have = sorted({f"{c['task']}/{c['obs']}" for c in configs.values()}) or ["none"]
+            raise RunError(f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
+                           f"train one with `vcrl ppo --task {task} --obs {obs} --run {run}`")
+    eval_path = run / "eval" / "ppo" / "ppo_eval.json"
+    if not eval_path.is_file():
+        raise RunError(f"{run} has no evaluation ({eval_path} is missing): run `vcrl eval --run {run}` first")
+    try:
+        rows = json.loads(eval_path.read_text())["snapshots"]
+    except (json.JSONDecodeError, KeyError) as err:
+        raise RunError(f"{eval_path} is not a vcrl evaluation ({err}): run `vcrl eval --run {run}` again") from err
+    targets = []
+    for task in tasks:
+        finals = []
+        for directory, config in configs.items():
+            if config["task"] != task or config["obs"] != obs:
+                continue
+            scored = [r for r in rows if r["agent"] == directory.name]
+            taken = snapshots(directory)
+            if not scored or not taken or max(r["step"] for r in scored) != taken[-1][0]:
+                raise RunError(f"{eval_path} has no score for the last snapshot of {directory.name}: "
+                               f"run `vcrl eval --run {run}` first")
+            finals.append(max(scored, key=lambda r: r["step"]))
+        best = min(finals, key=lambda r: (r["mean_distance_m"], r["seed"]))
+        path = snapshot_path(agent_dir(run, task, obs, best["seed"]), best["step"])
+        targets.append(Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"]))
+    return targets
+
+
+def agent_weights(path: str | Path) -> dict[str, torch.Tensor]:
+    """Every trainable tensor of a snapshot's actor-critic, by state_dict name (log_std included)."""
+    from vcrl.ppo import load_snapshot
+
+    policy = load_snapshot(path, device="cpu").policy
+    return {name: p.detach().clone() for name, p in policy.named_parameters() if p.requires_grad}
+
+
+def _check_shapes(run: Path, targets: list[Target], weights: list[dict[str, torch.Tensor]], obs: str) -> None:
+    first = [(name, tuple(t.shape)) for name, t in weights[0].items()]
+    for target, w in zip(targets[1:], weights[1:]):
+        mine = [(name, tuple(t.shape)) for name, t in w.items()]
+        if mine != first:
+            raise RunError(f"{run / target.snapshot} has observation width {_observation_width(w)}, but the {obs} agent of "
+                           f"{targets[0].task} has width {_observation_width(weights[0])}: all tasks' agents of one input "
+                           "must share shapes (retrain it with the same observations)")
+
+
+def _observation_width(weights: dict[str, torch.Tensor]) -> int:
+    return int(weights["mlp_extractor.shared.0.weight"].shape[1]) if "mlp_extractor.shared.0.weight" in weights else -1
+
+
+def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = False, progress: bool = True) -> Path:
+    """Fit (or resume) the hypernetwork over ``config.tasks`` for the best ``config.obs`` agents;
+    returns its directory. Another fit with another configuration is never overwritten unless ``force``."""
+    import lightning.pytorch as pl
+
+    from vcrl.ppo import resolve_device
+
+    run = Path(run)
+    config.validate()
+    device = resolve_device(config.device)
+    targets = best_agents(run, config.obs, config.tasks)
+    directory = hyperfit_dir(run, config.obs, config.seed, config.regulariser)
+    wanted = {"config": config.fingerprint(), "targets": [asdict(t) for t in targets]}
+    if (directory / MANIFEST).exists():
+        manifest = read_manifest(directory)
+        same = manifest.get("config") == wanted["config"] and manifest.get("targets") == wanted["targets"]
+        if force:
+            shutil.rmtree(directory)
+        elif not same:
+            raise RunError(f"{directory} holds a fit with another configuration or other target agents "
+                           f"({manifest.get('config')}, targets {[t['agent'] for t in manifest.get('targets', [])]}): "
+                           "use --force to fit anew")
+        elif manifest.get("status") == "finished":
+            return directory
+    weights = [agent_weights(run / t.snapshot) for t in targets]
+    _check_shapes(run, targets, weights, config.obs)
+    param_shapes = [(name, list(t.shape)) for name, t in weights[0].items()]
+
+    ckpt = directory / CHECKPOINT
+    if ckpt.is_file():  # resume at the first task it has not finished
+        module = load_hypernetwork(ckpt)
+        rows = [r for r in _read_losses(directory / LOSSES) if r["task_index"] < module.tasks_done]
+        manifest = read_manifest(directory)
+        manifest["match"] = [m for m in manifest.get("match", []) if m["after_task_index"] < module.tasks_done]
+    else:
+        pl.seed_everything(config.seed, verbose=False)
+        module = AgentHyperNet(param_shapes, config.tasks, config.hidden, config.embedding_dim, regulariser=config.regulariser,
+                               seed=config.seed)
+        rows = []
+        manifest = {"stage": "hyperfit", **wanted, "status": "running", "tasks_done": 0, "match": [],
+                    "hyperparameters": {"learning_rate": LEARNING_RATE, "step_decay_epochs": STEP_EPOCHS, "step_decay_gamma": STEP_GAMMA,
+                                        "gradient_clip": GRADIENT_CLIP, "huber_delta": HUBER_DELTA, "optimizer": "Adam (fused)"},
+                    "num_parameters": sum(p.numel() for p in module.parameters()), "num_outputs": module.hnet.num_outputs,
+                    "versions": package_versions(), "timings": {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "fit_seconds": {}}}
+        directory.mkdir(parents=True, exist_ok=True)
+        write_json(directory / MANIFEST, manifest)
+    for k in range(module.tasks_done, len(config.tasks)):
+        task = config.tasks[k]
+        module.start_task(k, weights[k])
+        module.loss_rows = []
+        trainer = pl.Trainer(max_epochs=config.epochs, accelerator="gpu" if device == "cuda" else "cpu", devices=1,
+                             gradient_clip_val=GRADIENT_CLIP, gradient_clip_algorithm="norm", logger=False,
+                             enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=progress,
+                             default_root_dir=directory)
+        started = time.perf_counter()
+        trainer.fit(module, train_dataloaders=_Steps(config.steps_per_epoch))
+        seconds = time.perf_counter() - started
+        module.finish_task()
+        module.cpu()
+        rows += module.loss_rows
+        for t in range(k + 1):  # how well every task fitted so far is regenerated now
+            manifest["match"].append({"after_task_index": k, "after_task": task, "task": config.tasks[t],
+                                      **weight_match(module.generate(t), weights[t])})
+        write_csv(directory / LOSSES, rows)  # before the checkpoint: a resume drops rows of unfinished tasks
+        with atomic_path(ckpt) as tmp:
+            trainer.save_checkpoint(tmp, weights_only=True)  # each task starts a fresh optimizer
+        manifest["tasks_done"] = k + 1
+        manifest["timings"]["fit_seconds"][task] = seconds
+        manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
+        write_json(directory / MANIFEST, manifest)
+    manifest.update(status="finished")
+    manifest["timings"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    write_json(directory / MANIFEST, manifest)
+    return directory
+
+
+def fit_summary(directory: str | Path) -> str:
+    """One line per task: how closely the finished fit regenerates its target agent."""
+    manifest = read_manifest(directory)
+    last = manifest["tasks_done"] - 1
+    agents = {t["task"]: t["agent"] for t in manifest["targets"]}
+    return "\n".join(f"{m['task']}: regenerates {agents[m['task']]} within {m['relative_error']:.1e} relative error "
+                     f"(largest {m['max_abs_error']:.1e}, in {m['worst_tensor']})"
+                     for m in manifest["match"] if m["after_task_index"] == last)
+
+
+class _Steps:
+    """One epoch of ``n`` full-batch steps: the batch is unused, the target is the whole agent."""
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def __iter__(self):
+        return iter(range(self.n))
+
+    def __len__(self) -> int:
+        return self.n
+
+
+def _read_losses(path: Path) -> list[dict]:
+    """The rows of losses.csv with their types (ints for counters, floats for the rest)."""
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [{k: v if k == "task" else int(v) if k in ("task_index", "epoch", "step") else float(v) for k, v in row.items()}
+                for row in csv.DictReader(f)]
+
+
+def load_hypernetwork(path: str | Path) -> AgentHyperNet:
+    """A fitted hypernetwork from its checkpoint; RunError naming the file if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"hypernetwork checkpoint {path} does not exist: fit it with `vcrl hyperfit`")
+    try:
+        module = AgentHyperNet.load_from_checkpoint(path, map_location="cpu")
+    except Exception as err:
+        raise RunError(f"{path} is not a readable hypernetwork checkpoint ({type(err).__name__}: {err}); rerun with --force") from err
+    return module.eval()
+
+
+def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = True) -> list[Path]:
+    """Write an SB3-loadable agent per task of a finished fit to RUN/hyperfit/FIT/agents/TASK; returns them."""
+    from vcrl.ppo import load_snapshot, save_snapshot
+
+    run = Path(run)
+    directory = hyperfit_dir(run, obs, seed, regulariser)
+    flag = "" if regulariser else " --no-regulariser"
+    if not (directory / MANIFEST).is_file():
+        raise RunError(f"{run} has no hypernetwork fit for --obs {obs} --seed {seed}{flag} ({directory} is missing): "
+                       f"fit one with `vcrl hyperfit --run {run} --obs {obs} --seed {seed}{flag}` first")
+    manifest = read_manifest(directory)
+    if manifest.get("status") != "finished":
+        raise RunError(f"{directory} is not finished ({manifest.get('tasks_done', 0)} of {len(manifest['targets'])} tasks): "
+                       f"rerun `vcrl hyperfit --run {run} --obs {obs} --seed {seed}{flag}` to resume it")
+    module = load_hypernetwork(directory / CHECKPOINT)
+    out = []
+    for k, target in enumerate(manifest["targets"]):
+        source = run / target["snapshot"]
+        model = load_snapshot(source, device="cpu")
+        original = {name: p.detach().clone() for name, p in model.policy.named_parameters() if p.requires_grad}
+        generated = module.generate(k)
+        state = model.policy.state_dict()
+        state.update(generated)
+        model.policy.load_state_dict(state)
+        agent = directory / "agents" / target["task"]
+        shutil.rmtree(agent / "snapshots", ignore_errors=True)
+        source_manifest = read_manifest(agent_dir(run, target["task"], obs, target["seed"]))
+        write_json(agent / MANIFEST, {
+            "stage": "hyperfit-agent", "config": source_manifest["config"],
+            "regenerated": {"fit": directory.name, "obs": obs, "hyperfit_seed": seed, "regulariser": regulariser,
+                            "task": target["task"], "task_index": k, "source_agent": target["agent"],
+                            "source_snapshot": target["snapshot"], "step": target["step"],
+                            "weight_match": weight_match(generated, original)},
+            "versions": package_versions(), "written": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        save_snapshot(model, agent)
+        out.append(agent)
+    return out
