@@ -1,0 +1,236 @@
+"""`vcrl hyperfit` and its part of `vcrl eval`: regenerated agents match, the regulariser prevents drift,
+resume, bad input, the comparison figure and ratio tables.
+
+Agents are tiny PPO runs (one rollout of 4 instances); hypernetworks have 16-wide hidden layers
+(the study's 256 is checked by size) but the default schedule: 20 epochs of 25 full-batch steps per task.
+"""
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from vcrl.checkpoints import RunError, agent_dir, hyperfit_dir, snapshots
+from vcrl.evaluate import evaluate_run, evaluate_snapshot
+from vcrl.hyperfit import CHECKPOINT, LOSSES, TIMING_KEYS, HyperfitConfig, agent_weights, fit_hypernetwork, regenerate
+from vcrl.models.agent_hypernet import AgentHyperNet, weight_match
+from vcrl.models.policy import StudyActorCritic
+from vcrl.ppo import PPOConfig, train_ppo
+
+SMALL = {"hidden": (16, 16)}
+EPISODES = 4
+# tolerances of "regenerated = original": measured ~1e-7 relative, ~1e-6 absolute (float32 round-off)
+RELATIVE_TOLERANCE, ABSOLUTE_TOLERANCE, ACTION_TOLERANCE = 1e-4, 1e-3, 1e-4
+AGENTS = [("reaching", 0), ("reaching", 1), ("pushing", 2)]  # pushing's own seed: a different initialisation
+
+
+def _train(run):
+    for task, seed in AGENTS:
+        train_ppo(run, PPOConfig(task=task, steps=1_000, num_envs=4, snapshot_every=1_000, seed=seed, device="cpu"), progress=False)
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    """A run with agents, their evaluation, and a regularised and an unregularised fit, both regenerated."""
+    run = tmp_path_factory.mktemp("run")
+    _train(run)
+    evaluate_run(run, episodes=EPISODES, progress=False)
+    started = time.perf_counter()
+    fit_hypernetwork(run, HyperfitConfig(**SMALL), progress=False)
+    print(f"one small fit (2 tasks x 500 steps): {time.perf_counter() - started:.1f} s")
+    fit_hypernetwork(run, HyperfitConfig(**SMALL, regulariser=False), progress=False)
+    regenerate(run, "numeric", 0)
+    regenerate(run, "numeric", 0, regulariser=False)
+    return run
+
+
+def _weights_of(directory):
+    return agent_weights(snapshots(directory)[-1][1])
+
+
+def test_default_hypernetwork_has_the_study_size():
+    for width, outputs in ((32, 115_719), (1024, 369_671), (128, 140_295)):
+        policy = StudyActorCritic(gym.spaces.Box(-1, 1, (width,), np.float32), gym.spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3)
+        shapes = [(name, list(p.shape)) for name, p in policy.named_parameters()]
+        with torch.device("meta"):  # sizes without allocating the 95 M parameters
+            module = AgentHyperNet(shapes, ["reaching", "pushing"])
+        assert module.hnet.num_outputs == outputs
+        hidden = 32 * 256 + 256 + 256 * 256 + 256  # 32 -> 256 -> 256 (thesis Table 4.6)
+        assert sum(p.numel() for p in module.hnet.net.parameters()) == hidden + 257 * outputs
+        assert [tuple(e.shape) for e in module.hnet.embeddings] == [(32,), (32,)]
+    assert hidden + 257 * 369_671 == 95_079_687  # the ~95 M of the features agent
+    module = AgentHyperNet([(name, list(p.shape)) for name, p in policy.named_parameters()], ["reaching"])
+    policy.load_state_dict(module.generate("reaching"))  # every tensor of the real network, strictly
+
+
+def test_targets_are_the_best_final_agents_and_only_the_hypernetwork_is_stored(fitted):
+    run = fitted
+    rows = json.loads((run / "eval" / "ppo" / "ppo_eval.json").read_text())["snapshots"]
+    reaching = {r["seed"]: r["mean_distance_m"] for r in rows if r["task"] == "reaching" and r["step"] == 1_000}
+    manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
+    targets = {t["task"]: t for t in manifest["targets"]}
+    assert targets["reaching"]["seed"] == min(reaching, key=reaching.get) and targets["pushing"]["seed"] == 2
+    assert targets["reaching"]["snapshot"] == f"ppo/reaching-numeric-seed{targets['reaching']['seed']}/snapshots/step_000001000.zip"
+    assert manifest["status"] == "finished" and manifest["config"]["hidden"] == [16, 16]
+    ckpt = torch.load(hyperfit_dir(run, "numeric", 0) / CHECKPOINT, weights_only=False)
+    assert all(key.startswith("hnet.") for key in ckpt["state_dict"]) and "optimizer_states" not in ckpt
+    assert sum(v.numel() for v in ckpt["state_dict"].values()) == manifest["num_parameters"]
+    with open(hyperfit_dir(run, "numeric", 0) / LOSSES) as f:
+        losses = list(csv.DictReader(f))
+    assert len(losses) == 2 * 20 * 25 and {"task_loss", "regulariser", "lr"} <= set(losses[0])
+    assert float(losses[-1]["lr"]) == pytest.approx(3e-3 * 0.25**3)  # step decay 5 epochs x 0.25
+    assert float(losses[0]["regulariser"]) == 0 and float(losses[-1]["regulariser"]) >= 0
+    again = AgentHyperNet.load_from_checkpoint(hyperfit_dir(run, "numeric", 0) / CHECKPOINT, map_location="cpu")
+    assert again.tasks == ["reaching", "pushing"] and again.tasks_done == 2
+
+
+def test_regenerated_agents_match_their_originals_and_act_alike(fitted):
+    run = fitted
+    manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
+    observations = np.random.default_rng(0).uniform(-1, 1, (512, 32)).astype(np.float32)
+    for target in manifest["targets"]:
+        regenerated = hyperfit_dir(run, "numeric", 0) / "agents" / target["task"]
+        original_zip = run / target["snapshot"]
+        match = weight_match(_weights_of(regenerated), agent_weights(original_zip))
+        print(f"{target['task']}: relative error {match['relative_error']:.2e}, largest {match['max_abs_error']:.2e}")
+        assert match["relative_error"] < RELATIVE_TOLERANCE and match["max_abs_error"] < ABSOLUTE_TOLERANCE
+        mine = json.loads((regenerated / "manifest.json").read_text())
+        assert mine["config"] == json.loads((agent_dir(run, target["task"], "numeric", target["seed"]) / "manifest.json").read_text())["config"]
+        assert mine["regenerated"]["source_snapshot"] == target["snapshot"] and mine["regenerated"]["regulariser"] is True
+        a = PPO.load(snapshots(regenerated)[-1][1], device="cpu").predict(observations, deterministic=True)[0]
+        b = PPO.load(original_zip, device="cpu").predict(observations, deterministic=True)[0]
+        assert np.abs(a - b).max() < ACTION_TOLERANCE
+
+
+def test_regulariser_keeps_reaching_while_the_unregularised_fit_drifts(fitted):
+    run = fitted
+    manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
+    original = agent_weights(run / manifest["targets"][0]["snapshot"])
+    drift = {reg: weight_match(_weights_of(hyperfit_dir(run, "numeric", 0, reg) / "agents" / "reaching"), original)["relative_error"]
+             for reg in (True, False)}
+    ratio = drift[True] / drift[False]
+    print(f"reaching weights after fitting pushing: regularised {drift[True]:.2e}, unregularised {drift[False]:.2e}, ratio {ratio:.1e}")
+    assert ratio < 0.3 and drift[False] > 0.1
+    pushing = json.loads((hyperfit_dir(run, "numeric", 0, False) / "manifest.json").read_text())["match"][-1]
+    assert pushing["task"] == "pushing" and pushing["relative_error"] < RELATIVE_TOLERANCE  # the new task is learnt either way
+
+
+def test_bad_input_is_named_in_one_line(fitted, tmp_path):
+    run = fitted
+    with pytest.raises(RunError, match="no PPO agent for task reaching with --obs features"):
+        fit_hypernetwork(run, HyperfitConfig(obs="features", **SMALL), progress=False)
+    with pytest.raises(RunError, match="unknown task 'stacking'"):
+        fit_hypernetwork(run, HyperfitConfig(tasks=["reaching", "stacking"], **SMALL), progress=False)
+    with pytest.raises(RunError, match="another configuration"):
+        fit_hypernetwork(run, HyperfitConfig(hidden=(8, 8)), progress=False)
+    with pytest.raises(RunError, match="no hypernetwork fit for --obs numeric --seed 3.*fit one with `vcrl hyperfit"):
+        regenerate(run, "numeric", 3)
+
+    copy = tmp_path / "run"
+    shutil.copytree(run / "ppo", copy / "ppo")
+    with pytest.raises(RunError, match=f"{copy} has no evaluation .*run `vcrl eval --run {copy}` first"):
+        fit_hypernetwork(copy, HyperfitConfig(**SMALL), progress=False)
+    shutil.copytree(run / "eval" / "ppo", copy / "eval" / "ppo")
+    pushing = agent_dir(copy, "pushing", "numeric", 2)
+    wide = PPO(StudyActorCritic, _WideEnv(), n_steps=8, batch_size=8, device="cpu")
+    wide.save(snapshots(pushing)[-1][1])
+    with pytest.raises(RunError, match="has observation width 40, but the numeric agent of reaching has width 32: .*must share shapes"):
+        fit_hypernetwork(copy, HyperfitConfig(**SMALL), progress=False)
+    shutil.copy(snapshots(pushing)[-1][1], pushing / "snapshots" / "step_000002000.zip")
+    with pytest.raises(RunError, match="no score for the last snapshot of pushing-numeric-seed2: run `vcrl eval"):
+        fit_hypernetwork(copy, HyperfitConfig(**SMALL), progress=False)
+    assert not (copy / "hyperfit").exists()
+
+
+def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
+    run = fitted
+    shutil.copytree(run / "ppo", tmp_path / "ppo")
+    shutil.copytree(run / "eval" / "ppo", tmp_path / "eval" / "ppo")
+    args = [sys.executable, "-m", "vcrl.cli", "hyperfit", "--run", str(tmp_path), "--hidden", "16,16", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # the reference fit ran on one thread (train_ppo sets it)
+    directory = hyperfit_dir(tmp_path, "numeric", 0)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        if (directory / "manifest.json").is_file() and json.loads((directory / "manifest.json").read_text())["tasks_done"] == 1:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["status"] == "running" and manifest["tasks_done"] == 1  # killed inside pushing
+    refused = subprocess.run([*args, "--regenerate"], capture_output=True, text=True, env=env)
+    assert refused.returncode == 2 and refused.stderr.strip().count("\n") == 0
+    assert refused.stderr.startswith("error: ") and "is not finished (1 of 2 tasks)" in refused.stderr
+
+    done = subprocess.run(args, capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert "reaching: regenerates reaching-numeric-seed" in done.stdout
+    reference = hyperfit_dir(run, "numeric", 0)
+    assert (directory / LOSSES).read_text() == (reference / LOSSES).read_text()
+    mine, theirs = (json.loads((d / "manifest.json").read_text()) for d in (directory, reference))
+    assert set(mine["timings"]) == set(TIMING_KEYS) and set(mine["timings"]["fit_seconds"]) == {"reaching", "pushing"}
+    assert {k: v for k, v in mine.items() if k != "timings"} == {k: v for k, v in theirs.items() if k != "timings"}
+    a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert sorted(p.name for p in directory.iterdir()) == [CHECKPOINT, LOSSES, "manifest.json"]
+
+
+def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
+    run = fitted
+    report = evaluate_run(run, episodes=EPISODES, progress=False)
+    out = run / "eval"
+    assert (out / "comparison.png").stat().st_size > 10_000
+    assert (out / "ppo" / "learning_curves.png").is_file() and (out / "ppo" / "table.md").is_file()  # as before
+    hyper = {(r["task"], r["kind"]): r for r in report["hypernetwork"]}
+    assert set(hyper) == {(t, k) for t in ("reaching", "pushing") for k in ("hypernetwork", "hypernetwork-noreg")}
+    directory = hyperfit_dir(run, "numeric", 0) / "agents" / "reaching"
+    config = json.loads((directory / "manifest.json").read_text())["config"]
+    direct = evaluate_snapshot(run, config, snapshots(directory)[-1][1], EPISODES)
+    assert hyper[("reaching", "hypernetwork")]["mean_distance_m"] == direct.mean_distance_m
+    # the regenerated agent acts like its source, so it scores like it
+    source = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())["targets"][0]
+    assert direct.mean_distance_m == pytest.approx(source["mean_distance_m"], abs=1e-3)
+
+    final = {r["task"]: r for r in report["final"]}
+    ratios = report["ratios"]["reaching"]
+    assert ratios["agents"] == ["numeric", "numeric hypernetwork", "numeric hypernetwork-noreg"]
+    baseline, hypernet = final["reaching"]["mean_distance_m"], hyper[("reaching", "hypernetwork")]["mean_distance_m"]
+    assert ratios["matrix"][0][1] == pytest.approx(hypernet / baseline) and ratios["matrix"][1][0] == pytest.approx(baseline / hypernet)
+    assert np.allclose(np.diag(ratios["matrix"]), 1.0)
+    with open(out / "ratios_reaching.csv") as f:
+        rows = {r["agent"]: r for r in csv.DictReader(f)}
+    assert float(rows["numeric"]["ratio_vs_numeric_hypernetwork"]) == pytest.approx(hypernet / baseline)
+    assert float(rows["numeric"]["mean_distance_m"]) == pytest.approx(baseline) and rows["numeric"]["seeds"] == "2"
+    markdown = (out / "ratios.md").read_text()
+    assert "## reaching" in markdown and "## pushing" in markdown
+    assert f"| numeric | 2 | {baseline:.3f} ± {final['reaching']['std_distance_m']:.3f} | 100.0% | {100 * hypernet / baseline:.1f}% |" in markdown
+    kinds = {(g["task"], g["kind"]) for g in report["comparison"]}
+    assert ("pushing", "baseline") in kinds and ("pushing", "hypernetwork") in kinds
+    assert json.loads((out / "ppo" / "ppo_eval.json").read_text())["ratios"] == report["ratios"]
+    with open(out / "hyperfit_eval.csv") as f:
+        assert len(list(csv.DictReader(f))) == 4
+
+
+class _WideEnv(gym.Env):
+    """A stand-in with 40-entry observations, only to build a snapshot of the wrong width."""
+
+    observation_space = gym.spaces.Box(-1, 1, (40,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(40, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(40, np.float32), 0.0, False, False, {}
