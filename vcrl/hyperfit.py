@@ -197,6 +197,7 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
         rows = [r for r in _read_losses(directory / LOSSES) if r["task_index"] < module.tasks_done]
         manifest = read_manifest(directory)
         manifest["match"] = [m for m in manifest.get("match", []) if m["after_task_index"] < module.tasks_done]
+        manifest["tasks_done"] = module.tasks_done
     else:
         pl.seed_everything(config.seed, verbose=False)
         module = AgentHyperNet(param_shapes, config.tasks, config.hidden, config.embedding_dim, regulariser=config.regulariser,
@@ -226,13 +227,18 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
         for t in range(k + 1):  # how well every task fitted so far is regenerated now
             manifest["match"].append({"after_task_index": k, "after_task": task, "task": config.tasks[t],
                                       **weight_match(module.generate(t), weights[t])})
-        write_csv(directory / LOSSES, rows)  # before the checkpoint: a resume drops rows of unfinished tasks
+        manifest["timings"]["fit_seconds"][task] = seconds
+        manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
+        # losses and match rows go first: a resume keeps those of the tasks the checkpoint has done, drops the rest
+        write_csv(directory / LOSSES, rows)
+        write_json(directory / MANIFEST, manifest)
         with atomic_path(ckpt) as tmp:
             trainer.save_checkpoint(tmp, weights_only=True)  # each task starts a fresh optimizer
         manifest["tasks_done"] = k + 1
-        manifest["timings"]["fit_seconds"][task] = seconds
-        manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
         write_json(directory / MANIFEST, manifest)
+        # the module still references this Trainer: free Adam's moments (2x the hypernetwork, 760 MB at the
+        # features size) before the next task allocates its own (measured peak 3.0 -> 2.3 GB)
+        trainer.strategy.optimizers, trainer.strategy.lr_scheduler_configs = [], []
     manifest.update(status="finished")
     manifest["timings"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     write_json(directory / MANIFEST, manifest)
