@@ -22,7 +22,15 @@ from stable_baselines3 import PPO
 
 from vcrl.checkpoints import RunError, agent_dir, hyperfit_dir, snapshots
 from vcrl.evaluate import evaluate_run, evaluate_snapshot
-from vcrl.hyperfit import CHECKPOINT, LOSSES, TIMING_KEYS, HyperfitConfig, agent_weights, fit_hypernetwork, regenerate
+from vcrl.hyperfit import (
+    CHECKPOINT,
+    LOSSES,
+    TIMING_KEYS,
+    HyperfitConfig,
+    agent_weights,
+    fit_hypernetwork,
+    regenerate,
+)
 from vcrl.models.agent_hypernet import AgentHyperNet, weight_match
 from vcrl.models.policy import StudyActorCritic
 from vcrl.ppo import PPOConfig, train_ppo
@@ -170,11 +178,11 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
     proc.wait()
     manifest = json.loads((directory / "manifest.json").read_text())
     assert manifest["status"] == "running" and manifest["tasks_done"] == 1  # killed inside pushing
-    refused = subprocess.run([*args, "--regenerate"], capture_output=True, text=True, env=env)
+    refused = subprocess.run([*args, "--regenerate"], check=False, capture_output=True, text=True, env=env)
     assert refused.returncode == 2 and refused.stderr.strip().count("\n") == 0
     assert refused.stderr.startswith("error: ") and "is not finished (1 of 2 tasks)" in refused.stderr
 
-    done = subprocess.run(args, capture_output=True, text=True, env=env)
+    done = subprocess.run(args, check=False, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     assert "reaching: regenerates reaching-numeric-seed" in done.stdout
     reference = hyperfit_dir(run, "numeric", 0)

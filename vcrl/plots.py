@@ -109,13 +109,13 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> None:
     width = 0.8 / len(kinds)
     for ax, task in zip(axes[0], tasks):
         inputs = list(dict.fromkeys(g["obs"] for g in groups if g["task"] == task))
-        floor = report["random"][task]["mean_distance_m"]
+        floor = report["random"].get(task, {}).get("mean_distance_m")
         for i, kind in enumerate(kinds):
             x, mean, std = [], [], []
             for j, obs in enumerate(inputs):
                 found = [g for g in groups if g["task"] == task and g["obs"] == obs and g["kind"] == kind]
                 if kind == "random":
-                    found = [{"mean_distance_m": floor, "std_distance_m": 0.0}]
+                    found = [{"mean_distance_m": floor, "std_distance_m": 0.0}] if floor is not None else []
                 if found:
                     x.append(j + (i - (len(kinds) - 1) / 2) * width)
                     mean.append(found[0]["mean_distance_m"])

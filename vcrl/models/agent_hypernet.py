@@ -94,7 +94,8 @@ class AgentHyperNet(pl.LightningModule):
             embedding.requires_grad_(j == k)  # earlier embeddings stay as they were learnt
         self.target = self.flatten(target).to(self.device)
         earlier = list(range(k)) if self.hparams.regulariser else []
-        self.frozen = self.hnet.flat_tasks(earlier).detach().clone() if earlier else None
+        with torch.no_grad():
+            self.frozen = self.hnet.flat_tasks(earlier).clone() if earlier else None
 
     def finish_task(self) -> None:
         self.tasks_done = self.current + 1
