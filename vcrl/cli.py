@@ -249,7 +249,11 @@ def run() -> None:
     from vcrl.envs.robot import VulkanUnavailableError
 
     try:
-        main(standalone_mode=True)
+        code = main(standalone_mode=False)  # click's own mode would turn Ctrl-C into "Aborted!" and exit 1
+        sys.exit(code if isinstance(code, int) else 0)
+    except click.ClickException as err:  # usage errors: click's message and exit code
+        err.show()
+        sys.exit(err.exit_code)
     except VulkanUnavailableError as err:
         click.echo(f"error: {err}", err=True)
         # SAPIEN's half-initialised renderer can crash in its destructors at interpreter
@@ -260,7 +264,7 @@ def run() -> None:
     except (ValueError, FileNotFoundError) as err:  # RunError is a ValueError
         click.echo(f"error: {err}", err=True)
         sys.exit(2)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, click.exceptions.Abort):
         click.echo("interrupted: what was finished is kept; run the same command again to continue", err=True)
         sys.exit(130)
     except OSError as err:

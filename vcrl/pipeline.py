@@ -60,15 +60,15 @@ SCALES = {
     "smoke": Scale(
         "smoke", "every stage on a few hundred points: a check that the pipeline runs (minutes on 2 cores)",
         seeds=1, numeric_steps=1_000, numeric_envs=4, numeric_snapshot_every=1_000,
-        record_points=1, record_envs=2, encode_epochs=1, encode_seeds=1,
+        record_points=1, record_envs=4, encode_epochs=1, encode_seeds=1,
         vision_obs=("csrl",), vision_steps=500, vision_envs=2, vision_snapshot_every=500,
         hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=2, eval_episodes=2, vision_eval_episodes=1),
     "demo": Scale(
         "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
         seeds=2, numeric_steps=100_000, numeric_envs=100, numeric_snapshot_every=25_000,
-        record_points=2_000, record_envs=8, encode_epochs=5, encode_seeds=1,
+        record_points=1_992, record_envs=8, encode_epochs=5, encode_seeds=1,
         vision_obs=("features", "srl", "csrl"), vision_steps=1_000, vision_envs=4, vision_snapshot_every=1_000,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=None, eval_episodes=20, vision_eval_episodes=2),
+        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, eval_episodes=20, vision_eval_episodes=2),
     "paper": Scale(
         "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
         "meant for a GPU machine"),
