@@ -55,8 +55,8 @@ def test_every_stage_left_its_artefacts(smoke_run):
     files = set(_files(run))
     for task in ("reaching", "pushing"):
         assert f"data/{task}/manifest.json" in files and f"data/{task}/shard_00000.h5" in files
-        assert f"ppo/{task}-numeric-seed0/step_000001000.zip" in files
-        assert f"ppo/{task}-csrl-seed0/step_000000500.zip" in files
+        assert f"ppo/{task}-numeric-seed0/snapshots/step_000001000.zip" in files
+        assert f"ppo/{task}-csrl-seed0/snapshots/step_000000500.zip" in files
         for mode in ("oracle", "forgetting", "csrl"):
             assert any(f.startswith(f"encode/{mode}-seed0/task-") and f.endswith(f"-{task}.ckpt") for f in files)
     for name in ("eval/ppo/ppo_eval.json", "eval/ppo/table.md", "eval/ppo/learning_curves.png", "encode/forgetting.png",

@@ -55,6 +55,14 @@ def forgetting_summary(run: Path) -> list[dict]:
     return out
 
 
+def _nested(markdown: str) -> str:
+    """A stage's markdown file inside the report: its title dropped, its headings one level down."""
+    lines = markdown.strip().splitlines()
+    if lines and lines[0].startswith("# "):
+        lines = lines[1:]
+    return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip()
+
+
 def report_markdown(run: str | Path) -> str:
     """The report of ``run`` as markdown (images as paths relative to the run directory)."""
     run = Path(run)
@@ -79,7 +87,7 @@ def report_markdown(run: str | Path) -> str:
     if comparison or (run / "eval" / "comparison.png").is_file():
         parts.append("## Results: hypernetwork continual RL (thesis 5.3, Tables 5.1 and 5.2)")
         for p in comparison:
-            parts.append((run / p).read_text().strip())
+            parts.append(_nested((run / p).read_text()))
         parts.append(_image(run, "eval/comparison.png", "baseline vs hypernetwork vs random") or "")
 
     summary = forgetting_summary(run)
@@ -103,7 +111,8 @@ def report_markdown(run: str | Path) -> str:
     parts.append("## Timings")
     from vcrl.pipeline import STAGES
 
-    stages = {name: pipeline["stages"][name] for name in STAGES if name in pipeline.get("stages", {})}
+    # the report stage itself is still running while it writes this
+    stages = {name: pipeline["stages"][name] for name in STAGES[:-1] if name in pipeline.get("stages", {})}
     parts.append(_table(["stage", "status", "seconds"], [[k, v["status"], f"{v['seconds']:.0f}"] for k, v in stages.items()]
                         + [["total", "", f"{sum(v['seconds'] for v in stages.values()):.0f}"]]))
     if (run / "run.rrd").is_file():
