@@ -26,7 +26,9 @@ def smoke_run(tmp_path_factory):
     """A smoke run killed while its record stage runs, then started again to the end."""
     run = tmp_path_factory.mktemp("smoke") / "run"
     args = VCRL + ["run", "--scale", "smoke", "--run", str(run), "--quiet"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a shell's background jobs inherit SIGINT ignored: give the run the default, as in a terminal
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     marker = run / "data" / "reaching" / "manifest.json"
     deadline = time.time() + 600
     while not marker.is_file() and time.time() < deadline:
@@ -62,7 +64,9 @@ def test_every_stage_left_its_artefacts(smoke_run):
     for name in ("eval/ppo/ppo_eval.json", "eval/ppo/table.md", "eval/ppo/learning_curves.png", "encode/forgetting.png",
                  "encode/probe_errors.csv", "report.md", "report.html", "run.rrd"):
         assert name in files, name
-    assert any(f.startswith("hyperfit/numeric-seed0/") for f in files) and any(f.startswith("hyperfit/csrl-seed0/") for f in files)
+    for task in ("reaching", "pushing"):
+        assert any(f.startswith(f"hyperfit/csrl-seed0/agents/{task}/snapshots/") for f in files)
+    assert "hyperfit/csrl-seed0/hypernet.ckpt" in files and "eval/ratios.md" in files
 
 
 def test_report_holds_every_table_and_plot_and_no_placeholder(smoke_run):

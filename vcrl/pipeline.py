@@ -38,7 +38,8 @@ class Scale:
     name: str
     description: str
     tasks: tuple[str, ...] = ("reaching", "pushing")
-    seeds: int = 1  # PPO seeds per task and input
+    seeds: int = 5  # PPO seeds per task for numeric agents
+    vision_seeds: int = 5  # PPO seeds per task for each image-based input
     numeric_steps: int = 1_000_000
     numeric_envs: int = 100
     numeric_snapshot_every: int = 100_000
@@ -54,21 +55,23 @@ class Scale:
     hyperfit_epochs: int | None = None  # per task; None: the hyperfit stage's default
     eval_episodes: int = 100
     vision_eval_episodes: int = 100
+    vision_eval_final_only: bool = False  # image-based agents: score only the final snapshot
 
 
 SCALES = {
     "smoke": Scale(
         "smoke", "every stage on a few hundred points: a check that the pipeline runs (minutes on 2 cores)",
-        seeds=1, numeric_steps=1_000, numeric_envs=4, numeric_snapshot_every=1_000,
+        seeds=1, vision_seeds=1, numeric_steps=1_000, numeric_envs=4, numeric_snapshot_every=1_000,
         record_points=1, record_envs=4, encode_epochs=1, encode_seeds=1,
         vision_obs=("csrl",), vision_steps=500, vision_envs=2, vision_snapshot_every=500,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=2, eval_episodes=2, vision_eval_episodes=1),
+        hyperfit_obs=("csrl",), hyperfit_epochs=2, eval_episodes=2, vision_eval_episodes=1),
     "demo": Scale(
         "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
-        seeds=2, numeric_steps=100_000, numeric_envs=100, numeric_snapshot_every=25_000,
+        seeds=2, vision_seeds=1, numeric_steps=100_000, numeric_envs=100, numeric_snapshot_every=25_000,
         record_points=1_992, record_envs=8, encode_epochs=5, encode_seeds=1,
         vision_obs=("features", "srl", "csrl"), vision_steps=1_000, vision_envs=4, vision_snapshot_every=1_000,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, eval_episodes=20, vision_eval_episodes=2),
+        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, eval_episodes=20, vision_eval_episodes=2,
+        vision_eval_final_only=True),
     "paper": Scale(
         "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
         "meant for a GPU machine"),
@@ -86,20 +89,20 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
     n_tasks = len(scale.tasks)
     numeric = n_tasks * scale.seeds * scale.numeric_steps / NUMERIC_STEPS_PER_S_CPU
     record = n_tasks * scale.record_points / frames
-    vision = n_tasks * scale.seeds * len(scale.vision_obs) * scale.vision_steps / frames
+    vision = n_tasks * scale.vision_seeds * len(scale.vision_obs) * scale.vision_steps / frames
     snapshots = scale.vision_steps // scale.vision_snapshot_every + 1
-    evaluation = n_tasks * scale.seeds * len(scale.vision_obs) * snapshots * scale.vision_eval_episodes * 250 / frames
+    evaluation = n_tasks * scale.vision_seeds * len(scale.vision_obs) * snapshots * scale.vision_eval_episodes * 250 / frames
     return {"ppo-numeric": numeric / 3600, "record": record / 3600, "ppo-vision": vision / 3600, "eval": evaluation / 3600}
 
 
 # --- the stages ---------------------------------------------------------------------------
-def _ppo_agents(run: Path, scale: Scale, obs_list, steps, envs, every, device, progress) -> None:
+def _ppo_agents(run: Path, scale: Scale, obs_list, steps, envs, every, device, progress, seeds: int) -> None:
     from vcrl.checkpoints import MANIFEST, agent_dir
     from vcrl.ppo import PPOConfig, train_ppo
 
     for obs in obs_list:
         for task in scale.tasks:
-            for seed in range(scale.seeds):
+            for seed in range(seeds):
                 config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=envs, seed=seed, snapshot_every=every, device=device,
                                    encoder_seed=seed % scale.encode_seeds)
                 manifest = agent_dir(run, task, obs, seed) / MANIFEST
@@ -110,7 +113,8 @@ def _ppo_agents(run: Path, scale: Scale, obs_list, steps, envs, every, device, p
 
 
 def stage_ppo_numeric(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    _ppo_agents(run, scale, ["numeric"], scale.numeric_steps, scale.numeric_envs, scale.numeric_snapshot_every, device, progress)
+    _ppo_agents(run, scale, ["numeric"], scale.numeric_steps, scale.numeric_envs, scale.numeric_snapshot_every, device, progress,
+                scale.seeds)
 
 
 def stage_record(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
@@ -136,7 +140,8 @@ def stage_encode(run: Path, scale: Scale, device: str, progress: bool, rerun: Re
 
 
 def stage_ppo_vision(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    _ppo_agents(run, scale, scale.vision_obs, scale.vision_steps, scale.vision_envs, scale.vision_snapshot_every, device, progress)
+    _ppo_agents(run, scale, scale.vision_obs, scale.vision_steps, scale.vision_envs, scale.vision_snapshot_every, device, progress,
+                scale.vision_seeds)
 
 
 def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
@@ -144,7 +149,8 @@ def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: 
     from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork, regenerate
 
     # hyperfit picks the best agent per task by its evaluation
-    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes)
+    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes,
+                 vision_final_only=scale.vision_eval_final_only)
     for obs in scale.hyperfit_obs:
         config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), device=device)
         if scale.hyperfit_epochs is not None:
@@ -156,7 +162,8 @@ def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: 
 def stage_eval(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
     from vcrl.evaluate import evaluate_run
 
-    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes)
+    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes,
+                 vision_final_only=scale.vision_eval_final_only)
 
 
 def stage_rerun(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
