@@ -118,3 +118,24 @@ def test_a_run_of_another_scale_or_version_is_refused(smoke_run, tmp_path):
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
     proc = subprocess.run(VCRL + ["run", "--scale", "huge", "--run", str(tmp_path / "x")], capture_output=True, text=True)
     assert proc.returncode == 2 and "'huge' is not one of" in proc.stderr
+
+
+def test_a_full_disk_keeps_the_last_good_file_and_names_the_problem(smoke_run, monkeypatch, capsys):
+    """A write that fails with ENOSPC (a temporary file on /dev/full) leaves the previous report in
+    place, no partial file behind, and a one-line error."""
+    import os
+
+    from vcrl import cli
+
+    run = smoke_run[0]
+    before = (run / "report.md").read_text()
+    partial = run / f".report.md.partial-{os.getpid()}.md"  # atomic_path's temporary name in this process
+    partial.symlink_to("/dev/full")
+    monkeypatch.setattr(sys, "argv", ["vcrl", "report", str(run)])
+    with pytest.raises(SystemExit) as exit_:
+        cli.run(hard_exit=False)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: no room to write (No space left on device")
+    assert "run the same command again" in err[0]
+    assert (run / "report.md").read_text() == before and not partial.exists() and not partial.is_symlink()

@@ -244,9 +244,24 @@ def report(run_dir) -> None:
     click.echo(f"report: {md_path}  and  {html_path}")
 
 
-def run() -> None:
-    """Entry point that turns known user errors into one-line messages."""
+def run(hard_exit: bool = True) -> None:
+    """Entry point that turns known user errors and Ctrl-C into one-line messages.
+
+    After an error, SAPIEN scenes may still be referenced by the traceback, and SAPIEN's
+    renderer can crash in its destructors at interpreter shutdown (seen after Ctrl-C and a
+    missing Vulkan driver). Every write is atomic and its ``finally`` blocks have run by
+    then, so ``hard_exit`` leaves with ``os._exit`` instead; tests that call this in-process
+    pass False.
+    """
     from vcrl.envs.robot import VulkanUnavailableError
+
+    def leave(code: int, message: str) -> None:
+        click.echo(message, err=True)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        if hard_exit:
+            os._exit(code)
+        sys.exit(code)
 
     try:
         code = main(standalone_mode=False)  # click's own mode would turn Ctrl-C into "Aborted!" and exit 1
@@ -254,25 +269,15 @@ def run() -> None:
     except click.ClickException as err:  # usage errors: click's message and exit code
         err.show()
         sys.exit(err.exit_code)
-    except VulkanUnavailableError as err:
-        click.echo(f"error: {err}", err=True)
-        # SAPIEN's half-initialised renderer can crash in its destructors at interpreter
-        # shutdown; nothing was written yet, so leave without running them.
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(2)
-    except (ValueError, FileNotFoundError) as err:  # RunError is a ValueError
-        click.echo(f"error: {err}", err=True)
-        sys.exit(2)
+    except (VulkanUnavailableError, ValueError, FileNotFoundError) as err:  # RunError is a ValueError
+        leave(2, f"error: {err}")
     except (KeyboardInterrupt, click.exceptions.Abort):
-        click.echo("interrupted: what was finished is kept; run the same command again to continue", err=True)
-        sys.exit(130)
+        leave(130, "interrupted: what was finished is kept; run the same command again to continue")
     except OSError as err:
-        if err.errno != errno.ENOSPC:
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
             raise
-        click.echo(f"error: the disk is full ({err.filename or err}); nothing half-written counts as finished: "
-                   "free some space and run the same command again to continue", err=True)
-        sys.exit(2)
+        leave(2, f"error: no room to write ({err.strerror}: {err.filename or 'a file'}); nothing half-written counts "
+                 "as finished: free some space and run the same command again (with --resume where the stage has it)")
 
 
 if __name__ == "__main__":

@@ -81,6 +81,8 @@ SCALES = {
 NUMERIC_STEPS_PER_S_CPU = 3_100
 IMAGE_FRAMES_PER_S_CPU = 40
 IMAGE_FRAMES_PER_S_GPU = 1_500  # assumption for one modern GPU (rendering + fp16 backbone); not measured here
+CSRL_STEP_S = {"cpu": 1.9, "gpu": 0.05}  # full-size CSRL step with look-ahead (benchmarks/srl_throughput.py; GPU assumed)
+HYPERFIT_STEP_S = {"cpu": 0.45, "gpu": 0.02}  # features-size agent hypernetwork step (README; GPU assumed)
 
 
 def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
@@ -92,7 +94,12 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
     vision = n_tasks * scale.vision_seeds * len(scale.vision_obs) * scale.vision_steps / frames
     snapshots = scale.vision_steps // scale.vision_snapshot_every + 1
     evaluation = n_tasks * scale.vision_seeds * len(scale.vision_obs) * snapshots * scale.vision_eval_episodes * 250 / frames
-    return {"ppo-numeric": numeric / 3600, "record": record / 3600, "ppo-vision": vision / 3600, "eval": evaluation / 3600}
+    kind = "gpu" if gpu else "cpu"
+    train_points = scale.record_points * 0.8
+    encode = n_tasks * scale.encode_seeds * scale.encode_epochs * (train_points / 256) * CSRL_STEP_S[kind]
+    hyperfit = len(scale.hyperfit_obs) * n_tasks * (scale.hyperfit_epochs or 20) * 25 * HYPERFIT_STEP_S[kind]
+    return {"ppo-numeric": numeric / 3600, "record": record / 3600, "encode": encode / 3600, "ppo-vision": vision / 3600,
+            "hyperfit": hyperfit / 3600, "eval": evaluation / 3600}
 
 
 # --- the stages ---------------------------------------------------------------------------
