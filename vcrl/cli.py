@@ -88,13 +88,16 @@ def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, backb
 @click.option("--seed", type=int, default=None, help="Evaluation seed (default: the fixed vcrl evaluation seed, never a training seed).")
 @click.option("--task", "tasks", multiple=True, type=click.Choice(["reaching", "pushing"]), help="Only agents of this task (repeatable; default: all).")
 @click.option("--obs", "obs", multiple=True, help="Only agents with this input (repeatable; default: all).")
+@click.option("--vision-episodes", type=click.IntRange(min=1), default=None, help="Episodes per snapshot of image-based agents (default: --episodes); each of their steps renders and runs the backbone.")
+@click.option("--vision-final-only", is_flag=True, help="Score only the final snapshot of image-based agents.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def evaluate(run_dir, episodes, seed, tasks, obs, quiet) -> None:
+def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, quiet) -> None:
     """Score every snapshot of every agent: mean distance, success, return; random agent as the floor."""
     from vcrl.evaluate import EVAL_SEED, evaluate_run, final_table
 
     report = evaluate_run(run_dir, episodes, EVAL_SEED if seed is None else seed, progress=not quiet,
-                          tasks=list(tasks) or None, obs=list(obs) or None)
+                          tasks=list(tasks) or None, obs=list(obs) or None, vision_episodes=vision_episodes,
+                          vision_final_only=vision_final_only)
     click.echo(final_table(report))
     out = run_dir / "eval" / "ppo"
     click.echo(f"written: {out}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
