@@ -3,6 +3,7 @@
 from collections import Counter
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -40,3 +41,16 @@ def encoded(tmp_path_factory):
     out = train_encoders(run, ["oracle", "forgetting", "csrl"], TASKS, seeds=1, epochs=3, progress=False,
                          rerun=RerunSink("save", str(run / "encode.rrd")))
     return run, out
+
+
+class WideEnv(gym.Env):
+    """A stand-in with 40-entry observations, only to build a snapshot of the wrong width."""
+
+    observation_space = gym.spaces.Box(-1, 1, (40,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(40, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(40, np.float32), 0.0, False, False, {}

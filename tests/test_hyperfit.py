@@ -20,6 +20,7 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
+from tests.conftest import WideEnv
 from vcrl.checkpoints import RunError, agent_dir, hyperfit_dir, snapshots
 from vcrl.evaluate import evaluate_run, evaluate_snapshot
 from vcrl.hyperfit import (
@@ -150,7 +151,7 @@ def test_bad_input_is_named_in_one_line(fitted, tmp_path):
         fit_hypernetwork(copy, HyperfitConfig(**SMALL), progress=False)
     shutil.copytree(run / "eval" / "ppo", copy / "eval" / "ppo")
     pushing = agent_dir(copy, "pushing", "numeric", 2)
-    wide = PPO(StudyActorCritic, _WideEnv(), n_steps=8, batch_size=8, device="cpu")
+    wide = PPO(StudyActorCritic, WideEnv(), n_steps=8, batch_size=8, device="cpu")
     wide.save(snapshots(pushing)[-1][1])
     with pytest.raises(RunError, match="has observation width 40, but the numeric agent of reaching has width 32: .*must share shapes"):
         fit_hypernetwork(copy, HyperfitConfig(**SMALL), progress=False)
@@ -229,16 +230,3 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
     assert json.loads((out / "ppo" / "ppo_eval.json").read_text())["ratios"] == report["ratios"]
     with open(out / "hyperfit_eval.csv") as f:
         assert len(list(csv.DictReader(f))) == 4
-
-
-class _WideEnv(gym.Env):
-    """A stand-in with 40-entry observations, only to build a snapshot of the wrong width."""
-
-    observation_space = gym.spaces.Box(-1, 1, (40,), np.float32)
-    action_space = gym.spaces.Box(-1, 1, (3,), np.float32)
-
-    def reset(self, *, seed=None, options=None):
-        return np.zeros(40, np.float32), {}
-
-    def step(self, action):
-        return np.zeros(40, np.float32), 0.0, False, False, {}

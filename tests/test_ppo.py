@@ -15,6 +15,7 @@ import torch
 from click.testing import CliRunner
 from stable_baselines3 import PPO
 
+from tests.conftest import WideEnv
 from vcrl.checkpoints import RunError, agent_dir, snapshots
 from vcrl.cli import main
 from vcrl.evaluate import evaluate_run
@@ -154,24 +155,11 @@ def test_eval_names_a_corrupt_or_foreign_snapshot(tiny_run, tmp_path):
         evaluate_run(copy, episodes=2, progress=False)
 
     foreign = snapshots(agent_dir(copy, "reaching", "numeric", 0))[2][1]
-    wide = PPO(StudyActorCritic, _FakeWideEnv(), n_steps=8, batch_size=8, device="cpu")
+    wide = PPO(StudyActorCritic, WideEnv(), n_steps=8, batch_size=8, device="cpu")
     wide.save(foreign)
     victim.unlink()
     with pytest.raises(RunError, match="expects observations of shape \\(40,\\).*belongs to another agent"):
         evaluate_run(copy, episodes=2, progress=False)
-
-
-class _FakeWideEnv(gym.Env):
-    """A stand-in with 40-entry observations, only to build a snapshot of the wrong width."""
-
-    observation_space = gym.spaces.Box(-1, 1, (40,), np.float32)
-    action_space = gym.spaces.Box(-1, 1, (3,), np.float32)
-
-    def reset(self, *, seed=None, options=None):
-        return np.zeros(40, np.float32), {}
-
-    def step(self, action):
-        return np.zeros(40, np.float32), 0.0, False, False, {}
 
 
 @pytest.mark.slow

@@ -71,15 +71,28 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def read_manifest(directory: str | os.PathLike) -> dict:
-    """The manifest of a stage directory; RunError if missing or unreadable."""
-    path = Path(directory) / MANIFEST
+def read_manifest(directory: str | os.PathLike, name: str = MANIFEST) -> dict:
+    """The manifest (``name``) of a stage or run directory; RunError if missing or unreadable."""
+    path = Path(directory) / name
     if not path.is_file():
-        raise RunError(f"{directory} is not a vcrl stage directory (no {MANIFEST})")
+        raise RunError(f"{directory} is not a vcrl stage directory (no {name})")
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise RunError(f"{path} is corrupt ({err.msg} at line {err.lineno}); delete that directory or rerun with --force") from err
+
+
+def load_module(module_class, path: str | os.PathLike, kind: str, train_with: str, unreadable_hint: str = ""):
+    """``module_class.load_from_checkpoint(path)`` on the CPU, in eval mode; a RunError naming the
+    file if it is missing (``train_with`` says which command makes it) or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"{kind} checkpoint {path} does not exist: {train_with}")
+    try:
+        module = module_class.load_from_checkpoint(path, map_location="cpu")
+    except Exception as err:  # Lightning and torch raise many kinds for a foreign or truncated file
+        raise RunError(f"{path} is not a readable {kind} checkpoint ({type(err).__name__}: {err}){unreadable_hint}") from err
+    return module.eval()
 
 
 def agent_dir(run: str | os.PathLike, task: str, obs: str, seed: int) -> Path:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, atomic_path, package_versions, write_csv, write_json
+from vcrl.checkpoints import RunError, atomic_path, load_module, package_versions, write_csv, write_json
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.models.learners import MODES, SRLLearner
 from vcrl.models.priors import PairSampler
@@ -235,14 +235,7 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
 
 def load_learner(path: str | Path) -> SRLLearner:
     """An SRL learner from its checkpoint; RunError naming the file if it is not one."""
-    path = Path(path)
-    if not path.is_file():
-        raise RunError(f"SRL checkpoint {path} does not exist: train it with `vcrl encode`")
-    try:
-        learner = SRLLearner.load_from_checkpoint(path, map_location="cpu")
-    except Exception as err:
-        raise RunError(f"{path} is not a readable SRL checkpoint ({type(err).__name__}: {err})") from err
-    return learner.eval()
+    return load_module(SRLLearner, path, "SRL", "train it with `vcrl encode`")
 
 
 def load_encoder(path: str | Path):

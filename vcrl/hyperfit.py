@@ -36,6 +36,7 @@ from vcrl.checkpoints import (
     agent_dirs,
     atomic_path,
     hyperfit_dir,
+    load_module,
     package_versions,
     read_manifest,
     snapshot_path,
@@ -279,14 +280,7 @@ def _read_losses(path: Path) -> list[dict]:
 
 def load_hypernetwork(path: str | Path) -> AgentHyperNet:
     """A fitted hypernetwork from its checkpoint; RunError naming the file if it is not one."""
-    path = Path(path)
-    if not path.is_file():
-        raise RunError(f"hypernetwork checkpoint {path} does not exist: fit it with `vcrl hyperfit`")
-    try:
-        module = AgentHyperNet.load_from_checkpoint(path, map_location="cpu")
-    except Exception as err:
-        raise RunError(f"{path} is not a readable hypernetwork checkpoint ({type(err).__name__}: {err}); rerun with --force") from err
-    return module.eval()
+    return load_module(AgentHyperNet, path, "hypernetwork", "fit it with `vcrl hyperfit`", "; rerun with --force")
 
 
 def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = True) -> list[Path]:

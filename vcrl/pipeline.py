@@ -103,8 +103,15 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
 
 
 # --- the stages ---------------------------------------------------------------------------
+def _manifest_or_none(directory: Path) -> dict | None:
+    """A stage directory's manifest, or None where the stage has not started there."""
+    from vcrl.checkpoints import MANIFEST
+
+    return read_manifest(directory) if (directory / MANIFEST).is_file() else None
+
+
 def _ppo_agents(run: Path, scale: Scale, obs_list, steps, envs, every, device, progress, seeds: int) -> None:
-    from vcrl.checkpoints import MANIFEST, agent_dir
+    from vcrl.checkpoints import agent_dir
     from vcrl.ppo import PPOConfig, train_ppo
 
     for obs in obs_list:
@@ -112,11 +119,10 @@ def _ppo_agents(run: Path, scale: Scale, obs_list, steps, envs, every, device, p
             for seed in range(seeds):
                 config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=envs, seed=seed, snapshot_every=every, device=device,
                                    encoder_seed=seed % scale.encode_seeds)
-                manifest = agent_dir(run, task, obs, seed) / MANIFEST
-                state = read_manifest(manifest.parent)["status"] if manifest.is_file() else None
-                if state == "finished" and config.same_run_as(read_manifest(manifest.parent)["config"]):
+                manifest = _manifest_or_none(agent_dir(run, task, obs, seed))
+                if manifest is not None and manifest["status"] == "finished" and config.same_run_as(manifest["config"]):
                     continue
-                train_ppo(run, config, resume=state is not None, progress=progress)
+                train_ppo(run, config, resume=manifest is not None, progress=progress)
 
 
 def stage_ppo_numeric(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
@@ -132,12 +138,11 @@ def stage_record(run: Path, scale: Scale, device: str, progress: bool, rerun: Re
     for task in scale.tasks:
         policy = snapshots(agent_dir(run, task, "numeric", 0))[-1][1]
         config = RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs,
-                              device="cuda" if device == "cuda" else "cpu")
-        manifest = data_dir(run, task) / "manifest.json"
-        state = read_manifest(manifest.parent)["status"] if manifest.is_file() else None
-        if state == "finished":
+                              device=device)  # already resolved to cpu or cuda
+        manifest = _manifest_or_none(data_dir(run, task))
+        if manifest is not None and manifest["status"] == "finished":
             continue
-        record(run, config, resume=state is not None, progress=progress)
+        record(run, config, resume=manifest is not None, progress=progress)
 
 
 def stage_encode(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
@@ -207,7 +212,7 @@ def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: 
     device = resolve_device(device)
     path = run / PIPELINE_MANIFEST
     if path.is_file():
-        manifest = read_manifest_file(path)
+        manifest = read_manifest(run, PIPELINE_MANIFEST)
         problem = _mismatch(manifest, scale, vcrl.__version__)
         if problem and not force:
             raise RunError(f"{run} {problem}: use another --run directory, or --force to delete it and start over")
@@ -248,15 +253,6 @@ def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: 
         write_json(path, manifest)
         echo(f"[{name}] done in {manifest['stages'][name]['seconds']:.0f} s")
     return manifest
-
-
-def read_manifest_file(path: Path) -> dict:
-    import json
-
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise RunError(f"{path} is unreadable ({err}): delete the run directory or pass --force") from err
 
 
 def _mismatch(manifest: dict, scale: Scale, version: str) -> str | None:

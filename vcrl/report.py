@@ -10,11 +10,10 @@ from __future__ import annotations
 import base64
 import csv
 import html
-import json
 import re
 from pathlib import Path
 
-from vcrl.checkpoints import RunError, atomic_path
+from vcrl.checkpoints import RunError, atomic_path, read_manifest
 
 
 def _table(header: list[str], rows: list[list]) -> str:
@@ -66,10 +65,11 @@ def _nested(markdown: str) -> str:
 def report_markdown(run: str | Path) -> str:
     """The report of ``run`` as markdown (images as paths relative to the run directory)."""
     run = Path(run)
-    path = run / "pipeline.json"
-    if not path.is_file():
-        raise RunError(f"{run} has no pipeline.json: it was not made by `vcrl run` (run `vcrl run --run {run}` first)")
-    pipeline = json.loads(path.read_text())
+    from vcrl.pipeline import PIPELINE_MANIFEST, STAGES
+
+    if not (run / PIPELINE_MANIFEST).is_file():
+        raise RunError(f"{run} has no {PIPELINE_MANIFEST}: it was not made by `vcrl run` (run `vcrl run --run {run}` first)")
+    pipeline = read_manifest(run, PIPELINE_MANIFEST)
     scale = pipeline["config"]
     parts = [f"# vcrl run report: {run.name}",
              f"Scale **{pipeline['scale']}**: {scale['description']}. Device: {pipeline.get('device', 'cpu')}; "
@@ -109,8 +109,6 @@ def report_markdown(run: str | Path) -> str:
 
     parts.append(_table(["setting", "value"], [[k, shown(v)] for k, v in scale.items() if k not in ("name", "description")]))
     parts.append("## Timings")
-    from vcrl.pipeline import STAGES
-
     # the report stage itself is still running while it writes this
     stages = {name: pipeline["stages"][name] for name in STAGES[:-1] if name in pipeline.get("stages", {})}
     parts.append(_table(["stage", "status", "seconds"], [[k, v["status"], f"{v['seconds']:.0f}"] for k, v in stages.items()]
