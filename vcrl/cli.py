@@ -238,6 +238,29 @@ def run_command(scale, run_dir, rerun_sink, device, force, quiet) -> None:
 
 
 @main.command()
+@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The sweep file (YAML): directory, scale, overrides, tasks, inputs, seeds, learners, encode_seeds, hyperfit, resources, retries; see docs/sweep.md.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True, help="local: each job in its own process on this machine; ray: each job a Ray task with its CPU/GPU resources.")
+@click.option("--address", default=None, help="Ray cluster to submit to (HOST:PORT, ray://HOST:PORT or auto); default: start a Ray instance on this machine.")
+@click.option("--cpus", type=click.IntRange(min=1), default=None, help="Cores the jobs may use at once on this machine (local executor, or the Ray instance it starts; default: all).")
+@click.option("--dir", "directory", type=click.Path(file_okay=False, path_type=Path), default=None, help="Directory of the sweep's results (default: the file's `directory`).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA for jobs given gpus in the file's resources, the CPU for the others.")
+@click.option("--force", is_flag=True, help="Delete a directory swept with other numbers or another vcrl version, and start over.")
+def sweep(config_path, executor, address, cpus, directory, device, force) -> None:
+    """Run a grid of stage jobs (tasks x inputs x seeds x learners), locally or on Ray.
+
+    Jobs wait for what they need (an srl agent for its encoder, hyperfit for an evaluation of
+    every agent); a failed or killed job is retried from its last checkpoint, and a finished one
+    is never run again, so running the same command after an interruption continues the sweep.
+    `vcrl eval --run DIR` and `vcrl report DIR` read its directory as a whole.
+    """
+    from vcrl.sweep import load_sweep, run_sweep
+
+    spec = load_sweep(config_path, directory)
+    run_sweep(spec, executor, address, cpus, device, force=force, echo=click.echo)
+    click.echo(f"report: {spec.directory / 'report.md'}  and  {spec.directory / 'report.html'}")
+
+
+@main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 def report(run_dir) -> None:
     """Rebuild RUN_DIR/report.md and report.html from what the stages wrote."""

@@ -159,18 +159,22 @@ def checkpoint_path(run: str | Path, mode: str, seed: int, k: int, task: str) ->
     return Path(run) / "encode" / f"{mode}-seed{seed}" / f"task-{k}-{task}.ckpt"
 
 
-def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: int = 1, epochs: int = EPOCHS,
+def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: int | list[int] = 1, epochs: int = EPOCHS,
                    backbone: str | None = None, progress: bool = True, force: bool = False,
-                   rerun: RerunSink = RerunSink("none")) -> Path:
-    """Train every learner of ``modes`` over ``tasks`` for ``seeds`` seeds; returns RUN/encode.
+                   rerun: RerunSink = RerunSink("none"), summary: bool = True) -> Path:
+    """Train every learner of ``modes`` over ``tasks`` for ``seeds`` seeds (a count, or the seeds
+    themselves); returns RUN/encode.
 
-    Probe errors, latents and loss terms stream to ``rerun`` at every probe evaluation.
+    Probe errors, latents and loss terms stream to ``rerun`` at every probe evaluation. With
+    ``summary`` the probe curves of the trained learners (probe_errors.csv, forgetting.png) and
+    the stage manifest are written; a sweep trains learners in parallel without it, then once
+    with it over all of them (finished tasks are loaded, not trained again).
     """
     with open_recording(rerun, "vcrl-encode") as rec:
-        return _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec)
+        return _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec, summary)
 
 
-def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec) -> Path:
+def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec, summary=True) -> Path:
     import logging
     import warnings
 
@@ -194,8 +198,9 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
     out = Path(run) / "encode"
     rows: list[dict] = []
     started = time.perf_counter()
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
     for mode in modes:
-        for seed in range(seeds):
+        for seed in seed_list:
             pl.seed_everything(seed, verbose=False)
             learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info)
             rng = np.random.default_rng(seed)
@@ -226,6 +231,8 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                 write_json(rows_path, phase_rows)
                 shutil.rmtree(partial, ignore_errors=True)
                 rows += phase_rows
+    if not summary:
+        return out
     _write_probe_outputs(out, rows, tasks)
     write_json(out / "manifest.json", {"stage": "encode", "modes": modes, "tasks": tasks, "seeds": seeds, "epochs": epochs,
                                        "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),

@@ -110,39 +110,58 @@ def _manifest_or_none(directory: Path) -> dict | None:
     return read_manifest(directory) if (directory / MANIFEST).is_file() else None
 
 
-def _ppo_agents(run: Path, scale: Scale, obs_list, steps, envs, every, device, progress, seeds: int) -> None:
-    from vcrl.checkpoints import agent_dir
+def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device: str, progress: bool) -> dict:
+    """One PPO agent of ``scale``, trained, resumed from its last snapshot, or skipped when finished.
+
+    Returns what was done: ``{"resumed_from": steps or None, "skipped": bool}``.
+    """
+    from vcrl.checkpoints import agent_dir, snapshots
     from vcrl.ppo import PPOConfig, train_ppo
 
+    vision = obs != "numeric"
+    config = PPOConfig(task=task, obs=obs, steps=scale.vision_steps if vision else scale.numeric_steps,
+                       num_envs=scale.vision_envs if vision else scale.numeric_envs, seed=seed,
+                       snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
+                       device=device, encoder_seed=seed % scale.encode_seeds)
+    directory = agent_dir(run, task, obs, seed)
+    manifest = _manifest_or_none(directory)
+    if manifest is not None and manifest["status"] == "finished" and config.same_run_as(manifest["config"]):
+        return {"resumed_from": None, "skipped": True}
+    taken = snapshots(directory) if manifest is not None else []
+    # killed between its manifest and its first snapshot: nothing to resume, start over
+    train_ppo(run, config, resume=bool(taken), force=manifest is not None and not taken, progress=progress)
+    return {"resumed_from": taken[-1][0] if taken else None, "skipped": False}
+
+
+def _ppo_agents(run: Path, scale: Scale, obs_list, device, progress, seeds: int) -> None:
     for obs in obs_list:
         for task in scale.tasks:
             for seed in range(seeds):
-                config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=envs, seed=seed, snapshot_every=every, device=device,
-                                   encoder_seed=seed % scale.encode_seeds)
-                manifest = _manifest_or_none(agent_dir(run, task, obs, seed))
-                if manifest is not None and manifest["status"] == "finished" and config.same_run_as(manifest["config"]):
-                    continue
-                train_ppo(run, config, resume=manifest is not None, progress=progress)
+                train_agent(run, scale, task, obs, seed, device, progress)
 
 
 def stage_ppo_numeric(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    _ppo_agents(run, scale, ["numeric"], scale.numeric_steps, scale.numeric_envs, scale.numeric_snapshot_every, device, progress,
-                scale.seeds)
+    _ppo_agents(run, scale, ["numeric"], device, progress, scale.seeds)
 
 
-def stage_record(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+def record_task(run: Path, scale: Scale, task: str, device: str, progress: bool) -> None:
+    """The SRL dataset of ``task``, sampled from its numeric agent of seed 0 (resumed if interrupted)."""
     from vcrl.checkpoints import agent_dir, snapshots
     from vcrl.dataset import data_dir
     from vcrl.record import RecordConfig, record
 
+    policy = snapshots(agent_dir(run, task, "numeric", 0))[-1][1]
+    config = RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs,
+                          device=device)  # already resolved to cpu or cuda
+    manifest = _manifest_or_none(data_dir(run, task))
+    if manifest is not None and manifest["status"] == "finished":
+        return
+    record(run, config, resume=manifest is not None, progress=progress)
+
+
+def stage_record(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
     for task in scale.tasks:
-        policy = snapshots(agent_dir(run, task, "numeric", 0))[-1][1]
-        config = RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs,
-                              device=device)  # already resolved to cpu or cuda
-        manifest = _manifest_or_none(data_dir(run, task))
-        if manifest is not None and manifest["status"] == "finished":
-            continue
-        record(run, config, resume=manifest is not None, progress=progress)
+        record_task(run, scale, task, device, progress)
 
 
 def stage_encode(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
@@ -152,30 +171,36 @@ def stage_encode(run: Path, scale: Scale, device: str, progress: bool, rerun: Re
 
 
 def stage_ppo_vision(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    _ppo_agents(run, scale, scale.vision_obs, scale.vision_steps, scale.vision_envs, scale.vision_snapshot_every, device, progress,
-                scale.vision_seeds)
+    _ppo_agents(run, scale, scale.vision_obs, device, progress, scale.vision_seeds)
+
+
+def evaluate_scale(run: Path, scale: Scale, progress: bool) -> None:
+    """Score every agent and regenerated agent of ``run`` with ``scale``'s episode counts."""
+    from vcrl.evaluate import evaluate_run
+
+    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes,
+                 vision_final_only=scale.vision_eval_final_only)
+
+
+def fit_and_regenerate(run: Path, scale: Scale, obs: str, device: str, progress: bool) -> None:
+    """The agent hypernetwork of ``obs`` over ``scale``'s tasks (after an evaluation), and its regenerated agents."""
+    from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork, regenerate
+
+    config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), device=device)
+    if scale.hyperfit_epochs is not None:
+        config = replace(config, epochs=scale.hyperfit_epochs)
+    fit_hypernetwork(run, config, progress=progress)  # continues a fit interrupted between tasks
+    regenerate(run, obs)
 
 
 def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    from vcrl.evaluate import evaluate_run
-    from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork, regenerate
-
-    # hyperfit picks the best agent per task by its evaluation
-    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes,
-                 vision_final_only=scale.vision_eval_final_only)
+    evaluate_scale(run, scale, progress)  # hyperfit picks the best agent per task by its evaluation
     for obs in scale.hyperfit_obs:
-        config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), device=device)
-        if scale.hyperfit_epochs is not None:
-            config = replace(config, epochs=scale.hyperfit_epochs)
-        fit_hypernetwork(run, config, progress=progress)  # continues a fit interrupted between tasks
-        regenerate(run, obs)
+        fit_and_regenerate(run, scale, obs, device, progress)
 
 
 def stage_eval(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    from vcrl.evaluate import evaluate_run
-
-    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes,
-                 vision_final_only=scale.vision_eval_final_only)
+    evaluate_scale(run, scale, progress)
 
 
 def stage_rerun(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:

@@ -66,14 +66,22 @@ def report_markdown(run: str | Path) -> str:
     """The report of ``run`` as markdown (images as paths relative to the run directory)."""
     run = Path(run)
     from vcrl.pipeline import PIPELINE_MANIFEST, STAGES
+    from vcrl.sweep import SWEEP_MANIFEST
 
-    if not (run / PIPELINE_MANIFEST).is_file():
-        raise RunError(f"{run} has no {PIPELINE_MANIFEST}: it was not made by `vcrl run` (run `vcrl run --run {run}` first)")
-    pipeline = read_manifest(run, PIPELINE_MANIFEST)
+    names = [n for n in (PIPELINE_MANIFEST, SWEEP_MANIFEST) if (run / n).is_file()]
+    if not names:
+        raise RunError(f"{run} has neither {PIPELINE_MANIFEST} nor {SWEEP_MANIFEST}: it was not made by `vcrl run` or "
+                       f"`vcrl sweep` (run `vcrl run --run {run}` first)")
+    pipeline = read_manifest(run, names[0])
     scale = pipeline["config"]
-    parts = [f"# vcrl run report: {run.name}",
-             f"Scale **{pipeline['scale']}**: {scale['description']}. Device: {pipeline.get('device', 'cpu')}; "
-             f"vcrl {pipeline['vcrl_version']}."]
+    parts = [f"# vcrl {'sweep' if pipeline['stage'] == 'sweep' else 'run'} report: {run.name}",
+             (f"Scale **{pipeline['scale']}**: {scale['description']}. Device: {pipeline.get('device', 'cpu')}; "
+              f"vcrl {pipeline['vcrl_version']}.")]
+    if pipeline["stage"] == "sweep":
+        jobs = pipeline["jobs"]
+        parts.append(f"{len(jobs)} jobs on the {pipeline.get('executor', 'local')} executor "
+                     f"({sum(j['attempts'] > 1 for j in jobs.values())} of them retried); the timings below are summed "
+                     "over each stage's jobs, which ran side by side. Every job's status: `sweep.json`.")
 
     parts.append("## Results: PPO agents (thesis 5.1)")
     table = run / "eval" / "ppo" / "table.md"

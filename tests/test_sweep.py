@@ -1,0 +1,175 @@
+"""`vcrl sweep`: grid expansion, the local and Ray executors, retries of killed workers, bad sweep files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from vcrl.checkpoints import RunError, snapshots
+from vcrl.sweep import load_sweep, parse_sweep, run_sweep
+
+VCRL = [sys.executable, "-m", "vcrl.cli"]
+# 2 seeds x 2 input types at smoke scale, one task, with a hyperfit of the numeric agents
+SMALL = {"scale": "smoke", "tasks": ["reaching"], "inputs": ["numeric", "features"], "seeds": 2, "hyperfit": ["numeric"],
+         "overrides": {"numeric_steps": 6000, "numeric_snapshot_every": 1000, "vision_steps": 250, "vision_envs": 1,
+                       "vision_snapshot_every": 250, "vision_eval_final_only": True, "eval_episodes": 2}}
+VICTIM = "ppo-reaching-numeric-seed1"  # the job whose worker each sweep kills once it has a snapshot past the start
+
+
+def _sweep_killing_one_worker(config: Path, directory: Path, executor: str) -> tuple[subprocess.CompletedProcess, int]:
+    """Run `vcrl sweep`; SIGKILL the victim's worker after its first snapshot past step 0."""
+    args = VCRL + ["sweep", "--config", str(config), "--dir", str(directory), "--executor", executor, "--cpus", "2"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    marker = directory / "sweep" / "jobs" / f"{VICTIM}.json"
+    agent = directory / "ppo" / "reaching-numeric-seed1"
+    killed_at, deadline = -1, time.time() + 900
+    while proc.poll() is None and time.time() < deadline:
+        if killed_at < 0 and marker.is_file():
+            m = json.loads(marker.read_text())
+            taken = [step for step, _ in snapshots(agent)]
+            if m["status"] == "running" and m["attempt"] == 1 and taken and taken[-1] >= 1000:
+                os.kill(m["pid"], signal.SIGKILL)
+                killed_at = taken[-1]
+        time.sleep(0.02)
+    out, _ = proc.communicate(timeout=60)
+    return subprocess.CompletedProcess(args, proc.returncode, out), killed_at
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """The same small sweep run by the local executor and by a local Ray instance (2 CPUs), each losing a worker."""
+    root = tmp_path_factory.mktemp("sweep")
+    config = root / "sweep.yaml"
+    config.write_text(yaml.safe_dump({"directory": str(root / "unused"), **SMALL}))
+    results = {}
+    for executor in ("local", "ray"):
+        done, killed_at = _sweep_killing_one_worker(config, root / executor, executor)
+        assert done.returncode == 0, done.stdout[-3000:]
+        results[executor] = (root / executor, done.stdout, killed_at)
+    return config, results
+
+
+def _files(directory: Path) -> set[str]:
+    skip = ("sweep/logs/", "logs/")  # logs hold timings and pids
+    return {str(p.relative_to(directory)) for p in directory.rglob("*")
+            if p.is_file() and not any(part in str(p.relative_to(directory)) for part in skip)}
+
+
+def _scores(directory: Path) -> dict:
+    with open(directory / "eval" / "ppo" / "ppo_eval.csv", newline="") as f:
+        return {(r["agent"], r["step"]): r["mean_distance_m"] for r in csv.DictReader(f)}
+
+
+def test_local_and_ray_executors_produce_the_same_artefacts(swept):
+    _, results = swept
+    local, ray = results["local"][0], results["ray"][0]
+    assert _files(local) == _files(ray)
+    for agent in ("reaching-numeric-seed0", "reaching-numeric-seed1", "reaching-features-seed0", "reaching-features-seed1"):
+        assert [s for s, _ in snapshots(local / "ppo" / agent)] == [s for s, _ in snapshots(ray / "ppo" / agent)]
+    a, b = _scores(local), _scores(ray)
+    assert a.keys() == b.keys()
+    untouched = [k for k in a if not k[0].endswith("numeric-seed1")]  # the killed agent resumed at another point
+    assert len(untouched) >= 6 and all(a[k] == b[k] for k in untouched)  # same seeds, same numbers on both executors
+    for directory in (local, ray):
+        assert (directory / "hyperfit" / "numeric-seed0" / "agents" / "reaching").is_dir()
+        assert (directory / "eval" / "comparison.png").is_file()
+
+
+def test_a_killed_worker_is_retried_from_its_last_snapshot(swept):
+    _, results = swept
+    for executor, (directory, out, killed_at) in results.items():
+        assert killed_at >= 1000, f"{executor}: the victim was never caught running"
+        manifest = json.loads((directory / "sweep.json").read_text())
+        victim = manifest["jobs"][VICTIM]
+        assert victim["status"] == "finished" and victim["attempts"] == 2, (executor, victim)
+        assert victim["resumed_from"] >= killed_at  # continued from a snapshot, not from scratch
+        assert f"[{VICTIM}] failed" in out and "retrying" in out
+        assert all(j["status"] == "finished" for j in manifest["jobs"].values())
+        assert [s for s, _ in snapshots(directory / "ppo" / "reaching-numeric-seed1")][-1] == 6000
+        others = [j for k, j in manifest["jobs"].items() if k != VICTIM]
+        assert all(j["attempts"] == 1 for j in others)  # one process per job: no other job was hit
+
+
+def test_the_sweep_directory_reads_as_a_whole_and_finished_jobs_never_run_again(swept):
+    config, results = swept
+    directory = results["local"][0]
+    report = (directory / "report.md").read_text()
+    assert "sweep report" in report and "| reaching | numeric | 2 |" in report and "| reaching | features | 2 |" in report
+    assert " ± " in report  # mean ± std over the sweep's seeds
+    stamps = {p: p.stat().st_mtime_ns for p in (directory / "ppo").rglob("*.zip")}
+    lines: list[str] = []
+    manifest = run_sweep(load_sweep(config, directory), "local", cpus=2, echo=lines.append)
+    assert "8 finished before, 0 to run" in lines[0]
+    assert all(j["attempts"] == (2 if k == VICTIM else 1) for k, j in manifest["jobs"].items())
+    assert stamps == {p: p.stat().st_mtime_ns for p in (directory / "ppo").rglob("*.zip")}
+    rebuilt = subprocess.run(VCRL + ["report", str(directory)], check=False, capture_output=True, text=True)
+    assert rebuilt.returncode == 0 and (directory / "report.md").read_text() == report
+
+
+def test_jobs_wait_for_what_they_need():
+    sweep = parse_sweep({"directory": "x", "tasks": ["reaching", "pushing"], "inputs": ["numeric", "srl", "csrl"],
+                         "seeds": 2, "learners": ["oracle", "forgetting", "csrl"], "hyperfit": ["csrl"],
+                         "resources": {"encode": {"cpus": 2, "gpus": 1}}})
+    jobs = sweep.jobs()
+    order = list(jobs)
+    for job in jobs.values():  # every job comes after what it needs
+        assert all(order.index(d) < order.index(job.id) for d in job.deps), job
+    assert jobs["record-pushing"].deps == ("ppo-pushing-numeric-seed0",)
+    assert set(jobs["encode-forgetting-seed0"].deps) == {"record-reaching", "record-pushing"}
+    assert jobs["ppo-reaching-srl-seed1"].deps == ("encode-oracle-seed0",)  # encoder seed = seed mod encode_seeds
+    assert jobs["ppo-pushing-csrl-seed0"].deps == ("encode-csrl-seed0",)
+    assert set(jobs["eval-agents"].deps) == {j for j in jobs if j.startswith("ppo-")} and len(jobs["eval-agents"].deps) == 12
+    assert jobs["hyperfit-csrl"].deps == ("eval-agents",)
+    assert "hyperfit-csrl" in jobs["eval"].deps and set(jobs["report"].deps) == {"eval", "encode-summary"}
+    assert (jobs["encode-csrl-seed0"].cpus, jobs["encode-csrl-seed0"].gpus) == (2, 1)
+    assert (jobs["ppo-reaching-srl-seed0"].cpus, jobs["ppo-reaching-srl-seed0"].gpus) == (1, 0)
+
+
+@pytest.mark.parametrize("source, message", [
+    ({"inputs": ["numeric"], "seed": 3}, "unknown sweep key 'seed'"),
+    ({"inputs": ["pixels"]}, "unknown 'pixels'"),
+    ({"inputs": ["numeric", "srl"], "learners": ["csrl"]}, "input 'srl' observes through the 'oracle' learner"),
+    ({"inputs": ["features", "csrl"]}, "sampled from each task's numeric agent of seed 0"),
+    ({"inputs": ["numeric"], "seeds": [1, 2], "learners": ["oracle"]}, "add numeric to 'inputs' and seed 0"),
+    ({"inputs": ["numeric"], "hyperfit": ["features"]}, "hyperfit of 'features' needs 'features' agents"),
+    ({"overrides": {"numeric_step": 10}}, "unknown override 'numeric_step'"),
+    ({"overrides": {"seeds": 3}}, "override 'seeds' is part of the grid"),
+    ({"overrides": {"numeric_steps": -5}}, "overrides.numeric_steps' must be an integer >= 1"),
+    ({"resources": {"ppo": {"cpu": 1}}}, "resources.ppo takes cpus and gpus"),
+    ({"resources": {"train": {"cpus": 1}}}, "unknown job kind 'train'"),
+    ({"seeds": 0}, "'seeds' must be an integer >= 1"),
+    ({"scale": "huge"}, "unknown scale 'huge'"),
+])
+def test_bad_sweep_files_are_named(source, message):
+    with pytest.raises(RunError, match=message.replace("(", r"\(").replace("[", r"\[")):
+        parse_sweep({"directory": "x", **source})
+
+
+def test_bad_input_is_one_line_before_anything_starts(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("directory: out\ninputs: [numeric\n")
+    done = subprocess.run(VCRL + ["sweep", "--config", str(bad)], check=False, capture_output=True, text=True, cwd=tmp_path)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "is not valid YAML at line" in done.stderr
+    good = tmp_path / "good.yaml"
+    good.write_text(yaml.safe_dump({"directory": str(tmp_path / "out"), **SMALL}))
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    started = time.perf_counter()
+    done = subprocess.run(VCRL + ["sweep", "--config", str(good), "--executor", "ray", "--address", f"127.0.0.1:{port}"],
+                          check=False, capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert f"cannot reach the Ray cluster at 127.0.0.1:{port}" in done.stderr and "ray start --head" in done.stderr
+    assert time.perf_counter() - started < 60 and not (tmp_path / "out").exists()  # nothing started, nothing written
+    done = subprocess.run(VCRL + ["sweep", "--config", str(tmp_path / "missing.yaml")], check=False, capture_output=True, text=True)
+    assert done.returncode == 2 and "no sweep file" in done.stderr

@@ -1,0 +1,611 @@
+"""Experiment sweeps: ``vcrl sweep`` expands a grid into stage jobs and runs them locally or on Ray.
+
+A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers, and the grid::
+
+    directory: runs/sweep        # where every job writes (one run directory for the whole sweep)
+    scale: smoke                 # smoke | demo | paper: the base numbers (vcrl/pipeline.py SCALES)
+    overrides: {numeric_steps: 20000, eval_episodes: 10}   # any number of the scale
+    tasks: [reaching, pushing]
+    inputs: [numeric, features, srl, csrl]                 # PPO input types
+    seeds: 5                     # PPO seeds per task and input: a count, or a list of seeds
+    learners: [oracle, forgetting, csrl]                   # SRL learners (default: those the inputs need)
+    encode_seeds: 1
+    hyperfit: [numeric, csrl]    # input types whose agents a hypernetwork regenerates
+    resources: {ppo: {cpus: 1}, encode: {cpus: 2, gpus: 1}}  # per job kind
+    retries: 2                   # a failed or killed job is run again up to this often
+
+Jobs and their dependencies: one PPO agent per (task, input, seed); a dataset per task
+(``record``, sampled from the task's numeric agent of seed 0); one SRL learner per (learner,
+seed) over the task sequence (needs every dataset), then the probe summary; an ``srl`` agent
+needs the oracle of its encoder seed, a ``csrl`` agent the CSRL learner; ``hyperfit`` needs an
+evaluation of every agent (it fits the best one per task); the final ``eval`` and ``report`` come
+last. Every job writes into the one run directory the stages of ``vcrl run`` use, so ``vcrl
+eval`` and ``vcrl report`` read the sweep as a whole.
+
+Executors: ``local`` runs each job in its own process (spawned; at most ``--cpus`` cores' worth
+at a time); ``ray`` submits each job as a Ray task with its CPU/GPU resources, to a local Ray
+instance or a cluster (``--address``; the directory must then be on a file system every node
+sees, and vcrl installed on every node). The driver alone writes ``RUN/sweep.json``: the sweep,
+every job's status, attempts and seconds. A job that fails or whose worker dies is run again up
+to ``retries`` times and continues from what its stage kept (PPO snapshots, dataset shards,
+per-task SRL checkpoints, the evaluation cache); a finished job is never run again, unless its
+dependencies changed (a grown grid re-runs the evaluation and the report).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+import traceback
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from vcrl.checkpoints import RunError, package_versions, read_manifest, write_json
+from vcrl.pipeline import SCALES, Scale
+
+SWEEP_MANIFEST = "sweep.json"
+INPUTS = ("numeric", "features", "srl", "csrl")
+LEARNERS = ("oracle", "forgetting", "csrl")
+TASKS = ("reaching", "pushing")
+JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "report")
+KEYS = ("directory", "scale", "overrides", "tasks", "inputs", "seeds", "learners", "encode_seeds", "hyperfit",
+        "resources", "retries")
+GRID_FIELDS = ("name", "description", "tasks", "seeds", "vision_seeds", "vision_obs", "hyperfit_obs", "encode_seeds")
+ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the SRL learner an image-based input observes through
+DEFAULT_RETRIES = 2
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of a sweep: a kind, its arguments, the jobs it waits for and its resources."""
+
+    id: str
+    kind: str
+    args: dict = field(hash=False)
+    deps: tuple[str, ...] = ()
+    cpus: float = 1
+    gpus: float = 0
+
+    def fingerprint(self) -> dict:
+        return {"kind": self.kind, "args": self.args, "deps": sorted(self.deps)}
+
+
+@dataclass
+class Sweep:
+    """A validated sweep: where it writes, its numbers, its grid and its jobs."""
+
+    directory: Path
+    scale: Scale
+    seeds: list[int]
+    inputs: list[str]
+    learners: list[str]
+    resources: dict[str, dict]
+    retries: int
+    source: dict
+
+    def jobs(self) -> dict[str, Job]:
+        """Every job of the sweep, each after the jobs it depends on."""
+        jobs: dict[str, Job] = {}
+        tasks, scale = list(self.scale.tasks), self.scale
+
+        def add(job_id, kind, args, deps=()):
+            res = self.resources.get(kind, {})
+            jobs[job_id] = Job(job_id, kind, args, tuple(deps), float(res.get("cpus", 1)), float(res.get("gpus", 0)))
+
+        def ppo_id(task, obs, seed):
+            return f"ppo-{task}-{obs}-seed{seed}"
+
+        def encode_id(learner, k):
+            return f"encode-{learner}-seed{k}"
+
+        if "numeric" in self.inputs:
+            for task in tasks:
+                for seed in self.seeds:
+                    add(ppo_id(task, "numeric", seed), "ppo", {"task": task, "obs": "numeric", "seed": seed})
+        if self.learners:
+            for task in tasks:
+                add(f"record-{task}", "record", {"task": task}, [ppo_id(task, "numeric", 0)])
+            for learner in self.learners:
+                for k in range(scale.encode_seeds):
+                    add(encode_id(learner, k), "encode", {"learner": learner, "seed": k}, [f"record-{t}" for t in tasks])
+            add("encode-summary", "encode", {"learner": "all"},
+                [encode_id(m, k) for m in self.learners for k in range(scale.encode_seeds)])
+        for obs in self.inputs:
+            if obs == "numeric":
+                continue
+            for task in tasks:
+                for seed in self.seeds:
+                    deps = [encode_id(ENCODER_OF[obs], seed % scale.encode_seeds)] if obs in ENCODER_OF else []
+                    add(ppo_id(task, obs, seed), "ppo", {"task": task, "obs": obs, "seed": seed}, deps)
+        agents = [j for j in jobs if jobs[j].kind == "ppo"]
+        fits = []
+        if scale.hyperfit_obs:
+            add("eval-agents", "eval", {"final": False}, agents)
+            for obs in scale.hyperfit_obs:
+                fits.append(f"hyperfit-{obs}")
+                add(fits[-1], "hyperfit", {"obs": obs}, ["eval-agents"])
+        add("eval", "eval", {"final": True}, agents + fits)
+        add("report", "report", {}, ["eval"] + (["encode-summary"] if self.learners else []))
+        return jobs
+
+
+def _fail(message: str) -> None:
+    raise RunError(message)
+
+
+def _names(value, key: str, allowed: tuple[str, ...]) -> list[str]:
+    items = [value] if isinstance(value, str) else value
+    if not isinstance(items, list) or not items or not all(isinstance(v, str) for v in items):
+        _fail(f"sweep key {key!r} must be a non-empty list of names from {', '.join(allowed)}, got {value!r}")
+    unknown = [v for v in items if v not in allowed]
+    if unknown:
+        _fail(f"sweep key {key!r}: unknown {', '.join(map(repr, unknown))}; choose from {', '.join(allowed)}")
+    if len(set(items)) != len(items):
+        _fail(f"sweep key {key!r} names an entry twice: {items}")
+    return items
+
+
+def _count(value, key: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        _fail(f"sweep key {key!r} must be an integer >= {minimum}, got {value!r}")
+    return value
+
+
+def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
+    """A Sweep from the parsed sweep file; RunError naming the first problem."""
+    if not isinstance(source, dict):
+        _fail("a sweep file holds a mapping of keys (directory, scale, tasks, inputs, seeds, ...)")
+    unknown = [k for k in source if k not in KEYS]
+    if unknown:
+        _fail(f"unknown sweep key {unknown[0]!r}: the keys are {', '.join(KEYS)}")
+    base = source.get("scale", "smoke")
+    if base not in SCALES:
+        _fail(f"sweep key 'scale': unknown scale {base!r}; choose one of {', '.join(SCALES)}")
+    directory = directory if directory is not None else source.get("directory")
+    if not directory or not isinstance(directory, (str, Path)):
+        _fail("the sweep names no 'directory' to write to: add `directory: runs/NAME` or pass --dir")
+
+    overrides = source.get("overrides") or {}
+    if not isinstance(overrides, dict):
+        _fail(f"sweep key 'overrides' must map scale numbers to values, got {overrides!r}")
+    numbers = {f.name: f for f in fields(Scale) if f.name not in GRID_FIELDS}
+    for key, value in overrides.items():
+        if key in GRID_FIELDS:
+            _fail(f"override {key!r} is part of the grid: set it with the sweep's own keys (tasks, inputs, seeds, "
+                  "learners, encode_seeds, hyperfit)")
+        if key not in numbers:
+            _fail(f"unknown override {key!r}: the scale's numbers are {', '.join(numbers)}")
+        default = getattr(SCALES[base], key)
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                _fail(f"override {key!r} must be true or false, got {value!r}")
+        elif isinstance(default, int) or default is None:
+            _count(value, f"overrides.{key}", 1)
+
+    tasks = _names(source.get("tasks", list(SCALES[base].tasks)), "tasks", TASKS)
+    inputs = _names(source.get("inputs", ["numeric"]), "inputs", INPUTS)
+    seeds_value = source.get("seeds", 1)
+    if isinstance(seeds_value, list):
+        seeds = [_count(s, "seeds", 0) for s in seeds_value]
+        if not seeds or len(set(seeds)) != len(seeds):
+            _fail(f"sweep key 'seeds' must list distinct seeds, got {seeds_value!r}")
+    else:
+        seeds = list(range(_count(seeds_value, "seeds", 1)))
+    needed = [ENCODER_OF[i] for i in inputs if i in ENCODER_OF]
+    learners = _names(source["learners"], "learners", LEARNERS) if "learners" in source else needed
+    for obs in inputs:
+        if obs in ENCODER_OF and ENCODER_OF[obs] not in learners:
+            _fail(f"input {obs!r} observes through the {ENCODER_OF[obs]!r} learner, which 'learners' leaves out: add it")
+    if learners and ("numeric" not in inputs or 0 not in seeds):
+        _fail("SRL learners train on recorded datasets, which are sampled from each task's numeric agent of seed 0: "
+              "add numeric to 'inputs' and seed 0 to 'seeds'")
+    encode_seeds = _count(source.get("encode_seeds", SCALES[base].encode_seeds), "encode_seeds", 1)
+    fits = _names(source["hyperfit"], "hyperfit", INPUTS) if source.get("hyperfit") else []
+    for obs in fits:
+        if obs not in inputs:
+            _fail(f"hyperfit of {obs!r} needs {obs!r} agents, which 'inputs' leaves out: add it to inputs")
+
+    resources = source.get("resources") or {}
+    if not isinstance(resources, dict):
+        _fail(f"sweep key 'resources' must map job kinds to {{cpus, gpus}}, got {resources!r}")
+    for kind, res in resources.items():
+        if kind not in JOB_KINDS:
+            _fail(f"resources for unknown job kind {kind!r}: the kinds are {', '.join(JOB_KINDS)}")
+        if not isinstance(res, dict) or any(k not in ("cpus", "gpus") for k in res):
+            _fail(f"resources.{kind} takes cpus and gpus, got {res!r}")
+        for k, v in res.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0 or (k == "cpus" and v == 0):
+                _fail(f"resources.{kind}.{k} must be a number {'> 0' if k == 'cpus' else '>= 0'}, got {v!r}")
+    retries = _count(source.get("retries", DEFAULT_RETRIES), "retries", 0)
+
+    scale = replace(SCALES[base], **overrides, name=f"sweep ({base})",
+                    description=f"a sweep over {len(tasks)} task(s), {len(inputs)} input(s) and {len(seeds)} seed(s) "
+                                f"on the {base} scale's numbers",
+                    tasks=tuple(tasks), seeds=len(seeds), vision_seeds=len(seeds),
+                    vision_obs=tuple(i for i in inputs if i != "numeric"), hyperfit_obs=tuple(fits),
+                    encode_seeds=encode_seeds)
+    return Sweep(Path(directory), scale, seeds, inputs, learners, resources, retries, source)
+
+
+def load_sweep(path: str | Path, directory: str | Path | None = None) -> Sweep:
+    """Read and validate a sweep file; RunError naming the problem."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        _fail(f"no sweep file {path}: write one (see `vcrl sweep --help` for its keys)")
+    try:
+        source = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        _fail(f"{path} is not valid YAML{where}: {getattr(err, 'problem', err)}")
+    return parse_sweep(source, directory)
+
+
+# --- one job, in a worker process ---------------------------------------------------------
+def run_job(directory: str, scale: dict, learners: list[str], job: dict, device: str, attempt: int) -> dict:
+    """Run one job (in whichever process the executor gives it); returns what it did.
+
+    Its output goes to RUN/sweep/logs/JOB.log; RUN/sweep/jobs/JOB.json says where it runs (pid,
+    host, attempt) while it does.
+    """
+    run = Path(directory)
+    scale = Scale(**{k: tuple(v) if isinstance(v, list) else v for k, v in scale.items()})
+    job = Job(**{**job, "deps": tuple(job["deps"])})
+    jobs_dir, logs_dir = run / "sweep" / "jobs", run / "sweep" / "logs"
+    jobs_dir.mkdir(parents=True, exist_ok=True)
+    logs_dir.mkdir(parents=True, exist_ok=True)
+    marker = jobs_dir / f"{job.id}.json"
+    write_json(marker, {"job": job.id, "status": "running", "attempt": attempt, "pid": os.getpid(),
+                        "host": socket.gethostname(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    started = time.perf_counter()
+    with open(logs_dir / f"{job.id}.log", "a") as log:
+        log.write(f"--- attempt {attempt}, pid {os.getpid()}, {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+        log.flush()
+        saved = os.dup(1), os.dup(2)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+        try:
+            import torch
+
+            threads = max(1, int(job.cpus))  # jobs side by side must not oversubscribe the cores
+            torch.set_num_threads(threads)
+            os.environ.setdefault("LP_NUM_THREADS", str(threads))  # lavapipe's render threads, read at its start
+            job_device = device if device != "auto" else ("cuda" if job.gpus > 0 and torch.cuda.is_available() else "cpu")
+            done = _run_kind(run, scale, learners, job, job_device)
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+    done = {"seconds": time.perf_counter() - started, **done}
+    write_json(marker, {"job": job.id, "status": "finished", "attempt": attempt, "pid": os.getpid(),
+                        "host": socket.gethostname(), **done})
+    return done
+
+
+def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: str) -> dict:
+    from vcrl import pipeline
+
+    a = job.args
+    if job.kind == "ppo":
+        return pipeline.train_agent(run, scale, a["task"], a["obs"], a["seed"], device, progress=False)
+    if job.kind == "record":
+        pipeline.record_task(run, scale, a["task"], device, progress=False)
+    elif job.kind == "encode":
+        from vcrl.encode import train_encoders
+
+        summary = a["learner"] == "all"
+        train_encoders(run, learners if summary else [a["learner"]], list(scale.tasks),
+                       scale.encode_seeds if summary else [a["seed"]], scale.encode_epochs, progress=False,
+                       summary=summary)
+    elif job.kind == "eval":
+        pipeline.evaluate_scale(run, scale, progress=False)
+    elif job.kind == "hyperfit":
+        pipeline.fit_and_regenerate(run, scale, a["obs"], device, progress=False)
+    elif job.kind == "report":
+        from vcrl.report import build_report
+
+        build_report(run)
+    else:
+        raise RunError(f"unknown job kind {job.kind!r}")
+    return {}
+
+
+# --- executors ----------------------------------------------------------------------------
+class JobFailed(Exception):
+    """A job's attempt ended without a result: its error, or how its worker died."""
+
+
+def _local_worker(conn, *args) -> None:
+    try:
+        conn.send(("ok", run_job(*args)))
+    except BaseException as err:  # noqa: BLE001 - every failure goes back to the driver
+        conn.send(("error", f"{type(err).__name__}: {err}", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+class LocalExecutor:
+    """Each job in its own spawned process, as many at once as ``cpus`` cores allow."""
+
+    name = "local"
+    submitted = "started"
+
+    def __init__(self, cpus: int | None = None):
+        import multiprocessing
+
+        self.cpus = cpus or os.cpu_count() or 1
+        self._ctx = multiprocessing.get_context("spawn")  # SAPIEN and torch do not survive a fork
+        self._running: dict[int, tuple] = {}
+        self._next = 0
+
+    def fits(self, job: Job, running: list[Job]) -> bool:
+        busy = sum(min(j.cpus, self.cpus) for j in running)
+        return not running or busy + min(job.cpus, self.cpus) <= self.cpus
+
+    def submit(self, job: Job, args: tuple):
+        here, there = self._ctx.Pipe(duplex=False)
+        process = self._ctx.Process(target=_local_worker, args=(there, *args), name=f"vcrl-{job.id}", daemon=False)
+        process.start()
+        there.close()
+        self._next += 1
+        self._running[self._next] = (process, here)
+        return self._next
+
+    def wait(self, handles: list) -> list:
+        from multiprocessing.connection import wait
+
+        sentinels = {self._running[h][0].sentinel: h for h in handles}
+        ready = wait(list(sentinels))
+        return [sentinels[s] for s in ready]
+
+    def result(self, handle) -> dict:
+        process, conn = self._running.pop(handle)
+        try:
+            message = conn.recv() if conn.poll() else None
+        except EOFError:  # the worker died before it could answer
+            message = None
+        process.join()
+        conn.close()
+        if message is None:
+            raise JobFailed(f"its worker process died (exit code {process.exitcode})")
+        if message[0] == "error":
+            raise JobFailed(message[1])
+        return message[1]
+
+    def shutdown(self) -> None:
+        for process, _ in self._running.values():
+            process.terminate()
+            process.join()
+        self._running.clear()
+
+
+class RayExecutor:
+    """Each job a Ray task with its CPU/GPU resources, on a local Ray instance or a cluster."""
+
+    name = "ray"
+    submitted = "submitted"  # Ray starts it when its resources are free
+
+    def __init__(self, address: str | None = None, cpus: int | None = None):
+        try:
+            import ray
+        except ImportError:
+            _fail("the ray executor needs Ray: pip install 'vcrl[ray]' (or ray) into this environment")
+        self.ray = ray
+        if address:
+            _check_reachable(address)
+        try:
+            ray.init(address=address or None, num_cpus=None if address else (cpus or os.cpu_count()),
+                     include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
+                     logging_level="WARNING", configure_logging=True)
+        except (ConnectionError, RuntimeError) as err:
+            _fail(f"cannot connect to the Ray cluster at {address}: {str(err).splitlines()[0]}")
+        self._remote = ray.remote(run_job)
+        self._pending: set = set()
+
+    def fits(self, job: Job, running: list[Job]) -> bool:
+        return True  # Ray queues a task until its resources are free
+
+    def submit(self, job: Job, args: tuple):
+        ref = self._remote.options(num_cpus=job.cpus, num_gpus=job.gpus, max_retries=0, retry_exceptions=False,
+                                   name=job.id).remote(*args)
+        self._pending.add(ref)
+        return ref
+
+    def wait(self, handles: list) -> list:
+        ready, _ = self.ray.wait(handles, num_returns=1)
+        return ready
+
+    def result(self, handle) -> dict:
+        from ray import exceptions
+
+        self._pending.discard(handle)
+        try:
+            return self.ray.get(handle)
+        except exceptions.RayTaskError as err:
+            cause = err.cause if getattr(err, "cause", None) is not None else err
+            raise JobFailed(f"{type(cause).__name__}: {str(cause).splitlines()[-1] if str(cause) else ''}") from None
+        except exceptions.RayError as err:  # the worker died, the node went away, ...
+            raise JobFailed(f"{type(err).__name__}: {str(err).splitlines()[0]}") from None
+
+    def shutdown(self) -> None:
+        for ref in self._pending:  # on a cluster, tasks would otherwise run on after the driver stops
+            self.ray.cancel(ref, force=True)
+        self._pending.clear()
+        self.ray.shutdown()
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    """A one-line error now, not Ray's long retries, when ``address`` (HOST:PORT, ray://HOST:PORT) is unreachable."""
+    if address == "auto":
+        return
+    host_port = address.split("://", 1)[-1]
+    host, _, port = host_port.rpartition(":")
+    if not host or not port.isdigit():
+        _fail(f"--address {address!r} is not HOST:PORT, ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        _fail(f"cannot reach the Ray cluster at {address} ({err.strerror or err}): start it with `ray start --head` "
+              "there, or check the address")
+
+
+def make_executor(name: str, address: str | None = None, cpus: int | None = None):
+    if name == "local":
+        if address:
+            _fail("--address is for the ray executor: pass --executor ray")
+        return LocalExecutor(cpus)
+    if name == "ray":
+        return RayExecutor(address, cpus)
+    _fail(f"unknown --executor {name!r}: choose local or ray")
+
+
+# --- the driver ---------------------------------------------------------------------------
+def _stage_name(job: Job) -> str:
+    if job.kind == "ppo":
+        return "ppo-numeric" if job.args["obs"] == "numeric" else "ppo-vision"
+    return job.kind
+
+
+def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None, cpus: int | None = None,
+              device: str = "auto", force: bool = False, echo=print) -> dict:
+    """Run every job of ``sweep`` not finished before; returns the sweep manifest (RUN/sweep.json)."""
+    import shutil
+
+    import vcrl
+
+    run = sweep.directory
+    jobs = sweep.jobs()
+    path = run / SWEEP_MANIFEST
+    config = _jsonable(asdict(sweep.scale))
+    if path.is_file():
+        manifest = read_manifest(run, SWEEP_MANIFEST)
+        problem = _mismatch(manifest, config, vcrl.__version__)
+        if problem and not force:
+            _fail(f"{run} {problem}: use another directory, or --force to delete it and start over")
+        if problem:
+            shutil.rmtree(run)
+    elif run.is_dir() and any(run.iterdir()):
+        if not force:
+            _fail(f"{run} is not empty and was not made by `vcrl sweep`: use another directory, or --force to delete it")
+        shutil.rmtree(run)
+    pool = make_executor(executor, address, cpus)  # before anything is written: an unreachable cluster writes nothing
+    if not path.is_file():
+        run.mkdir(parents=True, exist_ok=True)
+        manifest = {"stage": "sweep", "vcrl_version": vcrl.__version__, "scale": sweep.scale.name, "config": config,
+                    "device": device, "versions": package_versions(), "sweep": _jsonable(sweep.source), "jobs": {},
+                    "stages": {}}
+    manifest.update(sweep=_jsonable(sweep.source), executor=executor)
+    status = manifest["jobs"]
+    for job_id, job in jobs.items():
+        entry = status.get(job_id)
+        if entry is None or entry.get("fingerprint") != _jsonable(job.fingerprint()):
+            status[job_id] = {"status": "pending", "attempts": 0, "seconds": 0.0, "fingerprint": _jsonable(job.fingerprint())}
+        elif entry["status"] != "finished":
+            entry["status"] = "pending"
+    for gone in [j for j in status if j not in jobs]:
+        del status[gone]
+    write_json(path, manifest)
+
+    todo = [j for j in jobs if status[j]["status"] != "finished"]
+    echo(f"sweep {run}: {len(jobs)} jobs, {len(jobs) - len(todo)} finished before, {len(todo)} to run on {executor}")
+    started = time.perf_counter()
+    running: dict = {}  # handle -> job id
+    failed: list[str] = []
+    try:
+        while todo or running:
+            for job_id in list(todo):
+                job = jobs[job_id]
+                if any(status[d]["status"] in ("failed", "blocked") for d in job.deps):
+                    status[job_id]["status"] = "blocked"
+                    todo.remove(job_id)
+                    continue
+                if all(status[d]["status"] == "finished" for d in job.deps) and \
+                        pool.fits(job, [jobs[j] for j in running.values()]):
+                    entry = status[job_id]
+                    entry.update(status="running", attempts=entry["attempts"] + 1)
+                    running[pool.submit(job, (str(run), asdict(sweep.scale), sweep.learners, asdict(job), device,
+                                              entry["attempts"]))] = job_id
+                    todo.remove(job_id)
+                    echo(f"[{job_id}] {pool.submitted} (attempt {entry['attempts']})")
+            write_json(path, manifest)
+            if not running:
+                break
+            for handle in pool.wait(list(running)):
+                job_id = running.pop(handle)
+                entry = status[job_id]
+                try:
+                    done = pool.result(handle)
+                except JobFailed as err:
+                    entry["last_error"] = str(err)
+                    if entry["attempts"] <= sweep.retries:
+                        entry["status"] = "pending"
+                        todo.insert(0, job_id)
+                        echo(f"[{job_id}] failed ({err}): retrying from what it kept")
+                    else:
+                        entry["status"] = "failed"
+                        failed.append(job_id)
+                        echo(f"[{job_id}] failed ({err}) after {entry['attempts']} attempts")
+                    continue
+                entry.update(status="finished", seconds=entry["seconds"] + done.get("seconds", 0.0),
+                             **{k: v for k, v in done.items() if k != "seconds"})
+                entry.pop("last_error", None)
+                finished = sum(s["status"] == "finished" for s in status.values())
+                echo(f"[{job_id}] finished in {done.get('seconds', 0.0):.0f} s ({finished}/{len(jobs)})")
+            _sum_stages(manifest, jobs)
+            write_json(path, manifest)
+    except BaseException:
+        pool.shutdown()
+        for job_id in running.values():
+            status[job_id]["status"] = "interrupted"
+        write_json(path, manifest)
+        raise
+    pool.shutdown()
+    manifest["wall_seconds"] = manifest.get("wall_seconds", 0.0) + time.perf_counter() - started
+    _sum_stages(manifest, jobs)
+    write_json(path, manifest)
+    if failed:
+        blocked = [j for j, s in status.items() if s["status"] == "blocked"]
+        _fail(f"{len(failed)} job(s) failed after {sweep.retries + 1} attempts ({', '.join(failed)}: "
+              f"{status[failed[0]]['last_error']}); {len(blocked)} job(s) wait on them. Logs: {run / 'sweep' / 'logs'}; "
+              "run the sweep again to retry them")
+    return manifest
+
+
+def _sum_stages(manifest: dict, jobs: dict[str, Job]) -> None:
+    """Seconds per pipeline stage, summed over its jobs (the report's timings table)."""
+    stages: dict[str, dict] = {}
+    for job_id, job in jobs.items():
+        entry = manifest["jobs"][job_id]
+        stage = stages.setdefault(_stage_name(job), {"status": "finished", "seconds": 0.0})
+        stage["seconds"] += entry["seconds"]
+        if entry["status"] != "finished":
+            stage["status"] = entry["status"]
+    manifest["stages"] = stages
+
+
+def _mismatch(manifest: dict, config: dict, version: str) -> str | None:
+    if manifest.get("stage") != "sweep":
+        return "was not made by `vcrl sweep`"
+    if manifest.get("vcrl_version") != version:
+        return f"was made by vcrl {manifest.get('vcrl_version')}, this is vcrl {version}"
+    numbers = {k: v for k, v in config.items() if k not in GRID_FIELDS}
+    before = {k: v for k, v in manifest.get("config", {}).items() if k not in GRID_FIELDS}
+    if numbers != before:
+        changed = sorted(k for k in numbers if numbers.get(k) != before.get(k))
+        return f"was swept with other numbers ({', '.join(changed)})"
+    return None
+
+
+def _jsonable(value):
+    import json
+
+    return json.loads(json.dumps(value))
