@@ -115,6 +115,8 @@ def test_bad_encode_input_is_named(encoded):
         train_encoders(run, ["ewc"], TASKS)
     with pytest.raises(RunError, match="no dataset for pushing"):
         train_encoders(run / "elsewhere", ["oracle"], ["pushing"])
+    with pytest.raises(RunError, match="holds a learner of the task sequence reaching -> pushing, not pushing -> reaching"):
+        train_encoders(run, ["csrl"], ["pushing", "reaching"], epochs=1, progress=False)
 
 
 def test_nan_in_a_batch_stops_with_the_term_that_produced_it():
@@ -123,3 +125,43 @@ def test_nan_in_a_batch_stops_with_the_term_that_produced_it():
     reward = torch.tensor([0.0, float("nan"), 0.0, 0.0])
     with pytest.raises(FloatingPointError, match="'reward' is nan"):
         srl_loss(s, s + 1, torch.zeros(4, 3), reward, InverseModel(), RewardModel(), pairs)
+
+
+def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encoded, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    import h5py
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    with h5py.File(tmp_path / "data" / "reaching" / "shard_00000.h5", "r+") as f:
+        rewards = f["rewards"][...]
+        rewards[1, 7] = np.nan
+        f["rewards"][...] = rewards
+    with pytest.raises(FloatingPointError, match=r"reaching step 0 \(epoch 0, batch 0\): the SRL loss term '\w+' is nan"):
+        train_encoders(tmp_path, ["oracle"], ["reaching"], epochs=1, progress=False)
+    done = subprocess.run([sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "oracle",
+                           "--tasks", "reaching", "--epochs", "1", "--quiet"], check=False, capture_output=True, text=True)
+    assert done.returncode == 2 and done.stderr.strip().count("\n") == 0, done.stderr[-2000:]
+    assert "reaching step 0" in done.stderr and "is nan" in done.stderr
+    assert not checkpoint_path(tmp_path, "oracle", 0, 0, "reaching").exists()
+
+
+def test_a_dataset_without_same_action_pairs_is_refused_with_how_to_record_one(encoded, tmp_path):
+    import shutil
+
+    import h5py
+
+    from vcrl.dataset import DatasetError
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    with h5py.File(tmp_path / "data" / "reaching" / "shard_00000.h5", "r+") as f:  # as if no instance had copied another
+        source = f["action_source"][...]
+        source[...] = np.arange(source.shape[0])[:, None]
+        f["action_source"][...] = source
+    with pytest.raises(DatasetError, match="has no same-action pairs in its training split: record it with `vcrl record`"):
+        train_encoders(tmp_path, ["csrl"], ["reaching"], epochs=1, progress=False)
+    assert not (tmp_path / "encode").exists()

@@ -173,3 +173,22 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     assert time.perf_counter() - started < 60 and not (tmp_path / "out").exists()  # nothing started, nothing written
     done = subprocess.run(VCRL + ["sweep", "--config", str(tmp_path / "missing.yaml")], check=False, capture_output=True, text=True)
     assert done.returncode == 2 and "no sweep file" in done.stderr
+
+
+@pytest.mark.slow
+def test_a_sweep_with_srl_inputs_records_and_encodes_first(tmp_path):
+    """The SRL branch of the graph on the local executor: record -> encode (per learner) -> summary -> srl/csrl agents."""
+    sweep = parse_sweep({"directory": str(tmp_path / "run"), "scale": "smoke", "tasks": ["reaching", "pushing"],
+                         "inputs": ["numeric", "srl", "csrl"], "seeds": 1, "learners": ["oracle", "forgetting", "csrl"],
+                         "overrides": {"vision_steps": 250, "vision_envs": 1, "vision_snapshot_every": 250,
+                                       "vision_eval_final_only": True}})
+    lines: list[str] = []
+    manifest = run_sweep(sweep, "local", cpus=2, echo=lines.append)
+    assert all(j["status"] == "finished" and j["attempts"] == 1 for j in manifest["jobs"].values()), manifest["jobs"]
+    run = tmp_path / "run"
+    for learner in ("oracle", "forgetting", "csrl"):
+        assert (run / "encode" / f"{learner}-seed0" / "task-1-pushing.ckpt").is_file()
+    with open(run / "encode" / "probe_errors.csv", newline="") as f:  # the summary covers every learner
+        assert {r["learner"] for r in csv.DictReader(f)} == {"oracle", "forgetting", "csrl"}
+    report = (run / "report.md").read_text()
+    assert "continual state representation learning" in report and "| pushing | csrl | 1 |" in report

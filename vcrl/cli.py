@@ -295,7 +295,7 @@ def run(hard_exit: bool = True) -> None:
     except click.ClickException as err:  # usage errors: click's message and exit code
         err.show()
         sys.exit(err.exit_code)
-    except (VulkanUnavailableError, ValueError, FileNotFoundError) as err:  # RunError is a ValueError
+    except (VulkanUnavailableError, ValueError, FileNotFoundError, FloatingPointError) as err:  # RunError is a ValueError
         leave(2, f"error: {err}")
     except (KeyboardInterrupt, click.exceptions.Abort):
         leave(130, "interrupted: what was finished is kept; run the same command again to continue")

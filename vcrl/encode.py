@@ -202,6 +202,7 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
     for mode in modes:
         for seed in seed_list:
             pl.seed_everything(seed, verbose=False)
+            _check_sequence(checkpoint_path(run, mode, seed, 0, tasks[0]).parent, tasks, force)
             learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info)
             rng = np.random.default_rng(seed)
             for k, task in enumerate(tasks):
@@ -238,6 +239,26 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                                        "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),
                                        "train_seconds": time.perf_counter() - started})
     return out
+
+
+def _check_sequence(directory: Path, tasks: list[str], force: bool) -> None:
+    """Refuse to continue a learner of another task sequence (with ``force``: drop its checkpoints)."""
+    found = {}
+    for path in directory.glob("task-*-*.ckpt"):
+        k, task = path.stem.split("-", 2)[1:]
+        found[int(k)] = (task, path)
+    wrong = [k for k, (task, _) in found.items() if k >= len(tasks) or tasks[k] != task]
+    if not wrong:
+        return
+    if not force:
+        had = " -> ".join(found[k][0] for k in sorted(found))
+        raise RunError(f"{directory} holds a learner of the task sequence {had}, not {' -> '.join(tasks)}: pass the "
+                       "same --tasks, use another --run, or --force to train it anew")
+    for k in wrong:
+        path = found[k][1]
+        path.unlink()
+        path.with_suffix(".probe.json").unlink(missing_ok=True)
+        shutil.rmtree(path.with_suffix(".partial"), ignore_errors=True)
 
 
 def load_learner(path: str | Path) -> SRLLearner:

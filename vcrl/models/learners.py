@@ -161,7 +161,11 @@ class SRLLearner(pl.LightningModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         optimizer = self.optimizers()
         optimizer.zero_grad()
-        loss, probe_loss, terms = self.task_loss(batch)
+        try:
+            loss, probe_loss, terms = self.task_loss(batch)
+        except FloatingPointError as err:  # name where it happened: the term alone does not find the batch
+            raise FloatingPointError(f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
+                                     f"batch {batch_idx}): {err}") from None
         if self.mode == "csrl" and self.targets:
             self.manual_backward(loss + probe_loss, retain_graph=True)
             theta = self.hnet.theta()
