@@ -234,10 +234,11 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                 rows += phase_rows
     if not summary:
         return out
-    _write_probe_outputs(out, rows, tasks)
+    reference = {task: mean_state_error(d) for task, d in datas.items()}
+    _write_probe_outputs(out, rows, tasks, reference)
     write_json(out / "manifest.json", {"stage": "encode", "modes": modes, "tasks": tasks, "seeds": seeds, "epochs": epochs,
                                        "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),
-                                       "train_seconds": time.perf_counter() - started})
+                                       "probe_reference": reference, "train_seconds": time.perf_counter() - started})
     return out
 
 
@@ -279,10 +280,15 @@ def load_encoder(path: str | Path):
     return encode
 
 
-def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str]) -> None:
+def mean_state_error(data: TaskData) -> float:
+    """The probe's reference: mean absolute error on the validation data of always predicting the training mean state."""
+    return float((data.val["state"] - data.train["state"].mean(0)).abs().mean())
+
+
+def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str], reference: dict[str, float]) -> None:
     if not rows:
         return
     write_csv(out / "probe_errors.csv", rows)
     from vcrl.plots import forgetting_curves
 
-    forgetting_curves(rows, tasks, out / "forgetting.png")
+    forgetting_curves(rows, tasks, out / "forgetting.png", reference)

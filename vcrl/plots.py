@@ -58,8 +58,12 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
     plt.close(fig)
 
 
-def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLike) -> None:
-    """Probe error on each task's validation data through the task sequence, per learner (like thesis Figure 5.2)."""
+def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLike,
+                      reference: dict[str, float] | None = None) -> None:
+    """Probe error on each task's validation data through the task sequence, per learner (like thesis Figure 5.2).
+
+    ``reference``: per task, the error of always predicting the mean state, drawn as a dashed line.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -80,6 +84,8 @@ def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLik
             boundaries = [i for i in range(1, len(curve)) if curve[i]["training_task"] != curve[i - 1]["training_task"]]
             for b in boundaries:
                 ax.axvline(b - 0.5, color="grey", ls=":", lw=1)
+        if reference and eval_task in reference:
+            ax.axhline(reference[eval_task], color="black", ls="--", lw=1, label="predicting the mean state")
         ax.set(title=f"probe error on {eval_task} validation data", xlabel="probe evaluations through the task sequence",
                ylabel="mean absolute error (normalised state)")
         ax.legend(fontsize=8)
