@@ -1,5 +1,7 @@
 """`vcrl encode`: the three learners over reaching -> pushing, checkpoints, forgetting, bad input."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -22,6 +24,16 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
     # reaching's probe is scored through the pushing phase too: that is the forgetting curve
     assert any(r["training_task"] == "pushing" and r["eval_task"] == "reaching" for r in rows)
     assert (out / "forgetting.png").stat().st_size > 10_000
+    # the states are normalised to [-1, 1]: a probe that reads the latent errs well below 1 (fed raw latents
+    # it stayed at 2-13), and it learns through its task; the manifest keeps the mean-state error for scale
+    reference = json.loads((out / "manifest.json").read_text())["probe_reference"]
+    assert set(reference) == set(TASKS) and all(0 < e < 0.5 for e in reference.values())
+    assert max(float(r["mean_abs_error"]) for r in rows) < 0.5
+    for learner in ("oracle", "forgetting", "csrl"):
+        for task in TASKS:
+            own = sorted((r for r in rows if r["learner"] == learner and r["training_task"] == task == r["eval_task"]),
+                         key=lambda r: int(r["order"]))
+            assert float(own[-1]["mean_abs_error"]) < float(own[0]["mean_abs_error"]), (learner, task)
 
 
 def test_probe_errors_latents_and_losses_stream_to_rerun(encoded):
@@ -74,7 +86,6 @@ def test_finished_tasks_are_not_trained_again(encoded):
 
 
 def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
-    import json
     import shutil
     import signal
     import subprocess
