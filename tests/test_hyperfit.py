@@ -230,3 +230,28 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
     assert json.loads((out / "ppo" / "ppo_eval.json").read_text())["ratios"] == report["ratios"]
     with open(out / "hyperfit_eval.csv") as f:
         assert len(list(csv.DictReader(f))) == 4
+
+
+def test_a_fit_on_two_processes_matches_the_single_device_fit(fitted, tmp_path):
+    """Under DDP (ddp_spawn, started from this process) both ranks regress the same agents, so DDP
+    averages identical gradients: the fit is the single-device one, up to round-off (measured: equal)."""
+    run = fitted
+    short = HyperfitConfig(**SMALL, epochs=2, steps_per_epoch=10)
+    for copy in ("single", "ddp"):
+        shutil.copytree(run / "ppo", tmp_path / copy / "ppo")
+        shutil.copytree(run / "eval" / "ppo", tmp_path / copy / "eval" / "ppo")
+    reference = fit_hypernetwork(tmp_path / "single", short, progress=False)
+    started = time.perf_counter()
+    directory = fit_hypernetwork(tmp_path / "ddp", short, progress=False, devices=2, strategy="ddp_spawn", accelerator="cpu")
+    print(f"2 tasks x 20 steps on 2 CPU processes (ddp_spawn): {time.perf_counter() - started:.0f} s")
+    assert sorted(p.name for p in directory.iterdir()) == [CHECKPOINT, LOSSES, "manifest.json"]  # one writer, no temporary files
+    mine, theirs = (json.loads((d / "manifest.json").read_text()) for d in (directory, reference))
+    assert mine["status"] == "finished" and mine["devices"] == 2 and theirs["devices"] == 1
+    a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
+    assert a.keys() == b.keys()
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-6)
+    with open(directory / LOSSES) as f, open(reference / LOSSES) as g:
+        rows, reference_rows = list(csv.DictReader(f)), list(csv.DictReader(g))
+    assert len(rows) == len(reference_rows) == 2 * 20
+    assert [float(r["loss"]) for r in rows] == pytest.approx([float(r["loss"]) for r in reference_rows], rel=1e-5)

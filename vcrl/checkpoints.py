@@ -49,6 +49,18 @@ def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
     return Path(path)
 
 
+def save_weights(trainer, path: str | os.PathLike) -> Path:
+    """The trainer's module as a weights-only Lightning checkpoint at ``path``, atomically (no
+    optimizer state: each task starts a fresh one). Under DDP every rank must call it (it is a
+    collective); global rank 0 alone writes the file, so only it renames one into place."""
+    if not trainer.is_global_zero:
+        trainer.save_checkpoint(path, weights_only=True)  # takes part, writes nothing on this rank
+        return Path(path)
+    with atomic_path(path) as tmp:
+        trainer.save_checkpoint(tmp, weights_only=True)
+    return Path(path)
+
+
 class RunError(ValueError):
     """A run directory, manifest or snapshot that cannot be used as asked (a user error)."""
 

@@ -19,11 +19,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, atomic_path, load_module, package_versions, write_csv, write_json
+from vcrl.checkpoints import RunError, load_module, package_versions, save_weights, write_csv, write_json
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.models.learners import MODES, SRLLearner
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
+from vcrl.parallel import Devices, global_rank, is_rank_zero, resolve_devices, spawn
 from vcrl.rerun_io import RerunSink, open_recording
 
 BATCH_SIZE = 256  # thesis Table 4.3
@@ -60,10 +61,11 @@ class TaskData:
                  "reward_mean": r.mean(), "reward_scale": (r.max() - r.min()).clamp_min(1e-6)}
         return cls(train, val, sampler, stats, data.manifest["feature_sets"][data.backbone])
 
-    def batches(self, rng: np.random.Generator, batch_size: int = BATCH_SIZE):
-        """One epoch of batches: anchors, each with a same-action partner where it has one."""
+    def batches(self, rng: np.random.Generator, batch_size: int = BATCH_SIZE, count: int | None = None):
+        """One epoch of batches (``count``, default one pass: points // batch_size): anchors, each
+        with a same-action partner where it has one."""
         n = len(self.train["reward"])
-        for _ in range(max(1, n // batch_size)):
+        for _ in range(max(1, n // batch_size) if count is None else count):
             pairs = self.sampler.pairs(rng)
             anchors = rng.integers(0, n, batch_size)
             same_a, same_b = pairs["same_action"]
@@ -91,28 +93,39 @@ def _tensors(data: Dataset, indices: np.ndarray) -> dict[str, torch.Tensor]:
 
 
 class _EpochLoader:
-    """A re-iterable loader of one epoch of ``TaskData.batches`` (Lightning iterates it once per epoch)."""
+    """A re-iterable loader of one epoch of ``TaskData.batches`` (Lightning iterates it once per epoch).
 
-    def __init__(self, data: TaskData, rng: np.random.Generator):
+    Not a DataLoader, so Lightning does not shard it: under DDP each of the ``world_size`` ranks
+    draws its own batches from its own ``rng`` (``_batch_rng``), and its epoch is 1/world_size of
+    one pass, rounded up (what a DistributedSampler would make of a DataLoader); every rank has the
+    same number of steps, as DDP needs."""
+
+    def __init__(self, data: TaskData, rng: np.random.Generator, world_size: int = 1):
         self.data, self.rng = data, rng
-        self.length = max(1, len(data.train["reward"]) // BATCH_SIZE)
+        self.length = -(-max(1, len(data.train["reward"]) // BATCH_SIZE) // world_size)
 
     def __iter__(self):
-        return self.data.batches(self.rng)
+        return self.data.batches(self.rng, count=self.length)
 
     def __len__(self) -> int:
         return self.length
 
 
+def _batch_rng(seed: int, devices: Devices) -> np.random.Generator:
+    """The generator of a learner's batches: from its seed, and under DDP also from the global rank,
+    so that the ranks draw different batches."""
+    return np.random.default_rng([seed, global_rank()] if devices.distributed else seed)
+
+
 def probe_errors(learner: SRLLearner, datas: dict[str, TaskData], upto: int) -> dict[str, tuple[np.ndarray, torch.Tensor]]:
-    """Per task started so far: ((32,) per-entry probe error on its validation data, the latents)."""
+    """Per task started so far: ((32,) per-entry probe error on its validation data, the latents on the CPU)."""
     out = {}
     learner.eval()
     with torch.no_grad():
         for k, task in enumerate(learner.tasks[: upto + 1]):
-            val = datas[task].val
+            val = {name: value.to(learner.device) for name, value in datas[task].val.items()}
             latent = learner.encode(val["features"], val["prev_action"], k)
-            out[task] = per_entry_error(learner.probes[k], latent, val["state"]).numpy(), latent
+            out[task] = per_entry_error(learner.probes[k], latent, val["state"]).cpu().numpy(), latent.cpu()
     learner.train()
     return out
 
@@ -124,6 +137,11 @@ def _probe_callback(datas, rows, label, seed, every, rec=None):
     import lightning.pytorch as pl
 
     class ProbeCurve(pl.Callback):
+        """Scores the probes every ``every`` steps and at the end, once per step (the last step may be both),
+        on global rank 0 alone: the ranks hold identical weights, so one row per evaluation."""
+
+        recorded_at = None
+
         def on_train_batch_end(self, trainer, learner, outputs, batch, batch_idx):
             if trainer.global_step % every == 0:
                 self.record(trainer, learner)
@@ -132,6 +150,9 @@ def _probe_callback(datas, rows, label, seed, every, rec=None):
             self.record(trainer, learner)
 
         def record(self, trainer, learner):
+            if not trainer.is_global_zero or self.recorded_at == trainer.global_step:
+                return
+            self.recorded_at = trainer.global_step
             step = learner.current * 10**9 + trainer.global_step  # orders the rows across the task sequence
             for task, (error, latent) in probe_errors(learner, datas, learner.current).items():
                 rows.append({"learner": label, "seed": seed, "training_task": learner.tasks[learner.current],
@@ -161,16 +182,45 @@ def checkpoint_path(run: str | Path, mode: str, seed: int, k: int, task: str) ->
 
 def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: int = 1, epochs: int = EPOCHS,
                    backbone: str | None = None, progress: bool = True, force: bool = False,
-                   rerun: RerunSink = RerunSink("none")) -> Path:
+                   rerun: RerunSink = RerunSink("none"), devices: int = 1, strategy: str = "auto",
+                   accelerator: str = "cpu") -> Path:
     """Train every learner of ``modes`` over ``tasks`` for ``seeds`` seeds; returns RUN/encode.
 
     Probe errors, latents and loss terms stream to ``rerun`` at every probe evaluation.
+
+    ``devices`` > 1 trains each learner data-parallel under DDP (``strategy`` ddp or ddp_spawn, on
+    ``accelerator`` cpu, gpu or auto: vcrl.parallel). Each rank draws its own batches of BATCH_SIZE
+    points, so one step averages the gradients of devices x BATCH_SIZE points and an epoch has
+    devices times fewer steps (rounded up); epochs, learning rate and its step decay stay the
+    thesis's. That is Lightning's convention (the batch size is per device) and the one that saves
+    time: a CSRL step costs mostly the hypernetwork, whatever the batch, so only fewer steps are
+    faster. A multi-device run is thus not the thesis's setting (batch 256), which ``devices=1``
+    keeps. The probes are scored and every file is written by global rank 0 alone.
     """
-    with open_recording(rerun, "vcrl-encode") as rec:
-        return _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec)
+    where = resolve_devices(devices, strategy, accelerator)
+    for mode in modes:
+        if mode not in MODES:
+            raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(MODES)} or all")
+    if len(set(tasks)) != len(tasks) or not tasks:
+        raise RunError(f"--tasks must name each task once, got {tasks}")
+    if force and is_rank_zero():  # here, before the other ranks start, so that every rank sees no partial checkpoint
+        for mode in modes:
+            for seed in range(seeds):
+                for k, task in enumerate(tasks):
+                    shutil.rmtree(checkpoint_path(run, mode, seed, k, task).with_suffix(".partial"), ignore_errors=True)
+    args = (run, modes, tasks, seeds, epochs, backbone, progress, force, rerun, where)
+    if where.strategy == "ddp_spawn":
+        spawn(where, _train_encoders, *args)
+        return Path(run) / "encode"
+    return _train_encoders(*args)
 
 
-def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rec) -> Path:
+def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rerun, where: Devices) -> Path:
+    with open_recording(rerun if is_rank_zero() else RerunSink("none"), "vcrl-encode") as rec:
+        return _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force, rec, where)
+
+
+def _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force, rec, where: Devices) -> Path:
     import logging
     import warnings
 
@@ -180,11 +230,6 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
         logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")  # Lightning's, not ours
 
-    for mode in modes:
-        if mode not in MODES:
-            raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(MODES)} or all")
-    if len(set(tasks)) != len(tasks) or not tasks:
-        raise RunError(f"--tasks must name each task once, got {tasks}")
     datas = {task: TaskData.load(run, task, backbone) for task in tasks}
     feature_dim = next(iter(datas.values())).train["features"].shape[1]
     backbones = {task: d.backbone["name"] for task, d in datas.items()}
@@ -198,14 +243,12 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
         for seed in range(seeds):
             pl.seed_everything(seed, verbose=False)
             learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info)
-            rng = np.random.default_rng(seed)
+            rng = _batch_rng(seed, where)
             for k, task in enumerate(tasks):
                 path = checkpoint_path(run, mode, seed, k, task)
                 rows_path = path.with_suffix(".probe.json")
                 partial = path.with_suffix(".partial")  # Lightning's last.ckpt while the task trains
-                if force:
-                    shutil.rmtree(partial, ignore_errors=True)
-                elif path.is_file():
+                if not force and path.is_file():
                     learner = load_learner(path)  # this task is done: not trained again
                     learner.start_task(k)
                     rows += json.loads(rows_path.read_text()) if rows_path.is_file() else []
@@ -213,22 +256,27 @@ def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force,
                 learner.set_normalisation(k, datas[task].stats)
                 learner.start_task(k)
                 phase_rows: list[dict] = []
-                steps_per_epoch = len(_EpochLoader(datas[task], rng))
+                loader = _EpochLoader(datas[task], rng, where.count)
+                steps_per_epoch = len(loader)
                 every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
                 last = partial / "last.ckpt"
-                trainer = pl.Trainer(max_epochs=epochs, accelerator="cpu", log_every_n_steps=min(50, steps_per_epoch), logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
+                trainer = pl.Trainer(max_epochs=epochs, **where.trainer_options(), log_every_n_steps=min(50, steps_per_epoch),
+                                     logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
                                      enable_progress_bar=progress, enable_model_summary=False,
                                      callbacks=[_probe_callback(datas, phase_rows, mode, seed, every, rec),
                                                 pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1)])
-                trainer.fit(learner, train_dataloaders=_EpochLoader(datas[task], rng), ckpt_path=last if last.is_file() else None)
-                with atomic_path(path) as tmp:
-                    trainer.save_checkpoint(tmp, weights_only=True)  # each task starts a fresh optimizer
-                write_json(rows_path, phase_rows)
-                shutil.rmtree(partial, ignore_errors=True)
+                trainer.fit(learner, train_dataloaders=loader, ckpt_path=last if last.is_file() else None)
+                save_weights(trainer, path)
+                if trainer.is_global_zero:
+                    write_json(rows_path, phase_rows)
+                    shutil.rmtree(partial, ignore_errors=True)
                 rows += phase_rows
+    if not is_rank_zero():
+        return out
     _write_probe_outputs(out, rows, tasks)
     write_json(out / "manifest.json", {"stage": "encode", "modes": modes, "tasks": tasks, "seeds": seeds, "epochs": epochs,
                                        "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),
+                                       "devices": where.count, "batch_size": BATCH_SIZE * where.count,
                                        "train_seconds": time.perf_counter() - started})
     return out
 

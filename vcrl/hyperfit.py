@@ -34,11 +34,11 @@ from vcrl.checkpoints import (
     RunError,
     agent_dir,
     agent_dirs,
-    atomic_path,
     hyperfit_dir,
     load_module,
     package_versions,
     read_manifest,
+    save_weights,
     snapshot_path,
     snapshots,
     write_csv,
@@ -57,6 +57,7 @@ from vcrl.models.agent_hypernet import (
     weight_match,
 )
 from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
+from vcrl.parallel import Devices, is_rank_zero, resolve_devices, spawn
 
 CHECKPOINT = "hypernet.ckpt"
 LOSSES = "losses.csv"
@@ -164,16 +165,25 @@ def _observation_width(weights: dict[str, torch.Tensor]) -> int:
     return int(weights["mlp_extractor.shared.0.weight"].shape[1]) if "mlp_extractor.shared.0.weight" in weights else -1
 
 
-def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = False, progress: bool = True) -> Path:
+def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = False, progress: bool = True,
+                     devices: int = 1, strategy: str = "auto", accelerator: str | None = None) -> Path:
     """Fit (or resume) the hypernetwork over ``config.tasks`` for the best ``config.obs`` agents;
-    returns its directory. Another fit with another configuration is never overwritten unless ``force``."""
-    import lightning.pytorch as pl
+    returns its directory. Another fit with another configuration is never overwritten unless ``force``.
 
+    ``devices`` > 1 fits under DDP (``strategy`` ddp or ddp_spawn; ``accelerator`` cpu, gpu or auto,
+    by default the kind of ``config.device``: vcrl.parallel). Every rank regresses the same agents'
+    weights (each step's batch is the whole target), so every rank computes the same gradient and
+    DDP only averages identical copies: the fit equals the single-device one up to round-off and is
+    no faster. It is there so that a multi-device job runs this stage like the others. Global rank 0
+    alone writes.
+    """
     from vcrl.ppo import resolve_device
 
     run = Path(run)
     config.validate()
-    device = resolve_device(config.device)
+    if accelerator is None:
+        accelerator = "gpu" if resolve_device(config.device) == "cuda" else "cpu"
+    where = resolve_devices(devices, strategy, accelerator)
     targets = best_agents(run, config.obs, config.tasks)
     directory = hyperfit_dir(run, config.obs, config.seed, config.regulariser)
     wanted = {"config": config.fingerprint(), "targets": [asdict(t) for t in targets]}
@@ -181,7 +191,8 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
         manifest = read_manifest(directory)
         same = manifest.get("config") == wanted["config"] and manifest.get("targets") == wanted["targets"]
         if force:
-            shutil.rmtree(directory)
+            if is_rank_zero():  # here, before the other ranks start, so that every rank sees the fit anew
+                shutil.rmtree(directory)
         elif not same:
             raise RunError(f"{directory} holds a fit with another configuration or other target agents "
                            f"({manifest.get('config')}, targets {[t['agent'] for t in manifest.get('targets', [])]}): "
@@ -190,8 +201,18 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
             return directory
     weights = [agent_weights(run / t.snapshot) for t in targets]
     _check_shapes(run, targets, weights, config.obs)
-    param_shapes = [(name, list(t.shape)) for name, t in weights[0].items()]
+    args = (config, weights, wanted, directory, progress, where)
+    if where.strategy == "ddp_spawn":
+        spawn(where, _fit, *args)
+        return directory
+    return _fit(*args)
 
+
+def _fit(config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted: dict, directory: Path, progress: bool,
+         where: Devices) -> Path:
+    import lightning.pytorch as pl
+
+    param_shapes = [(name, list(t.shape)) for name, t in weights[0].items()]
     ckpt = directory / CHECKPOINT
     if ckpt.is_file():  # resume at the first task it has not finished
         module = load_hypernetwork(ckpt)
@@ -209,40 +230,43 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
                                         "gradient_clip": GRADIENT_CLIP, "huber_delta": HUBER_DELTA, "optimizer": "Adam (fused)"},
                     "num_parameters": sum(p.numel() for p in module.parameters()), "num_outputs": module.hnet.num_outputs,
                     "versions": package_versions(), "timings": {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "fit_seconds": {}}}
-        directory.mkdir(parents=True, exist_ok=True)
-        write_json(directory / MANIFEST, manifest)
+        if is_rank_zero():
+            directory.mkdir(parents=True, exist_ok=True)
+            write_json(directory / MANIFEST, manifest)
+    manifest["devices"] = where.count
     for k in range(module.tasks_done, len(config.tasks)):
         task = config.tasks[k]
         module.start_task(k, weights[k])
         module.loss_rows = []
-        trainer = pl.Trainer(max_epochs=config.epochs, accelerator="gpu" if device == "cuda" else "cpu", devices=1,
-                             gradient_clip_val=GRADIENT_CLIP, gradient_clip_algorithm="norm", logger=False,
-                             enable_checkpointing=False, enable_model_summary=False, enable_progress_bar=progress,
-                             default_root_dir=directory)
+        trainer = pl.Trainer(max_epochs=config.epochs, **where.trainer_options(), gradient_clip_val=GRADIENT_CLIP,
+                             gradient_clip_algorithm="norm", logger=False, enable_checkpointing=False,
+                             enable_model_summary=False, enable_progress_bar=progress, default_root_dir=directory)
         started = time.perf_counter()
         trainer.fit(module, train_dataloaders=_Steps(config.steps_per_epoch))
         seconds = time.perf_counter() - started
         module.finish_task()
         module.cpu()
         rows += module.loss_rows
-        for t in range(k + 1):  # how well every task fitted so far is regenerated now
-            manifest["match"].append({"after_task_index": k, "after_task": task, "task": config.tasks[t],
-                                      **weight_match(module.generate(t), weights[t])})
-        manifest["timings"]["fit_seconds"][task] = seconds
-        manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
-        # losses and match rows go first: a resume keeps those of the tasks the checkpoint has done, drops the rest
-        write_csv(directory / LOSSES, rows)
-        write_json(directory / MANIFEST, manifest)
-        with atomic_path(ckpt) as tmp:
-            trainer.save_checkpoint(tmp, weights_only=True)  # each task starts a fresh optimizer
+        if trainer.is_global_zero:
+            for t in range(k + 1):  # how well every task fitted so far is regenerated now
+                manifest["match"].append({"after_task_index": k, "after_task": task, "task": config.tasks[t],
+                                          **weight_match(module.generate(t), weights[t])})
+            manifest["timings"]["fit_seconds"][task] = seconds
+            manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
+            # losses and match rows go first: a resume keeps those of the tasks the checkpoint has done, drops the rest
+            write_csv(directory / LOSSES, rows)
+            write_json(directory / MANIFEST, manifest)
+        save_weights(trainer, ckpt)
         manifest["tasks_done"] = k + 1
-        write_json(directory / MANIFEST, manifest)
+        if trainer.is_global_zero:
+            write_json(directory / MANIFEST, manifest)
         # the module still references this Trainer: free Adam's moments (2x the hypernetwork, 760 MB at the
         # features size) before the next task allocates its own (measured peak 3.0 -> 2.3 GB)
         trainer.strategy.optimizers, trainer.strategy.lr_scheduler_configs = [], []
     manifest.update(status="finished")
     manifest["timings"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    write_json(directory / MANIFEST, manifest)
+    if is_rank_zero():
+        write_json(directory / MANIFEST, manifest)
     return directory
 
 

@@ -8,7 +8,8 @@
 All three share the maths (``srl_loss``) and differ only in where the encoder's weights come
 from (``encoder_weights``). Each task gets its own inverse and reward models (auxiliary,
 not needed after training) and its own ground-truth probe. Training is manual optimisation
-for all learners (the look-ahead needs two backward passes before one step). Per task:
+for all learners (the look-ahead needs two backward passes before one step; under DDP the
+second is averaged over the ranks by hand, ``backward_averaged``). Per task:
 Adam lr 0.003, step decay (5 epochs, gamma 0.25), gradient clip 5 (thesis Tables 4.3, 4.4).
 ``save_hyperparameters`` makes a checkpoint reload with ``load_from_checkpoint`` alone.
 """
@@ -167,7 +168,7 @@ class SRLLearner(pl.LightningModule):
             theta = self.hnet.theta()
             delta = adam_candidate_step(optimizer.optimizer, theta)
             regulariser = output_regulariser(self.hnet, self.targets, delta, self.hparams.beta)
-            self.manual_backward(regulariser)
+            self.backward_averaged(regulariser, list(theta.values()))
             terms["regulariser"] = regulariser.detach()
         else:
             self.manual_backward(loss + probe_loss)
@@ -175,6 +176,26 @@ class SRLLearner(pl.LightningModule):
         optimizer.step()
         task = self.tasks[self.current]
         self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
+
+    def backward_averaged(self, loss: torch.Tensor, params: list[torch.Tensor]) -> None:
+        """Add the gradient of ``loss`` to ``params``' gradients, averaged over the DDP ranks by hand.
+
+        DDP averages one backward pass per step, the first; a second ``manual_backward`` would wait
+        for gradients of every parameter it wraps, but the look-ahead's regulariser reaches only the
+        hypernetwork's weights (DDP stops with "parameters that were not used"). Its gradient is the
+        same on every rank in exact arithmetic (the same weights, the averaged first gradient, the
+        same Adam moments); averaging it keeps the ranks' updates bitwise identical regardless of
+        round-off. Without DDP ``reduce`` returns the gradient as it is (the same sum as
+        ``manual_backward``)."""
+        for p, grad in zip(params, torch.autograd.grad(loss, params)):
+            grad = self.trainer.strategy.reduce(grad, reduce_op="mean")
+            if p.grad is None:
+                p.grad = grad
+            else:
+                p.grad.add_(grad)
+
+    def on_fit_start(self) -> None:
+        self.targets = {t: v.to(self.device) for t, v in self.targets.items()}  # h* follows the module to its device
 
     def on_train_epoch_end(self) -> None:
         self.lr_schedulers().step()
