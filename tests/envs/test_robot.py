@@ -22,6 +22,8 @@ def test_numeric_entries_stay_in_range_over_random_rollouts(task, rng):
     worst = 0.0
     for _ in range(EPISODE_STEPS):
         obs, reward, _, info = batch.step(rng.uniform(-1, 1, (8, 3)))
+        # the step's buffered observation is the one of a full read, bit for bit
+        np.testing.assert_array_equal(obs, normalise_state(batch.raw_state()))
         unclipped = normalise_state(batch.raw_state(), clip=False)
         worst = max(worst, float(np.abs(unclipped).max()))
         assert reward.shape == (8,) and np.all(np.isfinite(reward))

@@ -64,6 +64,30 @@ STATE_LAYOUT = {  # entry slices of the numeric observation (thesis Table 4.1)
     "object_pos": slice(26, 29),
     "object_dir": slice(29, 32),
 }
+# the same entries under the names of ``IiwaWorld.read``, in its order
+RAW_STATE_LAYOUT = {
+    "qpos": STATE_LAYOUT["joint_pos"],
+    "qvel": STATE_LAYOUT["joint_vel"],
+    "tip_pos": STATE_LAYOUT["ee_pos"],
+    "tip_dir": STATE_LAYOUT["ee_dir"],
+    "target_pos": STATE_LAYOUT["target_pos"],
+    "target_dir": STATE_LAYOUT["target_dir"],
+    "object_pos": STATE_LAYOUT["object_pos"],
+    "object_dir": STATE_LAYOUT["object_dir"],
+}
+
+# What IiwaWorld.refresh reads per instance: qpos, qvel, then the row-major 4x4 world
+# transforms of the tip link, the target and the object (zero without one).
+_SENSED_QPOS, _SENSED_QVEL = slice(0, 7), slice(7, 14)
+_SENSED_TIP, _SENSED_TARGET, _SENSED_OBJECT = slice(14, 30), slice(30, 46), slice(46, 62)
+_SENSED_DIM = 62
+_TRANSLATION, _Z_AXIS, _X_AXIS = np.array([3, 7, 11]), np.array([2, 6, 10]), np.array([0, 4, 8])
+_STATE_FROM_SENSED = np.concatenate([  # per state entry (STATE_LAYOUT's order), its index in the sensed row
+    _SENSED_TIP.start + _TRANSLATION, _SENSED_TIP.start + _Z_AXIS,
+    np.arange(_SENSED_QPOS.start, _SENSED_QPOS.stop), np.arange(_SENSED_QVEL.start, _SENSED_QVEL.stop),
+    _SENSED_TARGET.start + _TRANSLATION, _SENSED_TARGET.start + _X_AXIS,
+    _SENSED_OBJECT.start + _TRANSLATION, _SENSED_OBJECT.start + _X_AXIS,
+])
 
 # Instances sharing one physics scene stand this far apart (never touch, never in view).
 INSTANCE_SPACING_M = 10.0
@@ -179,6 +203,25 @@ class IiwaWorld:
         self._ground_ids = {ground.global_id for _, ground in built}
         self.controlled = np.asarray(task.controlled_joints)
         self.initial_qpos = np.deg2rad(np.asarray(task.initial_angles_deg, dtype=np.float64))
+        # Bound methods and buffers for the per-step path, made once: at one instance each
+        # microsecond of Python per control step counts beside PhysX's ~90 us.
+        self._physx_steps = [physx.step for physx in self._physx]
+        self._physx_contacts = [physx.get_contacts for physx in self._physx]
+        self._velocity_setters = [inst.joints[j].set_drive_velocity_target for inst in self.instances for j in self.controlled]
+        self._getters = [
+            (inst.robot.get_qpos, inst.robot.get_qvel, inst.tip_link.get_entity_pose,
+             None if inst.obj is None else inst.obj.get_pose)
+            for inst in self.instances
+        ]
+        self._target_getters = [inst.target.get_pose for inst in self.instances]
+        self._sensed = np.zeros((num_envs, _SENSED_DIM))  # what refresh() reads, before one gather into _state
+        self._state = np.zeros((num_envs, STATE_DIM))  # raw state in observation order
+        self._raw_views = {name: self._state[:, part] for name, part in RAW_STATE_LAYOUT.items()}
+        # base-frame positions: world position minus the origin; object entries stay zero without an object
+        offsets = np.zeros((num_envs, STATE_DIM))
+        for name in ("tip_pos", "target_pos") + (("object_pos",) if self.instances[0].obj is not None else ()):
+            offsets[:, RAW_STATE_LAYOUT[name]] = self.origins
+        self._origin_offsets = offsets if offsets.any() else None  # None: every base at the world origin
 
     # --- building ------------------------------------------------------------------------
     def _build_instance(self, sapien, scene, origin: np.ndarray, urdf: str) -> Instance:
@@ -226,18 +269,17 @@ class IiwaWorld:
                 body = inst.obj.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
                 body.set_linear_velocity([0.0, 0.0, 0.0])
                 body.set_angular_velocity([0.0, 0.0, 0.0])
+        self._sense_targets()
 
     def apply_actions(self, actions: np.ndarray) -> None:
         """Set joint velocity targets from (N, 3) actions in [-1, 1]."""
-        velocities = actions.astype(np.float64) * VELOCITY_MULTIPLIER_RAD_S
-        for inst, v in zip(self.instances, velocities):
-            for joint_index, vel in zip(self.controlled, v):
-                inst.joints[joint_index].set_drive_velocity_target(float(vel))
+        for set_velocity, action in zip(self._velocity_setters, np.ravel(actions).tolist()):
+            set_velocity(action * VELOCITY_MULTIPLIER_RAD_S)  # Python floats: doubles, as numpy's float64
 
     def step_physics(self) -> None:
         for _ in range(PHYSICS_SUBSTEPS):
-            for physx in self._physx:
-                physx.step()
+            for step in self._physx_steps:
+                step()
 
     def read(self) -> dict[str, np.ndarray]:
         """Raw (unnormalised) state of every instance, positions relative to its base.
@@ -245,30 +287,37 @@ class IiwaWorld:
         Returns arrays: qpos, qvel (N, 7); tip_pos, tip_dir, target_pos, target_dir,
         object_pos, object_dir (N, 3).
         """
-        n = self.num_envs
-        qpos, qvel = np.empty((n, NUM_JOINTS)), np.empty((n, NUM_JOINTS))
-        tip_pose = np.empty((n, 4, 4))
-        target_pose = np.empty((n, 4, 4))
-        object_pose = np.zeros((n, 4, 4))
-        for k, inst in enumerate(self.instances):
-            qpos[k] = inst.robot.get_qpos()
-            qvel[k] = inst.robot.get_qvel()
-            tip_pose[k] = inst.tip_link.entity_pose.to_transformation_matrix()
-            target_pose[k] = inst.target.pose.to_transformation_matrix()
-            if inst.obj is not None:
-                object_pose[k] = inst.obj.pose.to_transformation_matrix()
-        tip_dir = tip_pose[:, :3, 2]
-        has_object = self.instances[0].obj is not None
-        return {
-            "qpos": qpos,
-            "qvel": qvel,
-            "tip_pos": tip_pose[:, :3, 3] + TIP_OFFSET_M * tip_dir - self.origins,
-            "tip_dir": tip_dir,
-            "target_pos": target_pose[:, :3, 3] - self.origins,
-            "target_dir": target_pose[:, :3, 0],
-            "object_pos": object_pose[:, :3, 3] - self.origins if has_object else np.zeros((n, 3)),
-            "object_dir": object_pose[:, :3, 0],
-        }
+        self._sense_targets()  # a caller may have moved one since the reset
+        return {name: view.copy() for name, view in self.refresh().items()}
+
+    def _sense_targets(self) -> None:
+        """Read the target poses into the sensed buffer: targets are visual and kinematic, so
+        only ``reset`` moves them, and ``refresh`` reuses what this read."""
+        for row, get_target_pose in zip(self._sensed, self._target_getters):
+            row[_SENSED_TARGET] = get_target_pose().to_transformation_matrix().ravel()
+
+    def refresh(self) -> dict[str, np.ndarray]:
+        """``read``'s arrays as views into one (N, 32) buffer, refilled from the scenes.
+
+        The next ``refresh`` overwrites them: copy what must outlive a step.
+        """
+        sensed = self._sensed
+        for row, (get_qpos, get_qvel, get_tip_pose, get_object_pose) in zip(sensed, self._getters):
+            row[_SENSED_QPOS] = get_qpos()
+            row[_SENSED_QVEL] = get_qvel()
+            row[_SENSED_TIP] = get_tip_pose().to_transformation_matrix().ravel()
+            if get_object_pose is not None:  # else the object's entries stay zero
+                row[_SENSED_OBJECT] = get_object_pose().to_transformation_matrix().ravel()
+        state, raw = self._state, self._raw_views
+        state[:] = sensed.take(_STATE_FROM_SENSED, axis=1)  # tip_pos holds the tip link's origin so far
+        raw["tip_pos"] += TIP_OFFSET_M * raw["tip_dir"]
+        if self._origin_offsets is not None:
+            state -= self._origin_offsets
+        return raw
+
+    def normalised_state(self) -> np.ndarray:
+        """(N, 32) float32 numeric observation of the last ``refresh`` (see ``normalise_state``)."""
+        return _normalise(self._state * _STATE_SCALE, clip=True)
 
     def floor_contact(self) -> np.ndarray:
         """(N,) bool: a robot link touched the floor in the last physics step.
@@ -276,8 +325,8 @@ class IiwaWorld:
         The base link stands on the floor by design and is not counted.
         """
         touching = np.zeros(self.num_envs, dtype=bool)
-        for scene in self.scenes:
-            for contact in scene.get_contacts():
+        for get_contacts in self._physx_contacts:
+            for contact in get_contacts():
                 id0, id1 = contact.bodies[0].entity.global_id, contact.bodies[1].entity.global_id
                 if id0 in self._ground_ids:
                     id0, id1 = id1, id0
@@ -319,7 +368,7 @@ def _new_scene(sapien):
     return scene, ground
 
 
-_STATE_ORDER = ("tip_pos", "tip_dir", "qpos", "qvel", "target_pos", "target_dir", "object_pos", "object_dir")
+_STATE_ORDER = sorted(RAW_STATE_LAYOUT, key=lambda name: RAW_STATE_LAYOUT[name].start)
 _STATE_SCALE = 1.0 / np.concatenate([  # per entry, in the order of STATE_LAYOUT (thesis Table 4.1)
     np.full(3, POSITION_RANGE_M), np.ones(3), JOINT_RANGES_RAD, np.full(7, JOINT_VELOCITY_RANGE_RAD_S),
     np.full(3, POSITION_RANGE_M), np.ones(3), np.full(3, POSITION_RANGE_M), np.ones(3),
@@ -344,7 +393,11 @@ def normalise_state(raw: dict[str, np.ndarray], clip: bool = True) -> np.ndarray
 
     ``clip`` guards against a collision's velocity spike; tests check it is rarely needed.
     """
-    parts = [raw[name] for name in _STATE_ORDER]
-    state = np.concatenate(parts, axis=1)
+    state = np.concatenate([raw[name] for name in _STATE_ORDER], axis=1)
     state *= _STATE_SCALE
-    return (np.clip(state, -1.0, 1.0) if clip else state).astype(np.float32)
+    return _normalise(state, clip)
+
+
+def _normalise(scaled: np.ndarray, clip: bool) -> np.ndarray:
+    """float32 of ``scaled``, clipped in place to [-1, 1] if ``clip``."""
+    return (np.clip(scaled, -1.0, 1.0, out=scaled) if clip else scaled).astype(np.float32)

@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from vcrl.envs.pushing import Pushing
 from vcrl.envs.reaching import Reaching
-from vcrl.envs.robot import EPISODE_STEPS, IMAGE_SIZE, STATE_DIM, IiwaWorld, normalise_state
+from vcrl.envs.robot import EPISODE_STEPS, IMAGE_SIZE, STATE_DIM, IiwaWorld
 
 TASKS = {"reaching": Reaching, "pushing": Pushing}
 OBS_MODES = ("numeric", "image")
@@ -99,11 +99,11 @@ class IiwaBatch:
         return obs, reward, self.elapsed_steps >= EPISODE_STEPS, info
 
     def _observe(self):
-        raw = self.world.read()
+        raw = self.world.refresh()
         contact = self.world.floor_contact() if self.task.name == "reaching" else np.zeros(self.num_envs, bool)
         distance = self.task.distance(raw)
         reward, success = self.task.reward(distance, contact)
-        state = normalise_state(raw)
+        state = self.world.normalised_state()
         info = {"state": state, "distance_m": distance, "success": success, "floor_contact": contact}
         if self.obs_mode == "numeric":
             obs = state
@@ -122,7 +122,7 @@ class IiwaBatch:
                 f"actions must have shape ({self.num_envs}, {ACTION_DIM}) for {self.num_envs} instance(s), "
                 f"got {actions.shape}"
             )
-        if not np.all(np.isfinite(actions)):
+        if not np.isfinite(actions).all():
             bad = sorted({int(i) for i in np.argwhere(~np.isfinite(actions))[:, 0]})
             raise ValueError(f"actions contain NaN or infinity (instances {bad}): check the policy's outputs")
         return np.clip(actions, -1.0, 1.0)
@@ -163,12 +163,13 @@ class IiwaVecEnv(VecEnv):
     def step_wait(self):
         obs, rewards, episode_over, info = self.batch.step(self._actions)
         if self.obs_mode == "numeric":
-            info = {key: value for key, value in info.items() if key != "state"}  # the observation already is the state
+            del info["state"]  # the observation already is the state
         # one Python value per instance and key, built column-wise: this runs every step
         columns = [value.tolist() if value.ndim == 1 else list(value) for value in info.values()]
         infos = [dict(zip(info, values)) for values in zip(*columns)]
-        dones = np.full(self.num_envs, episode_over)
+        dones = np.zeros(self.num_envs, bool)  # np.zeros, then True in place: np.full costs 4x as much
         if episode_over:
+            dones[:] = True
             for k in range(self.num_envs):
                 infos[k]["terminal_observation"] = obs[k]
                 infos[k]["TimeLimit.truncated"] = True
