@@ -21,6 +21,7 @@ from vcrl.sweep import load_sweep, parse_sweep, run_sweep
 VCRL = [sys.executable, "-m", "vcrl.cli"]
 # 2 seeds x 2 input types at smoke scale, one task, with a hyperfit of the numeric agents
 SMALL = {"scale": "smoke", "tasks": ["reaching"], "inputs": ["numeric", "features"], "seeds": 2, "hyperfit": ["numeric"],
+         "recording": False,  # the slow SRL sweep writes one; the smoke pipeline test checks its content
          "overrides": {"numeric_steps": 6000, "numeric_snapshot_every": 1000, "vision_steps": 250, "vision_envs": 1,
                        "vision_snapshot_every": 250, "vision_eval_final_only": True, "eval_episodes": 2}}
 VICTIM = "ppo-reaching-numeric-seed1"  # the job whose worker each sweep kills once it has a snapshot past the start
@@ -130,7 +131,8 @@ def test_jobs_wait_for_what_they_need():
     assert jobs["ppo-pushing-csrl-seed0"].deps == ("encode-csrl-seed0",)
     assert set(jobs["eval-agents"].deps) == {j for j in jobs if j.startswith("ppo-")} and len(jobs["eval-agents"].deps) == 12
     assert jobs["hyperfit-csrl"].deps == ("eval-agents",)
-    assert "hyperfit-csrl" in jobs["eval"].deps and set(jobs["report"].deps) == {"eval", "encode-summary"}
+    assert "hyperfit-csrl" in jobs["eval"].deps and set(jobs["rerun"].deps) == {"eval", "encode-summary"}
+    assert set(jobs["report"].deps) == {"eval", "encode-summary", "rerun"}
     assert (jobs["encode-csrl-seed0"].cpus, jobs["encode-csrl-seed0"].gpus) == (2, 1)
     assert (jobs["ppo-reaching-srl-seed0"].cpus, jobs["ppo-reaching-srl-seed0"].gpus) == (1, 0)
 
@@ -148,6 +150,7 @@ def test_jobs_wait_for_what_they_need():
     ({"resources": {"ppo": {"cpu": 1}}}, "resources.ppo takes cpus and gpus"),
     ({"resources": {"train": {"cpus": 1}}}, "unknown job kind 'train'"),
     ({"seeds": 0}, "'seeds' must be an integer >= 1"),
+    ({"recording": "yes"}, "'recording' must be true or false"),
     ({"scale": "huge"}, "unknown scale 'huge'"),
 ])
 def test_bad_sweep_files_are_named(source, message):
@@ -192,3 +195,4 @@ def test_a_sweep_with_srl_inputs_records_and_encodes_first(tmp_path):
         assert {r["learner"] for r in csv.DictReader(f)} == {"oracle", "forgetting", "csrl"}
     report = (run / "report.md").read_text()
     assert "continual state representation learning" in report and "| pushing | csrl | 1 |" in report
+    assert (run / "run.rrd").stat().st_size > 100_000 and "## Rerun recording" in report

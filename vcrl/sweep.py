@@ -13,13 +13,14 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
     hyperfit: [numeric, csrl]    # input types whose agents a hypernetwork regenerates
     resources: {ppo: {cpus: 1}, encode: {cpus: 2, gpus: 1}}  # per job kind
     retries: 2                   # a failed or killed job is run again up to this often
+    recording: true              # the sweep's Rerun recording (DIR/run.rrd)
 
 Jobs and their dependencies: one PPO agent per (task, input, seed); a dataset per task
 (``record``, sampled from the task's numeric agent of seed 0); one SRL learner per (learner,
 seed) over the task sequence (needs every dataset), then the probe summary; an ``srl`` agent
 needs the oracle of its encoder seed, a ``csrl`` agent the CSRL learner; ``hyperfit`` needs an
-evaluation of every agent (it fits the best one per task); the final ``eval`` and ``report`` come
-last. Every job writes into the one run directory the stages of ``vcrl run`` use, so ``vcrl
+evaluation of every agent (it fits the best one per task); the final ``eval``, the Rerun
+recording and ``report`` come last. Every job writes into the one run directory the stages of ``vcrl run`` use, so ``vcrl
 eval`` and ``vcrl report`` read the sweep as a whole.
 
 Executors: ``local`` runs each job in its own process (spawned; at most ``--cpus`` cores' worth
@@ -49,9 +50,9 @@ SWEEP_MANIFEST = "sweep.json"
 INPUTS = ("numeric", "features", "srl", "csrl")
 LEARNERS = ("oracle", "forgetting", "csrl")
 TASKS = ("reaching", "pushing")
-JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "report")
+JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "rerun", "report")
 KEYS = ("directory", "scale", "overrides", "tasks", "inputs", "seeds", "learners", "encode_seeds", "hyperfit",
-        "resources", "retries")
+        "resources", "retries", "recording")
 GRID_FIELDS = ("name", "description", "tasks", "seeds", "vision_seeds", "vision_obs", "hyperfit_obs", "encode_seeds")
 ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the SRL learner an image-based input observes through
 DEFAULT_RETRIES = 2
@@ -84,6 +85,7 @@ class Sweep:
     resources: dict[str, dict]
     retries: int
     source: dict
+    recording: bool = True  # the sweep's Rerun recording, DIR/run.rrd (like vcrl run's)
 
     def jobs(self) -> dict[str, Job]:
         """Every job of the sweep, each after the jobs it depends on."""
@@ -127,7 +129,10 @@ class Sweep:
                 fits.append(f"hyperfit-{obs}")
                 add(fits[-1], "hyperfit", {"obs": obs}, ["eval-agents"])
         add("eval", "eval", {"final": True}, agents + fits)
-        add("report", "report", {}, ["eval"] + (["encode-summary"] if self.learners else []))
+        summary = ["encode-summary"] if self.learners else []
+        if self.recording:
+            add("rerun", "rerun", {}, ["eval"] + summary)
+        add("report", "report", {}, ["eval"] + summary + (["rerun"] if self.recording else []))
         return jobs
 
 
@@ -219,6 +224,9 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0 or (k == "cpus" and v == 0):
                 _fail(f"resources.{kind}.{k} must be a number {'> 0' if k == 'cpus' else '>= 0'}, got {v!r}")
     retries = _count(source.get("retries", DEFAULT_RETRIES), "retries", 0)
+    recording = source.get("recording", True)
+    if not isinstance(recording, bool):
+        _fail(f"sweep key 'recording' must be true or false, got {recording!r}")
 
     scale = replace(SCALES[base], **overrides, name=f"sweep ({base})",
                     description=f"a sweep over {len(tasks)} task(s), {len(inputs)} input(s) and {len(seeds)} seed(s) "
@@ -226,7 +234,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
                     tasks=tuple(tasks), seeds=len(seeds), vision_seeds=len(seeds),
                     vision_obs=tuple(i for i in inputs if i != "numeric"), hyperfit_obs=tuple(fits),
                     encode_seeds=encode_seeds)
-    return Sweep(Path(directory), scale, seeds, inputs, learners, resources, retries, source)
+    return Sweep(Path(directory), scale, seeds, inputs, learners, resources, retries, source, recording)
 
 
 def load_sweep(path: str | Path, directory: str | Path | None = None) -> Sweep:
@@ -310,6 +318,10 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
         pipeline.evaluate_scale(run, scale, progress=False)
     elif job.kind == "hyperfit":
         pipeline.fit_and_regenerate(run, scale, a["obs"], device, progress=False)
+    elif job.kind == "rerun":
+        from vcrl.run_recording import write_run_recording
+
+        write_run_recording(run, pipeline.default_recording(run))
     elif job.kind == "report":
         from vcrl.report import build_report
 
