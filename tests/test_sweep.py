@@ -196,3 +196,27 @@ def test_a_sweep_with_srl_inputs_records_and_encodes_first(tmp_path):
     report = (run / "report.md").read_text()
     assert "continual state representation learning" in report and "| pushing | csrl | 1 |" in report
     assert (run / "run.rrd").stat().st_size > 100_000 and "## Rerun recording" in report
+
+
+def test_a_killed_driver_takes_its_jobs_with_it_and_the_sweep_continues(tmp_path):
+    config = tmp_path / "sweep.yaml"
+    config.write_text(yaml.safe_dump({"directory": str(tmp_path / "run"), "scale": "smoke", "tasks": ["reaching"],
+                                      "inputs": ["numeric"], "seeds": 1, "recording": False,
+                                      "overrides": {"numeric_steps": 20000, "eval_episodes": 1}}))
+    driver = subprocess.Popen(VCRL + ["sweep", "--config", str(config)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    marker = tmp_path / "run" / "sweep" / "jobs" / "ppo-reaching-numeric-seed0.json"
+    deadline = time.time() + 300
+    while time.time() < deadline and not (marker.is_file() and json.loads(marker.read_text())["status"] == "running"):
+        time.sleep(0.05)
+    pid = json.loads(marker.read_text())["pid"]
+    driver.kill()  # SIGKILL: the driver cannot clean up
+    driver.wait()
+    gone = time.time() + 5  # the orphan would train on for ~20 s
+    while time.time() < gone and Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]:
+        time.sleep(0.05)
+    assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
+    done = subprocess.run(VCRL + ["sweep", "--config", str(config)], check=False, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    manifest = json.loads((tmp_path / "run" / "sweep.json").read_text())
+    assert all(j["status"] == "finished" for j in manifest["jobs"].values())
+    assert [s for s, _ in snapshots(tmp_path / "run" / "ppo" / "reaching-numeric-seed0")][-1] == 20000
