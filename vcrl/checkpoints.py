@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Iterator
 
@@ -92,6 +93,41 @@ def read_manifest(directory: str | os.PathLike, name: str = MANIFEST) -> dict:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise RunError(f"{path} is corrupt ({err.msg} at line {err.lineno}); delete that directory or rerun with --force") from err
+
+
+def read_manifest_if_any(directory: str | os.PathLike, name: str = MANIFEST) -> dict | None:
+    """The manifest (``name``) of a directory, or None where there is none yet; RunError if unreadable."""
+    return read_manifest(directory, name) if (Path(directory) / name).is_file() else None
+
+
+def claim_directory(directory: str | os.PathLike, name: str, problem_of, made_by: str, elsewhere: str,
+                    force: bool) -> dict | None:
+    """The manifest ``name`` of ``directory`` where it may be continued; None for a new directory.
+
+    ``problem_of(manifest)`` says why it may not (None where it may); a non-empty directory without
+    that manifest was not made by the command ``made_by``. Either is refused unless ``force``, which
+    deletes the directory (``elsewhere`` names what to use instead in the message)."""
+    directory = Path(directory)
+    manifest = read_manifest_if_any(directory, name)
+    if manifest is not None:
+        problem = problem_of(manifest)
+        if problem is None:
+            return manifest
+        if not force:
+            raise RunError(f"{directory} {problem}: use another {elsewhere}, or --force to delete it and start over")
+    elif directory.is_dir() and any(directory.iterdir()):
+        if not force:
+            raise RunError(f"{directory} is not empty and was not made by `{made_by}`: use another {elsewhere}, "
+                           "or --force to delete it")
+    else:
+        return None
+    shutil.rmtree(directory)
+    return None
+
+
+def jsonable(value):
+    """``value`` as it reads back from JSON (tuples become lists): for comparing with a stored manifest."""
+    return json.loads(json.dumps(value))
 
 
 def load_module(module_class, path: str | os.PathLike, kind: str, train_with: str, unreadable_hint: str = ""):

@@ -19,12 +19,11 @@ of a scale is in ``SCALES`` below and printed into the report.
 
 from __future__ import annotations
 
-import shutil
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from vcrl.checkpoints import RunError, package_versions, read_manifest, write_json
+from vcrl.checkpoints import RunError, claim_directory, jsonable, package_versions, read_manifest_if_any, write_json
 from vcrl.rerun_io import RerunSink
 
 PIPELINE_MANIFEST = "pipeline.json"
@@ -103,13 +102,6 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
 
 
 # --- the stages ---------------------------------------------------------------------------
-def _manifest_or_none(directory: Path) -> dict | None:
-    """A stage directory's manifest, or None where the stage has not started there."""
-    from vcrl.checkpoints import MANIFEST
-
-    return read_manifest(directory) if (directory / MANIFEST).is_file() else None
-
-
 def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device: str, progress: bool) -> dict:
     """One PPO agent of ``scale``, trained, resumed from its last snapshot, or skipped when finished.
 
@@ -124,7 +116,7 @@ def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device:
                        snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
                        device=device, encoder_seed=seed % scale.encode_seeds)
     directory = agent_dir(run, task, obs, seed)
-    manifest = _manifest_or_none(directory)
+    manifest = read_manifest_if_any(directory)
     if manifest is not None and manifest["status"] == "finished" and config.same_run_as(manifest["config"]):
         return {"resumed_from": None, "skipped": True}
     taken = snapshots(directory) if manifest is not None else []
@@ -153,7 +145,7 @@ def record_task(run: Path, scale: Scale, task: str, device: str, progress: bool)
     policy = snapshots(agent_dir(run, task, "numeric", 0))[-1][1]
     config = RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs,
                           device=device)  # already resolved to cpu or cuda
-    manifest = _manifest_or_none(data_dir(run, task))
+    manifest = read_manifest_if_any(data_dir(run, task))
     if manifest is not None and manifest["status"] == "finished":
         return
     record(run, config, resume=manifest is not None, progress=progress)
@@ -236,18 +228,9 @@ def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: 
     run = Path(run)
     device = resolve_device(device)
     path = run / PIPELINE_MANIFEST
-    if path.is_file():
-        manifest = read_manifest(run, PIPELINE_MANIFEST)
-        problem = _mismatch(manifest, scale, vcrl.__version__)
-        if problem and not force:
-            raise RunError(f"{run} {problem}: use another --run directory, or --force to delete it and start over")
-        if problem:
-            shutil.rmtree(run)
-    elif run.is_dir() and any(run.iterdir()):
-        if not force:
-            raise RunError(f"{run} is not empty and was not made by `vcrl run`: use another --run directory, or --force to delete it")
-        shutil.rmtree(run)
-    if not path.is_file():
+    manifest = claim_directory(run, PIPELINE_MANIFEST, lambda m: _mismatch(m, scale, vcrl.__version__), "vcrl run",
+                               "--run directory", force)
+    if manifest is None:
         run.mkdir(parents=True, exist_ok=True)
         manifest = {"stage": "pipeline", "vcrl_version": vcrl.__version__, "scale": scale.name, "config": asdict(scale),
                     "device": device, "versions": package_versions(), "stages": {}}
@@ -285,12 +268,6 @@ def _mismatch(manifest: dict, scale: Scale, version: str) -> str | None:
         return f"was made by vcrl {manifest.get('vcrl_version')}, this is vcrl {version}"
     if manifest.get("scale") != scale.name:
         return f"holds a {manifest.get('scale')}-scale run, not {scale.name}"
-    if manifest.get("config") != _jsonable(asdict(scale)):
+    if manifest.get("config") != jsonable(asdict(scale)):
         return f"was run with other {scale.name}-scale numbers ({manifest.get('config')})"
     return None
-
-
-def _jsonable(value):
-    import json
-
-    return json.loads(json.dumps(value))

@@ -13,7 +13,7 @@ import html
 import re
 from pathlib import Path
 
-from vcrl.checkpoints import RunError, atomic_path, read_manifest
+from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any
 
 
 def _table(header: list[str], rows: list[list]) -> str:
@@ -107,7 +107,7 @@ def report_markdown(run: str | Path) -> str:
         parts.append(_table(["learner", "task", "after its own phase", f"after {summary[0]['last_task']}", "increase"],
                             [[s["learner"], s["task"], f"{s['after_own']:.4f}", f"{s['after_sequence']:.4f}",
                               f"{s['increase']:+.4f}"] for s in summary]))
-        reference = read_manifest(run / "encode").get("probe_reference", {}) if (run / "encode" / "manifest.json").is_file() else {}
+        reference = (read_manifest_if_any(run / "encode") or {}).get("probe_reference", {})
         if reference:
             parts.append("For scale: always predicting the training data's mean state gives "
                          + ", ".join(f"{e:.4f} on {t}" for t, e in reference.items()) + " (the dashed lines below).")

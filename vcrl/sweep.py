@@ -43,7 +43,7 @@ import traceback
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from vcrl.checkpoints import RunError, package_versions, read_manifest, write_json
+from vcrl.checkpoints import RunError, claim_directory, jsonable, package_versions, write_json
 from vcrl.pipeline import SCALES, Scale
 
 SWEEP_MANIFEST = "sweep.json"
@@ -503,37 +503,26 @@ def _stage_name(job: Job) -> str:
 def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None, cpus: int | None = None,
               device: str = "auto", force: bool = False, echo=print) -> dict:
     """Run every job of ``sweep`` not finished before; returns the sweep manifest (RUN/sweep.json)."""
-    import shutil
-
     import vcrl
 
     run = sweep.directory
     jobs = sweep.jobs()
     path = run / SWEEP_MANIFEST
-    config = _jsonable(asdict(sweep.scale))
-    if path.is_file():
-        manifest = read_manifest(run, SWEEP_MANIFEST)
-        problem = _mismatch(manifest, config, vcrl.__version__)
-        if problem and not force:
-            _fail(f"{run} {problem}: use another directory, or --force to delete it and start over")
-        if problem:
-            shutil.rmtree(run)
-    elif run.is_dir() and any(run.iterdir()):
-        if not force:
-            _fail(f"{run} is not empty and was not made by `vcrl sweep`: use another directory, or --force to delete it")
-        shutil.rmtree(run)
+    config = jsonable(asdict(sweep.scale))
+    manifest = claim_directory(run, SWEEP_MANIFEST, lambda m: _mismatch(m, config, vcrl.__version__), "vcrl sweep",
+                               "directory", force)
     pool = make_executor(executor, address, cpus)  # before anything is written: an unreachable cluster writes nothing
-    if not path.is_file():
+    if manifest is None:
         run.mkdir(parents=True, exist_ok=True)
         manifest = {"stage": "sweep", "vcrl_version": vcrl.__version__, "scale": sweep.scale.name, "config": config,
-                    "device": device, "versions": package_versions(), "sweep": _jsonable(sweep.source), "jobs": {},
+                    "device": device, "versions": package_versions(), "sweep": jsonable(sweep.source), "jobs": {},
                     "stages": {}}
-    manifest.update(sweep=_jsonable(sweep.source), executor=executor)
+    manifest.update(sweep=jsonable(sweep.source), executor=executor)
     status = manifest["jobs"]
     for job_id, job in jobs.items():
         entry = status.get(job_id)
-        if entry is None or entry.get("fingerprint") != _jsonable(job.fingerprint()):
-            status[job_id] = {"status": "pending", "attempts": 0, "seconds": 0.0, "fingerprint": _jsonable(job.fingerprint())}
+        if entry is None or entry.get("fingerprint") != jsonable(job.fingerprint()):
+            status[job_id] = {"status": "pending", "attempts": 0, "seconds": 0.0, "fingerprint": jsonable(job.fingerprint())}
         elif entry["status"] != "finished":
             entry["status"] = "pending"
     for gone in [j for j in status if j not in jobs]:
@@ -628,9 +617,3 @@ def _mismatch(manifest: dict, config: dict, version: str) -> str | None:
         changed = sorted(k for k in numbers if numbers.get(k) != before.get(k))
         return f"was swept with other numbers ({', '.join(changed)})"
     return None
-
-
-def _jsonable(value):
-    import json
-
-    return json.loads(json.dumps(value))
