@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vcrl.envs.shaders import colour_pack
+
 # --- simulation constants (SPEC section 1, thesis section 4.1) -----------------------------
 CONTROL_DT_S = 0.02  # thesis 4.1.1: one control step is 20 ms
 PHYSICS_SUBSTEPS = 5  # ours: 4 ms physics steps keep the box contacts in pushing stable
@@ -172,11 +174,12 @@ class IiwaWorld:
     would draw every robot of the batch.
     """
 
-    def __init__(self, task, num_envs: int, render: bool):
+    def __init__(self, task, num_envs: int, render: bool, shader_pack: str | None = None):
         sapien = import_sapien()
         self.task, self.num_envs, self.render = task, num_envs, render
         try:
-            sapien.render.set_camera_shader_dir("minimal")
+            # the trimmed pack draws minimal's frames bit for bit, faster (vcrl/envs/shaders.py)
+            sapien.render.set_camera_shader_dir(shader_pack or colour_pack(sapien))
             built = [_new_scene(sapien) for _ in range(num_envs if render else 1)]
         except RuntimeError as err:
             if "device" in str(err).lower() or "vulkan" in str(err).lower():
@@ -344,12 +347,16 @@ class IiwaWorld:
         if not self.render:
             raise RuntimeError("this world was built without cameras (obs_mode='numeric')")
         frames = np.empty((self.num_envs, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+        scaled = np.empty((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.float32)
         for scene in self.scenes:
             scene.update_render()
         for k, inst in enumerate(self.instances):
             inst.camera.take_picture()
             rgba = inst.camera.get_picture("Color")
-            frames[k] = np.clip(rgba[..., :3] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+            # the shader clamps colours to [0, 1], so x * 255 + 0.5 truncates to round(x * 255)
+            np.multiply(rgba[..., :3], 255.0, out=scaled)
+            scaled += 0.5
+            frames[k] = scaled
         return frames
 
     def close(self) -> None:
