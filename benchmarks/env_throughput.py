@@ -3,7 +3,7 @@
 Both loops use the same URDF (pybullet_data/kuka_iiwa/model.urdf), 5 physics substeps of
 4 ms per 20 ms control step, velocity control of 3 joints, and read joint states and the
 end-effector pose every step. Image runs render a 224x224 top-down frame per instance per
-step (SAPIEN: lavapipe 'minimal' shader; pybullet: TinyRenderer). Each configuration runs in
+step (SAPIEN: lavapipe, vcrl's 'colour' camera pack; pybullet: TinyRenderer). Each configuration runs in
 its own subprocess so its peak memory (max RSS) is its own.
 
     .venv/bin/python benchmarks/env_throughput.py            # prints JSON, then the ratios

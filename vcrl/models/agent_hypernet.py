@@ -22,7 +22,7 @@ import lightning.pytorch as pl
 import torch
 from torch.nn import functional as F
 
-from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN, HyperNetwork
+from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN, HyperNetwork, task_position
 
 # --- thesis Table 4.6 ------------------------------------------------------------------
 LEARNING_RATE = 3e-3  # Adam, for the hypernetwork's weights and for the embeddings
@@ -70,11 +70,7 @@ class AgentHyperNet(pl.LightningModule):
 
     # --- generation --------------------------------------------------------------------
     def task_index(self, task: str | int) -> int:
-        if isinstance(task, int):
-            return task
-        if task not in self.tasks:
-            raise ValueError(f"this hypernetwork knows the tasks {self.tasks}, not {task!r}")
-        return self.tasks.index(task)
+        return task_position(self.tasks, task, "hypernetwork")
 
     @torch.no_grad()
     def generate(self, task: str | int) -> dict[str, torch.Tensor]:

@@ -87,6 +87,15 @@ class HyperNetwork(nn.Module):
         return {t: self.flat(t).detach().clone() for t in tasks}
 
 
+def task_position(tasks, task: str | int, owner: str) -> int:
+    """The embedding index of ``task`` (a name of ``tasks`` or already an index)."""
+    if isinstance(task, int):
+        return task
+    if task not in tasks:
+        raise ValueError(f"this {owner} knows the tasks {tasks}, not {task!r}")
+    return tasks.index(task)
+
+
 def adam_candidate_step(optimizer: torch.optim.Adam, params: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The update Adam *would* apply to ``params`` from their current gradients, without applying it.
 

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser
+from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
 from vcrl.models.probe import Probe
 from vcrl.models.srl import INVERSE_WEIGHT_DECAY, Encoder, InverseModel, RewardModel, srl_loss
 
@@ -71,11 +71,7 @@ class SRLLearner(pl.LightningModule):
 
     # --- weights and encoding ----------------------------------------------------------
     def task_index(self, task: str | int) -> int:
-        if isinstance(task, int):
-            return task
-        if task not in self.tasks:
-            raise ValueError(f"this checkpoint knows the tasks {self.tasks}, not {task!r}")
-        return self.tasks.index(task)
+        return task_position(self.tasks, task, "checkpoint")
 
     def encoder_weights(self, task: str | int) -> list[torch.Tensor]:
         """The encoder weights used for ``task`` (generated for csrl)."""
