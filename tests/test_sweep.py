@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -152,9 +153,13 @@ def test_jobs_wait_for_what_they_need():
     ({"seeds": 0}, "'seeds' must be an integer >= 1"),
     ({"recording": "yes"}, "'recording' must be true or false"),
     ({"scale": "huge"}, "unknown scale 'huge'"),
+    ({"inputs": ["numeric", "features"], "overrides": {"vision_envs": 8, "vision_steps": 24000, "vision_snapshot_every": 5000}},
+     "features agents cannot train (vision_steps, vision_envs, vision_snapshot_every): --snapshot-every 5000 must be "
+     "a positive multiple of one rollout (2000 steps)"),
+    ({"overrides": {"numeric_steps": 100}}, "numeric agents cannot train"),
 ])
 def test_bad_sweep_files_are_named(source, message):
-    with pytest.raises(RunError, match=message.replace("(", r"\(").replace("[", r"\[")):
+    with pytest.raises(RunError, match=re.escape(message)):
         parse_sweep({"directory": "x", **source})
 
 

@@ -102,19 +102,26 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
 
 
 # --- the stages ---------------------------------------------------------------------------
+def agent_config(scale: Scale, task: str, obs: str, seed: int, device: str = "cpu"):
+    """The ``PPOConfig`` of ``scale``'s agent for ``task``, ``obs`` and ``seed``."""
+    from vcrl.ppo import PPOConfig
+
+    vision = obs != "numeric"
+    return PPOConfig(task=task, obs=obs, steps=scale.vision_steps if vision else scale.numeric_steps,
+                     num_envs=scale.vision_envs if vision else scale.numeric_envs, seed=seed,
+                     snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
+                     device=device, encoder_seed=seed % scale.encode_seeds)
+
+
 def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device: str, progress: bool) -> dict:
     """One PPO agent of ``scale``, trained, resumed from its last snapshot, or skipped when finished.
 
     Returns what was done: ``{"resumed_from": steps or None, "skipped": bool}``.
     """
     from vcrl.checkpoints import agent_dir, snapshots
-    from vcrl.ppo import PPOConfig, train_ppo
+    from vcrl.ppo import train_ppo
 
-    vision = obs != "numeric"
-    config = PPOConfig(task=task, obs=obs, steps=scale.vision_steps if vision else scale.numeric_steps,
-                       num_envs=scale.vision_envs if vision else scale.numeric_envs, seed=seed,
-                       snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
-                       device=device, encoder_seed=seed % scale.encode_seeds)
+    config = agent_config(scale, task, obs, seed, device)
     directory = agent_dir(run, task, obs, seed)
     manifest = read_manifest_if_any(directory)
     if manifest is not None and manifest["status"] == "finished" and config.same_run_as(manifest["config"]):

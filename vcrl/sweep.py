@@ -44,7 +44,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from vcrl.checkpoints import RunError, claim_directory, jsonable, package_versions, write_json
-from vcrl.pipeline import SCALES, Scale
+from vcrl.pipeline import SCALES, Scale, agent_config
 
 SWEEP_MANIFEST = "sweep.json"
 INPUTS = ("numeric", "features", "srl", "csrl")
@@ -234,6 +234,12 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
                     tasks=tuple(tasks), seeds=len(seeds), vision_seeds=len(seeds),
                     vision_obs=tuple(i for i in inputs if i != "numeric"), hyperfit_obs=tuple(fits),
                     encode_seeds=encode_seeds)
+    for obs in inputs:  # numbers PPO refuses (a snapshot interval that is no whole rollout, ...) fail here, not later
+        try:
+            agent_config(scale, tasks[0], obs, seeds[0]).validate()
+        except RunError as err:
+            prefix = "numeric" if obs == "numeric" else "vision"
+            _fail(f"the sweep's {obs} agents cannot train ({prefix}_steps, {prefix}_envs, {prefix}_snapshot_every): {err}")
     return Sweep(Path(directory), scale, seeds, inputs, learners, resources, retries, source, recording)
 
 
