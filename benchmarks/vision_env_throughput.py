@@ -6,7 +6,14 @@ For 1, 16 and 100 instances, in one run:
 - ``naive``: the same instances stepped one at a time, each frame through an fp32 backbone
   (and the encoder, regenerated from the hypernetwork every step for ``csrl``), the way a
   per-environment gym wrapper would do it;
-- ``backbone``: the shipped backbone alone on batches of the same size (the limit).
+- ``backbone``: the shipped backbone alone on batches of the same size (the limit);
+- ``env``: the image environment alone (physics and rendering, no backbone).
+
+The CPU time (all threads of the process) per frame of ``backbone`` and ``env`` gives two
+ceilings that no scheduling can beat on this machine: a step needs at least their sum of
+CPU time, so with every core busy all the time vcrl reaches at most
+``backbone / (backbone + env)`` of the backbone alone, and at most
+``naive step time / ((backbone + env) / cores)`` times the naive loop.
 
 The CSRL encoder is a freshly initialised full-size hypernetwork (speed does not depend on
 its training). Goals (issue 6, 2 cores): vcrl >= 8x naive, and >= 80 % of the backbone alone.
@@ -84,16 +91,32 @@ def naive_steps_per_s(obs: str, n: int, steps: int, learner) -> float:
     return rate
 
 
-def backbone_images_per_s(n: int, steps: int) -> float:
+def _timed(run, frames: int) -> tuple[float, float]:
+    """(frames/s of wall time, CPU seconds per frame over all threads) of ``run()``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    run()
+    return frames / (time.perf_counter() - wall), (time.process_time() - cpu) / frames
+
+
+def backbone_alone(n: int, steps: int) -> tuple[float, float]:
     from vcrl.models.backbone import Backbone
 
     backbone = Backbone()
     frames = np.random.default_rng(0).integers(0, 256, (n, 224, 224, 3), dtype=np.uint8)
     backbone(frames)
-    started = time.perf_counter()
-    for _ in range(steps):
-        backbone(frames)
-    return n * steps / (time.perf_counter() - started)
+    return _timed(lambda: [backbone(frames) for _ in range(steps)], n * steps)
+
+
+def env_alone(n: int, steps: int) -> tuple[float, float]:
+    from vcrl.envs.vec import IiwaBatch
+
+    env = IiwaBatch("reaching", n, "image", seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    env.step(rng.uniform(-1, 1, (n, 3)))  # first frame compiles shaders: not timed
+    result = _timed(lambda: [env.step(rng.uniform(-1, 1, (n, 3))) for _ in range(steps)], n * steps)
+    env.close()
+    return result
 
 
 def main() -> None:
@@ -106,22 +129,30 @@ def main() -> None:
     results = []
     for n in [int(x) for x in args.instances.split(",")]:
         steps = max(3, frames // n)
-        limit = backbone_images_per_s(n, steps)
+        limit, backbone_cpu = backbone_alone(n, steps)
+        env_rate, env_cpu = env_alone(n, steps)
+        cores = torch.get_num_threads()
         for obs in ("features", "csrl"):
             ours = vcrl_steps_per_s(obs, n, steps, learner)
             naive = naive_steps_per_s(obs, n, max(2, steps // 3), learner)
+            best_step_s = (backbone_cpu + env_cpu) / cores  # every core busy, nothing else to do
             results.append({"obs": obs, "instances": n, "vcrl_steps_per_s": ours, "naive_steps_per_s": naive,
                             "backbone_images_per_s": limit, "speedup_vs_naive": ours / naive,
-                            "fraction_of_backbone": ours / limit})
+                            "fraction_of_backbone": ours / limit, "env_alone_steps_per_s": env_rate,
+                            "backbone_cpu_ms_per_frame": 1e3 * backbone_cpu, "env_cpu_ms_per_frame": 1e3 * env_cpu,
+                            "ceiling_fraction_of_backbone": backbone_cpu / (backbone_cpu + env_cpu),
+                            "ceiling_speedup_vs_naive": 1.0 / (naive * best_step_s)})
             print(json.dumps(results[-1]), flush=True)
     report = {"threads": torch.get_num_threads(), "results": results,
               "goals": {"speedup_vs_naive_min": 8.0, "fraction_of_backbone_min": 0.8}}
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"\n{'obs':9} {'instances':>9} {'vcrl/s':>8} {'naive/s':>8} {'x naive':>8} {'backbone/s':>10} {'of backbone':>11}")
+    print(f"\n{'obs':9} {'instances':>9} {'vcrl/s':>8} {'naive/s':>8} {'x naive':>8} {'backbone/s':>10} "
+          f"{'of backbone':>11} {'ceilings: x naive':>17} {'of backbone':>11}")
     for r in results:
         print(f"{r['obs']:9} {r['instances']:9d} {r['vcrl_steps_per_s']:8.1f} {r['naive_steps_per_s']:8.1f} "
-              f"{r['speedup_vs_naive']:8.2f} {r['backbone_images_per_s']:10.1f} {r['fraction_of_backbone']:11.0%}")
+              f"{r['speedup_vs_naive']:8.2f} {r['backbone_images_per_s']:10.1f} {r['fraction_of_backbone']:11.0%} "
+              f"{r['ceiling_speedup_vs_naive']:17.2f} {r['ceiling_fraction_of_backbone']:11.0%}")
 
 
 if __name__ == "__main__":

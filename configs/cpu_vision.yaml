@@ -1,6 +1,6 @@
 # Image-based agents as far as a 2-core CPU machine goes in about an hour and a half
 # (README "Image-based agents on the CPU"): one seed of every input type on both tasks,
-# 25,000 steps per image-based agent (25x the demo scale), a 10,000-point dataset per task.
+# 24,000 steps per image-based agent (24x the demo scale), a 10,000-point dataset per task.
 #
 #     vcrl sweep --config configs/cpu_vision.yaml
 directory: runs/cpu_vision
@@ -9,9 +9,9 @@ overrides:
   record_points: 10000
   record_envs: 16
   encode_epochs: 3
-  vision_steps: 25000
+  vision_steps: 24000
   vision_envs: 8
-  vision_snapshot_every: 5000
+  vision_snapshot_every: 6000
   vision_eval_episodes: 4
   vision_eval_final_only: true
 tasks: [reaching, pushing]
