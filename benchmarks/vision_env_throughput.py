@@ -1,8 +1,11 @@
 """Steps/s of the image-based environments (features, csrl) vs a naive loop and vs the backbone alone.
 
 For 1, 16 and 100 instances, in one run:
-- ``vcrl``: ``make_vec_env(..., obs_mode, observer=...)``: all instances rendered, the batch
-  through the backbone (bf16 channels-last on CPU), then the CSRL encoder for ``csrl``;
+- ``vcrl``, 1 worker: ``make_vec_env(..., obs_mode, observer=...)``: all instances rendered,
+  the batch through the backbone (bf16 channels-last on CPU), then the CSRL encoder for ``csrl``;
+- ``vcrl``, one worker per core: the same split over single-threaded processes
+  (``envs/sharded.py``, what ``vcrl ppo`` uses on the CPU), so one renders while another
+  runs its backbone;
 - ``naive``: the same instances stepped one at a time, each frame through an fp32 backbone
   (and the encoder, regenerated from the hypernetwork every step for ``csrl``), the way a
   per-environment gym wrapper would do it;
@@ -10,10 +13,12 @@ For 1, 16 and 100 instances, in one run:
 - ``env``: the image environment alone (physics and rendering, no backbone).
 
 The CPU time (all threads of the process) per frame of ``backbone`` and ``env`` gives two
-ceilings that no scheduling can beat on this machine: a step needs at least their sum of
-CPU time, so with every core busy all the time vcrl reaches at most
+ceilings that no scheduling within one process can beat: a step needs at least their sum of
+CPU time, so with every core busy all the time it reaches at most
 ``backbone / (backbone + env)`` of the backbone alone, and at most
-``naive step time / ((backbone + env) / cores)`` times the naive loop.
+``naive step time / ((backbone + env) / cores)`` times the naive loop. (Single-threaded
+workers can pass them where one backbone thread per core costs less CPU per frame than two
+threads sharing a batch.)
 
 The CSRL encoder is a freshly initialised full-size hypernetwork (speed does not depend on
 its training). Goals (issue 6, 2 cores): vcrl >= 8x naive, and >= 80 % of the backbone alone.
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -44,13 +50,28 @@ def make_learner():
     return learner.eval()
 
 
-def vcrl_steps_per_s(obs: str, n: int, steps: int, learner) -> float:
-    from vcrl.envs.vec import make_vec_env
-    from vcrl.envs.vision import VisionObserver
+def save_learner(learner, path: Path) -> Path:
+    """The learner as the Lightning checkpoint `vcrl encode` would write (for the sharded workers)."""
+    import lightning
+
+    torch.save({"state_dict": learner.state_dict(), "hyper_parameters": dict(learner.hparams),
+                "pytorch-lightning_version": lightning.__version__}, path)
+    return path
+
+
+def vcrl_steps_per_s(obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None) -> float:
+    from vcrl.envs.sharded import ShardedVecEnv
+    from vcrl.envs.vec import make_vec_env, observation_space
+    from vcrl.envs.vision import ObservationSource, VisionObserver
     from vcrl.models.backbone import Backbone
 
     observer = VisionObserver(obs, "reaching", Backbone(), learner if obs == "csrl" else None)
-    env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
+    if workers == 1:
+        env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
+    else:  # what `vcrl ppo` does on the CPU: one single-threaded worker per core
+        source = ObservationSource(obs, "reaching", encoder=str(encoder) if obs == "csrl" else None)
+        env = ShardedVecEnv("reaching", n, obs, 0, source, observation_space(obs, observer), workers,
+                            max(1, torch.get_num_threads() // workers))
     env.reset()
     rng = np.random.default_rng(0)
     env.step(rng.uniform(-1, 1, (n, 3)))  # first frame compiles shaders: not timed
@@ -126,6 +147,8 @@ def main() -> None:
     args = parser.parse_args()
     frames = 100 if args.quick else 300
     learner = make_learner()
+    encoder = save_learner(learner, Path(tempfile.mkdtemp()) / "csrl.ckpt")
+    workers = torch.get_num_threads()
     results = []
     for n in [int(x) for x in args.instances.split(",")]:
         steps = max(3, frames // n)
@@ -133,24 +156,26 @@ def main() -> None:
         env_rate, env_cpu = env_alone(n, steps)
         cores = torch.get_num_threads()
         for obs in ("features", "csrl"):
-            ours = vcrl_steps_per_s(obs, n, steps, learner)
             naive = naive_steps_per_s(obs, n, max(2, steps // 3), learner)
             best_step_s = (backbone_cpu + env_cpu) / cores  # every core busy, nothing else to do
-            results.append({"obs": obs, "instances": n, "vcrl_steps_per_s": ours, "naive_steps_per_s": naive,
-                            "backbone_images_per_s": limit, "speedup_vs_naive": ours / naive,
-                            "fraction_of_backbone": ours / limit, "env_alone_steps_per_s": env_rate,
-                            "backbone_cpu_ms_per_frame": 1e3 * backbone_cpu, "env_cpu_ms_per_frame": 1e3 * env_cpu,
-                            "ceiling_fraction_of_backbone": backbone_cpu / (backbone_cpu + env_cpu),
-                            "ceiling_speedup_vs_naive": 1.0 / (naive * best_step_s)})
-            print(json.dumps(results[-1]), flush=True)
+            for shards in sorted({1, min(n, workers)}):
+                ours = vcrl_steps_per_s(obs, n, steps, learner, shards, encoder)
+                results.append({"obs": obs, "instances": n, "workers": shards, "vcrl_steps_per_s": ours,
+                                "naive_steps_per_s": naive,
+                                "backbone_images_per_s": limit, "speedup_vs_naive": ours / naive,
+                                "fraction_of_backbone": ours / limit, "env_alone_steps_per_s": env_rate,
+                                "backbone_cpu_ms_per_frame": 1e3 * backbone_cpu, "env_cpu_ms_per_frame": 1e3 * env_cpu,
+                                "ceiling_fraction_of_backbone": backbone_cpu / (backbone_cpu + env_cpu),
+                                "ceiling_speedup_vs_naive": 1.0 / (naive * best_step_s)})
+                print(json.dumps(results[-1]), flush=True)
     report = {"threads": torch.get_num_threads(), "results": results,
               "goals": {"speedup_vs_naive_min": 8.0, "fraction_of_backbone_min": 0.8}}
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"\n{'obs':9} {'instances':>9} {'vcrl/s':>8} {'naive/s':>8} {'x naive':>8} {'backbone/s':>10} "
+    print(f"\n{'obs':9} {'instances':>9} {'workers':>7} {'vcrl/s':>8} {'naive/s':>8} {'x naive':>8} {'backbone/s':>10} "
           f"{'of backbone':>11} {'ceilings: x naive':>17} {'of backbone':>11}")
     for r in results:
-        print(f"{r['obs']:9} {r['instances']:9d} {r['vcrl_steps_per_s']:8.1f} {r['naive_steps_per_s']:8.1f} "
+        print(f"{r['obs']:9} {r['instances']:9d} {r['workers']:7d} {r['vcrl_steps_per_s']:8.1f} {r['naive_steps_per_s']:8.1f} "
               f"{r['speedup_vs_naive']:8.2f} {r['backbone_images_per_s']:10.1f} {r['fraction_of_backbone']:11.0%} "
               f"{r['ceiling_speedup_vs_naive']:17.2f} {r['ceiling_fraction_of_backbone']:11.0%}")
 

@@ -68,16 +68,18 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default=None, help="Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 for features).")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Image-based inputs: a local weights file for the backbone.")
 @click.option("--encoder-seed", type=click.IntRange(min=0), default=0, show_default=True, help="srl / csrl: the seed of the `vcrl encode` learner to observe through.")
+@click.option("--env-workers", type=click.IntRange(min=0), default=0, show_default=True, help="Processes the instances are split over, each rendering and encoding its share while the others do theirs; 0: one single-threaded worker per torch thread for image-based inputs on the CPU, else 1.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
 @click.option("--force", is_flag=True, help="Delete an existing agent of the same task, obs and seed and start over.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, backbone, backbone_weights, encoder_seed,
-        resume, force, quiet) -> None:
+        env_workers, resume, force, quiet) -> None:
     """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5)."""
     from vcrl.ppo import PPOConfig, train_ppo
 
     config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=num_envs, seed=seed, snapshot_every=snapshot_every, device=device,
-                       backbone=backbone, backbone_weights=backbone_weights, encoder_seed=encoder_seed)
+                       backbone=backbone, backbone_weights=backbone_weights, encoder_seed=encoder_seed,
+                       env_workers=env_workers)
     directory = train_ppo(run_dir, config, resume=resume, force=force, progress=not quiet)
     click.echo(f"agent: {directory}  (snapshots in {directory / 'snapshots'}, logs in {directory / 'logs'})")
 

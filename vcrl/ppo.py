@@ -66,6 +66,7 @@ class PPOConfig:
     backbone: str | None = None  # image-based inputs: None = the encoder's backbone (or the default one)
     backbone_weights: str | None = None
     encoder_seed: int = 0  # srl / csrl: which `vcrl encode` seed's encoder the agent observes through
+    env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image inputs on the CPU
     hyperparameters: dict = field(
         default_factory=lambda: {
             "learning_rate": LEARNING_RATE,
@@ -106,15 +107,54 @@ class PPOConfig:
         return all(mine[key] == other.get(key) for key in keys)
 
 
-def agent_observer(run: str | Path, config: dict, device: str = "cpu"):
-    """The ``VisionObserver`` an agent with manifest ``config`` acts through (None for numeric)."""
-    from vcrl.envs.vision import ENCODER_MODES, ObservationSource, encoder_checkpoint, make_observer
+def agent_source(run: str | Path, config: dict, device: str = "cpu"):
+    """The ``ObservationSource`` of an agent with manifest ``config`` (None for numeric)."""
+    from vcrl.envs.vision import ENCODER_MODES, ObservationSource, encoder_checkpoint
 
     if config["obs"] == "numeric":
         return None
     encoder = encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_MODES else None
-    return make_observer(ObservationSource(config["obs"], config["task"], config.get("backbone"),
-                                           config.get("backbone_weights"), str(encoder) if encoder else None, device))
+    return ObservationSource(config["obs"], config["task"], config.get("backbone"), config.get("backbone_weights"),
+                             str(encoder) if encoder else None, device)
+
+
+def agent_observer(run: str | Path, config: dict, device: str = "cpu"):
+    """The ``VisionObserver`` an agent with manifest ``config`` acts through (None for numeric)."""
+    from vcrl.envs.vision import make_observer
+
+    source = agent_source(run, config, device)
+    return None if source is None else make_observer(source)
+
+
+def env_workers(config: PPOConfig, device: str) -> int:
+    """How many processes step the agent's instances (``config.env_workers``, 0 = automatic).
+
+    Automatic: image-based inputs on the CPU get one single-threaded worker per torch thread,
+    so that rendering in one overlaps the backbone in another; numeric inputs and GPUs, one.
+    """
+    if config.env_workers > 0:
+        return min(config.env_workers, config.num_envs)
+    if config.obs == "numeric" or device != "cpu":
+        return 1
+    return max(1, min(config.num_envs, torch.get_num_threads()))
+
+
+def training_env(run: str | Path, config: PPOConfig, device: str):
+    """The agent's SB3 environment: one process, or its instances split over workers."""
+    from vcrl.envs.sharded import ShardedVecEnv
+    from vcrl.envs.vec import observation_space
+
+    from vcrl.envs.vision import make_observer
+
+    source = agent_source(run, asdict(config), device)
+    observer = None if source is None else make_observer(source)  # a bad encoder fails here, in the parent
+    workers = env_workers(config, device)
+    if workers == 1:
+        return make_vec_env(config.task, config.num_envs, config.obs, seed=config.seed, observer=observer)
+    space = observation_space(config.obs, observer)
+    del observer  # each worker builds its own
+    threads = max(1, torch.get_num_threads() // workers)
+    return ShardedVecEnv(config.task, config.num_envs, config.obs, config.seed, source, space, workers, threads)
 
 
 def resolve_device(device: str) -> str:
@@ -204,48 +244,49 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
     if resume and not existing:
         raise RunError(f"nothing to resume: {directory} holds no agent (drop --resume to start one)")
 
-    observer = agent_observer(run, asdict(config), device)  # before touching the directory: a missing encoder is an error
-    env = VecMonitor(make_vec_env(config.task, config.num_envs, config.obs, seed=config.seed, observer=observer))
-    if existing:
-        manifest = read_manifest(directory)
-        if not config.same_run_as(manifest["config"]):
-            raise RunError(f"{directory} was trained with another configuration ({manifest['config']}); use --force to start over")
-        taken = snapshots(directory)
-        if not taken:
-            raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
-        model = load_snapshot(taken[-1][1], env=env, device=device)
-        env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
-    else:
-        directory.mkdir(parents=True, exist_ok=True)
-        model = PPO(
-            StudyActorCritic,
-            env,
-            learning_rate=ExponentialDecay(),
-            n_steps=N_STEPS,
-            batch_size=BATCH_SIZE,
-            n_epochs=N_EPOCHS,
-            max_grad_norm=MAX_GRAD_NORM,
-            seed=config.seed,
-            device=device,
-            verbose=0,
-        )
-        manifest = {"stage": "ppo", "config": asdict(config), "versions": package_versions(), "status": "running",
-                    "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    env = VecMonitor(training_env(run, config, device))  # before touching the directory: a missing encoder is an error
+    try:
+        if existing:
+            manifest = read_manifest(directory)
+            if not config.same_run_as(manifest["config"]):
+                raise RunError(f"{directory} was trained with another configuration ({manifest['config']}); use --force to start over")
+            taken = snapshots(directory)
+            if not taken:
+                raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
+            model = load_snapshot(taken[-1][1], env=env, device=device)
+            env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
+        else:
+            directory.mkdir(parents=True, exist_ok=True)
+            model = PPO(
+                StudyActorCritic,
+                env,
+                learning_rate=ExponentialDecay(),
+                n_steps=N_STEPS,
+                batch_size=BATCH_SIZE,
+                n_epochs=N_EPOCHS,
+                max_grad_norm=MAX_GRAD_NORM,
+                seed=config.seed,
+                device=device,
+                verbose=0,
+            )
+            manifest = {"stage": "ppo", "config": asdict(config), "versions": package_versions(), "status": "running",
+                        "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            write_json(directory / MANIFEST, manifest)
+            save_snapshot(model, directory)  # the initial, untrained agent
+        formats = ["csv"] + (["tensorboard"] if _has_tensorboard() else [])
+        model.set_logger(configure(str(directory / "logs"), formats))
+        remaining = config.steps - model.num_timesteps
+        started = time.perf_counter()
+        if remaining > 0:
+            model.learn(remaining, callback=_callbacks(directory, config, progress), reset_num_timesteps=False)
+        if snapshots(directory)[-1][0] != model.num_timesteps:
+            save_snapshot(model, directory)  # the final agent, where steps is not a multiple of snapshot_every
+        manifest.update(status="finished", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                        train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
+                        num_timesteps=model.num_timesteps)
         write_json(directory / MANIFEST, manifest)
-        save_snapshot(model, directory)  # the initial, untrained agent
-    formats = ["csv"] + (["tensorboard"] if _has_tensorboard() else [])
-    model.set_logger(configure(str(directory / "logs"), formats))
-    remaining = config.steps - model.num_timesteps
-    started = time.perf_counter()
-    if remaining > 0:
-        model.learn(remaining, callback=_callbacks(directory, config, progress), reset_num_timesteps=False)
-    if snapshots(directory)[-1][0] != model.num_timesteps:
-        save_snapshot(model, directory)  # the final agent, where steps is not a multiple of snapshot_every
-    manifest.update(status="finished", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
-                    train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
-                    num_timesteps=model.num_timesteps)
-    write_json(directory / MANIFEST, manifest)
-    env.close()
+    finally:
+        env.close()  # a sharded environment's workers too
     return directory
 
 

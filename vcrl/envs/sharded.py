@@ -1,0 +1,199 @@
+"""One SB3 ``VecEnv`` whose instances are split over worker processes that step side by side.
+
+An image-based step renders the batch, then runs the backbone on it. In one process the
+two run one after the other, and the renderer leaves cores idle. With the instances split
+over two processes of one thread each, one process renders while the other runs its
+backbone: on 2 cores the features environment gets close to the backbone alone
+(``benchmarks/vision_env_throughput.py``, the ``sharded`` rows).
+
+Each worker holds an ``IiwaVecEnv`` over its share of the instances, with its own renderer,
+backbone and encoder (built from the agent's ``ObservationSource`` in the worker), and one
+torch and one lavapipe thread per core it is given. Shard ``k`` of a seed-``s`` environment
+is seeded with ``SeedSequence([s, k])``, so a run is reproducible for a given number of
+workers; its trajectories differ from a single-process environment's.
+
+A worker that fails or dies stops the step with a one-line ``RunError`` naming it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import traceback
+from typing import Any, Sequence
+
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from vcrl.checkpoints import RunError
+
+
+def shard_sizes(num_envs: int, workers: int) -> list[int]:
+    """Instances per worker: as even as possible, larger shards first."""
+    base, extra = divmod(num_envs, workers)
+    return [base + (k < extra) for k in range(workers)]
+
+
+def shard_seed(seed: int | None, k: int) -> int | None:
+    return None if seed is None else int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
+
+
+def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, source, threads: int) -> None:
+    os.environ["LP_NUM_THREADS"] = str(threads)  # before lavapipe starts: one rendering thread per core given
+    try:
+        import torch
+
+        from vcrl.envs.vec import IiwaVecEnv
+
+        torch.set_num_threads(threads)
+        observer = None
+        if source is not None:
+            from vcrl.envs.vision import make_observer
+
+            observer = make_observer(source)
+        env = IiwaVecEnv(task, num_envs, obs_mode, seed, observer)
+        pipe.send(("ready", None))
+    except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises it
+        pipe.send(("error", f"{type(err).__name__}: {err}"))
+        return
+    while True:
+        try:
+            command, data = pipe.recv()
+        except (EOFError, KeyboardInterrupt):
+            break
+        try:
+            if command == "step":
+                env.step_async(data)
+                pipe.send(("ok", env.step_wait()))
+            elif command == "reset":
+                pipe.send(("ok", env.reset()))
+            elif command == "seed":
+                pipe.send(("ok", env.seed(data)))
+            elif command == "images":
+                pipe.send(("ok", env.get_images()))
+            elif command == "close":
+                env.close()
+                pipe.send(("ok", None))
+                break
+        except BaseException as err:  # noqa: BLE001
+            last = traceback.extract_tb(err.__traceback__)[-1]
+            pipe.send(("error", f"{type(err).__name__}: {err} (at {os.path.basename(last.filename)}:{last.lineno})"))
+
+
+class ShardedVecEnv(VecEnv):
+    """``num_envs`` instances of ``task`` over ``workers`` processes of ``threads`` threads each.
+
+    ``source`` (an ``ObservationSource``) says how image-based observations are made; its
+    observation width comes from ``observation_space`` (validated by the caller in the
+    parent process, so a bad encoder is an error before any worker starts).
+    """
+
+    def __init__(self, task: str, num_envs: int, obs_mode: str, seed: int | None, source, observation_space,
+                 workers: int, threads: int = 1):
+        from vcrl.envs.vec import ACTION_SPACE
+
+        if workers < 1 or workers > num_envs:
+            raise RunError(f"{workers} environment workers for {num_envs} instances: use between 1 and {num_envs}")
+        self.render_mode = None
+        super().__init__(num_envs, observation_space, ACTION_SPACE)
+        self.task_name, self.obs_mode = task, obs_mode
+        self.sizes = shard_sizes(num_envs, workers)
+        self.bounds = np.cumsum([0] + self.sizes)
+        context = mp.get_context("spawn")  # SAPIEN and torch do not survive a fork
+        self.pipes, self.processes = [], []
+        for k, size in enumerate(self.sizes):
+            parent, child = context.Pipe()
+            process = context.Process(target=_worker, args=(child, task, size, obs_mode, shard_seed(seed, k), source, threads),
+                                      daemon=True, name=f"vcrl-env-{k}")
+            process.start()
+            child.close()
+            self.pipes.append(parent)
+            self.processes.append(process)
+        self._closed = False
+        try:
+            self._gather("start")
+        except RunError:
+            self.close()
+            raise
+        self._actions: np.ndarray | None = None
+
+    def _died(self, k: int, what: str) -> RunError:
+        self.processes[k].join(timeout=5)
+        return RunError(f"environment worker {k} died during {what} (exit code {self.processes[k].exitcode}); "
+                        "see its output above, or use --env-workers 1")
+
+    def _gather(self, what: str) -> list:
+        """Every worker's answer to the command just sent; RunError naming a failed or dead one."""
+        results = []
+        for k, pipe in enumerate(self.pipes):
+            try:
+                status, value = pipe.recv()
+            except (EOFError, ConnectionResetError):
+                raise self._died(k, what) from None
+            if status == "error":
+                raise RunError(f"environment worker {k} failed during {what}: {value}")
+            results.append(value)
+        return results
+
+    def _send(self, k: int, command: str, data, what: str) -> None:
+        try:
+            self.pipes[k].send((command, data))
+        except (BrokenPipeError, ConnectionResetError):
+            raise self._died(k, what) from None
+
+    def reset(self) -> np.ndarray:
+        for k in range(len(self.pipes)):
+            self._send(k, "reset", None, "reset")
+        return np.concatenate(self._gather("reset"))
+
+    def step_async(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions)
+        for k in range(len(self.pipes)):
+            self._send(k, "step", actions[self.bounds[k]:self.bounds[k + 1]], "step")
+
+    def step_wait(self):
+        parts = self._gather("step")
+        obs = np.concatenate([p[0] for p in parts])
+        rewards = np.concatenate([p[1] for p in parts])
+        dones = np.concatenate([p[2] for p in parts])
+        infos = [info for p in parts for info in p[3]]
+        return obs, rewards, dones, infos
+
+    def seed(self, seed: int | None = None) -> Sequence[None | int]:
+        for k in range(len(self.pipes)):
+            self._send(k, "seed", shard_seed(seed, k), "seed")
+        return [s for part in self._gather("seed") for s in part]
+
+    def get_images(self) -> Sequence[np.ndarray]:
+        for k in range(len(self.pipes)):
+            self._send(k, "images", None, "render")
+        return [image for part in self._gather("render") for image in part]
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for pipe in self.pipes:
+            try:
+                pipe.send(("close", None))
+                if pipe.poll(30):
+                    pipe.recv()
+            except (BrokenPipeError, EOFError, ConnectionResetError, OSError):
+                pass
+        for process in self.processes:
+            process.join(timeout=10)
+            if process.is_alive():
+                process.kill()
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False] * len(self._get_indices(indices))
