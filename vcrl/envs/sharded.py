@@ -20,12 +20,11 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import traceback
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
-
 from vcrl.checkpoints import RunError
+from vcrl.envs.vec import BatchVecEnv
 
 
 def shard_sizes(num_envs: int, workers: int) -> list[int]:
@@ -80,7 +79,7 @@ def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, sou
             pipe.send(("error", f"{type(err).__name__}: {err} (at {os.path.basename(last.filename)}:{last.lineno})"))
 
 
-class ShardedVecEnv(VecEnv):
+class ShardedVecEnv(BatchVecEnv):
     """``num_envs`` instances of ``task`` over ``workers`` processes of ``threads`` threads each.
 
     ``source`` (an ``ObservationSource``) says how image-based observations are made; its
@@ -184,16 +183,3 @@ class ShardedVecEnv(VecEnv):
             process.join(timeout=10)
             if process.is_alive():
                 process.kill()
-
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(self._get_indices(indices))
-
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        result = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [result] * len(self._get_indices(indices))
-
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False] * len(self._get_indices(indices))

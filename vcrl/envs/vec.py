@@ -135,7 +135,24 @@ class IiwaBatch:
         self.world.close()
 
 
-class IiwaVecEnv(VecEnv):
+class BatchVecEnv(VecEnv):
+    """A ``VecEnv`` whose instances share one set of attributes and methods: the batch's own."""
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False] * len(self._get_indices(indices))
+
+
+class IiwaVecEnv(BatchVecEnv):
     """A Stable-Baselines3 ``VecEnv`` over one ``IiwaBatch``.
 
     Follows SB3's conventions: auto-reset at the episode's end, with the last observation
@@ -181,19 +198,6 @@ class IiwaVecEnv(VecEnv):
 
     def get_images(self) -> Sequence[np.ndarray]:
         return list(self.batch.world.render_images())
-
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(self._get_indices(indices))
-
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        result = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [result] * len(self._get_indices(indices))
-
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False] * len(self._get_indices(indices))
 
 
 def make_vec_env(task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None,
