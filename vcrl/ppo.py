@@ -143,7 +143,6 @@ def training_env(run: str | Path, config: PPOConfig, device: str):
     """The agent's SB3 environment: one process, or its instances split over workers."""
     from vcrl.envs.sharded import ShardedVecEnv
     from vcrl.envs.vec import observation_space
-
     from vcrl.envs.vision import make_observer
 
     source = agent_source(run, asdict(config), device)

@@ -174,12 +174,12 @@ class IiwaWorld:
     would draw every robot of the batch.
     """
 
-    def __init__(self, task, num_envs: int, render: bool, shader_pack: str | None = None):
+    def __init__(self, task, num_envs: int, render: bool):
         sapien = import_sapien()
         self.task, self.num_envs, self.render = task, num_envs, render
         try:
             # the trimmed pack draws minimal's frames bit for bit, faster (vcrl/envs/shaders.py)
-            sapien.render.set_camera_shader_dir(shader_pack or colour_pack(sapien))
+            sapien.render.set_camera_shader_dir(colour_pack(sapien))
             built = [_new_scene(sapien) for _ in range(num_envs if render else 1)]
         except RuntimeError as err:
             if "device" in str(err).lower() or "vulkan" in str(err).lower():

@@ -4,7 +4,7 @@ An image-based step renders the batch, then runs the backbone on it. In one proc
 two run one after the other, and the renderer leaves cores idle. With the instances split
 over two processes of one thread each, one process renders while the other runs its
 backbone: on 2 cores the features environment gets close to the backbone alone
-(``benchmarks/vision_env_throughput.py``, the ``sharded`` rows).
+(``benchmarks/vision_env_throughput.py``, the 2-worker rows).
 
 Each worker holds an ``IiwaVecEnv`` over its share of the instances, with its own renderer,
 backbone and encoder (built from the agent's ``ObservationSource`` in the worker), and one
@@ -23,6 +23,7 @@ import traceback
 from typing import Sequence
 
 import numpy as np
+
 from vcrl.checkpoints import RunError
 from vcrl.envs.vec import BatchVecEnv
 
@@ -114,7 +115,6 @@ class ShardedVecEnv(BatchVecEnv):
         except RunError:
             self.close()
             raise
-        self._actions: np.ndarray | None = None
 
     def _died(self, k: int, what: str) -> RunError:
         self.processes[k].join(timeout=5)
