@@ -1,10 +1,13 @@
 """The five robotic priors (Jonschkowski & Brock 2015; thesis 2.2.3 and 4.2.3) and their pairs.
 
 Each prior is a small vectorised function of latent states; SPEC section 4 gives the
-weights. A *transition* is ``s_prev -> s`` under one action, with ``ds = s - s_prev``.
-Pairs ``(a, b)`` are index tensors into a batch of transitions: the same action
-(proportionality, repeatability), the same action with different rewards (causality), or
-random (variability). Every norm carries an epsilon so gradients stay finite at zero.
+weights. A *transition* is ``s_prev -> s`` under one action, with ``ds = s - s_prev``:
+``s_prev`` is the state at which the action was taken (Jonschkowski & Brock's ``s_t``),
+``s`` the state it led to (``s_{t+1}``). Pairs ``(a, b)`` are index tensors into a batch of
+transitions: the same action (proportionality, repeatability), the same action with
+different rewards (causality), or random (variability). Repeatability and causality ask
+how alike the two states were *when* the shared action was taken, so they compare
+``s_prev``. Every norm carries an epsilon so gradients stay finite at zero.
 """
 
 from __future__ import annotations
@@ -43,19 +46,27 @@ def proportionality(ds: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch
 
 
 def repeatability(s: torch.Tensor, ds: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """E exp(-||s_a - s_b||^2) ||ds_a - ds_b||^2 over same-action pairs: similar states, same action, same change."""
+    """E exp(-||s_a - s_b||^2) ||ds_a - ds_b||^2 over same-action pairs: similar states, same action, same change.
+
+    ``s`` (batch, d): the states at which the actions were taken (``s_prev`` of ``priors_loss``)."""
     similarity = torch.exp(-torch.sum((s[a] - s[b]) ** 2, dim=-1))
     return torch.mean(similarity * torch.sum((ds[a] - ds[b]) ** 2, dim=-1))
 
 
 def causality(s: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """E exp(-||s_a - s_b||^2) over same-action pairs with different rewards: they must differ in state."""
+    """E exp(-||s_a - s_b||^2) over same-action pairs with different rewards: they must differ in state.
+
+    ``s`` (batch, d): the states at which the actions were taken (``s_prev`` of ``priors_loss``)."""
     return torch.mean(torch.exp(-torch.sum((s[a] - s[b]) ** 2, dim=-1)))
 
 
 def priors_loss(s_prev: torch.Tensor, s: torch.Tensor, pairs: dict[str, tuple[torch.Tensor, torch.Tensor]],
                 weights: dict[str, float] = PRIOR_WEIGHTS) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The weighted sum of the priors (thesis eq. 4.4) and each term under its own name.
+
+    ``s_prev`` (batch, d): latent states at which each transition's action was taken; ``s``
+    (batch, d): the states they led to. Variability compares ``s``; repeatability and causality
+    compare ``s_prev`` (the states of the shared action); the changes are ``s - s_prev``.
 
     ``pairs`` holds index pairs ``"random"``, ``"same_action"`` and ``"same_action_other_reward"``;
     a prior whose pairs are empty contributes zero.
@@ -67,9 +78,9 @@ def priors_loss(s_prev: torch.Tensor, s: torch.Tensor, pairs: dict[str, tuple[to
     terms["variability"] = variability(s, a, b) if len(a) else zero
     a, b = pairs["same_action"]
     terms["proportionality"] = proportionality(ds, a, b) if len(a) else zero
-    terms["repeatability"] = repeatability(s, ds, a, b) if len(a) else zero
+    terms["repeatability"] = repeatability(s_prev, ds, a, b) if len(a) else zero
     a, b = pairs["same_action_other_reward"]
-    terms["causality"] = causality(s, a, b) if len(a) else zero
+    terms["causality"] = causality(s_prev, a, b) if len(a) else zero
     total = sum(weights[name] * value for name, value in terms.items())
     return total, terms
 

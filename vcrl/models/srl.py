@@ -22,6 +22,11 @@ LATENT = 128
 LEAKY_SLOPE = 0.01  # thesis Table 4.3
 LOSS_WEIGHTS = {"priors": 1.0, "inverse": 10.0, "reward": 5.0}  # thesis eq. 4.7
 INVERSE_WEIGHT_DECAY = 0.08  # thesis Table 4.3, inverse model only
+# Bumped whenever what a learner computes changes (priors, pairs, probe training), so that an encoder
+# trained by older maths is refused rather than silently mixed with new results. 1: until 2026-12;
+# 2: repeatability and causality compare the states at which the shared action was taken, probes
+# have their own optimiser, the look-ahead step uses the clipped gradient.
+LOSS_VERSION = 2
 
 
 class Encoder(nn.Module):
