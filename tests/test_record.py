@@ -16,7 +16,7 @@ from vcrl.checkpoints import RunError
 from vcrl.cli import main
 from vcrl.dataset import Dataset, DatasetError, feature_path, shard_path
 from vcrl.envs.robot import EPISODE_STEPS, STATE_LAYOUT
-from vcrl.record import RERUN_EVERY_STEPS, RecordConfig, record
+from vcrl.record import PAIRING, RERUN_EVERY_STEPS, RecordConfig, record, same_action_sources
 from vcrl.rerun_io import RerunSink
 
 E = 4  # instances: two act, two copy
@@ -42,6 +42,7 @@ def test_schema_shapes_and_manifest(recorded):
     assert manifest["status"] == "finished" and manifest["shards"] == [0, 1]
     assert manifest["backbone"]["name"] == "efficientnet-lite0" and manifest["backbone"]["pretrained"]
     assert {"torch", "sapien"} <= set(manifest["versions"]) and "features" in manifest["schema"]
+    assert manifest["pairing"] == PAIRING
 
 
 def test_recording_streams_frames_actions_and_rewards_to_rerun(recorded):
@@ -55,7 +56,9 @@ def test_every_point_of_the_shared_half_has_a_same_action_partner(recorded):
     _, data = recorded
     sources = data.action_sources()  # (shards, E, T)
     assert np.all(sources[:, : E // 2] == np.arange(E // 2)[None, :, None])  # the first half acts itself
-    assert np.all(sources[:, E // 2 :] < E // 2)  # the second half copies the first
+    # the second half applies a permutation of the first half's actions at every step
+    np.testing.assert_array_equal(np.sort(sources[:, E // 2 :], axis=1), np.broadcast_to(np.arange(E // 2)[None, :, None], sources[:, E // 2 :].shape))
+    assert len({tuple(sources[0, E // 2 :, t]) for t in range(EPISODE_STEPS)}) == 2  # both orders occur: it is drawn anew
     points = data.points(np.arange(len(data)))
     per_episode = points.action.reshape(2, E, 249, 3)
     states = points.state.reshape(2, E, 249, 32)
@@ -67,6 +70,39 @@ def test_every_point_of_the_shared_half_has_a_same_action_partner(recorded):
             np.testing.assert_array_equal(per_episode[shard, env], same)
             # ... at another state: the copying instance has its own spawn
             assert np.abs(states[shard, env] - states[shard, partner, np.arange(249)]).max() > 0.01
+
+
+def test_the_second_half_applies_each_first_half_action_exactly_once():
+    """Thesis 4.2.2: the other half gets the same set of actions, randomly assigned."""
+    rng = np.random.default_rng(0)
+    for num_envs in (2, 8, 100):
+        half = num_envs // 2
+        draws = np.stack([same_action_sources(num_envs, rng) for _ in range(200)])
+        np.testing.assert_array_equal(draws[:, :half], np.broadcast_to(np.arange(half), (200, half)))
+        np.testing.assert_array_equal(np.sort(draws[:, half:], axis=1), np.broadcast_to(np.arange(half), (200, half)))
+        # every first-half action has a partner; with-replacement copies would leave ~1/e of them without one
+        assert all(len(set(row[half:])) == half for row in draws)
+        if half > 1:
+            assert len({tuple(row[half:]) for row in draws}) > 1  # a random assignment, not a fixed one
+    odd = np.stack([same_action_sources(7, rng) for _ in range(300)])  # 3 act, 3 permuted, 1 extra
+    np.testing.assert_array_equal(np.sort(odd[:, 3:6], axis=1), np.broadcast_to(np.arange(3), (300, 3)))
+    assert set(odd[:, 6]) == {0, 1, 2}  # the extra instance applies a random first-half action
+
+
+def test_a_dataset_of_the_old_pairing_is_refused_with_what_to_do(recorded, tmp_path):
+    import shutil
+
+    run, _ = recorded
+    shutil.copytree(run / "data", tmp_path / "data")
+    path = tmp_path / "data" / "reaching" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    del manifest["pairing"]
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match=r"old same-action pairing.*vcrl record --task reaching --force"):
+        Dataset(tmp_path, "reaching").transition_groups(np.arange(10))
+    with pytest.raises(RunError, match="old same-action pairing.*record it again with --force"):
+        record(tmp_path, RecordConfig(**SMALL), resume=True, progress=False)
+    assert path.is_file() and json.loads(path.read_text())["shards"] == [0, 1]  # nothing deleted
 
 
 def test_previous_fields_line_up_within_each_episode(recorded):

@@ -103,7 +103,8 @@ def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_
     click.echo(final_table(report))
     out = run_dir / "eval" / "ppo"
     click.echo(f"written: {out}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
-    click.echo(f"         {run_dir / 'eval'}/comparison.png, ratios.md, ratios_TASK.csv (baselines beside hypernetwork agents)")
+    click.echo(f"         {run_dir / 'eval'}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
+               "(baselines beside hypernetwork agents, mean ± std over seeds)")
 
 
 def _widths(ctx, param, value: str) -> tuple[int, ...]:
@@ -170,7 +171,7 @@ def hyperfit(run_dir, obs, tasks, seed, no_regulariser, epochs, steps_per_epoch,
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory; the dataset goes to RUN/data/TASK.")
 @click.option("--policy", default="random", show_default=True, help="'random' (uniform actions) or the path of a numeric PPO snapshot (.zip) of this task, which samples its actions.")
 @click.option("--points", type=click.IntRange(min=1), default=250_000, show_default=True, help="Points to record, rounded up to whole batch-episodes of num-envs x 249 points (the study: ~250,000).")
-@click.option("--num-envs", type=click.IntRange(min=2), default=100, show_default=True, help="Instances in lockstep (even: half act, half copy).")
+@click.option("--num-envs", type=click.IntRange(min=2), default=100, show_default=True, help="Instances in lockstep (half act on their own samples, half apply a permutation of those actions; an odd last instance applies a random first-half one).")
 @click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Fraction of episodes in the validation split.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of spawns, action sampling and the split.")
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default="efficientnet-lite0", show_default=True, help="Frozen ImageNet backbone for the features.")
@@ -218,7 +219,7 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, devi
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5).")
 @click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50).")
 @click.option("--backbone", default=None, help="Feature set of the datasets to train on (default: the one they were recorded with).")
-@click.option("--force", is_flag=True, help="Train again even where a task's checkpoint exists.")
+@click.option("--force", is_flag=True, help="Train again even where a task's checkpoint exists (needed where one was trained with an older SRL loss version).")
 @click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream probe errors, latents and loss terms: {SINK_HELP}.")
 @click.option("--devices", type=click.IntRange(min=1), default=1, show_default=True, help="Train each learner data-parallel on this many devices (DDP; each draws its own batches of 256, so the effective batch is N x 256).")
 @click.option("--strategy", type=click.Choice(STRATEGY_CHOICES), default="auto", show_default=True, help=STRATEGY_HELP)
@@ -226,13 +227,13 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, devi
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def encode(run_dir, mode, tasks, seeds, epochs, backbone, force, rerun_sink, devices, strategy, accelerator, quiet) -> None:
     """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
-    from vcrl.encode import train_encoders
+    from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.parallel import is_rank_zero
 
-    modes = ["oracle", "forgetting", "csrl"] if mode == "all" else [mode]
-    out = train_encoders(run_dir, modes, [t.strip() for t in tasks.split(",") if t.strip()], seeds, epochs, backbone,
-                         progress=not quiet, force=force, rerun=rerun_sink, devices=devices, strategy=strategy,
-                         accelerator=accelerator)
+    config = EncodeConfig(modes=["oracle", "forgetting", "csrl"] if mode == "all" else [mode],
+                          tasks=[t.strip() for t in tasks.split(",") if t.strip()], seeds=seeds, epochs=epochs,
+                          backbone=backbone, devices=devices, strategy=strategy, accelerator=accelerator)
+    out = train_encoders(run_dir, config, progress=not quiet, force=force, rerun=rerun_sink)
     if is_rank_zero():  # under ddp every rank runs this command
         click.echo(f"encoders: {out}  (checkpoints per learner and task, probe_errors.csv, forgetting.png)")
 

@@ -204,6 +204,9 @@ class Dataset:
         The recording copied actions only between instances of one batch-episode at one
         step, so partners never come from another episode's step.
         """
+        if self.manifest.get("pairing", {}).get("scheme") != "permutation":  # record.PAIRING
+            raise DatasetError(f"{self.directory} was recorded with the old same-action pairing (copies drawn with "
+                               f"replacement): record it again with `vcrl record --task {self.task} --force`")
         shard, env, step, _ = self._locate(indices)
         source = self.action_sources()[shard, env, step - 1].astype(np.int64)
         return (shard * self.manifest["frames_per_episode"] + step) * self.num_envs + source

@@ -1,9 +1,13 @@
 """Record the SRL dataset of one task: ``vcrl record`` calls ``record``; ``vcrl features`` calls ``recompute_features``.
 
-The study's protocol (thesis 4.2, SPEC section 2): a numeric PPO agent (or uniform random
+The study's protocol (thesis 4.2.2, SPEC section 2): a numeric PPO agent (or uniform random
 actions where none exists) samples stochastic actions. The first half of the instances act
-on their own samples; each instance of the second half is given the action of a random
-instance of the first half, so every point has a same-action partner at another state.
+on their own samples; the second half gets "the same set of actions, randomly assigned": a
+fresh random permutation of the first half's actions at every step, so each first-half
+action is applied by exactly one second-half instance and every point has a same-action
+partner at another state (``same_action_sources``). With an odd instance count the last
+instance applies the action of a random first-half instance (that action then has two
+partners), so it too has a partner.
 Each shard is one batch-episode, recorded from its own seed, so a resumed recording gives
 exactly the points of an uninterrupted one.
 """
@@ -31,6 +35,22 @@ POINTS = 250_000
 NUM_ENVS = 100
 KEEP_IMAGES_UP_TO_POINTS = 50_000  # images cost ~15 kB a frame compressed: kept by default below this
 RERUN_EVERY_STEPS = 5
+# How the second half's actions are assigned, recorded in the manifest: datasets recorded before it
+# (copies drawn with replacement, about a third of the first-half actions without a partner) are refused.
+PAIRING = {"scheme": "permutation",
+           "odd_instance": "with an odd instance count the last instance applies the action of a random first-half instance"}
+
+
+def same_action_sources(num_envs: int, rng: np.random.Generator) -> np.ndarray:
+    """(num_envs,) the instance whose sampled action each instance applies at one step.
+
+    The first half (``num_envs // 2``) apply their own; the next half a random permutation of
+    the first half's; with an odd count, the last one a random first-half instance's."""
+    half = num_envs // 2
+    parts = [np.arange(half), rng.permutation(half)]
+    if num_envs % 2:
+        parts.append(rng.integers(0, half, 1))
+    return np.concatenate(parts)
 
 
 @dataclass
@@ -60,8 +80,8 @@ class RecordConfig:
     def validate(self) -> None:
         if self.task not in TASKS:
             raise RunError(f"unknown task {self.task!r}: choose one of {', '.join(TASKS)}")
-        if self.num_envs < 2 or self.num_envs % 2:
-            raise RunError(f"--num-envs must be an even number >= 2 (half act, half copy their actions), got {self.num_envs}")
+        if self.num_envs < 2:
+            raise RunError(f"--num-envs must be at least 2 (half act, half apply their actions), got {self.num_envs}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise RunError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         if self.points < 1:
@@ -112,6 +132,9 @@ def record(run: str | Path, config: RecordConfig, resume: bool = False, force: b
     backbone = Backbone(config.backbone, config.backbone_weights, config.device, allow_untrained=config.untrained_backbone)
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
+        if manifest.get("pairing", {}).get("scheme") != PAIRING["scheme"]:
+            raise RunError(f"{directory} was recorded with the old same-action pairing (copies drawn with replacement): "
+                           "record it again with --force")
         if manifest.get("task") != config.task:
             raise RunError(f"{directory} holds a {manifest.get('task')} dataset, not {config.task}")
         if not config.same_recording_as(manifest["config"]):
@@ -119,7 +142,7 @@ def record(run: str | Path, config: RecordConfig, resume: bool = False, force: b
     else:
         directory.mkdir(parents=True, exist_ok=True)
         manifest = {"stage": "record", "task": config.task, "config": asdict(config), "schema_version": SCHEMA_VERSION,
-                    "schema": SCHEMA, "num_envs": config.num_envs, "frames_per_episode": EPISODE_STEPS + 1,
+                    "schema": SCHEMA, "pairing": PAIRING, "num_envs": config.num_envs, "frames_per_episode": EPISODE_STEPS + 1,
                     "backbone": backbone.describe(), "feature_sets": {config.backbone: backbone.describe()},
                     "versions": package_versions(), "shards": [], "status": "recording"}
         write_json(manifest_path, manifest)
@@ -145,7 +168,7 @@ def record(run: str | Path, config: RecordConfig, resume: bool = False, force: b
 
 def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
     """Run one batch-episode; returns (step arrays, uint8 images, features)."""
-    e, half, t_max = config.num_envs, config.num_envs // 2, EPISODE_STEPS
+    e, t_max = config.num_envs, EPISODE_STEPS
     shard_seed = config.seed * 100_003 + shard
     rng = np.random.default_rng(shard_seed)
     torch.manual_seed(shard_seed)  # the PPO agent samples with torch's generator
@@ -178,7 +201,7 @@ def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
     keep(0, frames, info)
     for t in range(t_max):
         sampled = np.asarray(act(info["state"], rng), dtype=np.float64)
-        source[:, t] = np.concatenate([np.arange(half), rng.integers(0, half, e - half)])
+        source[:, t] = same_action_sources(e, rng)
         actions[:, t] = np.clip(sampled[source[:, t]], -1.0, 1.0)
         frames, reward, _, info = batch.step(actions[:, t])
         rewards[:, t + 1] = reward
