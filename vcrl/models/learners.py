@@ -11,6 +11,13 @@ not needed after training) and its own ground-truth probe. Training is manual op
 for all learners (the look-ahead needs two backward passes before one step; under DDP the
 second is averaged over the ranks by hand, ``backward_averaged``). Per task:
 Adam lr 0.003, step decay (5 epochs, gamma 0.25), gradient clip 5 (thesis Tables 4.3, 4.4).
+
+The probes are instruments, not part of the learner: they read detached latents and have
+their own Adam (``PROBE_LEARNING_RATE``, no decay) and their own gradient clip, so they
+never change the encoder's update (not through a shared clipping norm, not through the
+SRL step decay). CSRL's look-ahead: the SRL gradient is clipped first, the candidate step
+dTheta is Adam's step on that clipped gradient, and the regulariser's gradient is added to it
+before the step, so the task part the optimiser applies is the gradient dTheta was taken from.
 ``save_hyperparameters`` makes a checkpoint reload with ``load_from_checkpoint`` alone.
 """
 
@@ -23,21 +30,26 @@ from torch.nn import functional as F
 
 from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
 from vcrl.models.probe import Probe
-from vcrl.models.srl import INVERSE_WEIGHT_DECAY, Encoder, InverseModel, RewardModel, srl_loss
+from vcrl.models.srl import INVERSE_WEIGHT_DECAY, LOSS_VERSION, Encoder, InverseModel, RewardModel, srl_loss
 
 MODES = ("oracle", "forgetting", "csrl")
 LEARNING_RATE = 3e-3
 STEP_EPOCHS, STEP_GAMMA = 5, 0.25
 GRADIENT_CLIP = 5.0
+PROBE_LEARNING_RATE = 3e-3  # ours (the thesis does not say how its ground-truth models are trained); constant
+PROBE_GRADIENT_CLIP = 1.0
 
 
 class SRLLearner(pl.LightningModule):
     """An SRL learner (``mode``) over ``tasks``; ``start_task(k)`` moves it to the k-th task."""
 
     def __init__(self, feature_dim: int, tasks: list[str], mode: str, lr: float = LEARNING_RATE,
-                 beta: float = BETA, seed: int = 0, backbone: dict | None = None):
+                 beta: float = BETA, seed: int = 0, backbone: dict | None = None, train_probes: bool = True,
+                 loss_version: int = LOSS_VERSION):
         """``backbone``: the description (name, weights, ...) of the backbone whose features the
-        datasets hold, so an environment can check it renders through the same one."""
+        datasets hold, so an environment can check it renders through the same one.
+        ``train_probes`` False leaves the probes untrained (a check that they do not touch the encoder).
+        ``loss_version``: what the learner computes (``srl.LOSS_VERSION``), kept in its checkpoints."""
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"unknown SRL mode {mode!r}: choose one of {', '.join(MODES)}")
@@ -136,12 +148,13 @@ class SRLLearner(pl.LightningModule):
         else:
             encoder_params = list(self.hnet.net.parameters()) + [self.hnet.embeddings[k]]
         groups = [
-            {"params": encoder_params + list(self.reward_models[k].parameters()) + list(self.probes[k].parameters())},
+            {"params": encoder_params + list(self.reward_models[k].parameters())},
             {"params": list(self.inverse[k].parameters()), "weight_decay": INVERSE_WEIGHT_DECAY},
         ]
         optimizer = torch.optim.Adam(groups, lr=self.hparams.lr)
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=STEP_EPOCHS, gamma=STEP_GAMMA)
-        return [optimizer], [scheduler]
+        probe_optimizer = torch.optim.Adam(self.probes[k].parameters(), lr=PROBE_LEARNING_RATE)
+        return [optimizer, probe_optimizer], [scheduler]
 
     def task_loss(self, batch: dict[str, torch.Tensor], weights: list[torch.Tensor] | None = None):
         """(SRL loss, probe loss, terms) of one batch of the current task."""
@@ -156,24 +169,29 @@ class SRLLearner(pl.LightningModule):
         return loss, probe_loss, terms
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        optimizer = self.optimizers()
+        optimizer, probe_optimizer = self.optimizers()
         optimizer.zero_grad()
         try:
             loss, probe_loss, terms = self.task_loss(batch)
         except FloatingPointError as err:  # name where it happened: the term alone does not find the batch
             raise FloatingPointError(f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
                                      f"batch {batch_idx}): {err}") from None
-        if self.mode == "csrl" and self.targets:
-            self.manual_backward(loss + probe_loss, retain_graph=True)
+        lookahead = self.mode == "csrl" and bool(self.targets)
+        probe_optimizer.zero_grad()
+        # one backward pass (one DDP reduction); the probe reads detached latents, so its loss reaches
+        # the probe's weights alone and the two gradients are disjoint
+        self.manual_backward(loss + probe_loss if self.hparams.train_probes else loss, retain_graph=lookahead)
+        self.clip_gradients(optimizer, gradient_clip_val=GRADIENT_CLIP, gradient_clip_algorithm="norm")
+        if lookahead:
             theta = self.hnet.theta()
-            delta = adam_candidate_step(optimizer.optimizer, theta)
+            delta = adam_candidate_step(optimizer.optimizer, theta)  # from the clipped gradient the step applies
             regulariser = output_regulariser(self.hnet, self.targets, delta, self.hparams.beta)
             self.backward_averaged(regulariser, list(theta.values()))
             terms["regulariser"] = regulariser.detach()
-        else:
-            self.manual_backward(loss + probe_loss)
-        self.clip_gradients(optimizer, gradient_clip_val=GRADIENT_CLIP, gradient_clip_algorithm="norm")
         optimizer.step()
+        if self.hparams.train_probes:
+            self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm")
+            probe_optimizer.step()
         task = self.tasks[self.current]
         self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
 

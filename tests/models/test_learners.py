@@ -1,0 +1,111 @@
+"""The SRL learners' training step: the probes are instruments, and CSRL's look-ahead sees the clipped gradient."""
+
+import lightning.pytorch as pl
+import pytest
+import torch
+
+from vcrl.models import learners as learners_module
+from vcrl.models.learners import GRADIENT_CLIP, SRLLearner
+
+FEATURES = 12
+
+
+def _batches(count: int, size: int = 16, scale: float = 1.0) -> list[dict]:
+    """Hand-made batches in the layout of ``encode.TaskData.batches``: the first half of the points
+    paired by action with the second half."""
+    generator = torch.Generator().manual_seed(1)
+    out = []
+    for _ in range(count):
+        half = size // 2
+        a, b = torch.arange(half), torch.arange(half, size)
+        out.append({"prev_features": scale * torch.randn(size, FEATURES, generator=generator),
+                    "features": scale * torch.randn(size, FEATURES, generator=generator),
+                    "prev_prev_action": torch.rand(size, 3, generator=generator) * 2 - 1,
+                    "prev_action": torch.rand(size, 3, generator=generator) * 2 - 1,
+                    "reward": torch.rand(size, generator=generator),
+                    "state": torch.rand(size, 32, generator=generator) * 2 - 1,
+                    "pairs": {"random": (torch.arange(size), torch.randperm(size, generator=generator)),
+                              "same_action": (a, b), "same_action_other_reward": (a[:2], b[:2])}})
+    return out
+
+
+def _learner(mode: str, task: int, train_probes: bool, state: dict | None = None) -> SRLLearner:
+    torch.manual_seed(0)
+    learner = SRLLearner(FEATURES, ["reaching", "pushing"], mode, seed=0, train_probes=train_probes)
+    if state is not None:
+        learner.load_state_dict(state)
+    learner.start_task(task)
+    return learner
+
+
+class _Loader:
+    """A re-iterable of batches (a plain list would be taken as several dataloaders)."""
+
+    def __init__(self, batches):
+        self.batches = batches
+
+    def __iter__(self):
+        return iter(self.batches)
+
+    def __len__(self):
+        return len(self.batches)
+
+
+def _fit(learner: SRLLearner, batches: list[dict]) -> None:
+    trainer = pl.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False)
+    trainer.fit(learner, train_dataloaders=_Loader(batches))
+
+
+def _encoder_state(learner: SRLLearner) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in learner.state_dict().items() if not k.startswith("probes.")}
+
+
+@pytest.mark.parametrize("mode, task", [("oracle", 0), ("forgetting", 1), ("csrl", 1)])
+def test_training_the_probes_leaves_the_encoder_bitwise_unchanged(mode, task):
+    """Large probe gradients (scaled-up states) would shrink the encoder's step under a shared clip."""
+    batches = _batches(3)
+    for batch in batches:
+        batch["state"] = batch["state"] * 1e4  # a probe loss far above the SRL loss
+    reference = _learner(mode, task, train_probes=True)
+    start = {k: v.clone() for k, v in reference.state_dict().items()}
+    with_probes, without = reference, _learner(mode, task, train_probes=False, state=start)
+    if mode == "csrl":  # h* of the first task, taken from the same weights
+        without.targets = {t: v.clone() for t, v in with_probes.targets.items()}
+    _fit(with_probes, batches)
+    _fit(without, batches)
+    a, b = _encoder_state(with_probes), _encoder_state(without)
+    assert any(not torch.equal(a[k], start[k]) for k in a)  # the encoder did learn
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    probe = f"probes.{task}.net.0.weight"
+    assert not torch.equal(with_probes.state_dict()[probe], start[probe])  # ... and so did the probe
+    assert torch.equal(without.state_dict()[probe], start[probe])
+
+
+def test_the_lookahead_step_comes_from_the_clipped_gradient(monkeypatch):
+    """dTheta must be Adam's step on the gradient the optimiser applies: clipped to norm 5 first."""
+    seen = []
+    original = learners_module.adam_candidate_step
+
+    def spy(optimizer, params):
+        grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        seen.append(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])).item())
+        return original(optimizer, params)
+
+    monkeypatch.setattr(learners_module, "adam_candidate_step", spy)
+    learner = _learner("csrl", 1, train_probes=True)
+    learner.hnet.net[-1].weight.data.mul_(1e3)  # large latents: an SRL gradient far above the clip
+    _fit(learner, _batches(2, scale=50.0))
+    assert len(seen) == 2
+    assert all(norm <= GRADIENT_CLIP * (1 + 1e-4) for norm in seen), seen
+    assert max(seen) > 0.5 * GRADIENT_CLIP  # it was clipped, not small to begin with
+
+
+def test_the_probe_has_its_own_optimiser_without_the_srl_step_decay():
+    learner = _learner("oracle", 0, train_probes=True)
+    (srl, probe), (scheduler,) = learner.configure_optimizers()
+    probe_params = {id(p) for p in learner.probes[0].parameters()}
+    assert not probe_params & {id(p) for group in srl.param_groups for p in group["params"]}
+    assert probe_params == {id(p) for group in probe.param_groups for p in group["params"]}
+    assert scheduler.optimizer is srl
