@@ -137,9 +137,11 @@ def load_module(module_class, path: str | os.PathLike, kind: str, train_with: st
     if not path.is_file():
         raise RunError(f"{kind} checkpoint {path} does not exist: {train_with}")
     try:
-        module = module_class.load_from_checkpoint(path, map_location="cpu")
+        # weights only: a checkpoint that carries a pickled object is refused, never run
+        module = module_class.load_from_checkpoint(path, map_location="cpu", weights_only=True)
     except Exception as err:  # Lightning and torch raise many kinds for a foreign or truncated file
-        raise RunError(f"{path} is not a readable {kind} checkpoint ({type(err).__name__}: {err}){unreadable_hint}") from err
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise RunError(f"{path} is not a readable {kind} checkpoint ({type(err).__name__}: {first_line}){unreadable_hint}") from None
     return module.eval()
 
 

@@ -6,6 +6,7 @@ instance (n_steps = episode length), so snapshots and resumes fall on episode bo
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import time
@@ -27,7 +28,7 @@ from vcrl.checkpoints import (
     write_json,
 )
 from vcrl.envs.robot import EPISODE_STEPS
-from vcrl.envs.vec import TASKS, make_vec_env
+from vcrl.envs.vec import ACTION_DIM, TASKS, make_vec_env
 
 # --- thesis Table 4.5 ------------------------------------------------------------------
 LEARNING_RATE = 1e-3
@@ -164,17 +165,105 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def load_snapshot(path: str | Path, env=None, device: str = "cpu"):
-    """An SB3 PPO model from a snapshot zip; RunError naming the file if it is not one."""
+def new_model(env, seed: int | None = None, device: str = "cpu", hyperparameters: dict | None = None):
+    """The study's PPO (thesis Table 4.5) on ``env``, built from ``hyperparameters`` (a
+    ``PPOConfig.hyperparameters`` dict; default: the study's)."""
     from stable_baselines3 import PPO
+
+    from vcrl.models.policy import StudyActorCritic
+
+    h = PPOConfig(task="").hyperparameters if hyperparameters is None else hyperparameters
+    return PPO(StudyActorCritic, env, learning_rate=ExponentialDecay(h["learning_rate"], h["lr_decay_factor"]),
+               n_steps=h["n_steps"], batch_size=h["batch_size"], n_epochs=h["n_epochs"], max_grad_norm=h["max_grad_norm"],
+               seed=seed, device=device, verbose=0)
+
+
+def read_snapshot(path: str | Path) -> tuple[dict, dict | None, dict]:
+    """(policy state_dict, optimiser state or None, counters) of an SB3 snapshot zip, read as data.
+
+    Nothing in the zip is unpickled: the tensors go through ``torch.load(weights_only=True)``
+    (which refuses any other object), and of the ``data`` entry (JSON whose objects are
+    cloudpickled) only the plain integers ``num_timesteps`` and ``_n_updates`` are read.
+    RunError naming the file for anything that is not such a snapshot.
+    """
+    import io
+    import zipfile
 
     path = Path(path)
     if not path.is_file():
         raise RunError(f"snapshot {path} does not exist")
+
+    def tensors(archive, name):
+        return torch.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
+
     try:
-        return PPO.load(path, env=env, device=device)
-    except Exception as err:  # SB3 raises many kinds for a foreign or truncated zip
-        raise RunError(f"{path} is not a readable PPO snapshot ({type(err).__name__}: {err}); delete it or rerun with --force") from err
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            if "policy.pth" not in names:
+                raise RunError(f"{path} is not a PPO snapshot: it has no policy.pth (it holds {', '.join(sorted(names)) or 'nothing'})")
+            policy = tensors(archive, "policy.pth")
+            optimizer = tensors(archive, "policy.optimizer.pth") if "policy.optimizer.pth" in names else None
+            data = json.loads(archive.read("data")) if "data" in names else {}
+    except RunError:
+        raise
+    except Exception as err:  # a truncated zip, a pickled object where tensors belong, bad JSON
+        message = str(err).splitlines()[0] if str(err) else ""
+        raise RunError(f"{path} is not a readable PPO snapshot ({type(err).__name__}: {message}); "
+                       "delete it or rerun with --force") from None
+    if not isinstance(policy, dict) or not all(isinstance(v, torch.Tensor) for v in policy.values()):
+        raise RunError(f"{path} is not a readable PPO snapshot: its policy.pth is not a state_dict of tensors")
+    counters = {k: data[k] for k in ("num_timesteps", "_n_updates") if isinstance(data, dict) and type(data.get(k)) is int}
+    return policy, optimizer if isinstance(optimizer, dict) else None, counters
+
+
+def load_snapshot(path: str | Path, env=None, device: str = "cpu", obs_dim: int | None = None,
+                  hyperparameters: dict | None = None):
+    """The study's PPO model with a snapshot's weights (and optimiser state and step count), read
+    as data (``read_snapshot``): a crafted snapshot runs no code here.
+
+    The architecture is vcrl's actor-critic, its input width taken from the weights: a snapshot of
+    another architecture is refused in one line, as is one whose width is not ``obs_dim`` (or
+    ``env``'s). ``env``: the environment to continue training on (None: evaluation only).
+    ``stable_baselines3.PPO.load`` still reads vcrl's snapshots, for users who trust them.
+    """
+    policy_state, optimizer_state, counters = read_snapshot(path)
+    first = policy_state.get("mlp_extractor.shared.0.weight")
+    if first is None or first.ndim != 2:
+        raise RunError(f"{path} is not a vcrl actor-critic snapshot (its policy weights have no "
+                       "mlp_extractor.shared.0.weight): train the agent with `vcrl ppo`")
+    width = int(first.shape[1])
+    wanted = obs_dim if obs_dim is not None else (int(np.prod(env.observation_space.shape)) if env is not None else None)
+    if wanted is not None and width != wanted:
+        raise RunError(f"{path} holds an agent of {width}-entry observations, not {wanted}: it belongs to another "
+                       "task or input type")
+    model = new_model(env if env is not None else _stub_vec_env(width), device=device, hyperparameters=hyperparameters)
+    try:
+        model.policy.load_state_dict(policy_state)
+        if optimizer_state is not None:
+            model.policy.optimizer.load_state_dict(optimizer_state)
+    except (RuntimeError, ValueError, KeyError) as err:
+        raise RunError(f"{path} does not fit vcrl's actor-critic ({str(err).splitlines()[0]}); train the agent with `vcrl ppo`") from None
+    model.num_timesteps = counters.get("num_timesteps", 0)
+    model._n_updates = counters.get("_n_updates", 0)
+    return model
+
+
+def _stub_vec_env(obs_dim: int):
+    """A vec env that only has spaces: what PPO needs to build a policy it will not train."""
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    class SpacesOnly(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(obs_dim, np.float32), {}
+
+        def step(self, action):
+            raise RuntimeError("a snapshot loaded without an environment steps none")
+
+    return DummyVecEnv([SpacesOnly])
 
 
 def save_snapshot(model, directory: Path) -> Path:
@@ -223,11 +312,8 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
     An existing agent is never overwritten unless ``force``; ``resume`` continues from its
     last snapshot with the same configuration.
     """
-    from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecMonitor
-
-    from vcrl.models.policy import StudyActorCritic
 
     config.validate()
     device = resolve_device(config.device)
@@ -252,22 +338,11 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
             taken = snapshots(directory)
             if not taken:
                 raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
-            model = load_snapshot(taken[-1][1], env=env, device=device)
+            model = _newest_readable(taken, env, device, config)
             env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
         else:
             directory.mkdir(parents=True, exist_ok=True)
-            model = PPO(
-                StudyActorCritic,
-                env,
-                learning_rate=ExponentialDecay(),
-                n_steps=N_STEPS,
-                batch_size=BATCH_SIZE,
-                n_epochs=N_EPOCHS,
-                max_grad_norm=MAX_GRAD_NORM,
-                seed=config.seed,
-                device=device,
-                verbose=0,
-            )
+            model = new_model(env, seed=config.seed, device=device, hyperparameters=config.hyperparameters)
             manifest = {"stage": "ppo", "config": asdict(config), "versions": package_versions(), "status": "running",
                         "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
             write_json(directory / MANIFEST, manifest)
@@ -287,6 +362,19 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
     finally:
         env.close()  # a sharded environment's workers too
     return directory
+
+
+def _newest_readable(taken: list[tuple[int, Path]], env, device: str, config: PPOConfig):
+    """The model of the newest snapshot that reads; a cut one (a crash while it was written) is skipped
+    with a line on stderr, and the next snapshot at its step replaces it."""
+    import sys
+
+    for step, path in reversed(taken):
+        try:
+            return load_snapshot(path, env=env, device=device, hyperparameters=config.hyperparameters)
+        except RunError as err:
+            print(f"skipped: {err} (resuming from the snapshot before it)", file=sys.stderr)
+    raise RunError(f"no snapshot of {taken[-1][1].parent.parent} reads; use --force to start over")
 
 
 def _has_tensorboard() -> bool:
