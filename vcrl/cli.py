@@ -323,8 +323,20 @@ def run(hard_exit: bool = True) -> None:
     except OSError as err:
         if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
             raise
-        leave(2, f"error: no room to write ({err.strerror}: {err.filename or 'a file'}); nothing half-written counts "
+        leave(2, f"error: no room to write ({_no_room(err)}); nothing half-written counts "
                  "as finished: free some space and run the same command again (with --resume where the stage has it)")
+
+
+def _no_room(err: OSError) -> str:
+    """'No space left on device (errno 28): FILE' in one line, also for h5py, whose message spans
+    lines of 'name = value' fields."""
+    import re
+
+    filename = err.filename
+    if filename is None:  # h5py: "... filename = '/path/x.h5', file descriptor = 3, errno = 28, ..."
+        found = re.search(r"filename = '([^']*)'", str(err))
+        filename = found.group(1) if found else None
+    return f"{os.strerror(err.errno)} (errno {err.errno}): {filename or 'a file'}"
 
 
 if __name__ == "__main__":
