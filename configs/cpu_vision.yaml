@@ -14,6 +14,7 @@ overrides:
   vision_snapshot_every: 6000
   vision_eval_episodes: 4
   vision_eval_final_only: true
+  hyperfit_seeds: 1       # one hypernetwork seed per input, as in the README results (the demo's 2: ~5 min more, estimated)
 tasks: [reaching, pushing]
 inputs: [numeric, features, srl, csrl]
 seeds: 1

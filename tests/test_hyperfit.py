@@ -255,3 +255,99 @@ def test_a_fit_on_two_processes_matches_the_single_device_fit(fitted, tmp_path):
         rows, reference_rows = list(csv.DictReader(f)), list(csv.DictReader(g))
     assert len(rows) == len(reference_rows) == 2 * 20
     assert [float(r["loss"]) for r in rows] == pytest.approx([float(r["loss"]) for r in reference_rows], rel=1e-5)
+
+
+# --- hypernetwork seeds (thesis Figure 5.3: mean and one std "over 5 training seeds") ---
+def _regenerated_row(seed: int, kind: str, distance_m: float, success: float) -> dict:
+    return {"fit": f"numeric-{'' if kind == 'hypernetwork' else 'noreg-'}seed{seed}", "task": "reaching", "obs": "numeric",
+            "hyperfit_seed": seed, "kind": kind, "source_agent": "reaching-numeric-seed1", "step": 1_000,
+            "weight_relative_error": 1e-7, "mean_distance_m": distance_m, "success_rate": success, "mean_return": -10.0}
+
+
+def test_comparison_is_mean_and_std_over_the_hypernetwork_seeds(tmp_path):
+    """Known per-seed scores in, their mean and (population, as for the PPO seeds) std out: in the
+    report, comparison.csv/.md, the ratio tables and the bars of the figure."""
+    from vcrl.evaluate import _write_comparison, comparison, comparison_table
+    from vcrl.plots import comparison_bars
+
+    report = {"episodes": 4, "random": {"reaching": {"mean_distance_m": 1.0, "success_rate": 0.0, "mean_return": -50.0}},
+              "final": [{"task": "reaching", "obs": "numeric", "seeds": 2, "mean_distance_m": 0.25, "std_distance_m": 0.05,
+                         "success_rate": 0.5}]}
+    regenerated = [_regenerated_row(1, "hypernetwork", 0.3, 0.0), _regenerated_row(0, "hypernetwork", 0.1, 1.0),
+                   _regenerated_row(0, "hypernetwork-noreg", 0.9, 0.0)]
+    report |= comparison(report, regenerated)
+    groups = {g["kind"]: g for g in report["comparison"]}
+    hyper = groups["hypernetwork"]
+    assert (hyper["seeds"], hyper["hyperfit_seeds"]) == (2, [0, 1])
+    assert hyper["mean_distance_m"] == pytest.approx(0.2) and hyper["std_distance_m"] == pytest.approx(0.1)
+    assert hyper["success_rate"] == pytest.approx(0.5)
+    assert (groups["hypernetwork-noreg"]["seeds"], groups["hypernetwork-noreg"]["std_distance_m"]) == (1, 0.0)
+    assert groups["baseline"]["hyperfit_seeds"] == [] and groups["baseline"]["std_distance_m"] == 0.05
+    ratios = report["ratios"]["reaching"]
+    assert ratios["seeds"] == [2, 2, 1] and ratios["std_distance_m"] == pytest.approx([0.05, 0.1, 0.0])
+    assert ratios["matrix"][0][1] == pytest.approx(0.2 / 0.25)
+
+    _write_comparison(tmp_path, report)
+    with open(tmp_path / "comparison.csv", newline="") as f:
+        rows = {r["kind"]: r for r in csv.DictReader(f)}
+    assert (rows["hypernetwork"]["seeds"], rows["hypernetwork"]["hyperfit_seeds"]) == ("2", "0 1")
+    assert float(rows["hypernetwork"]["mean_distance_m"]) == pytest.approx(0.2)
+    assert float(rows["hypernetwork"]["std_distance_m"]) == pytest.approx(0.1)
+    assert float(rows["baseline"]["random_mean_distance_m"]) == 1.0
+    table = (tmp_path / "comparison.md").read_text()
+    assert table == comparison_table(report) + "\n"
+    assert "| reaching | numeric | 0.250 ± 0.050 (2) | 0.200 ± 0.100 (2) | 0.900 ± 0.000 (1) | 1.000 |" in table
+    assert "| numeric hypernetwork | 2 | 0.200 ± 0.100 |" in (tmp_path / "ratios.md").read_text()
+    with open(tmp_path / "ratios_reaching.csv", newline="") as f:
+        row = next(r for r in csv.DictReader(f) if r["agent"] == "numeric hypernetwork")
+    assert row["seeds"] == "2" and float(row["std_distance_m"]) == pytest.approx(0.1)
+
+    bars = {b["kind"]: b for b in comparison_bars(report, tmp_path / "figure.png")}
+    assert bars["hypernetwork"]["std_distance_m"] == pytest.approx(0.1) and bars["hypernetwork"]["seeds"] == 2
+    assert bars["hypernetwork"]["mean_distance_m"] == pytest.approx(0.2) and bars["random"]["mean_distance_m"] == 1.0
+    assert set(bars) == {"baseline", "hypernetwork", "hypernetwork-noreg", "random"}
+
+
+def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, monkeypatch):
+    """The scale's hyperfit_seeds = 2: two fits of one input with other initialisations, two sets of
+    regenerated agents side by side on disk, each scored (its own cache entry), and the comparison over both."""
+    import functools
+
+    import vcrl.hyperfit
+    from vcrl.pipeline import SCALES, Scale, stage_hyperfit
+
+    assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 2, 5] and Scale("x", "y").hyperfit_seeds == 5
+    run = tmp_path / "run"
+    shutil.copytree(fitted / "ppo", run / "ppo")
+    shutil.copytree(fitted / "eval" / "ppo", run / "eval" / "ppo")
+    monkeypatch.setattr(vcrl.hyperfit, "HyperfitConfig", functools.partial(HyperfitConfig, **SMALL))  # the stage's, small
+    scale = Scale("test", "two hypernetwork seeds", hyperfit_obs=("numeric",), hyperfit_epochs=1, hyperfit_seeds=2,
+                  eval_episodes=EPISODES)
+    stage_hyperfit(run, scale, "cpu", False, None)
+
+    fits = [hyperfit_dir(run, "numeric", seed) for seed in (0, 1)]
+    manifests = [json.loads((d / "manifest.json").read_text()) for d in fits]
+    assert [m["config"]["seed"] for m in manifests] == [0, 1] and all(m["status"] == "finished" for m in manifests)
+    assert manifests[0]["targets"] == manifests[1]["targets"]  # the same source agents, other hypernetworks
+    a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in fits)
+    assert a.keys() == b.keys() and not all(torch.equal(a[k], b[k]) for k in a)
+    for task in ("reaching", "pushing"):
+        agents = [d / "agents" / task for d in fits]
+        assert [json.loads((p / "manifest.json").read_text())["regenerated"]["hyperfit_seed"] for p in agents] == [0, 1]
+        assert _weights_of(agents[0]).keys() == _weights_of(agents[1]).keys()
+        assert snapshots(agents[0])[-1][1] != snapshots(agents[1])[-1][1]
+
+    report = evaluate_run(run, episodes=EPISODES, progress=False)
+    scored = {(r["task"], r["hyperfit_seed"]): r for r in report["hypernetwork"]}
+    assert set(scored) == {(t, s) for t in ("reaching", "pushing") for s in (0, 1)}
+    assert {r["fit"] for r in report["hypernetwork"]} == {"numeric-seed0", "numeric-seed1"}
+    cache = json.loads((run / "eval" / "ppo" / "cache.json").read_text())
+    assert sum(key.startswith(f"{run.resolve()}/hyperfit/numeric-seed") for key in cache) == 4  # one per regenerated agent
+    for task in ("reaching", "pushing"):
+        group = next(g for g in report["comparison"] if g["task"] == task and g["kind"] == "hypernetwork")
+        d = np.array([scored[(task, s)]["mean_distance_m"] for s in (0, 1)])
+        assert (group["seeds"], group["hyperfit_seeds"]) == (2, [0, 1])
+        assert group["mean_distance_m"] == pytest.approx(d.mean()) and group["std_distance_m"] == pytest.approx(d.std())
+    with open(run / "eval" / "comparison.csv", newline="") as f:
+        assert {r["hyperfit_seeds"] for r in csv.DictReader(f) if r["kind"] == "hypernetwork"} == {"0 1"}
+    assert "(2) |" in (run / "eval" / "comparison.md").read_text()

@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -121,7 +122,7 @@ def test_the_sweep_directory_reads_as_a_whole_and_finished_jobs_never_run_again(
 def test_jobs_wait_for_what_they_need():
     sweep = parse_sweep({"directory": "x", "tasks": ["reaching", "pushing"], "inputs": ["numeric", "srl", "csrl"],
                          "seeds": 2, "learners": ["oracle", "forgetting", "csrl"], "hyperfit": ["csrl"],
-                         "resources": {"encode": {"cpus": 2, "gpus": 1}}})
+                         "overrides": {"hyperfit_seeds": 2}, "resources": {"encode": {"cpus": 2, "gpus": 1}}})
     jobs = sweep.jobs()
     order = list(jobs)
     for job in jobs.values():  # every job comes after what it needs
@@ -131,11 +132,28 @@ def test_jobs_wait_for_what_they_need():
     assert jobs["ppo-reaching-srl-seed1"].deps == ("encode-oracle-seed0",)  # encoder seed = seed mod encode_seeds
     assert jobs["ppo-pushing-csrl-seed0"].deps == ("encode-csrl-seed0",)
     assert set(jobs["eval-agents"].deps) == {j for j in jobs if j.startswith("ppo-")} and len(jobs["eval-agents"].deps) == 12
-    assert jobs["hyperfit-csrl"].deps == ("eval-agents",)
-    assert "hyperfit-csrl" in jobs["eval"].deps and set(jobs["rerun"].deps) == {"eval", "encode-summary"}
+    fits = [j for j in jobs if jobs[j].kind == "hyperfit"]  # one per input and hypernetwork seed
+    assert fits == ["hyperfit-csrl-seed0", "hyperfit-csrl-seed1"] and [jobs[j].args["seed"] for j in fits] == [0, 1]
+    assert all(jobs[j].deps == ("eval-agents",) for j in fits)
+    assert set(fits) <= set(jobs["eval"].deps) and set(jobs["rerun"].deps) == {"eval", "encode-summary"}
     assert set(jobs["report"].deps) == {"eval", "encode-summary", "rerun"}
     assert (jobs["encode-csrl-seed0"].cpus, jobs["encode-csrl-seed0"].gpus) == (2, 1)
     assert (jobs["ppo-reaching-srl-seed0"].cpus, jobs["ppo-reaching-srl-seed0"].gpus) == (1, 0)
+
+
+def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
+    import vcrl
+    from vcrl.checkpoints import jsonable
+    from vcrl.sweep import _mismatch
+
+    def config(**overrides):
+        sweep = parse_sweep({"directory": "x", "inputs": ["numeric"], "hyperfit": ["numeric"], "overrides": overrides})
+        return jsonable(asdict(sweep.scale))
+
+    before = {"stage": "sweep", "vcrl_version": vcrl.__version__, "config": config()}
+    assert before["config"]["hyperfit_seeds"] == 1  # the smoke scale's
+    assert _mismatch(before, config(hyperfit_seeds=3), vcrl.__version__) is None
+    assert _mismatch(before, config(eval_episodes=3), vcrl.__version__) == "was swept with other numbers (eval_episodes)"
 
 
 @pytest.mark.parametrize("source, message", [
@@ -148,6 +166,7 @@ def test_jobs_wait_for_what_they_need():
     ({"overrides": {"numeric_step": 10}}, "unknown override 'numeric_step'"),
     ({"overrides": {"seeds": 3}}, "override 'seeds' is part of the grid"),
     ({"overrides": {"numeric_steps": -5}}, "overrides.numeric_steps' must be an integer >= 1"),
+    ({"overrides": {"hyperfit_seeds": 0}}, "overrides.hyperfit_seeds' must be an integer >= 1"),
     ({"resources": {"ppo": {"cpu": 1}}}, "resources.ppo takes cpus and gpus"),
     ({"resources": {"train": {"cpus": 1}}}, "unknown job kind 'train'"),
     ({"seeds": 0}, "'seeds' must be an integer >= 1"),

@@ -6,7 +6,7 @@ Stages, in order (each reads its inputs from the run directory and writes its ou
 2. ``record``      — the SRL dataset of every task, sampled from the task's numeric agent;
 3. ``encode``      — SRL oracle, forgetting model and CSRL hypernetwork over the task sequence;
 4. ``ppo-vision``  — PPO agents on backbone features, SRL and CSRL latents;
-5. ``hyperfit``    — per input type, the hypernetwork that regenerates every task's agent;
+5. ``hyperfit``    — per input type and hypernetwork seed, the hypernetwork that regenerates every task's agent;
 6. ``eval``        — every agent and regenerated agent, the comparison tables and figures;
 7. ``rerun``       — one Rerun recording of the run, with a blueprint;
 8. ``report``      — report.md and report.html.
@@ -52,6 +52,7 @@ class Scale:
     vision_snapshot_every: int = 100_000
     hyperfit_obs: tuple[str, ...] = ("numeric", "features", "srl", "csrl")
     hyperfit_epochs: int | None = None  # per task; None: the hyperfit stage's default
+    hyperfit_seeds: int = 5  # hypernetwork seeds per input type (thesis Figure 5.3: "over 5 training seeds")
     eval_episodes: int = 100
     vision_eval_episodes: int = 100
     vision_eval_final_only: bool = False  # image-based agents: score only the final snapshot
@@ -63,13 +64,13 @@ SCALES = {
         seeds=1, vision_seeds=1, numeric_steps=1_000, numeric_envs=4, numeric_snapshot_every=1_000,
         record_points=1, record_envs=4, encode_epochs=1, encode_seeds=1,
         vision_obs=("csrl",), vision_steps=500, vision_envs=2, vision_snapshot_every=500,
-        hyperfit_obs=("csrl",), hyperfit_epochs=2, eval_episodes=2, vision_eval_episodes=1),
+        hyperfit_obs=("csrl",), hyperfit_epochs=2, hyperfit_seeds=1, eval_episodes=2, vision_eval_episodes=1),
     "demo": Scale(
         "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
         seeds=2, vision_seeds=1, numeric_steps=100_000, numeric_envs=100, numeric_snapshot_every=25_000,
         record_points=1_992, record_envs=8, encode_epochs=5, encode_seeds=1,
         vision_obs=("features", "srl", "csrl"), vision_steps=1_000, vision_envs=4, vision_snapshot_every=1_000,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, eval_episodes=20, vision_eval_episodes=2,
+        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, hyperfit_seeds=2, eval_episodes=20, vision_eval_episodes=2,
         vision_eval_final_only=True),
     "paper": Scale(
         "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
@@ -96,7 +97,7 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
     kind = "gpu" if gpu else "cpu"
     train_points = scale.record_points * 0.8
     encode = n_tasks * scale.encode_seeds * scale.encode_epochs * (train_points / 256) * CSRL_STEP_S[kind]
-    hyperfit = len(scale.hyperfit_obs) * n_tasks * (scale.hyperfit_epochs or 20) * 25 * HYPERFIT_STEP_S[kind]
+    hyperfit = len(scale.hyperfit_obs) * scale.hyperfit_seeds * n_tasks * (scale.hyperfit_epochs or 20) * 25 * HYPERFIT_STEP_S[kind]
     return {"ppo-numeric": numeric / 3600, "record": record / 3600, "encode": encode / 3600, "ppo-vision": vision / 3600,
             "hyperfit": hyperfit / 3600, "eval": evaluation / 3600}
 
@@ -181,21 +182,23 @@ def evaluate_scale(run: Path, scale: Scale, progress: bool) -> None:
                  vision_final_only=scale.vision_eval_final_only)
 
 
-def fit_and_regenerate(run: Path, scale: Scale, obs: str, device: str, progress: bool) -> None:
-    """The agent hypernetwork of ``obs`` over ``scale``'s tasks (after an evaluation), and its regenerated agents."""
+def fit_and_regenerate(run: Path, scale: Scale, obs: str, seed: int, device: str, progress: bool) -> None:
+    """The agent hypernetwork of ``obs`` and ``seed`` over ``scale``'s tasks (after an evaluation), and its
+    regenerated agents (RUN/hyperfit/OBS-seedS/agents/TASK)."""
     from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork, regenerate
 
-    config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), device=device)
+    config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), seed=seed, device=device)
     if scale.hyperfit_epochs is not None:
         config = replace(config, epochs=scale.hyperfit_epochs)
     fit_hypernetwork(run, config, progress=progress)  # continues a fit interrupted between tasks
-    regenerate(run, obs)
+    regenerate(run, obs, seed)
 
 
 def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
     evaluate_scale(run, scale, progress)  # hyperfit picks the best agent per task by its evaluation
     for obs in scale.hyperfit_obs:
-        fit_and_regenerate(run, scale, obs, device, progress)
+        for seed in range(scale.hyperfit_seeds):  # the same target agents, another hypernetwork initialisation
+            fit_and_regenerate(run, scale, obs, seed, device, progress)
 
 
 def stage_eval(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:

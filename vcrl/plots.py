@@ -95,10 +95,12 @@ def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLik
     plt.close(fig)
 
 
-def comparison_bars(report: dict, path: str | os.PathLike) -> None:
+def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
     """Baseline, hypernetwork and random agents per input type, one panel per task (like thesis Figure 5.3).
 
-    Bars are the mean distance over seeds, error bars one std (``report["comparison"]``).
+    Bars are the mean distance over seeds, error bars one std (``report["comparison"]``: PPO seeds
+    for the baselines, hypernetwork seeds for the regenerated agents); the legend gives the seed
+    counts. Returns the bars drawn: ``{task, obs, kind, mean_distance_m, std_distance_m, seeds}``.
     """
     import matplotlib
 
@@ -113,6 +115,7 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> None:
     colours = {"baseline": "tab:blue", "hypernetwork": "tab:orange", "hypernetwork-noreg": "tab:red", "random": "tab:grey"}
     fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(5.5 * max(1, len(tasks)), 4), squeeze=False)
     width = 0.8 / len(kinds)
+    drawn = []
     for ax, task in zip(axes[0], tasks):
         inputs = list(dict.fromkeys(g["obs"] for g in groups if g["task"] == task))
         floor = report["random"].get(task, {}).get("mean_distance_m")
@@ -121,13 +124,15 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> None:
             for j, obs in enumerate(inputs):
                 found = [g for g in groups if g["task"] == task and g["obs"] == obs and g["kind"] == kind]
                 if kind == "random":
-                    found = [{"mean_distance_m": floor, "std_distance_m": 0.0}] if floor is not None else []
+                    found = [{"mean_distance_m": floor, "std_distance_m": 0.0, "seeds": 1}] if floor is not None else []
                 if found:
                     x.append(j + (i - (len(kinds) - 1) / 2) * width)
                     mean.append(found[0]["mean_distance_m"])
                     std.append(found[0]["std_distance_m"])
+                    drawn.append({"task": task, "obs": obs, "kind": kind, "mean_distance_m": mean[-1],
+                                  "std_distance_m": std[-1], "seeds": found[0]["seeds"]})
             ax.bar(x, mean, width, yerr=None if kind == "random" else std, capsize=3, color=colours.get(kind),
-                   label=names.get(kind, kind))
+                   label=names.get(kind, kind) + _seed_counts([g["seeds"] for g in groups if g["kind"] == kind]))
         ax.set_xticks(range(len(inputs)), inputs)
         ax.set(title=task, xlabel="input", ylabel="mean distance over the episode (m)", ylim=(0, None))
     handles, labels = axes[0, 0].get_legend_handles_labels()
@@ -136,3 +141,12 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
+    return drawn
+
+
+def _seed_counts(counts: list[int]) -> str:
+    """A legend's seed count: ", 5 seeds", ", 1–2 seeds", or nothing (the random agent)."""
+    if not counts:
+        return ""
+    low, high = min(counts), max(counts)
+    return f", {low} seed{'s' if high > 1 else ''}" if low == high else f", {low}–{high} seeds"

@@ -18,10 +18,10 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
 Jobs and their dependencies: one PPO agent per (task, input, seed); a dataset per task
 (``record``, sampled from the task's numeric agent of seed 0); one SRL learner per (learner,
 seed) over the task sequence (needs every dataset), then the probe summary; an ``srl`` agent
-needs the oracle of its encoder seed, a ``csrl`` agent the CSRL learner; ``hyperfit`` needs an
-evaluation of every agent (it fits the best one per task); the final ``eval``, the Rerun
-recording and ``report`` come last. Every job writes into the one run directory the stages of ``vcrl run`` use, so ``vcrl
-eval`` and ``vcrl report`` read the sweep as a whole.
+needs the oracle of its encoder seed, a ``csrl`` agent the CSRL learner; one ``hyperfit`` per (input,
+hypernetwork seed: the ``hyperfit_seeds`` override) needs an evaluation of every agent (it fits the best
+one per task); the final ``eval``, the Rerun recording and ``report`` come last. Every job writes into the
+one run directory the stages of ``vcrl run`` use, so ``vcrl eval`` and ``vcrl report`` read the sweep as a whole.
 
 Executors: ``local`` runs each job in its own process (spawned; at most ``--cpus`` cores' worth
 at a time); ``ray`` submits each job as a Ray task with its CPU/GPU resources, to a local Ray
@@ -54,6 +54,7 @@ JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "rerun", "report")
 KEYS = ("directory", "scale", "overrides", "tasks", "inputs", "seeds", "learners", "encode_seeds", "hyperfit",
         "resources", "retries", "recording")
 GRID_FIELDS = ("name", "description", "tasks", "seeds", "vision_seeds", "vision_obs", "hyperfit_obs", "encode_seeds")
+GROWABLE = GRID_FIELDS + ("hyperfit_seeds",)  # may change in a directory swept before: they add (or drop) jobs
 ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the SRL learner an image-based input observes through
 DEFAULT_RETRIES = 2
 
@@ -126,8 +127,9 @@ class Sweep:
         if scale.hyperfit_obs:
             add("eval-agents", "eval", {"final": False}, agents)
             for obs in scale.hyperfit_obs:
-                fits.append(f"hyperfit-{obs}")
-                add(fits[-1], "hyperfit", {"obs": obs}, ["eval-agents"])
+                for seed in range(scale.hyperfit_seeds):  # like encode-LEARNER-seedK: one fit per job
+                    fits.append(f"hyperfit-{obs}-seed{seed}")
+                    add(fits[-1], "hyperfit", {"obs": obs, "seed": seed}, ["eval-agents"])
         add("eval", "eval", {"final": True}, agents + fits)
         summary = ["encode-summary"] if self.learners else []
         if self.recording:
@@ -323,7 +325,7 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
     elif job.kind == "eval":
         pipeline.evaluate_scale(run, scale, progress=False)
     elif job.kind == "hyperfit":
-        pipeline.fit_and_regenerate(run, scale, a["obs"], device, progress=False)
+        pipeline.fit_and_regenerate(run, scale, a["obs"], a["seed"], device, progress=False)
     elif job.kind == "rerun":
         from vcrl.run_recording import write_run_recording
 
@@ -523,7 +525,7 @@ def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None,
         manifest = {"stage": "sweep", "vcrl_version": vcrl.__version__, "scale": sweep.scale.name, "config": config,
                     "device": device, "versions": package_versions(), "sweep": jsonable(sweep.source), "jobs": {},
                     "stages": {}}
-    manifest.update(sweep=jsonable(sweep.source), executor=executor)
+    manifest.update(sweep=jsonable(sweep.source), executor=executor, config=config)  # a grown grid's numbers
     status = manifest["jobs"]
     for job_id, job in jobs.items():
         entry = status.get(job_id)
@@ -617,8 +619,8 @@ def _mismatch(manifest: dict, config: dict, version: str) -> str | None:
         return "was not made by `vcrl sweep`"
     if manifest.get("vcrl_version") != version:
         return f"was made by vcrl {manifest.get('vcrl_version')}, this is vcrl {version}"
-    numbers = {k: v for k, v in config.items() if k not in GRID_FIELDS}
-    before = {k: v for k, v in manifest.get("config", {}).items() if k not in GRID_FIELDS}
+    numbers = {k: v for k, v in config.items() if k not in GROWABLE}
+    before = {k: v for k, v in manifest.get("config", {}).items() if k not in GROWABLE}
     if numbers != before:
         changed = sorted(k for k in numbers if numbers.get(k) != before.get(k))
         return f"was swept with other numbers ({', '.join(changed)})"
