@@ -29,24 +29,29 @@ class IiwaEnv(gym.Env):
         self.batch = IiwaBatch(task, 1, "image" if render_mode == "rgb_array" else obs_mode)
         self.obs_mode = obs_mode
         self.action_space = self.batch.action_space
+        self._frame: np.ndarray | None = None  # the batch's picture of the current state, when it renders
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        _, info = self.batch.reset(seed)
-        return self._obs(info), _first(info)
+        obs, info = self.batch.reset(seed)
+        return self._obs(obs, info), _first(info)
 
     def step(self, action):
-        _, reward, episode_over, info = self.batch.step(action)
-        return self._obs(info), float(reward[0]), False, episode_over, _first(info)
+        obs, reward, episode_over, info = self.batch.step(action)
+        return self._obs(obs, info), float(reward[0]), False, episode_over, _first(info)
 
     def render(self):
-        return self.batch.world.render_images()[0] if self.render_mode == "rgb_array" else None
+        if self.render_mode != "rgb_array":
+            return None
+        return self._frame if self._frame is not None else self.batch.world.render_images()[0]
 
     def close(self):
         self.batch.close()
 
-    def _obs(self, info):
-        return info["state"][0] if self.obs_mode == "numeric" else self.batch.world.render_images()[0]
+    def _obs(self, batch_obs, info):
+        """The observation from what the batch returned: each state is rendered once, by the batch."""
+        self._frame = batch_obs[0] if self.batch.obs_mode == "image" else None
+        return info["state"][0] if self.obs_mode == "numeric" else batch_obs[0]
 
 
 class IiwaVectorEnv(gym.vector.VectorEnv):
