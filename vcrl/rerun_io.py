@@ -76,7 +76,7 @@ def log_state(rec, prefix: str, state_row: np.ndarray) -> None:
     """Log one 32-entry numeric observation as named scalar groups under ``prefix/state``."""
     import rerun as rr
 
-    from vcrl.envs.robot import STATE_LAYOUT
+    from vcrl.state_layout import STATE_LAYOUT
 
     for name, part in STATE_LAYOUT.items():
         rec.log(f"{prefix}/state/{name}", rr.Scalars(np.asarray(state_row[part], dtype=np.float64)))

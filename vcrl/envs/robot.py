@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from vcrl.envs.shaders import colour_pack
+from vcrl.state_layout import STATE_DIM, STATE_LAYOUT, STATE_RANGE
 
 # --- simulation constants (SPEC section 1, thesis section 4.1) -----------------------------
 CONTROL_DT_S = 0.02  # thesis 4.1.1: one control step is 20 ms
@@ -49,23 +50,8 @@ IMAGE_SIZE = 224
 CAMERA_HEIGHT_M = 3.0
 CAMERA_FOV_RAD = np.deg2rad(65.0)
 
-# Numeric observation normalisation (thesis Table 4.1).
-POSITION_RANGE_M = 2.0
-EVEN_JOINT_RANGE_RAD = np.pi  # joints 0, 2, 4, 6: +-180 deg
-ODD_JOINT_RANGE_RAD = np.deg2rad(126.0)  # joints 1, 3, 5: +-126 deg
-JOINT_VELOCITY_RANGE_RAD_S = 10.0
-JOINT_RANGES_RAD = np.array([EVEN_JOINT_RANGE_RAD if i % 2 == 0 else ODD_JOINT_RANGE_RAD for i in range(7)])
-STATE_DIM = 32
-STATE_LAYOUT = {  # entry slices of the numeric observation (thesis Table 4.1)
-    "ee_pos": slice(0, 3),
-    "ee_dir": slice(3, 6),
-    "joint_pos": slice(6, 13),
-    "joint_vel": slice(13, 20),
-    "target_pos": slice(20, 23),
-    "target_dir": slice(23, 26),
-    "object_pos": slice(26, 29),
-    "object_dir": slice(29, 32),
-}
+# The numeric observation (STATE_DIM, STATE_LAYOUT, its normalisation ranges): vcrl/state_layout.py.
+
 # the same entries under the names of ``IiwaWorld.read``, in its order
 RAW_STATE_LAYOUT = {
     "qpos": STATE_LAYOUT["joint_pos"],
@@ -376,10 +362,7 @@ def _new_scene(sapien):
 
 
 _STATE_ORDER = sorted(RAW_STATE_LAYOUT, key=lambda name: RAW_STATE_LAYOUT[name].start)
-_STATE_SCALE = 1.0 / np.concatenate([  # per entry, in the order of STATE_LAYOUT (thesis Table 4.1)
-    np.full(3, POSITION_RANGE_M), np.ones(3), JOINT_RANGES_RAD, np.full(7, JOINT_VELOCITY_RANGE_RAD_S),
-    np.full(3, POSITION_RANGE_M), np.ones(3), np.full(3, POSITION_RANGE_M), np.ones(3),
-])
+_STATE_SCALE = 1.0 / STATE_RANGE  # per entry, in the order of STATE_LAYOUT (thesis Table 4.1)
 
 
 def project_to_pixel(points: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from vcrl.envs.robot import STATE_DIM
+from vcrl.state_layout import STATE_DIM
 from vcrl.models.srl import LATENT, LEAKY_SLOPE
 
 
