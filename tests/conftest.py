@@ -31,14 +31,14 @@ def encoded(tmp_path_factory):
     """A run with both tasks recorded (one batch-episode of 4 instances each) and all three SRL
     learners trained over reaching -> pushing for 3 epochs, streamed to RUN/encode.rrd. Shared
     by the encode and vision tests; tests must not change it (copy what they modify)."""
-    from vcrl.encode import train_encoders
+    from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.record import RecordConfig, record
     from vcrl.rerun_io import RerunSink
 
     run = tmp_path_factory.mktemp("encoded-run")
     for task in TASKS:
         record(run, RecordConfig(task=task, points=1, num_envs=4, seed=1), progress=False)
-    out = train_encoders(run, ["oracle", "forgetting", "csrl"], TASKS, seeds=1, epochs=3, progress=False,
+    out = train_encoders(run, EncodeConfig(tasks=TASKS, seeds=1, epochs=3), progress=False,
                          rerun=RerunSink("save", str(run / "encode.rrd")))
     return run, out
 

@@ -20,7 +20,7 @@ import pytest
 import torch
 
 from tests.conftest import TASKS, rerun_rows
-from vcrl.encode import TaskData, _batch_rng, _EpochLoader, checkpoint_path, load_encoder, train_encoders
+from vcrl.encode import EncodeConfig, TaskData, _batch_rng, _EpochLoader, checkpoint_path, load_encoder, train_encoders
 from vcrl.models.learners import SRLLearner
 from vcrl.parallel import Devices, resolve_devices
 from vcrl.rerun_io import RerunSink
@@ -103,8 +103,8 @@ def test_encode_under_ddp_keeps_the_ranks_identical_and_writes_once(encoded, tmp
 def test_encode_under_ddp_spawn_runs_from_python_and_streams_once(encoded, tmp_path):
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    out = train_encoders(tmp_path, ["forgetting"], TASKS, epochs=2, progress=False, devices=2, strategy="ddp_spawn",
-                         accelerator="cpu", rerun=RerunSink("save", str(tmp_path / "encode.rrd")))
+    config = EncodeConfig(modes=["forgetting"], tasks=TASKS, epochs=2, devices=2, strategy="ddp_spawn", accelerator="cpu")
+    out = train_encoders(tmp_path, config, progress=False, rerun=RerunSink("save", str(tmp_path / "encode.rrd")))
     assert json.loads((out / "manifest.json").read_text())["devices"] == 2
     assert not list(out.rglob("*.partial*"))
     rows = _probe_rows(tmp_path, "forgetting")

@@ -1,5 +1,6 @@
 """`vcrl encode`: the three learners over reaching -> pushing, checkpoints, forgetting, bad input."""
 
+import csv
 import json
 
 import numpy as np
@@ -8,7 +9,7 @@ import torch
 
 from tests.conftest import TASKS, rerun_rows
 from vcrl.checkpoints import RunError
-from vcrl.encode import TaskData, checkpoint_path, load_encoder, load_learner, train_encoders
+from vcrl.encode import EncodeConfig, TaskData, checkpoint_path, load_encoder, load_learner, train_encoders
 from vcrl.models.srl import InverseModel, RewardModel, srl_loss
 
 
@@ -19,7 +20,7 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
             assert checkpoint_path(run, mode, 0, k, task).is_file()
     lines = (out / "probe_errors.csv").read_text().splitlines()
     header = lines[0].split(",")
-    assert {"learner", "eval_task", "entry_0", "entry_31", "mean_abs_error"} <= set(header)
+    assert {"learner", "eval_task", "iteration", "ee_pos_x_m", "object_dir_z", "mean_abs_error"} <= set(header)
     rows = [dict(zip(header, line.split(","))) for line in lines[1:]]
     # reaching's probe is scored through the pushing phase too: that is the forgetting curve
     assert any(r["training_task"] == "pushing" and r["eval_task"] == "reaching" for r in rows)
@@ -27,7 +28,7 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
     # the states are normalised to [-1, 1]: a probe that reads the latent errs well below 1 (fed raw latents
     # it stayed at 2-13), and it learns through its task; the manifest keeps the mean-state error for scale
     reference = json.loads((out / "manifest.json").read_text())["probe_reference"]
-    assert set(reference) == set(TASKS) and all(0 < e < 0.5 for e in reference.values())
+    assert set(reference) == set(TASKS) and all(0 < e["mean_abs_error"] < 0.5 for e in reference.values())
     assert max(float(r["mean_abs_error"]) for r in rows) < 0.5
     for learner in ("oracle", "forgetting", "csrl"):
         for task in TASKS:
@@ -81,7 +82,8 @@ def test_finished_tasks_are_not_trained_again(encoded):
     run, _ = encoded
     path = checkpoint_path(run, "csrl", 0, 1, "pushing")
     stamp = path.stat().st_mtime_ns
-    train_encoders(run, ["csrl"], TASKS, seeds=1, epochs=3, progress=False)
+    # summary=False: the shared run's probe_errors.csv and manifest stay those of all three learners
+    train_encoders(run, EncodeConfig(modes=["csrl"], tasks=TASKS, seeds=1, epochs=3), progress=False, summary=False)
     assert path.stat().st_mtime_ns == stamp
 
 
@@ -123,11 +125,11 @@ def test_bad_encode_input_is_named(encoded):
     with pytest.raises(ValueError, match="knows the tasks \\['reaching', 'pushing'\\], not 'stacking'"):
         encode(np.zeros((2, 1280), np.float32), np.zeros((2, 3), np.float32), "stacking")
     with pytest.raises(RunError, match="unknown --mode 'ewc'"):
-        train_encoders(run, ["ewc"], TASKS)
+        train_encoders(run, EncodeConfig(modes=["ewc"], tasks=TASKS))
     with pytest.raises(RunError, match="no dataset for pushing"):
-        train_encoders(run / "elsewhere", ["oracle"], ["pushing"])
+        train_encoders(run / "elsewhere", EncodeConfig(modes=["oracle"], tasks=["pushing"]))
     with pytest.raises(RunError, match="holds a learner of the task sequence reaching -> pushing, not pushing -> reaching"):
-        train_encoders(run, ["csrl"], ["pushing", "reaching"], epochs=1, progress=False)
+        train_encoders(run, EncodeConfig(modes=["csrl"], tasks=["pushing", "reaching"], epochs=1), progress=False)
 
 
 def test_nan_in_a_batch_stops_with_the_term_that_produced_it():
@@ -152,7 +154,7 @@ def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encode
         rewards[1, 7] = np.nan
         f["rewards"][...] = rewards
     with pytest.raises(FloatingPointError, match=r"reaching step 0 \(epoch 0, batch 0\): the SRL loss term '\w+' is nan"):
-        train_encoders(tmp_path, ["oracle"], ["reaching"], epochs=1, progress=False)
+        train_encoders(tmp_path, EncodeConfig(modes=["oracle"], tasks=["reaching"], epochs=1), progress=False)
     done = subprocess.run([sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "oracle",
                            "--tasks", "reaching", "--epochs", "1", "--quiet"], check=False, capture_output=True, text=True)
     assert done.returncode == 2 and done.stderr.strip().count("\n") == 0, done.stderr[-2000:]
@@ -174,5 +176,96 @@ def test_a_dataset_without_same_action_pairs_is_refused_with_how_to_record_one(e
         source[...] = np.arange(source.shape[0])[:, None]
         f["action_source"][...] = source
     with pytest.raises(DatasetError, match="has no same-action pairs in its training split: record it with `vcrl record`"):
-        train_encoders(tmp_path, ["csrl"], ["reaching"], epochs=1, progress=False)
+        train_encoders(tmp_path, EncodeConfig(modes=["csrl"], tasks=["reaching"], epochs=1), progress=False)
     assert not (tmp_path / "encode").exists()
+
+
+def test_the_accelerator_asked_for_is_the_one_recorded_with_the_loss_version(encoded):
+    from vcrl.models.srl import LOSS_VERSION
+
+    run, out = encoded
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["accelerator"] == manifest["accelerator"] == "cpu"  # the fixture's EncodeConfig()
+    assert manifest["trained_on"] == ["cpu"] and manifest["loss_version"] == LOSS_VERSION
+    assert manifest["config"]["modes"] == ["oracle", "forgetting", "csrl"] and manifest["config"]["epochs"] == 3
+    with open(out / "probe_errors.csv", newline="") as f:
+        assert {r["device"] for r in csv.DictReader(f)} == {"cpu"}  # the torch device each phase trained on
+    checkpoint = torch.load(checkpoint_path(run, "oracle", 0, 1, "pushing"), map_location="cpu", mmap=True, weights_only=True)
+    assert checkpoint["hyper_parameters"]["loss_version"] == LOSS_VERSION
+
+
+def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path, monkeypatch):
+    import vcrl.encode
+    from vcrl import pipeline, sweep
+
+    assert pipeline.encode_config(pipeline.SCALES["demo"], "cuda").accelerator == "gpu"
+    assert pipeline.encode_config(pipeline.SCALES["demo"], "cpu").accelerator == "cpu"
+    demo = pipeline.encode_config(pipeline.SCALES["demo"], "cuda")
+    assert (demo.epochs, demo.seeds, demo.tasks) == (5, 1, ["reaching", "pushing"])
+    with pytest.raises(RunError, match="unknown device 'tpu'"):
+        pipeline.encode_config(pipeline.SCALES["demo"], "tpu")
+    asked = []
+    monkeypatch.setattr(vcrl.encode, "train_encoders", lambda run, config, **kw: asked.append((config, kw)))
+    pipeline.stage_encode(tmp_path, pipeline.SCALES["smoke"], "cuda", False, None)  # what `vcrl run --device cuda` does
+    job = sweep.Job("encode-csrl-seed0", "encode", {"learner": "csrl", "seed": 0}, (), 2.0, 1.0)
+    sweep._run_kind(tmp_path, pipeline.SCALES["smoke"], ["oracle", "csrl"], job, "cuda")  # a job given a GPU
+    summary = sweep.Job("encode-summary", "encode", {"learner": "all"}, (), 2.0, 0.0)
+    sweep._run_kind(tmp_path, pipeline.SCALES["smoke"], ["oracle", "csrl"], summary, "cpu")
+    (run_config, _), (job_config, job_kw), (summary_config, summary_kw) = asked
+    assert run_config.accelerator == job_config.accelerator == "gpu" and summary_config.accelerator == "cpu"
+    assert (job_config.modes, job_config.seeds, job_kw["summary"]) == (["csrl"], [0], False)
+    assert (summary_config.modes, summary_config.seeds, summary_kw["summary"]) == (["oracle", "csrl"], 1, True)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"modes": []}, "--mode must name at least one learner"),
+    ({"tasks": []}, "--tasks must name each task once"),
+    ({"seeds": 0}, "--seeds must be a positive number of seeds, got 0"),
+    ({"seeds": [1, 1]}, "seeds must be distinct non-negative integers"),
+    ({"epochs": 0}, "--epochs must be a positive number of epochs per task, got 0"),
+    ({"devices": 0}, "--devices must be a positive number of devices, got 0"),
+    ({"strategy": "ring"}, "unknown --strategy 'ring': choose one of auto, ddp, ddp_spawn"),
+    ({"accelerator": "tpu"}, "unknown --accelerator 'tpu': choose one of auto, cpu, gpu"),
+])
+def test_bad_encode_config_values_are_one_line_errors(tmp_path, change, message):
+    with pytest.raises(RunError, match=message) as err:
+        train_encoders(tmp_path, EncodeConfig(**change))
+    assert "\n" not in str(err.value) and not (tmp_path / "encode").exists()
+
+
+def test_encode_help_explains_every_option():
+    from click.testing import CliRunner
+
+    from vcrl.cli import encode
+
+    result = CliRunner().invoke(encode, ["--help"], terminal_width=200)
+    assert result.exit_code == 0
+    for param in encode.params:
+        assert param.help, param.name
+        assert param.opts[0] in result.output
+
+
+def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, tmp_path):
+    import shutil
+
+    from vcrl.models.srl import LOSS_VERSION
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    old = checkpoint_path(tmp_path, "oracle", 0, 0, "reaching")
+    old.parent.mkdir(parents=True)
+    checkpoint = torch.load(checkpoint_path(run, "oracle", 0, 0, "reaching"), map_location="cpu", weights_only=True)
+    del checkpoint["hyper_parameters"]["loss_version"]  # as vcrl wrote it before the loss version
+    torch.save(checkpoint, old)
+    expected = (f"{old} was trained with SRL loss version 1 (older priors and pairs), this vcrl computes version "
+                f"{LOSS_VERSION}: train it again with `vcrl encode --run {tmp_path} --mode oracle --force`")
+    with pytest.raises(RunError) as err:
+        load_learner(old)
+    assert str(err.value) == expected
+    config = EncodeConfig(modes=["oracle"], tasks=["reaching"], epochs=1)
+    with pytest.raises(RunError) as err:
+        train_encoders(tmp_path, config, progress=False)
+    assert str(err.value) == expected and old.is_file()  # nothing deleted without force
+    train_encoders(tmp_path, config, progress=False, force=True)
+    retrained = torch.load(old, map_location="cpu", mmap=True, weights_only=True)
+    assert retrained["hyper_parameters"]["loss_version"] == LOSS_VERSION and load_learner(old).tasks == ["reaching"]

@@ -4,8 +4,9 @@ For each learner (oracle, forgetting, csrl) and seed, the tasks are learnt in or
 their recorded datasets (RUN/data/TASK); after each task the learner is checkpointed
 (``RUN/encode/MODE-seedS/task-K-TASK.ckpt``), and the ground-truth probes are scored on
 every task's validation data at regular intervals through the whole sequence
-(``probe_errors.csv``, ``forgetting.png`` like thesis Figure 5.2). Later stages load an
-encoder with ``load_encoder``.
+(``probe_errors.csv``: absolute error per state entry in metres, radians and radians per
+second, and per entry group; ``forgetting.png`` like thesis Figure 5.2). Later stages load an
+encoder with ``load_encoder``, which refuses one trained by older SRL maths (``LOSS_VERSION``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,13 +25,67 @@ from vcrl.dataset import Dataset, DatasetError
 from vcrl.models.learners import MODES, SRLLearner
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
-from vcrl.parallel import Devices, global_rank, is_rank_zero, resolve_devices, spawn
+from vcrl.models.srl import LOSS_VERSION
+from vcrl.parallel import ACCELERATORS, STRATEGIES, Devices, global_rank, is_rank_zero, resolve_devices, spawn
 from vcrl.rerun_io import RerunSink, open_recording
+from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
 BATCH_SIZE = 256  # thesis Table 4.3
 EPOCHS = 50
 PROBE_EVALS_PER_TASK = 10
-MAX_VAL_POINTS = 4096  # probe scoring uses at most this many validation points per task
+MAX_VAL_POINTS = 4096  # probe scoring uses at most this many validation points per task ...
+VAL_SAMPLE_SEED = 0  # ... drawn with this seed over all of them: the same points for every learner and seed
+
+
+@dataclass
+class EncodeConfig:
+    """Everything that decides ``vcrl encode``'s learners and where they train; stored in its manifest."""
+
+    modes: list[str] = field(default_factory=lambda: list(MODES))
+    tasks: list[str] = field(default_factory=lambda: ["reaching", "pushing"])
+    seeds: int | list[int] = 1  # a count (seeds 0 .. seeds-1) or the seeds themselves
+    epochs: int = EPOCHS  # per task
+    backbone: str | None = None  # the datasets' feature set; None: the one they were recorded with
+    devices: int = 1  # > 1: each learner data-parallel under DDP (vcrl.parallel)
+    strategy: str = "auto"  # auto, ddp or ddp_spawn
+    accelerator: str = "cpu"  # cpu, gpu or auto
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
+
+    def validate(self) -> None:
+        """RunError, in one line naming the option, for a value no learner can be trained with."""
+        for mode in self.modes:
+            if mode not in MODES:
+                raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(MODES)} or all")
+        if not self.modes:
+            raise RunError(f"--mode must name at least one learner ({', '.join(MODES)} or all)")
+        if len(set(self.tasks)) != len(self.tasks) or not self.tasks:
+            raise RunError(f"--tasks must name each task once, got {self.tasks}")
+        if isinstance(self.seeds, bool) or (isinstance(self.seeds, int) and self.seeds < 1):
+            raise RunError(f"--seeds must be a positive number of seeds, got {self.seeds!r}")
+        if not isinstance(self.seeds, int) and (not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
+                isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds)):
+            raise RunError(f"seeds must be distinct non-negative integers, got {self.seeds!r}")
+        if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
+            raise RunError(f"--epochs must be a positive number of epochs per task, got {self.epochs!r}")
+        if isinstance(self.devices, bool) or not isinstance(self.devices, int) or self.devices < 1:
+            raise RunError(f"--devices must be a positive number of devices, got {self.devices!r}")
+        if self.strategy not in STRATEGIES:
+            raise RunError(f"unknown --strategy {self.strategy!r}: choose one of {', '.join(STRATEGIES)}")
+        if self.accelerator not in ACCELERATORS:
+            raise RunError(f"unknown --accelerator {self.accelerator!r}: choose one of {', '.join(ACCELERATORS)}")
+
+
+def validation_sample(indices: np.ndarray, size: int | None = None) -> np.ndarray:
+    """At most ``size`` (default MAX_VAL_POINTS) of the validation point ``indices``, sorted: drawn
+    uniformly with a fixed seed, so they spread over every validation shard and are the same for
+    every learner and seed."""
+    size = MAX_VAL_POINTS if size is None else size
+    if len(indices) <= size:
+        return np.asarray(indices)
+    return np.sort(np.random.default_rng(VAL_SAMPLE_SEED).choice(indices, size, replace=False))
 
 
 @dataclass
@@ -38,10 +93,11 @@ class TaskData:
     """One task's points in memory as tensors, its pair sampler and normalisation statistics."""
 
     train: dict[str, torch.Tensor]
-    val: dict[str, torch.Tensor]
+    val: dict[str, torch.Tensor]  # the probes' validation sample (validation_sample), not every validation point
     sampler: PairSampler
     stats: dict[str, torch.Tensor]
     backbone: dict  # the dataset manifest's description of the feature set's backbone
+    val_indices: np.ndarray  # the dataset's point indices of ``val``
 
     @classmethod
     def load(cls, run: str | Path, task: str, backbone: str | None = None) -> "TaskData":
@@ -49,7 +105,8 @@ class TaskData:
         train_idx, val_idx = data.split_indices(False), data.split_indices(True)
         if len(val_idx) == 0:
             raise DatasetError(f"{data.directory} has no validation episodes: record it with --val-fraction > 0")
-        train, val = _tensors(data, train_idx), _tensors(data, val_idx[:MAX_VAL_POINTS])
+        val_idx = validation_sample(val_idx)
+        train, val = _tensors(data, train_idx), _tensors(data, val_idx)
         sampler = PairSampler(data.transition_groups(train_idx), train["reward"].numpy())
         if len(sampler.pairs(np.random.default_rng(0))["same_action"][0]) == 0:
             raise DatasetError(f"{data.directory} has no same-action pairs in its training split: record it with "
@@ -59,7 +116,7 @@ class TaskData:
         stats = {"feature_mean": f.mean(0), "feature_scale": (f.max(0).values - f.min(0).values).clamp_min(1e-6),
                  "action_mean": a.mean(0), "action_scale": (a.max(0).values - a.min(0).values).clamp_min(1e-6),
                  "reward_mean": r.mean(), "reward_scale": (r.max() - r.min()).clamp_min(1e-6)}
-        return cls(train, val, sampler, stats, data.manifest["feature_sets"][data.backbone])
+        return cls(train, val, sampler, stats, data.manifest["feature_sets"][data.backbone], val_idx)
 
     def batches(self, rng: np.random.Generator, batch_size: int = BATCH_SIZE, count: int | None = None):
         """One epoch of batches (``count``, default one pass: points // batch_size): anchors, each
@@ -118,7 +175,8 @@ def _batch_rng(seed: int, devices: Devices) -> np.random.Generator:
 
 
 def probe_errors(learner: SRLLearner, datas: dict[str, TaskData], upto: int) -> dict[str, tuple[np.ndarray, torch.Tensor]]:
-    """Per task started so far: ((32,) per-entry probe error on its validation data, the latents on the CPU)."""
+    """Per task started so far: ((32,) per-entry probe error on its validation sample, in the normalised
+    state's units, the latents on the CPU)."""
     out = {}
     learner.eval()
     with torch.no_grad():
@@ -130,15 +188,26 @@ def probe_errors(learner: SRLLearner, datas: dict[str, TaskData], upto: int) -> 
     return out
 
 
+def error_columns(normalised_error: np.ndarray) -> dict[str, float]:
+    """A (32,) per-entry absolute error of the normalised state as the columns of probe_errors.csv:
+    ``mean_abs_error`` (normalised, over all 32 entries), each group's mean in its physical unit
+    (``ee_pos_mean_m``, ..., ``directions_mean``: vcrl.state_layout.group_errors) and every entry in its
+    unit (``ee_pos_x_m``, ``joint_pos_0_rad``, ``joint_vel_0_rad_s``, ``ee_dir_x``, ...)."""
+    physical = denormalise_state(normalised_error)
+    return {"mean_abs_error": float(np.mean(normalised_error)), **group_errors(physical),
+            **{name: float(e) for name, e in zip(ENTRY_NAMES, physical)}}
+
+
 RERUN_LATENTS = 64  # latents of this many validation points go to Rerun at each probe evaluation
 
 
-def _probe_callback(datas, rows, label, seed, every, rec=None):
+def _probe_callback(datas, rows, label, seed, every, rec=None, offset=0):
     import lightning.pytorch as pl
 
     class ProbeCurve(pl.Callback):
         """Scores the probes every ``every`` steps and at the end, once per step (the last step may be both),
-        on global rank 0 alone: the ranks hold identical weights, so one row per evaluation."""
+        on global rank 0 alone: the ranks hold identical weights, so one row per evaluation. ``offset``:
+        the steps of the sequence's earlier tasks, so that ``iteration`` counts from the sequence's start."""
 
         recorded_at = None
 
@@ -154,20 +223,25 @@ def _probe_callback(datas, rows, label, seed, every, rec=None):
                 return
             self.recorded_at = trainer.global_step
             step = learner.current * 10**9 + trainer.global_step  # orders the rows across the task sequence
+            device = trainer.strategy.root_device.type  # where it trains: cpu or cuda
             for task, (error, latent) in probe_errors(learner, datas, learner.current).items():
+                columns = error_columns(error)
                 rows.append({"learner": label, "seed": seed, "training_task": learner.tasks[learner.current],
-                             "phase_step": trainer.global_step, "order": step, "eval_task": task,
-                             **{f"entry_{i}": float(e) for i, e in enumerate(error)}, "mean_abs_error": float(error.mean())})
+                             "phase_step": trainer.global_step, "iteration": offset + trainer.global_step,
+                             "order": step, "eval_task": task, "device": device, **columns})
                 if rec is not None:
-                    self.log_rerun(learner, task, error, latent)
+                    self.log_rerun(learner, task, columns, latent, offset + trainer.global_step)
 
-        def log_rerun(self, learner, task, error, latent):
+        def log_rerun(self, learner, task, columns, latent, iteration):
             import rerun as rr
 
             prefix = f"encode/{label}-seed{seed}"
             self.tick = getattr(self, "tick", -1) + 1
             rec.set_time("probe_eval", sequence=self.tick)
-            rec.log(f"{prefix}/probe_error/{task}", rr.Scalars(float(error.mean())))
+            rec.set_time("srl_iteration", sequence=iteration)
+            rec.log(f"{prefix}/probe_error/{task}", rr.Scalars(columns["mean_abs_error"]))
+            for group in FIGURE_GROUPS:  # physical units (vcrl.state_layout)
+                rec.log(f"{prefix}/probe_group_error/{task}/{group}", rr.Scalars(columns[group_column(group)]))
             rec.log(f"{prefix}/latents/{task}", rr.Tensor(latent[:RERUN_LATENTS].numpy(), dim_names=["point", "latent"]))
             metrics = learner.trainer.callback_metrics if learner._trainer is not None else {}
             for name, value in metrics.items():
@@ -180,52 +254,53 @@ def checkpoint_path(run: str | Path, mode: str, seed: int, k: int, task: str) ->
     return Path(run) / "encode" / f"{mode}-seed{seed}" / f"task-{k}-{task}.ckpt"
 
 
-def train_encoders(run: str | Path, modes: list[str], tasks: list[str], seeds: int | list[int] = 1, epochs: int = EPOCHS,
-                   backbone: str | None = None, progress: bool = True, force: bool = False,
-                   rerun: RerunSink = RerunSink("none"), summary: bool = True, devices: int = 1, strategy: str = "auto",
-                   accelerator: str = "cpu") -> Path:
-    """Train every learner of ``modes`` over ``tasks`` for ``seeds`` seeds (a count, or the seeds
-    themselves); returns RUN/encode.
+def train_encoders(run: str | Path, config: EncodeConfig, progress: bool = True, force: bool = False,
+                   rerun: RerunSink = RerunSink("none"), summary: bool = True) -> Path:
+    """Train every learner of ``config.modes`` over ``config.tasks`` for its seeds; returns RUN/encode.
 
     Probe errors, latents and loss terms stream to ``rerun`` at every probe evaluation. With
     ``summary`` the probe curves of the trained learners (probe_errors.csv, forgetting.png) and
     the stage manifest are written; a sweep trains learners in parallel without it, then once
-    with it over all of them (finished tasks are loaded, not trained again).
+    with it over all of them (finished tasks are loaded, not trained again). A finished task's
+    checkpoint of an older SRL loss version (``LOSS_VERSION``) is refused unless ``force``, which
+    trains every task again.
 
-    ``devices`` > 1 trains each learner data-parallel under DDP (``strategy`` ddp or ddp_spawn, on
-    ``accelerator`` cpu, gpu or auto: vcrl.parallel). Each rank draws its own batches of BATCH_SIZE
-    points, so one step averages the gradients of devices x BATCH_SIZE points and an epoch has
-    devices times fewer steps (rounded up); epochs, learning rate and its step decay stay the
-    thesis's. That is Lightning's convention (the batch size is per device) and the one that saves
-    time: a CSRL step costs mostly the hypernetwork, whatever the batch, so only fewer steps are
-    faster. A multi-device run is thus not the thesis's setting (batch 256), which ``devices=1``
-    keeps. The probes are scored and every file is written by global rank 0 alone.
+    ``config.devices`` > 1 trains each learner data-parallel under DDP (``strategy`` ddp or
+    ddp_spawn, on ``accelerator`` cpu, gpu or auto: vcrl.parallel). Each rank draws its own batches
+    of BATCH_SIZE points, so one step averages the gradients of devices x BATCH_SIZE points and an
+    epoch has devices times fewer steps (rounded up); epochs, learning rate and its step decay stay
+    the thesis's. That is Lightning's convention (the batch size is per device) and the one that
+    saves time: a CSRL step costs mostly the hypernetwork, whatever the batch, so only fewer steps
+    are faster. A multi-device run is thus not the thesis's setting (batch 256), which
+    ``devices=1`` keeps. The probes are scored and every file is written by global rank 0 alone.
     """
-    where = resolve_devices(devices, strategy, accelerator)
-    for mode in modes:
-        if mode not in MODES:
-            raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(MODES)} or all")
-    if len(set(tasks)) != len(tasks) or not tasks:
-        raise RunError(f"--tasks must name each task once, got {tasks}")
-    seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    config.validate()
+    where = resolve_devices(config.devices, config.strategy, config.accelerator)
     if force and is_rank_zero():  # here, before the other ranks start, so that every rank sees no partial checkpoint
-        for mode in modes:
-            for seed in seed_list:
-                for k, task in enumerate(tasks):
+        for mode in config.modes:
+            for seed in config.seed_list:
+                for k, task in enumerate(config.tasks):
                     shutil.rmtree(checkpoint_path(run, mode, seed, k, task).with_suffix(".partial"), ignore_errors=True)
-    args = (run, modes, tasks, seeds, epochs, backbone, progress, force, rerun, where, summary)
+    if not force:  # before any training: an old checkpoint found after an hour of training would waste it
+        for mode in config.modes:
+            for seed in config.seed_list:
+                for k, task in enumerate(config.tasks):
+                    path = checkpoint_path(run, mode, seed, k, task)
+                    for found in (path, path.with_suffix(".partial") / "last.ckpt"):
+                        _check_loss_version(found)
+    args = (run, config, progress, force, rerun, where, summary)
     if where.strategy == "ddp_spawn":
         spawn(where, _train_encoders, *args)
         return Path(run) / "encode"
     return _train_encoders(*args)
 
 
-def _train_encoders(run, modes, tasks, seeds, epochs, backbone, progress, force, rerun, where: Devices, summary) -> Path:
+def _train_encoders(run, config: EncodeConfig, progress, force, rerun, where: Devices, summary) -> Path:
     with open_recording(rerun if is_rank_zero() else RerunSink("none"), "vcrl-encode") as rec:
-        return _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force, rec, where, summary)
+        return _train_learners(run, config, progress, force, rec, where, summary)
 
 
-def _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force, rec, where: Devices, summary) -> Path:
+def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devices, summary) -> Path:
     import logging
     import warnings
 
@@ -235,7 +310,8 @@ def _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force,
         logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")  # Lightning's, not ours
 
-    datas = {task: TaskData.load(run, task, backbone) for task in tasks}
+    tasks, epochs = list(config.tasks), config.epochs
+    datas = {task: TaskData.load(run, task, config.backbone) for task in tasks}
     feature_dim = next(iter(datas.values())).train["features"].shape[1]
     backbones = {task: d.backbone["name"] for task, d in datas.items()}
     if len(set(backbones.values())) > 1:
@@ -244,13 +320,13 @@ def _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force,
     out = Path(run) / "encode"
     rows: list[dict] = []
     started = time.perf_counter()
-    seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
-    for mode in modes:
-        for seed in seed_list:
+    for mode in config.modes:
+        for seed in config.seed_list:
             pl.seed_everything(seed, verbose=False)
             _check_sequence(checkpoint_path(run, mode, seed, 0, tasks[0]).parent, tasks, force)
-            learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info)
+            learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info)  # carries LOSS_VERSION
             rng = _batch_rng(seed, where)
+            offset = 0  # training steps of the tasks before this one: probe rows count iterations from the sequence's start
             for k, task in enumerate(tasks):
                 path = checkpoint_path(run, mode, seed, k, task)
                 rows_path = path.with_suffix(".probe.json")
@@ -259,6 +335,7 @@ def _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force,
                     learner = load_learner(path)  # this task is done: not trained again
                     learner.start_task(k)
                     rows += json.loads(rows_path.read_text()) if rows_path.is_file() else []
+                    offset += _checkpoint_header(path)["global_step"]
                     continue
                 learner.set_normalisation(k, datas[task].stats)
                 learner.start_task(k)
@@ -270,7 +347,7 @@ def _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force,
                 trainer = pl.Trainer(max_epochs=epochs, **where.trainer_options(), log_every_n_steps=min(50, steps_per_epoch),
                                      logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
                                      enable_progress_bar=progress, enable_model_summary=False,
-                                     callbacks=[_probe_callback(datas, phase_rows, mode, seed, every, rec),
+                                     callbacks=[_probe_callback(datas, phase_rows, mode, seed, every, rec, offset),
                                                 pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1)])
                 trainer.fit(learner, train_dataloaders=loader, ckpt_path=last if last.is_file() else None)
                 save_weights(trainer, path)
@@ -278,14 +355,17 @@ def _train_learners(run, modes, tasks, seeds, epochs, backbone, progress, force,
                     write_json(rows_path, phase_rows)
                     shutil.rmtree(partial, ignore_errors=True)
                 rows += phase_rows
+                offset += trainer.global_step
     if not summary or not is_rank_zero():
         return out
-    reference = {task: mean_state_error(d) for task, d in datas.items()}
+    reference = {task: error_columns(mean_state_error(d)) for task, d in datas.items()}
     _write_probe_outputs(out, rows, tasks, reference)
-    write_json(out / "manifest.json", {"stage": "encode", "modes": modes, "tasks": tasks, "seeds": seeds, "epochs": epochs,
-                                       "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),
-                                       "devices": where.count, "batch_size": BATCH_SIZE * where.count,
-                                       "probe_reference": reference, "train_seconds": time.perf_counter() - started})
+    write_json(out / "manifest.json", {
+        "stage": "encode", "config": asdict(config), "accelerator": where.accelerator,
+        "trained_on": sorted({r["device"] for r in rows if "device" in r}),  # torch device types that trained the learners
+        "loss_version": LOSS_VERSION, "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),
+        "devices": where.count, "batch_size": BATCH_SIZE * where.count, "probe_points": {t: len(d.val_indices) for t, d in datas.items()},
+        "probe_reference": reference, "train_seconds": time.perf_counter() - started})
     return out
 
 
@@ -309,8 +389,35 @@ def _check_sequence(directory: Path, tasks: list[str], force: bool) -> None:
         shutil.rmtree(path.with_suffix(".partial"), ignore_errors=True)
 
 
+def _checkpoint_header(path: Path) -> dict:
+    """A Lightning checkpoint's hyperparameters and global step, its tensors memory-mapped, not read."""
+    checkpoint = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
+    return {"hyper_parameters": dict(checkpoint.get("hyper_parameters") or {}), "global_step": int(checkpoint.get("global_step", 0))}
+
+
+def _check_loss_version(path: str | Path) -> None:
+    """RunError in one line if the SRL checkpoint at ``path`` was trained by other SRL maths than this
+    vcrl's (``LOSS_VERSION``; a checkpoint without one is of version 1). A missing or unreadable file
+    passes: ``load_module`` names it."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    try:
+        version = _checkpoint_header(path)["hyper_parameters"].get("loss_version", 1)
+    except Exception:  # not a checkpoint torch reads: load_module says so
+        return
+    if version != LOSS_VERSION:
+        directory = path.parent if path.parent.suffix != ".partial" else path.parent.parent
+        again = (f"vcrl encode --run {directory.parent.parent} --mode {directory.name.rsplit('-seed', 1)[0]} --force"
+                 if directory.parent.name == "encode" and "-seed" in directory.name else "vcrl encode ... --force")
+        raise RunError(f"{path} was trained with SRL loss version {version} (older priors and pairs), this vcrl computes "
+                       f"version {LOSS_VERSION}: train it again with `{again}`")
+
+
 def load_learner(path: str | Path) -> SRLLearner:
-    """An SRL learner from its checkpoint; RunError naming the file if it is not one."""
+    """An SRL learner from its checkpoint; RunError naming the file if it is not one, or if it was
+    trained with another SRL loss version than this vcrl's."""
+    _check_loss_version(path)
     return load_module(SRLLearner, path, "SRL", "train it with `vcrl encode`")
 
 
@@ -327,15 +434,20 @@ def load_encoder(path: str | Path):
     return encode
 
 
-def mean_state_error(data: TaskData) -> float:
-    """The probe's reference: mean absolute error on the validation data of always predicting the training mean state."""
-    return float((data.val["state"] - data.train["state"].mean(0)).abs().mean())
+def mean_state_error(data: TaskData) -> np.ndarray:
+    """The probe's reference: (32,) per-entry absolute error, in the normalised state's units like
+    ``probe_errors``, on the validation sample of always predicting the training mean state."""
+    return (data.val["state"] - data.train["state"].mean(0)).abs().mean(0).numpy()
 
 
-def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str], reference: dict[str, float]) -> None:
+PROBE_KEYS = ("learner", "seed", "training_task", "phase_step", "iteration", "order", "eval_task", "device")
+
+
+def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str], reference: dict[str, dict]) -> None:
     if not rows:
         return
-    write_csv(out / "probe_errors.csv", rows)
+    columns = list(PROBE_KEYS) + list(error_columns(np.zeros(len(ENTRY_NAMES))))  # rows read back from JSON come sorted
+    write_csv(out / "probe_errors.csv", [{c: row.get(c, "") for c in columns} for row in rows])
     from vcrl.plots import forgetting_curves
 
     forgetting_curves(rows, tasks, out / "forgetting.png", reference)

@@ -114,6 +114,21 @@ def agent_config(scale: Scale, task: str, obs: str, seed: int, device: str = "cp
                      device=device, encoder_seed=seed % scale.encode_seeds)
 
 
+ACCELERATOR_OF_DEVICE = {"cpu": "cpu", "cuda": "gpu", "auto": "auto"}  # torch device -> Lightning accelerator
+
+
+def encode_config(scale: Scale, device: str = "cpu", modes: list[str] | None = None, seeds: int | list[int] | None = None):
+    """The ``EncodeConfig`` of ``scale``'s SRL learners (every learner and encoder seed unless ``modes``
+    or ``seeds`` say otherwise), trained on ``device`` (cpu or cuda: one CPU process or one GPU)."""
+    from vcrl.encode import EncodeConfig
+
+    if device not in ACCELERATOR_OF_DEVICE:
+        raise RunError(f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}")
+    return EncodeConfig(modes=list(modes or ("oracle", "forgetting", "csrl")), tasks=list(scale.tasks),
+                        seeds=scale.encode_seeds if seeds is None else seeds, epochs=scale.encode_epochs,
+                        accelerator=ACCELERATOR_OF_DEVICE[device])
+
+
 def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device: str, progress: bool) -> dict:
     """One PPO agent of ``scale``, trained, resumed from its last snapshot, or skipped when finished.
 
@@ -167,7 +182,7 @@ def stage_record(run: Path, scale: Scale, device: str, progress: bool, rerun: Re
 def stage_encode(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
     from vcrl.encode import train_encoders
 
-    train_encoders(run, ["oracle", "forgetting", "csrl"], list(scale.tasks), scale.encode_seeds, scale.encode_epochs, progress=progress)
+    train_encoders(run, encode_config(scale, device), progress=progress)
 
 
 def stage_ppo_vision(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:

@@ -59,37 +59,62 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
 
 
 def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLike,
-                      reference: dict[str, float] | None = None) -> None:
+                      reference: dict[str, dict] | None = None) -> None:
     """Probe error on each task's validation data through the task sequence, per learner (like thesis Figure 5.2).
 
-    ``reference``: per task, the error of always predicting the mean state, drawn as a dashed line.
+    One row of panels per evaluated task, one column per entry group of ``vcrl.state_layout.FIGURE_GROUPS``
+    (positions in m, directions unitless, joint angles in rad, velocities in rad/s): the group's mean
+    absolute error against training iterations over the whole sequence (``iteration``), a dotted line
+    where the next task starts; one line per learner, the mean over seeds with a band of one std.
+    ``reference``: per task, ``probe_errors.csv``-style columns of always predicting the mean state,
+    drawn as a dashed line.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(tasks), 1, figsize=(7, 3 * len(tasks)), squeeze=False)
-    learners = sorted({r["learner"] for r in rows})
-    for ax, eval_task in zip(axes[:, 0], tasks):
-        for learner in learners:
-            mine = sorted((r for r in rows if r["learner"] == learner and r["eval_task"] == eval_task), key=lambda r: r["order"])
-            if not mine:
-                continue
-            seeds = sorted({r["seed"] for r in mine})
-            curve = [r for r in mine if r["seed"] == seeds[0]]  # x positions from the first seed
-            errors = np.array([[r["mean_abs_error"] for r in mine if r["seed"] == s][: len(curve)] for s in seeds])
-            x = np.arange(errors.shape[1])
-            ax.plot(x, errors.mean(0), marker="o", ms=3, label=f"{learner} ({len(seeds)} seeds)")
-            boundaries = [i for i in range(1, len(curve)) if curve[i]["training_task"] != curve[i - 1]["training_task"]]
-            for b in boundaries:
-                ax.axvline(b - 0.5, color="grey", ls=":", lw=1)
-        if reference and eval_task in reference:
-            ax.axhline(reference[eval_task], color="black", ls="--", lw=1, label="predicting the mean state")
-        ax.set(title=f"probe error on {eval_task} validation data", xlabel="probe evaluations through the task sequence",
-               ylabel="mean absolute error (normalised state)")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
+    from vcrl.state_layout import FIGURE_GROUPS, group_column
+
+    fig, axes = plt.subplots(len(tasks), len(FIGURE_GROUPS), figsize=(3.3 * len(FIGURE_GROUPS), 2.9 * len(tasks)),
+                             squeeze=False, sharex=True)  # every row over the whole sequence
+    order = ("oracle", "forgetting", "csrl")  # vcrl.models.learners.MODES
+    learners = sorted({r["learner"] for r in rows}, key=lambda name: (order.index(name) if name in order else len(order), name))
+    starts = sorted({int(r["iteration"]) - int(r["phase_step"]) for r in rows if r["training_task"] != tasks[0]})
+    for i, eval_task in enumerate(tasks):
+        for j, (group, (_, unit, title)) in enumerate(FIGURE_GROUPS.items()):
+            ax, column = axes[i, j], group_column(group)
+            for learner in learners:
+                mine = [r for r in rows if r["learner"] == learner and r["eval_task"] == eval_task]
+                if not mine:
+                    continue
+                seeds = sorted({r["seed"] for r in mine})
+                curves = [sorted((r for r in mine if r["seed"] == s), key=lambda r: int(r["order"])) for s in seeds]
+                length = min(len(c) for c in curves)  # a seed still training has fewer points
+                x = np.array([float(r["iteration"]) for r in curves[0][:length]])
+                errors = np.array([[float(r[column]) for r in c[:length]] for c in curves])
+                mean = errors.mean(0)
+                line = ax.plot(x, mean, marker="o", ms=2.5, lw=1.2, label=f"{learner} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")[0]
+                if len(seeds) > 1:
+                    std = errors.std(0)
+                    ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            for start in starts:
+                ax.axvline(start, color="grey", ls=":", lw=1)
+            if reference and eval_task in reference and column in reference[eval_task]:
+                ax.axhline(reference[eval_task][column], color="black", ls="--", lw=1, label="predicting the mean state")
+            ax.set_ylim(bottom=0)
+            ax.tick_params(labelsize=7)
+            if i == 0:
+                ax.set_title(title, fontsize=9)
+            if i == len(tasks) - 1:
+                ax.set_xlabel("training iterations (whole sequence)", fontsize=8)
+            ax.set_ylabel(f"{eval_task}: abs. error ({unit or 'unitless'})" if j == 0 else f"abs. error ({unit or 'unitless'})",
+                          fontsize=8)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels) or 1, fontsize=8, frameon=False)
+    fig.suptitle("ground-truth probe error on each task's validation data (rows) through "
+                 + " → ".join(tasks) + "; dotted: the next task starts", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)

@@ -26,8 +26,13 @@ def _image(run: Path, relative: str, caption: str) -> str | None:
     return f"![{caption}]({relative})" if (run / relative).is_file() else None
 
 
+POSITION_COLUMNS = {"ee_pos_mean_m": "end effector", "target_pos_mean_m": "target", "object_pos_mean_m": "object"}
+
+
 def forgetting_summary(run: Path) -> list[dict]:
-    """Per learner: the first task's probe error at the end of its own phase and at the end of the sequence."""
+    """Per learner: the first task's probe error at the end of its own phase and at the end of the sequence
+    (``after_own``, ``after_sequence``: mean absolute error of the normalised state, averaged over seeds),
+    and its position errors in metres then (``positions_own``, ``positions_after``: POSITION_COLUMNS)."""
     path = run / "encode" / "probe_errors.csv"
     if not path.is_file():
         return []
@@ -39,18 +44,20 @@ def forgetting_summary(run: Path) -> list[dict]:
     for learner in dict.fromkeys(r["learner"] for r in rows):
         mine = [r for r in rows if r["learner"] == learner and r["eval_task"] == first]
 
-        def final_error(phase, mine=mine):
+        def final_error(phase, column="mean_abs_error", mine=mine):
             phase_rows = [r for r in mine if r["training_task"] == phase]
             if not phase_rows:
                 return None
             top = max(int(r["order"]) for r in phase_rows)
-            values = [float(r["mean_abs_error"]) for r in phase_rows if int(r["order"]) == top]
-            return sum(values) / len(values)
+            values = [float(r[column]) for r in phase_rows if int(r["order"]) == top and r.get(column) not in (None, "")]
+            return sum(values) / len(values) if values else None
 
         after_own, after_all = final_error(first), final_error(last)
         if after_own is not None and after_all is not None:
             out.append({"learner": learner, "task": first, "after_own": after_own, "after_sequence": after_all,
-                        "increase": after_all - after_own, "last_task": last})
+                        "increase": after_all - after_own, "last_task": last,
+                        "positions_own": {c: final_error(first, c) for c in POSITION_COLUMNS},
+                        "positions_after": {c: final_error(last, c) for c in POSITION_COLUMNS}})
     return out
 
 
@@ -101,16 +108,35 @@ def report_markdown(run: str | Path) -> str:
     summary = forgetting_summary(run)
     if summary:
         parts.append("## Results: continual state representation learning (thesis 5.2)")
-        parts.append("Ground-truth probe error (mean absolute error over the 32 state entries, validation data) of the "
-                     "first task's latents, at the end of its own training and after the whole sequence. The oracle is "
-                     "frozen after its task; CSRL should stay close to it while the forgetting model drifts.")
-        parts.append(_table(["learner", "task", "after its own phase", f"after {summary[0]['last_task']}", "increase"],
-                            [[s["learner"], s["task"], f"{s['after_own']:.4f}", f"{s['after_sequence']:.4f}",
-                              f"{s['increase']:+.4f}"] for s in summary]))
+        last = summary[0]["last_task"]
+        parts.append("Ground-truth probe error on the first task's validation data, at the end of its own training and "
+                     f"after {last}: the mean absolute error over the 32 normalised state entries (each in [-1, 1]), then "
+                     "the mean absolute error of the end-effector, target and object positions in cm (its own phase → "
+                     f"after {last}). The oracle is frozen after its task; CSRL should stay close to it while the "
+                     "forgetting model drifts. Last row: always predicting the training data's mean state.")
         reference = (read_manifest_if_any(run / "encode") or {}).get("probe_reference", {})
+        first_reference = reference.get(summary[0]["task"])
+        if isinstance(first_reference, (int, float)):  # a manifest of vcrl before the errors in physical units
+            first_reference = {"mean_abs_error": first_reference}
+
+        def cm(value):
+            return "–" if value is None else f"{100 * value:.1f}"
+
+        table = [[s["learner"], s["task"], f"{s['after_own']:.4f}", f"{s['after_sequence']:.4f}", f"{s['increase']:+.4f}",
+                  *(f"{cm(s['positions_own'][c])} → {cm(s['positions_after'][c])}" for c in POSITION_COLUMNS)]
+                 for s in summary]
+        if first_reference:
+            table.append(["predicting the mean state", summary[0]["task"], f"{first_reference['mean_abs_error']:.4f}", "", "",
+                          *(cm(first_reference.get(c)) for c in POSITION_COLUMNS)])
+        parts.append(_table(["learner", "task", "normalised error after its own phase", f"after {last}", "increase",
+                             *(f"{name} position (cm)" for name in POSITION_COLUMNS.values())], table))
         if reference:
+            def normalised(e):
+                return e if isinstance(e, (int, float)) else e["mean_abs_error"]
+
             parts.append("For scale: always predicting the training data's mean state gives "
-                         + ", ".join(f"{e:.4f} on {t}" for t, e in reference.items()) + " (the dashed lines below).")
+                         + ", ".join(f"{normalised(e):.4f} on {t}" for t, e in reference.items())
+                         + " (normalised; per entry group in its unit: the dashed lines below).")
         parts.append(_image(run, "encode/forgetting.png", "probe errors through the task sequence") or "")
 
     parts.append("## Configuration")

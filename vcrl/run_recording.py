@@ -4,7 +4,8 @@ It opens on something useful (its blueprint): per task, the camera frames of one
 the run's best image-based agent beside the latent it acts on, the episode's distance and
 actions, and in tabs the probe errors and loss terms of the SRL learners, PPO's reward and
 the evaluation's learning curves. Each family has its own timeline: ``episode_step``,
-``probe_eval``, ``srl_step`` and ``env_step`` (pick one in the time panel).
+``probe_eval`` and ``srl_iteration`` (the probe errors; ``srl_iteration`` counts training steps
+from the start of the task sequence), ``srl_step`` and ``env_step`` (pick one in the time panel).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 
 from vcrl.checkpoints import agent_dir, agent_dirs, read_manifest, snapshots
 from vcrl.rerun_io import RerunSink, open_recording
+from vcrl.state_layout import FIGURE_GROUPS, group_column
 
 SHOWCASE_ORDER = ("csrl", "srl", "features")  # the input whose episode is shown, first found
 
@@ -53,6 +55,8 @@ def blueprint(tasks: list[str]):
             rrb.Horizontal(rrb.Vertical(*cameras), rrb.Vertical(*latents), rrb.Vertical(*curves), column_shares=[1, 1, 1]),
             rrb.Tabs(
                 rrb.TimeSeriesView(origin="encode", contents="$origin/*/probe_error/**", name="SRL probe errors (probe_eval)"),
+                rrb.TimeSeriesView(origin="encode", contents="$origin/*/probe_group_error/**",
+                                   name="SRL probe errors per entry group, m / rad / rad/s (srl_iteration)"),
                 rrb.TimeSeriesView(origin="encode", contents="$origin/*/loss/**", name="SRL loss terms (srl_step)"),
                 rrb.TimeSeriesView(origin="ppo", name="PPO episode reward (env_step)"),
                 rrb.TimeSeriesView(origin="eval", name="evaluation: mean distance (env_step)"),
@@ -144,8 +148,12 @@ def _log_encode(rec, run: Path) -> None:
             if order_key not in ticks:
                 ticks[order_key] = sum(1 for k in ticks if k[:2] == key)
             rec.set_time("probe_eval", sequence=ticks[order_key])
-            rec.log(f"encode/{row['learner']}-seed{row['seed']}/probe_error/{row['eval_task']}",
-                    rr.Scalars(float(row["mean_abs_error"])))
+            prefix = f"encode/{row['learner']}-seed{row['seed']}"
+            rec.log(f"{prefix}/probe_error/{row['eval_task']}", rr.Scalars(float(row["mean_abs_error"])))
+            if row.get("iteration"):  # the errors in physical units (vcrl.state_layout), against iterations
+                rec.set_time("srl_iteration", sequence=int(row["iteration"]))
+                for group in FIGURE_GROUPS:
+                    rec.log(f"{prefix}/probe_group_error/{row['eval_task']}/{group}", rr.Scalars(float(row[group_column(group)])))
     for metrics in sorted((run / "encode").glob("*-seed*/logs/version_*/metrics.csv")):
         learner = metrics.parents[2].name
         for row in _rows(metrics):

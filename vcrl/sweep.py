@@ -318,10 +318,10 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
     elif job.kind == "encode":
         from vcrl.encode import train_encoders
 
-        summary = a["learner"] == "all"
-        train_encoders(run, learners if summary else [a["learner"]], list(scale.tasks),
-                       scale.encode_seeds if summary else [a["seed"]], scale.encode_epochs, progress=False,
-                       summary=summary)
+        summary = a["learner"] == "all"  # the summary trains nothing: it loads every learner's finished tasks
+        config = pipeline.encode_config(scale, device, modes=learners if summary else [a["learner"]],
+                                        seeds=None if summary else [a["seed"]])  # a job given gpus trains on one
+        train_encoders(run, config, progress=False, summary=summary)
     elif job.kind == "eval":
         pipeline.evaluate_scale(run, scale, progress=False)
     elif job.kind == "hyperfit":
