@@ -289,6 +289,8 @@ def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: 
 
 
 def _mismatch(manifest: dict, scale: Scale, version: str) -> str | None:
+    if "vcrl_version" not in manifest:
+        return f"has a {PIPELINE_MANIFEST} without a vcrl version (hand-made or from an older layout)"
     if manifest.get("vcrl_version") != version:
         return f"was made by vcrl {manifest.get('vcrl_version')}, this is vcrl {version}"
     if manifest.get("scale") != scale.name:
