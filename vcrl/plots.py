@@ -161,8 +161,9 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
         ax.set_xticks(range(len(inputs)), inputs)
         ax.set(title=task, xlabel="input", ylabel="mean distance over the episode (m)", ylim=(0, None))
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=len(kinds), fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    columns = min(len(kinds), 2 * len(axes[0]))  # the labels with their seed counts: two per 5.5-inch panel
+    fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07 * -(-len(kinds) // columns), 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
