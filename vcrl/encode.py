@@ -391,7 +391,10 @@ def _check_sequence(directory: Path, tasks: list[str], force: bool) -> None:
 
 def _checkpoint_header(path: Path) -> dict:
     """A Lightning checkpoint's hyperparameters and global step, its tensors memory-mapped, not read."""
-    checkpoint = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
+    try:
+        checkpoint = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
+    except RuntimeError:  # torch's legacy (non-zip) format cannot be memory-mapped: read it whole
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     return {"hyper_parameters": dict(checkpoint.get("hyper_parameters") or {}), "global_step": int(checkpoint.get("global_step", 0))}
 
 
