@@ -30,3 +30,33 @@ def test_a_pipeline_json_without_a_version_says_what_is_missing(tmp_path):
     with pytest.raises(RunError, match="pipeline.json without a vcrl version") as caught:
         run_pipeline(tmp_path, "smoke", device="cpu", progress=False, echo=lambda *_: None)
     assert "None" not in str(caught.value)
+
+
+def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded, tmp_path):
+    """Lightning catches the KeyboardInterrupt and calls sys.exit(1); vcrl makes it the same Ctrl-C as elsewhere."""
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    args = [sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "oracle", "--tasks", "reaching",
+            "--epochs", "12", "--quiet"]
+    # a shell's background jobs inherit SIGINT ignored: give the command the default, as in a terminal
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    last = tmp_path / "encode" / "oracle-seed0" / "task-0-reaching.partial" / "last.ckpt"
+    deadline = time.time() + 300
+    while not last.exists() and time.time() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (out, err)
+    assert err.strip().splitlines() == ["interrupted: what was finished is kept; run the same command again to continue"]
+    assert last.exists() or last.parent.exists()  # the epoch checkpoint is kept
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "encode" / "oracle-seed0" / "task-0-reaching.ckpt").is_file()

@@ -26,7 +26,7 @@ from vcrl.models.learners import MODES, SRLLearner
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
 from vcrl.models.srl import LOSS_VERSION
-from vcrl.parallel import ACCELERATORS, STRATEGIES, Devices, global_rank, is_rank_zero, resolve_devices, spawn
+from vcrl.parallel import ACCELERATORS, STRATEGIES, Devices, fit, global_rank, is_rank_zero, resolve_devices, spawn
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
@@ -349,7 +349,7 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
                                      enable_progress_bar=progress, enable_model_summary=False,
                                      callbacks=[_probe_callback(datas, phase_rows, mode, seed, every, rec, offset),
                                                 pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1)])
-                trainer.fit(learner, train_dataloaders=loader, ckpt_path=last if last.is_file() else None)
+                fit(trainer, learner, train_dataloaders=loader, ckpt_path=last if last.is_file() else None, weights_only=True)
                 save_weights(trainer, path)
                 if trainer.is_global_zero:
                     write_json(rows_path, phase_rows)

@@ -57,7 +57,7 @@ from vcrl.models.agent_hypernet import (
     weight_match,
 )
 from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
-from vcrl.parallel import Devices, is_rank_zero, resolve_devices, spawn
+from vcrl.parallel import Devices, fit, is_rank_zero, resolve_devices, spawn
 
 CHECKPOINT = "hypernet.ckpt"
 LOSSES = "losses.csv"
@@ -242,7 +242,7 @@ def _fit(config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted:
                              gradient_clip_algorithm="norm", logger=False, enable_checkpointing=False,
                              enable_model_summary=False, enable_progress_bar=progress, default_root_dir=directory)
         started = time.perf_counter()
-        trainer.fit(module, train_dataloaders=_Steps(config.steps_per_epoch))
+        fit(trainer, module, train_dataloaders=_Steps(config.steps_per_epoch))
         seconds = time.perf_counter() - started
         module.finish_task()
         module.cpu()

@@ -125,3 +125,21 @@ def _rank_main(local_rank: int, env: dict, errors, function: Callable, args: tup
     except (ValueError, FileNotFoundError) as err:  # user errors, as vcrl.cli sees them
         errors.put(str(err))
         raise
+
+
+def fit(trainer, module, **kwargs) -> None:
+    """``trainer.fit(module, **kwargs)``, where Ctrl-C stays a KeyboardInterrupt.
+
+    Lightning catches the KeyboardInterrupt itself, tears down, ignores SIGINT from then on and
+    calls ``sys.exit(1)``, so a stage that Lightning trains would end with exit code 1 and no
+    message, unlike every other stage. This turns that exit back into the interrupt (the CLI
+    then says what was kept and exits 130) and restores Python's SIGINT handler."""
+    import signal
+
+    try:
+        trainer.fit(module, **kwargs)
+    except SystemExit:
+        if not trainer.interrupted:
+            raise
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        raise KeyboardInterrupt from None
