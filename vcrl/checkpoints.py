@@ -17,6 +17,13 @@ from typing import Iterator
 DEFAULT_RUNS_DIR = Path("runs")
 
 
+def cache_root() -> Path:
+    """Where vcrl keeps what it derives once per machine (the trimmed shaders, converted backbones):
+    ``$XDG_CACHE_HOME/vcrl`` or ``~/.cache/vcrl``."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "vcrl"
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it to ``path`` if the block succeeds."""

@@ -26,6 +26,8 @@ import tempfile
 import warnings
 from pathlib import Path
 
+from vcrl.checkpoints import cache_root
+
 FALLBACK_PACK = "minimal"
 REVISION = 1  # of the edits below: a new one gets its own cache directory
 
@@ -33,11 +35,6 @@ REVISION = 1  # of the edits below: a new one gets its own cache directory
 _SEGMENTATION_OUTPUT = "outPositionSegmentation"
 _IBL_START = "  vec3 wnormal ="
 _IBL_END = "  color += sceneBuffer.ambientLight"
-
-
-def _cache_root() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "vcrl"
 
 
 def _trimmed_fragment_shader(text: str) -> str | None:
@@ -59,7 +56,7 @@ def _trimmed_fragment_shader(text: str) -> str | None:
 def colour_pack(sapien) -> str:
     """The directory of the ``colour`` camera pack (built on first use), or ``"minimal"``."""
     source = Path(sapien.__file__).parent / "vulkan_shader"
-    target = _cache_root() / f"shaders-sapien-{sapien.__version__}-r{REVISION}"
+    target = cache_root() / f"shaders-sapien-{sapien.__version__}-r{REVISION}"
     pack = target / "colour"
     if (pack / "gbuffer.frag").is_file():
         return str(pack)
