@@ -1,9 +1,12 @@
 """Images/s of vcrl's backbone path vs a naive fp32 torchvision-style loop, with the feature error.
 
 In one run, for each backbone, on real camera frames of both tasks (batch 64 at 224^2):
-  - shipped: vcrl.models.backbone.Backbone (channels-last, bf16 autocast on CPUs with bf16);
+  - shipped: vcrl.models.backbone.Backbone as the commands run it (OpenVINO on the CPU, bf16
+    where the processor has it);
+  - torch:   the torch runtime (``--backbone-runtime torch``: channels-last, bf16 autocast), the
+    path before OpenVINO;
   - naive:   torchvision's transforms per image, then the fp32 network on the NCHW batch.
-The relative error is ||f_shipped - f_naive|| / ||f_naive|| over the batch.
+The relative error is ||f - f_naive|| / ||f_naive|| over the batch.
 
     .venv/bin/python benchmarks/encode_throughput.py [--batch 64] [--repeats 2]
 
@@ -94,15 +97,21 @@ def main() -> None:
     for name in ("efficientnet-lite0", "densenet121"):
         kwargs = {"weights": densenet_weights} if name == "densenet121" else {}
         shipped = Backbone(name, **kwargs)
+        torch_path = Backbone(name, runtime="torch", **kwargs)
         naive = Backbone(name, fast=False, **kwargs).net  # same weights, plain fp32 NCHW
         fast_s = measure(lambda shipped=shipped: shipped(frames), args.repeats)
+        torch_s = measure(lambda torch_path=torch_path: torch_path(frames), args.repeats)
         naive_s = measure(lambda naive=naive: naive_features(naive, frames), args.repeats)
-        f_fast, f_naive = shipped(frames), naive_features(naive, frames)
+        f_fast, f_torch, f_naive = shipped(frames), torch_path(frames), naive_features(naive, frames)
         report["backbones"][name] = {
             "shipped_images_per_s": len(frames) / fast_s,
+            "torch_runtime_images_per_s": len(frames) / torch_s,
             "naive_fp32_images_per_s": len(frames) / naive_s,
             "speedup": naive_s / fast_s,
+            "speedup_over_torch_runtime": torch_s / fast_s,
             "relative_feature_error": float(np.linalg.norm(f_fast - f_naive) / np.linalg.norm(f_naive)),
+            "torch_runtime_relative_feature_error": float(np.linalg.norm(f_torch - f_naive) / np.linalg.norm(f_naive)),
+            "runtime": shipped.runtime,
             "precision": shipped.precision,
             "weights": "ImageNet" if name == "efficientnet-lite0" or args.densenet_weights else "random, BN calibrated on the frames",
         }

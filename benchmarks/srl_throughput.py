@@ -5,7 +5,9 @@ In one run:
      vs a straightforward per-sample Python loop of the same maths (goal >= 20x);
   2. one CSRL training step at full size (1280-d EfficientNet features or --feature-dim,
      batch 256 anchors + partners) with the look-ahead regulariser vs a plain step
-     (goal <= 2.5x);
+     (goal <= 2.5x), as vcrl takes it (fused Adam, the candidate step in one chunked sweep)
+     and as it was taken before (Adam's per-tensor loop, the candidate step in nine
+     whole-tensor passes), side by side (goal: <= 1.0 s with the look-ahead on 2 cores);
   3. peak memory (max RSS) of the process after the CSRL steps (goal < 4 GB).
 
     .venv/bin/python benchmarks/srl_throughput.py [--feature-dim 1280] [--steps 3]
@@ -42,6 +44,22 @@ def loop_priors(s_prev, s, pairs):
     return sum(PRIOR_WEIGHTS[k] * v for k, v in terms.items())
 
 
+def whole_tensor_candidate_step(optimizer, params):
+    """The candidate step as vcrl computed it before: nine passes over each whole tensor (the baseline)."""
+    group = next(g for g in optimizer.param_groups if any(p is q for p in params.values() for q in g["params"]))
+    lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
+    delta = {}
+    for name, p in params.items():
+        state = optimizer.state.get(p, {})
+        m = state.get("exp_avg", torch.zeros_like(p))
+        v = state.get("exp_avg_sq", torch.zeros_like(p))
+        step = float(state.get("step", 0)) + 1
+        g = p.grad.detach()
+        denom = v.mul(beta2).addcmul_(g, g, value=1 - beta2).sqrt_().div_(math.sqrt(1 - beta2**step)).add_(eps)
+        delta[name] = m.mul(beta1).add_(g, alpha=1 - beta1).div_(denom).mul_(-lr / (1 - beta1**step))
+    return delta
+
+
 def time_it(fn, repeats):
     fn()
     started = time.perf_counter()
@@ -76,25 +94,34 @@ def main() -> None:
 
     learner = SRLLearner(args.feature_dim, ["reaching", "pushing"], "csrl")
     learner.start_task(1)  # the second task: the regulariser is active
-    optimizer = torch.optim.Adam([p for p in learner.parameters() if p.requires_grad], lr=3e-3)
+    trainable = [p for p in learner.parameters() if p.requires_grad]
+    optimizers = {"vcrl": torch.optim.Adam(trainable, lr=3e-3, fused=True)}
     data = {"prev_features": torch.randn(batch, args.feature_dim), "features": torch.randn(batch, args.feature_dim),
             "prev_prev_action": torch.rand(batch, 3), "prev_action": torch.rand(batch, 3), "reward": torch.rand(batch),
             "state": torch.rand(batch, 32), "pairs": pairs}
     from vcrl.models.hypernet import adam_candidate_step, output_regulariser
 
-    def step(lookahead: bool):
+    def step(lookahead: bool, kind: str = "vcrl"):
+        optimizer = optimizers[kind]
+        candidate = adam_candidate_step if kind == "vcrl" else whole_tensor_candidate_step
         optimizer.zero_grad()
         loss, probe, _ = learner.task_loss(data)
         if lookahead:
             (loss + probe).backward(retain_graph=True)
-            delta = adam_candidate_step(optimizer, learner.hnet.theta())
+            delta = candidate(optimizer, learner.hnet.theta())
             output_regulariser(learner.hnet, learner.targets, delta).backward()
         else:
             (loss + probe).backward()
+        torch.nn.utils.clip_grad_norm_(trainable, 5.0)
         optimizer.step()
 
     plain_s = time_it(lambda: step(False), args.steps)
     look_s = time_it(lambda: step(True), args.steps)
+    peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # before the baseline's own moments
+    optimizers["before"] = torch.optim.Adam(trainable, lr=3e-3)
+    del optimizers["vcrl"]
+    before_plain_s = time_it(lambda: step(False, "before"), args.steps)
+    before_look_s = time_it(lambda: step(True, "before"), args.steps)
     report = {
         "priors_batch": batch,
         "vectorised_samples_per_s": batch / vec_s,
@@ -104,9 +131,13 @@ def main() -> None:
         "csrl_step_s_plain": plain_s,
         "csrl_step_s_lookahead": look_s,
         "lookahead_over_plain": look_s / plain_s,
-        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2,
+        "before_csrl_step_s_plain": before_plain_s,
+        "before_csrl_step_s_lookahead": before_look_s,
+        "lookahead_step_speedup_over_before": before_look_s / look_s,
+        "peak_rss_gb": peak_rss_gb,
         "feature_dim": args.feature_dim,
-        "goals": {"priors_speedup_min": 20, "lookahead_over_plain_max": 2.5, "peak_rss_gb_max": 4},
+        "goals": {"priors_speedup_min": 20, "lookahead_over_plain_max": 2.5, "peak_rss_gb_max": 4,
+                  "csrl_step_s_lookahead_max": 1.0},
     }
     print(json.dumps(report, indent=2))
     assert math.isfinite(report["lookahead_over_plain"])

@@ -67,19 +67,20 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks.")
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default=None, help="Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 for features).")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Image-based inputs: a local weights file for the backbone.")
+@click.option("--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True, help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
 @click.option("--encoder-seed", type=click.IntRange(min=0), default=0, show_default=True, help="srl / csrl: the seed of the `vcrl encode` learner to observe through.")
 @click.option("--env-workers", type=click.IntRange(min=0), default=0, show_default=True, help="Processes the instances are split over, each rendering and encoding its share while the others do theirs; 0: one single-threaded worker per torch thread for image-based inputs on the CPU, else 1.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
 @click.option("--force", is_flag=True, help="Delete an existing agent of the same task, obs and seed and start over.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, backbone, backbone_weights, encoder_seed,
-        env_workers, resume, force, quiet) -> None:
+def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, backbone, backbone_weights, backbone_runtime,
+        encoder_seed, env_workers, resume, force, quiet) -> None:
     """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5)."""
     from vcrl.ppo import PPOConfig, train_ppo
 
     config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=num_envs, seed=seed, snapshot_every=snapshot_every, device=device,
-                       backbone=backbone, backbone_weights=backbone_weights, encoder_seed=encoder_seed,
-                       env_workers=env_workers)
+                       backbone=backbone, backbone_weights=backbone_weights, backbone_runtime=backbone_runtime,
+                       encoder_seed=encoder_seed, env_workers=env_workers)
     directory = train_ppo(run_dir, config, resume=resume, force=force, progress=not quiet)
     click.echo(f"agent: {directory}  (snapshots in {directory / 'snapshots'}, logs in {directory / 'logs'})")
 
@@ -177,6 +178,7 @@ def hyperfit(run_dir, obs, tasks, seed, no_regulariser, epochs, steps_per_epoch,
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default="efficientnet-lite0", show_default=True, help="Frozen ImageNet backbone for the features.")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone (e.g. torchvision's densenet121-a639ec97.pth).")
 @click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
+@click.option("--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True, help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
 @click.option("--keep-images/--no-keep-images", default=None, help="Keep the uint8 frames (default: only up to 50,000 points).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
 @click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream a subsample of frames, actions and rewards: {SINK_HELP}.")
@@ -184,14 +186,14 @@ def hyperfit(run_dir, obs, tasks, seed, no_regulariser, epochs, steps_per_epoch,
 @click.option("--force", is_flag=True, help="Delete an existing dataset of this task and record anew.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def record(task, run_dir, policy, points, num_envs, val_fraction, seed, backbone, backbone_weights, untrained_backbone,
-           keep_images, device, rerun_sink, resume, force, quiet) -> None:
+           backbone_runtime, keep_images, device, rerun_sink, resume, force, quiet) -> None:
     """Record the SRL dataset of a task: actions, features, rewards, numeric states (thesis 4.2)."""
     from vcrl.record import RecordConfig
     from vcrl.record import record as run_record
 
     config = RecordConfig(task=task, policy=policy, points=points, num_envs=num_envs, val_fraction=val_fraction, seed=seed,
                           backbone=backbone, backbone_weights=backbone_weights, untrained_backbone=untrained_backbone,
-                          keep_images=keep_images, device=device)
+                          backbone_runtime=backbone_runtime, keep_images=keep_images, device=device)
     directory = run_record(run_dir, config, resume=resume, force=force, rerun=rerun_sink, progress=not quiet)
     click.echo(f"dataset: {directory}  ({config.num_shards} shards, {config.num_shards * config.points_per_shard:,} points)")
 
@@ -202,13 +204,15 @@ def record(task, run_dir, policy, points, num_envs, val_fraction, seed, backbone
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), required=True, help="Backbone of the new feature set.")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone.")
 @click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
+@click.option("--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True, help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def features(task, run_dir, backbone, backbone_weights, untrained_backbone, device, quiet) -> None:
+def features(task, run_dir, backbone, backbone_weights, untrained_backbone, backbone_runtime, device, quiet) -> None:
     """Recompute features from a dataset's kept images, into a new feature set beside the old one."""
     from vcrl.record import recompute_features
 
-    directory = recompute_features(run_dir, task, backbone, backbone_weights, untrained_backbone, device, progress=not quiet)
+    directory = recompute_features(run_dir, task, backbone, backbone_weights, untrained_backbone, device, progress=not quiet,
+                                   runtime=backbone_runtime)
     click.echo(f"features {backbone}: {directory}")
 
 

@@ -66,6 +66,7 @@ class PPOConfig:
     device: str = "auto"
     backbone: str | None = None  # image-based inputs: None = the encoder's backbone (or the default one)
     backbone_weights: str | None = None
+    backbone_runtime: str = "auto"  # how frames are encoded (models/backbone.RUNTIMES); not part of what decides a run
     encoder_seed: int = 0  # srl / csrl: which `vcrl encode` seed's encoder the agent observes through
     env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image inputs on the CPU
     hyperparameters: dict = field(
@@ -116,7 +117,7 @@ def agent_source(run: str | Path, config: dict, device: str = "cpu"):
         return None
     encoder = encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_MODES else None
     return ObservationSource(config["obs"], config["task"], config.get("backbone"), config.get("backbone_weights"),
-                             str(encoder) if encoder else None, device)
+                             str(encoder) if encoder else None, device, config.get("backbone_runtime", "auto"))
 
 
 def agent_observer(run: str | Path, config: dict, device: str = "cpu"):

@@ -66,6 +66,7 @@ class RecordConfig:
     backbone: str = "efficientnet-lite0"
     backbone_weights: str | None = None
     untrained_backbone: bool = False
+    backbone_runtime: str = "auto"  # models/backbone.RUNTIMES; the manifest's backbone entry says which ran
     keep_images: bool | None = None  # None: kept up to KEEP_IMAGES_UP_TO_POINTS
     device: str = "cpu"
 
@@ -129,7 +130,8 @@ def record(run: str | Path, config: RecordConfig, resume: bool = False, force: b
     if resume and not manifest_path.exists():
         raise RunError(f"nothing to resume: {directory} holds no dataset (drop --resume to start one)")
     act = _policy(config)
-    backbone = Backbone(config.backbone, config.backbone_weights, config.device, allow_untrained=config.untrained_backbone)
+    backbone = Backbone(config.backbone, config.backbone_weights, config.device, allow_untrained=config.untrained_backbone,
+                        runtime=config.backbone_runtime)
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
         if manifest.get("pairing", {}).get("scheme") != PAIRING["scheme"]:
@@ -229,7 +231,7 @@ def _log(rec, task, step, frame, action, reward):
 
 
 def recompute_features(run: str | Path, task: str, backbone_name: str, weights: str | None = None,
-                       untrained: bool = False, device: str = "cpu", progress: bool = True) -> Path:
+                       untrained: bool = False, device: str = "cpu", progress: bool = True, runtime: str = "auto") -> Path:
     """Compute another backbone's features from a dataset's kept images, beside the old ones."""
     import h5py
     from tqdm import tqdm
@@ -240,7 +242,7 @@ def recompute_features(run: str | Path, task: str, backbone_name: str, weights: 
     dataset = Dataset(run, task)
     if not dataset.manifest["config"].get("keep_images"):
         raise DatasetError(f"{dataset.directory} was recorded without images: record it again with --keep-images")
-    backbone = Backbone(backbone_name, weights, device, allow_untrained=untrained)
+    backbone = Backbone(backbone_name, weights, device, allow_untrained=untrained, runtime=runtime)
     for shard in tqdm(dataset.shards, desc=f"features {backbone_name}", disable=not progress, unit="shard"):
         if feature_path(dataset.directory, shard, backbone_name).is_file():
             continue  # resumable: finished shards are kept

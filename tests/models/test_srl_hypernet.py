@@ -99,6 +99,30 @@ def test_adam_candidate_step_is_the_step_adam_then_takes():
         torch.testing.assert_close(p.detach() - before[name], delta[name], rtol=1e-4, atol=1e-7)
 
 
+def test_the_chunked_candidate_step_equals_whole_tensor_adam(monkeypatch):
+    """The candidate step in cache-sized chunks (chunks of 7 entries here, ragged at the end) against
+    Adam's update written out on whole tensors, after some history and at the first step."""
+    from vcrl.models import hypernet
+
+    monkeypatch.setattr(hypernet, "CANDIDATE_CHUNK", 7)
+    torch.manual_seed(0)
+    net = torch.nn.Linear(5, 4)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-2, fused=True)
+    for steps in range(3):
+        optimizer.zero_grad()
+        net(torch.randn(6, 5)).pow(2).sum().backward()
+        params = dict(net.named_parameters())
+        delta = adam_candidate_step(optimizer, params)
+        for name, p in params.items():
+            state = optimizer.state.get(p, {})
+            m, v = state.get("exp_avg", torch.zeros_like(p)), state.get("exp_avg_sq", torch.zeros_like(p))
+            t = steps + 1
+            m1, v1 = 0.9 * m + 0.1 * p.grad, 0.999 * v + 0.001 * p.grad**2
+            expected = -1e-2 * (m1 / (1 - 0.9**t)) / (torch.sqrt(v1 / (1 - 0.999**t)) + 1e-8)
+            torch.testing.assert_close(delta[name], expected, rtol=1e-5, atol=1e-8)
+        optimizer.step()
+
+
 def test_shifted_output_equals_the_hypernetwork_on_shifted_weights():
     from torch.func import functional_call
 

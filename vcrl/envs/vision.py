@@ -40,6 +40,7 @@ class ObservationSource:
     backbone_weights: str | None = None
     encoder: str | None = None
     device: str = "cpu"
+    backbone_runtime: str = "auto"  # models/backbone.RUNTIMES
 
 
 class VisionObserver:
@@ -93,7 +94,7 @@ def make_observer(source: ObservationSource) -> VisionObserver:
         elif trained_on is not None and trained_on != source.backbone:
             raise RunError(f"{source.encoder} was trained on {trained_on} features, but the environment uses "
                            f"{source.backbone}: pass --backbone {trained_on} or train an encoder on {source.backbone} features")
-    backbone = Backbone(backbone_name, source.backbone_weights, source.device)
+    backbone = Backbone(backbone_name, source.backbone_weights, source.device, runtime=source.backbone_runtime)
     if learner is not None and learner.hparams.feature_dim != backbone.feature_dim:
         raise RunError(f"{source.encoder} expects {learner.hparams.feature_dim}-d features, but {backbone_name} gives "
                        f"{backbone.feature_dim}-d ones: use the backbone the encoder was trained with")

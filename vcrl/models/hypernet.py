@@ -22,6 +22,7 @@ from torch.func import functional_call
 EMBEDDING_DIM = 32  # thesis Table 4.4
 HIDDEN = (256, 256)
 BETA = 1.0  # SPEC section 4
+CANDIDATE_CHUNK = 1 << 16  # entries per chunk of the candidate step: 256 kB of float32, within a core's L2
 
 
 class HyperNetwork(nn.Module):
@@ -109,13 +110,22 @@ def adam_candidate_step(optimizer: torch.optim.Adam, params: dict[str, torch.Ten
             delta[name] = torch.zeros_like(p)
             continue
         state = optimizer.state.get(p, {})
-        m = state.get("exp_avg", torch.zeros_like(p))
-        v = state.get("exp_avg_sq", torch.zeros_like(p))
         step = float(state.get("step", 0)) + 1
-        g = p.grad.detach()
-        # two temporaries of the parameter's size, updated in place: the output layer is ~93 M entries
-        denom = v.mul(beta2).addcmul_(g, g, value=1 - beta2).sqrt_().div_(math.sqrt(1 - beta2**step)).add_(eps)
-        delta[name] = m.mul(beta1).add_(g, alpha=1 - beta1).div_(denom).mul_(-lr / (1 - beta1**step))
+        g = p.grad.detach().reshape(-1)
+        out = torch.empty_like(g)
+        m, v = state.get("exp_avg"), state.get("exp_avg_sq")
+        m = m.reshape(-1) if m is not None else torch.zeros_like(g)
+        v = v.reshape(-1) if v is not None else torch.zeros_like(g)
+        bias2, scale = math.sqrt(1 - beta2**step), -lr / (1 - beta1**step)
+        # one sweep in cache-sized chunks: the output layer has ~93 M entries, and nine whole-tensor
+        # passes over it cost more memory traffic than the arithmetic (measured in benchmarks/srl_throughput.py)
+        for start in range(0, g.numel(), CANDIDATE_CHUNK):
+            sl = slice(start, start + CANDIDATE_CHUNK)
+            gc, chunk = g[sl], out[sl]
+            torch.mul(v[sl], beta2, out=chunk)
+            chunk.addcmul_(gc, gc, value=1 - beta2).sqrt_().div_(bias2).add_(eps)  # the denominator
+            torch.div(torch.lerp(m[sl], gc, 1 - beta1), chunk, out=chunk).mul_(scale)  # m' / denom, scaled
+        delta[name] = out.view_as(p)
     return delta
 
 

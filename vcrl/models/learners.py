@@ -151,7 +151,7 @@ class SRLLearner(pl.LightningModule):
             {"params": encoder_params + list(self.reward_models[k].parameters())},
             {"params": list(self.inverse[k].parameters()), "weight_decay": INVERSE_WEIGHT_DECAY},
         ]
-        optimizer = torch.optim.Adam(groups, lr=self.hparams.lr)
+        optimizer = torch.optim.Adam(groups, lr=self.hparams.lr, fused=True)  # one pass over CSRL's ~93 M weights
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=STEP_EPOCHS, gamma=STEP_GAMMA)
         probe_optimizer = torch.optim.Adam(self.probes[k].parameters(), lr=PROBE_LEARNING_RATE)
         return [optimizer, probe_optimizer], [scheduler]
