@@ -13,6 +13,11 @@ from vcrl.checkpoints import DEFAULT_RUNS_DIR, write_json
 from vcrl.rerun_io import SINK_HELP, parse_sink
 
 TASK_CHOICES = ["reaching", "pushing", "all"]
+# models/backbone.RUNTIMES, spelt out so that `vcrl --help` does not import torch
+backbone_runtime_option = click.option(
+    "--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True,
+    help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the "
+         "CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
 
 
 class _RerunSinkType(click.ParamType):
@@ -67,7 +72,7 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks.")
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default=None, help="Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 for features).")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Image-based inputs: a local weights file for the backbone.")
-@click.option("--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True, help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
+@backbone_runtime_option
 @click.option("--encoder-seed", type=click.IntRange(min=0), default=0, show_default=True, help="srl / csrl: the seed of the `vcrl encode` learner to observe through.")
 @click.option("--env-workers", type=click.IntRange(min=0), default=0, show_default=True, help="Processes the instances are split over, each rendering and encoding its share while the others do theirs; 0: one single-threaded worker per torch thread for image-based inputs on the CPU, else 1.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
@@ -178,7 +183,7 @@ def hyperfit(run_dir, obs, tasks, seed, no_regulariser, epochs, steps_per_epoch,
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default="efficientnet-lite0", show_default=True, help="Frozen ImageNet backbone for the features.")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone (e.g. torchvision's densenet121-a639ec97.pth).")
 @click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
-@click.option("--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True, help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
+@backbone_runtime_option
 @click.option("--keep-images/--no-keep-images", default=None, help="Keep the uint8 frames (default: only up to 50,000 points).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
 @click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream a subsample of frames, actions and rewards: {SINK_HELP}.")
@@ -204,7 +209,7 @@ def record(task, run_dir, policy, points, num_envs, val_fraction, seed, backbone
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), required=True, help="Backbone of the new feature set.")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone.")
 @click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
-@click.option("--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True, help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
+@backbone_runtime_option
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def features(task, run_dir, backbone, backbone_weights, untrained_backbone, backbone_runtime, device, quiet) -> None:

@@ -44,6 +44,18 @@ SCHEMA = {  # per shard: name -> (shape with E = instances, T = 250 steps, dtype
 }
 
 
+# How a recording assigns the second half's actions (record.same_action_sources), kept in the manifest:
+# datasets recorded before it (copies drawn with replacement, about a third of the first-half actions
+# without a partner) are refused.
+PAIRING = {"scheme": "permutation",
+           "odd_instance": "with an odd instance count the last instance applies the action of a random first-half instance"}
+
+
+def has_current_pairing(manifest: dict) -> bool:
+    """Whether a dataset manifest was recorded with today's same-action pairing (``PAIRING``)."""
+    return manifest.get("pairing", {}).get("scheme") == PAIRING["scheme"]
+
+
 class DatasetError(RunError):
     """A dataset that is missing, truncated or of another kind than asked."""
 
@@ -204,7 +216,7 @@ class Dataset:
         The recording copied actions only between instances of one batch-episode at one
         step, so partners never come from another episode's step.
         """
-        if self.manifest.get("pairing", {}).get("scheme") != "permutation":  # record.PAIRING
+        if not has_current_pairing(self.manifest):
             raise DatasetError(f"{self.directory} was recorded with the old same-action pairing (copies drawn with "
                                f"replacement): record it again with `vcrl record --task {self.task} --force`")
         shard, env, step, _ = self._locate(indices)

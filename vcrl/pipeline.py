@@ -120,11 +120,11 @@ ACCELERATOR_OF_DEVICE = {"cpu": "cpu", "cuda": "gpu", "auto": "auto"}  # torch d
 def encode_config(scale: Scale, device: str = "cpu", modes: list[str] | None = None, seeds: int | list[int] | None = None):
     """The ``EncodeConfig`` of ``scale``'s SRL learners (every learner and encoder seed unless ``modes``
     or ``seeds`` say otherwise), trained on ``device`` (cpu or cuda: one CPU process or one GPU)."""
-    from vcrl.encode import EncodeConfig
+    from vcrl.encode import MODES, EncodeConfig
 
     if device not in ACCELERATOR_OF_DEVICE:
         raise RunError(f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}")
-    return EncodeConfig(modes=list(modes or ("oracle", "forgetting", "csrl")), tasks=list(scale.tasks),
+    return EncodeConfig(modes=list(modes or MODES), tasks=list(scale.tasks),
                         seeds=scale.encode_seeds if seeds is None else seeds, epochs=scale.encode_epochs,
                         accelerator=ACCELERATOR_OF_DEVICE[device])
 

@@ -41,6 +41,8 @@ NUM_ENVS = 100
 TOTAL_STEPS = 1_000_000
 SNAPSHOT_EVERY = 100_000  # 11 snapshots with the initial one
 OBS_INPUTS = ("numeric", "features", "srl", "csrl")  # thesis 5.1; image-based ones via envs/vision.py
+STUDY_HYPERPARAMETERS = {"learning_rate": LEARNING_RATE, "lr_decay_factor": LR_DECAY_FACTOR, "max_grad_norm": MAX_GRAD_NORM,
+                         "n_steps": N_STEPS, "batch_size": BATCH_SIZE, "n_epochs": N_EPOCHS}
 
 
 class ExponentialDecay:
@@ -69,16 +71,7 @@ class PPOConfig:
     backbone_runtime: str = "auto"  # how frames are encoded (models/backbone.RUNTIMES); not part of what decides a run
     encoder_seed: int = 0  # srl / csrl: which `vcrl encode` seed's encoder the agent observes through
     env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image inputs on the CPU
-    hyperparameters: dict = field(
-        default_factory=lambda: {
-            "learning_rate": LEARNING_RATE,
-            "lr_decay_factor": LR_DECAY_FACTOR,
-            "max_grad_norm": MAX_GRAD_NORM,
-            "n_steps": N_STEPS,
-            "batch_size": BATCH_SIZE,
-            "n_epochs": N_EPOCHS,
-        }
-    )
+    hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
 
     @property
     def rollout_steps(self) -> int:
@@ -173,7 +166,7 @@ def new_model(env, seed: int | None = None, device: str = "cpu", hyperparameters
 
     from vcrl.models.policy import StudyActorCritic
 
-    h = PPOConfig(task="").hyperparameters if hyperparameters is None else hyperparameters
+    h = STUDY_HYPERPARAMETERS if hyperparameters is None else hyperparameters
     return PPO(StudyActorCritic, env, learning_rate=ExponentialDecay(h["learning_rate"], h["lr_decay_factor"]),
                n_steps=h["n_steps"], batch_size=h["batch_size"], n_epochs=h["n_epochs"], max_grad_norm=h["max_grad_norm"],
                seed=seed, device=device, verbose=0)
@@ -370,7 +363,7 @@ def _newest_readable(taken: list[tuple[int, Path]], env, device: str, config: PP
     with a line on stderr, and the next snapshot at its step replaces it."""
     import sys
 
-    for step, path in reversed(taken):
+    for _, path in reversed(taken):
         try:
             return load_snapshot(path, env=env, device=device, hyperparameters=config.hyperparameters)
         except RunError as err:

@@ -25,7 +25,18 @@ import numpy as np
 import torch
 
 from vcrl.checkpoints import MANIFEST, RunError, package_versions, write_json
-from vcrl.dataset import SCHEMA, SCHEMA_VERSION, Dataset, DatasetError, data_dir, shard_path, write_features, write_shard
+from vcrl.dataset import (
+    PAIRING,
+    SCHEMA,
+    SCHEMA_VERSION,
+    Dataset,
+    DatasetError,
+    data_dir,
+    has_current_pairing,
+    shard_path,
+    write_features,
+    write_shard,
+)
 from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
 from vcrl.envs.vec import ACTION_DIM, TASKS, IiwaBatch
 from vcrl.rerun_io import RerunSink, open_recording
@@ -35,12 +46,6 @@ POINTS = 250_000
 NUM_ENVS = 100
 KEEP_IMAGES_UP_TO_POINTS = 50_000  # images cost ~15 kB a frame compressed: kept by default below this
 RERUN_EVERY_STEPS = 5
-# How the second half's actions are assigned, recorded in the manifest: datasets recorded before it
-# (copies drawn with replacement, about a third of the first-half actions without a partner) are refused.
-PAIRING = {"scheme": "permutation",
-           "odd_instance": "with an odd instance count the last instance applies the action of a random first-half instance"}
-
-
 def same_action_sources(num_envs: int, rng: np.random.Generator) -> np.ndarray:
     """(num_envs,) the instance whose sampled action each instance applies at one step.
 
@@ -134,7 +139,7 @@ def record(run: str | Path, config: RecordConfig, resume: bool = False, force: b
                         runtime=config.backbone_runtime)
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
-        if manifest.get("pairing", {}).get("scheme") != PAIRING["scheme"]:
+        if not has_current_pairing(manifest):
             raise RunError(f"{directory} was recorded with the old same-action pairing (copies drawn with replacement): "
                            "record it again with --force")
         if manifest.get("task") != config.task:

@@ -54,13 +54,17 @@ ENTRY_NAMES = _entry_names()  # e.g. ee_pos_x_m, ee_dir_x, joint_pos_0_rad, join
 
 # The entry groups of thesis Figure 5.2, in its order: group -> (entries, unit, title); the three
 # direction vectors (unitless) share one panel.
+def _entries(*groups: str) -> np.ndarray:
+    return np.concatenate([np.arange(STATE_DIM)[STATE_LAYOUT[g]] for g in groups])
+
+
 FIGURE_GROUPS = {
-    "ee_pos": (np.arange(0, 3), "m", "end-effector position"),
-    "target_pos": (np.arange(20, 23), "m", "target position"),
-    "object_pos": (np.arange(26, 29), "m", "object position"),
-    "directions": (np.r_[3:6, 23:26, 29:32], "", "directions (end effector, target, object)"),
-    "joint_pos": (np.arange(6, 13), "rad", "joint angles"),
-    "joint_vel": (np.arange(13, 20), "rad/s", "joint velocities"),
+    "ee_pos": (_entries("ee_pos"), GROUP_UNITS["ee_pos"], "end-effector position"),
+    "target_pos": (_entries("target_pos"), GROUP_UNITS["target_pos"], "target position"),
+    "object_pos": (_entries("object_pos"), GROUP_UNITS["object_pos"], "object position"),
+    "directions": (_entries("ee_dir", "target_dir", "object_dir"), "", "directions (end effector, target, object)"),
+    "joint_pos": (_entries("joint_pos"), GROUP_UNITS["joint_pos"], "joint angles"),
+    "joint_vel": (_entries("joint_vel"), GROUP_UNITS["joint_vel"], "joint velocities"),
 }
 
 

@@ -183,7 +183,8 @@ class _OpenVINONet:
                                 "--backbone-runtime torch") from None
 
     def __call__(self, x: torch.Tensor) -> np.ndarray:
-        return self.request.infer([x.numpy()])[0].copy()  # the request reuses its output buffer
+        """The request's own output buffer: valid until the next call (``Backbone`` copies it out at once)."""
+        return self.request.infer([x.numpy()])[0]
 
 
 def resolve_runtime(runtime: str, device: torch.device, pretrained: bool) -> str:
