@@ -6,6 +6,9 @@ For 1, 16 and 100 instances, in one run:
 - ``vcrl``, one worker per core: the same split over single-threaded processes
   (``envs/sharded.py``, what ``vcrl ppo`` uses on the CPU), so one renders while another
   runs its backbone;
+- ``before``: the same workers the way they ran before issue 14: the torch backbone runtime
+  (bf16 channels-last) and the renderer's float picture converted to 8 bits in numpy
+  (``VCRL_PICTURE_FORMAT``, which the spawned workers inherit);
 - ``naive``: the same instances stepped one at a time, each frame through an fp32 backbone
   (and the encoder, regenerated from the hypernetwork every step for ``csrl``), the way a
   per-environment gym wrapper would do it;
@@ -20,6 +23,10 @@ CPU time, so with every core busy all the time it reaches at most
 workers can pass them where one backbone thread per core costs less CPU per frame than two
 threads sharing a batch.)
 
+``of slower`` is the fraction of the slower of backbone alone and env alone (each of them
+uses every core); ``all cores/s`` is the rate at which the CPU time of the two together keeps
+every core busy, the physical limit of a machine that must do both.
+
 The CSRL encoder is a freshly initialised full-size hypernetwork (speed does not depend on
 its training). Goals (issue 6, 2 cores): vcrl >= 8x naive, and >= 80 % of the backbone alone.
 
@@ -30,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -59,19 +67,29 @@ def save_learner(learner, path: Path) -> Path:
     return path
 
 
-def vcrl_steps_per_s(obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None) -> float:
+def vcrl_steps_per_s(obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None,
+                     before: bool = False) -> float:
     from vcrl.envs.sharded import ShardedVecEnv
     from vcrl.envs.vec import make_vec_env, observation_space
     from vcrl.envs.vision import ObservationSource, VisionObserver
     from vcrl.models.backbone import Backbone
 
-    observer = VisionObserver(obs, "reaching", Backbone(), learner if obs == "csrl" else None)
+    from vcrl.envs import robot
+
+    runtime = "torch" if before else "auto"
+    shipped = robot.PICTURE_FORMAT
+    if before:  # read by IiwaWorld here and, through the environment, in the spawned workers
+        robot.PICTURE_FORMAT = os.environ["VCRL_PICTURE_FORMAT"] = robot.FLOAT_PICTURE_FORMAT
+    observer = VisionObserver(obs, "reaching", Backbone(runtime=runtime), learner if obs == "csrl" else None)
     if workers == 1:
         env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
     else:  # what `vcrl ppo` does on the CPU: one single-threaded worker per core
-        source = ObservationSource(obs, "reaching", encoder=str(encoder) if obs == "csrl" else None)
+        source = ObservationSource(obs, "reaching", encoder=str(encoder) if obs == "csrl" else None,
+                                   backbone_runtime=runtime)
         env = ShardedVecEnv("reaching", n, obs, 0, source, observation_space(obs, observer), workers,
                             max(1, torch.get_num_threads() // workers))
+    robot.PICTURE_FORMAT = shipped
+    os.environ.pop("VCRL_PICTURE_FORMAT", None)
     env.reset()
     rng = np.random.default_rng(0)
     env.step(rng.uniform(-1, 1, (n, 3)))  # first frame compiles shaders: not timed
@@ -158,9 +176,15 @@ def main() -> None:
         for obs in ("features", "csrl"):
             naive = naive_steps_per_s(obs, n, max(2, steps // 3), learner)
             best_step_s = (backbone_cpu + env_cpu) / cores  # every core busy, nothing else to do
+            before = vcrl_steps_per_s(obs, n, steps, learner, min(n, workers), encoder, before=True)
             for shards in sorted({1, min(n, workers)}):
                 ours = vcrl_steps_per_s(obs, n, steps, learner, shards, encoder)
                 results.append({"obs": obs, "instances": n, "workers": shards, "vcrl_steps_per_s": ours,
+                                "before_steps_per_s": before, "speedup_vs_before": ours / before,
+                                "ceiling_slower_alone": min(limit, env_rate),
+                                "fraction_of_slower_alone": ours / min(limit, env_rate),
+                                "ceiling_all_cores_busy": 1.0 / best_step_s,
+                                "fraction_of_all_cores_busy": ours * best_step_s,
                                 "naive_steps_per_s": naive,
                                 "backbone_images_per_s": limit, "speedup_vs_naive": ours / naive,
                                 "fraction_of_backbone": ours / limit, "env_alone_steps_per_s": env_rate,
@@ -169,15 +193,17 @@ def main() -> None:
                                 "ceiling_speedup_vs_naive": 1.0 / (naive * best_step_s)})
                 print(json.dumps(results[-1]), flush=True)
     report = {"threads": torch.get_num_threads(), "results": results,
-              "goals": {"speedup_vs_naive_min": 8.0, "fraction_of_backbone_min": 0.8}}
+              "goals": {"speedup_vs_naive_min": 8.0, "fraction_of_backbone_min": 0.8,
+                        "speedup_vs_before_min": 2.0, "fraction_of_slower_alone_min": 0.9}}
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"\n{'obs':9} {'instances':>9} {'workers':>7} {'vcrl/s':>8} {'naive/s':>8} {'x naive':>8} {'backbone/s':>10} "
-          f"{'of backbone':>11} {'ceilings: x naive':>17} {'of backbone':>11}")
+    print(f"\n{'obs':9} {'instances':>9} {'workers':>7} {'vcrl/s':>8} {'before/s':>8} {'x before':>8} {'naive/s':>8} "
+          f"{'x naive':>8} {'backbone/s':>10} {'env/s':>7} {'of slower':>9} {'all cores/s':>11} {'of it':>6}")
     for r in results:
-        print(f"{r['obs']:9} {r['instances']:9d} {r['workers']:7d} {r['vcrl_steps_per_s']:8.1f} {r['naive_steps_per_s']:8.1f} "
-              f"{r['speedup_vs_naive']:8.2f} {r['backbone_images_per_s']:10.1f} {r['fraction_of_backbone']:11.0%} "
-              f"{r['ceiling_speedup_vs_naive']:17.2f} {r['ceiling_fraction_of_backbone']:11.0%}")
+        print(f"{r['obs']:9} {r['instances']:9d} {r['workers']:7d} {r['vcrl_steps_per_s']:8.1f} {r['before_steps_per_s']:8.1f} "
+              f"{r['speedup_vs_before']:8.2f} {r['naive_steps_per_s']:8.1f} {r['speedup_vs_naive']:8.2f} "
+              f"{r['backbone_images_per_s']:10.1f} {r['env_alone_steps_per_s']:7.1f} {r['fraction_of_slower_alone']:9.0%} "
+              f"{r['ceiling_all_cores_busy']:11.1f} {r['fraction_of_all_cores_busy']:6.0%}")
 
 
 if __name__ == "__main__":

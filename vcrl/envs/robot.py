@@ -44,6 +44,11 @@ DRIVE_FORCE_LIMIT_NM = 300.0  # the URDF's effort limit
 # their tasks (tests/envs/test_tasks.py).
 SOLVER_POSITION_ITERATIONS = 4
 
+# The camera's Color target: 8-bit (SAPIEN's default is FLOAT_PICTURE_FORMAT, which
+# benchmarks/vision_env_throughput.py sets through VCRL_PICTURE_FORMAT to measure the old readback)
+FLOAT_PICTURE_FORMAT = "r32g32b32a32sfloat"
+PICTURE_FORMAT = os.environ.get("VCRL_PICTURE_FORMAT", "r8g8b8a8unorm")
+
 # Camera (thesis 4.1.3): 224x224 RGB, 3 m above the base, looking straight down. The field
 # of view is ours: 65 deg shows the whole reachable disc (~1.3 m) at every height.
 IMAGE_SIZE = 224
@@ -166,6 +171,9 @@ class IiwaWorld:
         try:
             # the trimmed pack draws minimal's frames bit for bit, faster (vcrl/envs/shaders.py)
             sapien.render.set_camera_shader_dir(colour_pack(sapien))
+            # 8-bit colour straight from the renderer: lavapipe's float -> unorm store rounds to nearest,
+            # the same bytes as round(x * 255) of the float picture, read back with a quarter of the bytes
+            sapien.render.set_picture_format("Color", PICTURE_FORMAT)
             built = [_new_scene(sapien) for _ in range(num_envs if render else 1)]
         except RuntimeError as err:
             if "device" in str(err).lower() or "vulkan" in str(err).lower():
@@ -333,13 +341,18 @@ class IiwaWorld:
         if not self.render:
             raise RuntimeError("this world was built without cameras (obs_mode='numeric')")
         frames = np.empty((self.num_envs, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
-        scaled = np.empty((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.float32)
+        scaled = None
         for scene in self.scenes:
             scene.update_render()
         for k, inst in enumerate(self.instances):
             inst.camera.take_picture()
             rgba = inst.camera.get_picture("Color")
-            # the shader clamps colours to [0, 1], so x * 255 + 0.5 truncates to round(x * 255)
+            if rgba.dtype == np.uint8:
+                frames[k] = rgba[..., :3]
+                continue
+            # a float picture (FLOAT_PICTURE_FORMAT): the shader clamps colours to [0, 1], so
+            # x * 255 + 0.5 truncates to round(x * 255)
+            scaled = np.empty((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.float32) if scaled is None else scaled
             np.multiply(rgba[..., :3], 255.0, out=scaled)
             scaled += 0.5
             frames[k] = scaled
