@@ -227,6 +227,7 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
 @click.option("--tasks", default="reaching,pushing", show_default=True, help="Task sequence, comma-separated, learnt in this order.")
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5).")
 @click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50).")
+@click.option("--probe-steps", type=click.IntRange(min=1), default=1, show_default=True, help="Updates of the ground-truth probe per training batch, on the batch's detached latents: more for short runs, whose few batches leave the probe unfit (the encoders train the same either way).")
 @click.option("--backbone", default=None, help="Feature set of the datasets to train on (default: the one they were recorded with).")
 @click.option("--force", is_flag=True, help="Train again even where a task's checkpoint exists (needed where one was trained with an older SRL loss version).")
 @click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream probe errors, latents and loss terms: {SINK_HELP}.")
@@ -234,14 +235,16 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
 @click.option("--strategy", type=click.Choice(STRATEGY_CHOICES), default="auto", show_default=True, help=STRATEGY_HELP)
 @click.option("--accelerator", type=click.Choice(["auto", "cpu", "gpu"]), default="cpu", show_default=True, help="Device kind: cpu (N processes with --devices N), gpu (N GPUs), auto (GPUs where there are any).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def encode(run_dir, mode, tasks, seeds, epochs, backbone, force, rerun_sink, devices, strategy, accelerator, quiet) -> None:
+def encode(run_dir, mode, tasks, seeds, epochs, probe_steps, backbone, force, rerun_sink, devices, strategy, accelerator,
+           quiet) -> None:
     """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
     from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.parallel import is_rank_zero
 
     config = EncodeConfig(modes=["oracle", "forgetting", "csrl"] if mode == "all" else [mode],
                           tasks=[t.strip() for t in tasks.split(",") if t.strip()], seeds=seeds, epochs=epochs,
-                          backbone=backbone, devices=devices, strategy=strategy, accelerator=accelerator)
+                          backbone=backbone, devices=devices, strategy=strategy, accelerator=accelerator,
+                          probe_steps=probe_steps)
     out = train_encoders(run_dir, config, progress=not quiet, force=force, rerun=rerun_sink)
     if is_rank_zero():  # under ddp every rank runs this command
         click.echo(f"encoders: {out}  (checkpoints per learner and task, probe_errors.csv, forgetting.png)")

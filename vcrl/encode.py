@@ -49,6 +49,7 @@ class EncodeConfig:
     devices: int = 1  # > 1: each learner data-parallel under DDP (vcrl.parallel)
     strategy: str = "auto"  # auto, ddp or ddp_spawn
     accelerator: str = "cpu"  # cpu, gpu or auto
+    probe_steps: int = 1  # probe updates per batch (SRLLearner); more where a short run leaves the probe unfit
 
     @property
     def seed_list(self) -> list[int]:
@@ -70,6 +71,8 @@ class EncodeConfig:
             raise RunError(f"seeds must be distinct non-negative integers, got {self.seeds!r}")
         if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
             raise RunError(f"--epochs must be a positive number of epochs per task, got {self.epochs!r}")
+        if isinstance(self.probe_steps, bool) or not isinstance(self.probe_steps, int) or self.probe_steps < 1:
+            raise RunError(f"--probe-steps must be a positive number of probe updates per batch, got {self.probe_steps!r}")
         if isinstance(self.devices, bool) or not isinstance(self.devices, int) or self.devices < 1:
             raise RunError(f"--devices must be a positive number of devices, got {self.devices!r}")
         if self.strategy not in STRATEGIES:
@@ -324,7 +327,8 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
         for seed in config.seed_list:
             pl.seed_everything(seed, verbose=False)
             _check_sequence(checkpoint_path(run, mode, seed, 0, tasks[0]).parent, tasks, force)
-            learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info)  # carries LOSS_VERSION
+            learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info,  # carries LOSS_VERSION
+                                 probe_steps=config.probe_steps)
             rng = _batch_rng(seed, where)
             offset = 0  # training steps of the tasks before this one: probe rows count iterations from the sequence's start
             for k, task in enumerate(tasks):

@@ -46,6 +46,7 @@ class Scale:
     record_envs: int = 100
     encode_epochs: int = 50
     encode_seeds: int = 5
+    probe_steps: int = 1  # ground-truth probe updates per SRL batch (EncodeConfig)
     vision_obs: tuple[str, ...] = ("features", "srl", "csrl")
     vision_steps: int = 1_000_000
     vision_envs: int = 100
@@ -67,10 +68,12 @@ SCALES = {
         hyperfit_obs=("csrl",), hyperfit_epochs=2, hyperfit_seeds=1, eval_episodes=2, vision_eval_episodes=1),
     "demo": Scale(
         "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
-        seeds=2, vision_seeds=1, numeric_steps=100_000, numeric_envs=100, numeric_snapshot_every=25_000,
-        record_points=1_992, record_envs=8, encode_epochs=5, encode_seeds=1,
-        vision_obs=("features", "srl", "csrl"), vision_steps=1_000, vision_envs=4, vision_snapshot_every=1_000,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, hyperfit_seeds=2, eval_episodes=20, vision_eval_episodes=2,
+        # numeric PPO: 10 instances give 140 PPO updates in 350k steps (100 give 14); image agents: 4 instances,
+        # six updates, enough to learn where the arm should go before what the picture says
+        seeds=1, vision_seeds=1, numeric_steps=350_000, numeric_envs=10, numeric_snapshot_every=50_000,
+        record_points=1_992, record_envs=8, encode_epochs=5, encode_seeds=1, probe_steps=30,
+        vision_obs=("features", "srl", "csrl"), vision_steps=6_000, vision_envs=4, vision_snapshot_every=6_000,
+        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=6, hyperfit_seeds=1, eval_episodes=50, vision_eval_episodes=4,
         vision_eval_final_only=True),
     "paper": Scale(
         "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
@@ -126,6 +129,7 @@ def encode_config(scale: Scale, device: str = "cpu", modes: list[str] | None = N
         raise RunError(f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}")
     return EncodeConfig(modes=list(modes or MODES), tasks=list(scale.tasks),
                         seeds=scale.encode_seeds if seeds is None else seeds, epochs=scale.encode_epochs,
+                        probe_steps=scale.probe_steps,
                         accelerator=ACCELERATOR_OF_DEVICE[device])
 
 

@@ -29,9 +29,10 @@ def _batches(count: int, size: int = 16, scale: float = 1.0) -> list[dict]:
     return out
 
 
-def _learner(mode: str, task: int, train_probes: bool, state: dict | None = None) -> SRLLearner:
+def _learner(mode: str, task: int, train_probes: bool, state: dict | None = None, probe_steps: int = 1) -> SRLLearner:
     torch.manual_seed(0)
-    learner = SRLLearner(FEATURES, ["reaching", "pushing"], mode, seed=0, train_probes=train_probes)
+    learner = SRLLearner(FEATURES, ["reaching", "pushing"], mode, seed=0, train_probes=train_probes,
+                         probe_steps=probe_steps)
     if state is not None:
         learner.load_state_dict(state)
     learner.start_task(task)
@@ -109,3 +110,29 @@ def test_the_probe_has_its_own_optimiser_without_the_srl_step_decay():
     assert not probe_params & {id(p) for group in srl.param_groups for p in group["params"]}
     assert probe_params == {id(p) for group in probe.param_groups for p in group["params"]}
     assert scheduler.optimizer is srl
+
+
+@pytest.mark.parametrize("mode, task", [("oracle", 0), ("csrl", 1)])
+def test_more_probe_steps_fit_the_probe_better_and_leave_the_encoder_bitwise_unchanged(mode, task):
+    """probe_steps=K: K probe updates per batch on its detached latents; the encoder trains as with one."""
+    from torch.nn import functional as F
+
+    batches = _batches(3)
+    reference = _learner(mode, task, train_probes=True)
+    start = {k: v.clone() for k, v in reference.state_dict().items()}
+    many = _learner(mode, task, train_probes=True, state=start, probe_steps=20)
+    if mode == "csrl":
+        many.targets = {t: v.clone() for t, v in reference.targets.items()}
+    _fit(reference, batches)
+    _fit(many, batches)
+    a, b = _encoder_state(reference), _encoder_state(many)
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    assert many.optimizers()[1].state_dict()["state"][0]["step"] == 3 * 20  # Adam counted every probe update
+
+    def probe_error(learner):
+        with torch.no_grad():
+            latent = learner.encode(batches[-1]["features"], batches[-1]["prev_action"], task)
+            return F.l1_loss(learner.probes[task](latent), batches[-1]["state"]).item()
+
+    assert probe_error(many) < 0.95 * probe_error(reference)

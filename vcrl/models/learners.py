@@ -45,11 +45,13 @@ class SRLLearner(pl.LightningModule):
 
     def __init__(self, feature_dim: int, tasks: list[str], mode: str, lr: float = LEARNING_RATE,
                  beta: float = BETA, seed: int = 0, backbone: dict | None = None, train_probes: bool = True,
-                 loss_version: int = LOSS_VERSION):
+                 loss_version: int = LOSS_VERSION, probe_steps: int = 1):
         """``backbone``: the description (name, weights, ...) of the backbone whose features the
         datasets hold, so an environment can check it renders through the same one.
         ``train_probes`` False leaves the probes untrained (a check that they do not touch the encoder).
-        ``loss_version``: what the learner computes (``srl.LOSS_VERSION``), kept in its checkpoints."""
+        ``loss_version``: what the learner computes (``srl.LOSS_VERSION``), kept in its checkpoints.
+        ``probe_steps``: probe updates per training batch, on the batch's detached latents (a short
+        run gives the probe too few steps to read what the latent holds; the encoder never sees them)."""
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"unknown SRL mode {mode!r}: choose one of {', '.join(MODES)}")
@@ -157,22 +159,23 @@ class SRLLearner(pl.LightningModule):
         return [optimizer, probe_optimizer], [scheduler]
 
     def task_loss(self, batch: dict[str, torch.Tensor], weights: list[torch.Tensor] | None = None):
-        """(SRL loss, probe loss, terms) of one batch of the current task."""
+        """(SRL loss, probe loss, terms, detached latents) of one batch of the current task."""
         k = self.current
         s_prev = self.encode(batch["prev_features"], batch["prev_prev_action"], k, weights)
         s = self.encode(batch["features"], batch["prev_action"], k, weights)
         action = self.normalise_action(k, batch["prev_action"])  # caused s_prev -> s
         reward = (batch["reward"] - getattr(self, f"reward_mean_{k}")) / getattr(self, f"reward_scale_{k}")
         loss, terms = srl_loss(s_prev, s, action, reward, self.inverse[k], self.reward_models[k], batch["pairs"])
-        probe_loss = F.l1_loss(self.probes[k](s.detach()), batch["state"])
+        latent = s.detach()
+        probe_loss = F.l1_loss(self.probes[k](latent), batch["state"])
         terms["probe"] = probe_loss
-        return loss, probe_loss, terms
+        return loss, probe_loss, terms, latent
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         optimizer, probe_optimizer = self.optimizers()
         optimizer.zero_grad()
         try:
-            loss, probe_loss, terms = self.task_loss(batch)
+            loss, probe_loss, terms, latent = self.task_loss(batch)
         except FloatingPointError as err:  # name where it happened: the term alone does not find the batch
             raise FloatingPointError(f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
                                      f"batch {batch_idx}): {err}") from None
@@ -192,6 +195,12 @@ class SRLLearner(pl.LightningModule):
         if self.hparams.train_probes:
             self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm")
             probe_optimizer.step()
+            probe = self.probes[self.current]
+            for _ in range(self.hparams.probe_steps - 1):  # more steps on the same latents
+                probe_optimizer.zero_grad()
+                self.backward_averaged(F.l1_loss(probe(latent), batch["state"]), list(probe.parameters()))
+                self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm")
+                probe_optimizer.step()
         task = self.tasks[self.current]
         self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
 
