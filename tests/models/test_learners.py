@@ -129,6 +129,7 @@ def test_more_probe_steps_fit_the_probe_better_and_leave_the_encoder_bitwise_unc
     for name in a:
         assert torch.equal(a[name], b[name]), name
     assert many.optimizers()[1].state_dict()["state"][0]["step"] == 3 * 20  # Adam counted every probe update
+    assert reference.trainer.global_step == many.trainer.global_step == 3  # ... Lightning's step counts SRL steps
 
     def probe_error(learner):
         with torch.no_grad():

@@ -193,14 +193,16 @@ class SRLLearner(pl.LightningModule):
             terms["regulariser"] = regulariser.detach()
         optimizer.step()
         if self.hparams.train_probes:
+            # the plain torch optimiser: Lightning counts every step of a LightningOptimizer in global_step,
+            # which is to count SRL steps alone (the probe errors' iteration axis, the resume offsets)
             self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm")
-            probe_optimizer.step()
+            probe_optimizer.optimizer.step()
             probe = self.probes[self.current]
             for _ in range(self.hparams.probe_steps - 1):  # more steps on the same latents
                 probe_optimizer.zero_grad()
                 self.backward_averaged(F.l1_loss(probe(latent), batch["state"]), list(probe.parameters()))
                 self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm")
-                probe_optimizer.step()
+                probe_optimizer.optimizer.step()
         task = self.tasks[self.current]
         self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
 
