@@ -82,7 +82,7 @@ SCALES = {
 
 # measured on 2 CPU cores (benchmarks/): used only for the paper scale's cost estimate
 NUMERIC_STEPS_PER_S_CPU = 3_100
-IMAGE_FRAMES_PER_S_CPU = 85  # vision env at 100 instances: 97 split over 2 workers, 76 in one process (record, eval)
+IMAGE_FRAMES_PER_S_CPU = 130  # vision env at 100 instances: 128-148 steps/s (benchmarks/vision_env_throughput.py); record 110
 IMAGE_FRAMES_PER_S_GPU = 1_500  # assumption for one modern GPU (rendering + fp16 backbone); not measured here
 CSRL_STEP_S = {"cpu": 1.0, "gpu": 0.05}  # full-size CSRL step with look-ahead (benchmarks/srl_throughput.py: 0.97-1.03 s; GPU assumed)
 HYPERFIT_STEP_S = {"cpu": 0.45, "gpu": 0.02}  # features-size agent hypernetwork step (README; GPU assumed)
