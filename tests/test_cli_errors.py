@@ -1,5 +1,5 @@
-"""One-line errors of the command line for what a user can hit: a full disk under h5py, a
-pipeline.json without a version."""
+"""One-line errors of the command line for what a user can hit (a full disk under h5py, a
+pipeline.json without a version, any of vcrl's own errors), and tracebacks for bugs."""
 
 import json
 import os
@@ -60,3 +60,27 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
     done = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "encode" / "oracle-seed0" / "task-0-reaching.ckpt").is_file()
+
+
+@pytest.mark.parametrize("raised, one_line", [(RunError("--episodes must be at least 1, got 0"), True),
+                                              (ValueError("math domain error"), False)])
+def test_vcrls_errors_are_one_line_and_a_bug_keeps_its_traceback(raised, one_line, monkeypatch, capsys):
+    """A ValueError from inside numpy, torch or SB3 is a bug: it must reach the user with its traceback."""
+    import sys
+
+    import vcrl.rollout
+    from vcrl import cli
+
+    def failing(*args, **kwargs):
+        raise raised
+
+    monkeypatch.setattr(vcrl.rollout, "rollout", failing)
+    monkeypatch.setattr(sys, "argv", ["vcrl", "rollout", "--task", "reaching", "--quiet"])
+    if one_line:
+        with pytest.raises(SystemExit) as exited:
+            cli.run(hard_exit=False)
+        assert exited.value.code == 2
+        assert capsys.readouterr().err == f"error: {raised}\n"
+    else:
+        with pytest.raises(ValueError, match="math domain error"):
+            cli.run(hard_exit=False)

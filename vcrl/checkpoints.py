@@ -70,7 +70,8 @@ def save_weights(trainer, path: str | os.PathLike) -> Path:
 
 
 class RunError(ValueError):
-    """A run directory, manifest or snapshot that cannot be used as asked (a user error)."""
+    """A user error that vcrl names in one line: an option, a file, a run directory, manifest or snapshot
+    that cannot be used as asked (the CLI prints it; any other exception is a bug and keeps its traceback)."""
 
 
 MANIFEST = "manifest.json"

@@ -312,6 +312,7 @@ def run(hard_exit: bool = True) -> None:
     then, so ``hard_exit`` leaves with ``os._exit`` instead; tests that call this in-process
     pass False.
     """
+    from vcrl.checkpoints import RunError
     from vcrl.envs.robot import VulkanUnavailableError
 
     def leave(code: int, message: str) -> None:
@@ -328,7 +329,9 @@ def run(hard_exit: bool = True) -> None:
     except click.ClickException as err:  # usage errors: click's message and exit code
         err.show()
         sys.exit(err.exit_code)
-    except (VulkanUnavailableError, ValueError, FileNotFoundError, FloatingPointError) as err:  # RunError is a ValueError
+    except (VulkanUnavailableError, RunError, FileNotFoundError, FloatingPointError) as err:
+        # vcrl's own errors (RunError: DatasetError, BackboneError, every check of an option or file), a
+        # missing file and a non-finite loss naming its step; any other exception is a bug: its traceback
         leave(2, f"error: {err}")
     except (KeyboardInterrupt, click.exceptions.Abort):
         leave(130, "interrupted: what was finished is kept; run the same command again to continue")

@@ -16,6 +16,8 @@ from typing import Iterator
 
 import numpy as np
 
+from vcrl.checkpoints import RunError
+
 SINK_HELP = "save:PATH (.rrd file), spawn, connect[:URL] or none"
 
 
@@ -26,7 +28,7 @@ class RerunSink:
 
 
 def parse_sink(spec: str | None) -> RerunSink:
-    """Parse a sink spec (see module docstring); raises ValueError naming the spec."""
+    """Parse a sink spec (see module docstring); raises RunError (a ValueError) naming the spec."""
     if spec is None or spec.strip().lower() in ("", "none", "off"):
         return RerunSink("none")
     spec = spec.strip()
@@ -39,7 +41,7 @@ def parse_sink(spec: str | None) -> RerunSink:
             return RerunSink(kind, spec[len(kind) + 1 :])
     if spec.endswith(".rrd"):
         return RerunSink("save", spec)
-    raise ValueError(f"unknown Rerun sink {spec!r}: use {SINK_HELP}")
+    raise RunError(f"unknown Rerun sink {spec!r}: use {SINK_HELP}")
 
 
 @contextlib.contextmanager

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vcrl.checkpoints import RunError
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch, make_task
 from vcrl.plots import contact_sheet
@@ -44,7 +45,7 @@ def make_policy(name: str, task_name: str, seed: int):
     if name == "scripted":
         task = make_task(task_name)
         return lambda raw, n: task.scripted_action(raw)
-    raise ValueError(f"unknown policy {name!r}: choose one of {', '.join(POLICIES)}")
+    raise RunError(f"unknown policy {name!r}: choose one of {', '.join(POLICIES)}")
 
 
 def rollout(
@@ -62,7 +63,7 @@ def rollout(
         make_task(task)
     make_policy(policy, tasks[0], seed)
     if episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {episodes}")
+        raise RunError(f"--episodes must be at least 1, got {episodes}")
     summaries, sheet_rows = [], {}
     with open_recording(rerun, "vcrl-rollout") as rec:
         for task in tasks:

@@ -12,6 +12,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from vcrl.checkpoints import RunError
 from vcrl.envs.vec import IiwaBatch, observation_space
 
 
@@ -22,7 +23,7 @@ class IiwaEnv(gym.Env):
 
     def __init__(self, task: str, obs_mode: str = "numeric", render_mode: str | None = None):
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
+            raise RunError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
         self.render_mode = render_mode
         self.observation_space = observation_space(obs_mode)
         # rgb_array rendering needs the camera even when the agent observes numbers

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from vcrl.checkpoints import RunError
 from vcrl.envs.pushing import Pushing
 from vcrl.envs.reaching import Reaching
 from vcrl.envs.robot import EPISODE_STEPS, IMAGE_SIZE, STATE_DIM, IiwaWorld
@@ -27,7 +28,7 @@ ACTION_DIM = 3
 def make_task(name: str):
     """The task object for ``name`` ('reaching' or 'pushing')."""
     if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}: choose one of {', '.join(TASKS)}")
+        raise RunError(f"unknown task {name!r}: choose one of {', '.join(TASKS)}")
     return TASKS[name]()
 
 
@@ -39,9 +40,9 @@ def observation_space(obs_mode: str, observer=None) -> gym.spaces.Box:
         return gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
     if obs_mode in IMAGE_INPUTS:
         if observer is None:
-            raise ValueError(f"obs_mode {obs_mode!r} needs an observer (vcrl.envs.vision.make_observer)")
+            raise RunError(f"obs_mode {obs_mode!r} needs an observer (vcrl.envs.vision.make_observer)")
         return gym.spaces.Box(-np.inf, np.inf, (observer.dim,), np.float32)
-    raise ValueError(f"unknown obs_mode {obs_mode!r}: choose one of {', '.join(OBS_MODES + IMAGE_INPUTS)}")
+    raise RunError(f"unknown obs_mode {obs_mode!r}: choose one of {', '.join(OBS_MODES + IMAGE_INPUTS)}")
 
 
 ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -57,7 +58,7 @@ class IiwaBatch:
         """``observer`` (a ``vision.VisionObserver``) turns frames and previous actions into the
         observations of the image-based inputs ``features``, ``srl`` and ``csrl``."""
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+            raise RunError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.task = make_task(task)
         self.observation_space = observation_space(obs_mode, observer)
         self.action_space = ACTION_SPACE
@@ -118,13 +119,13 @@ class IiwaBatch:
         if actions.shape == (ACTION_DIM,) and self.num_envs == 1:
             actions = actions[None]
         if actions.shape != (self.num_envs, ACTION_DIM):
-            raise ValueError(
+            raise RunError(
                 f"actions must have shape ({self.num_envs}, {ACTION_DIM}) for {self.num_envs} instance(s), "
                 f"got {actions.shape}"
             )
         if not np.isfinite(actions).all():
             bad = sorted({int(i) for i in np.argwhere(~np.isfinite(actions))[:, 0]})
-            raise ValueError(f"actions contain NaN or infinity (instances {bad}): check the policy's outputs")
+            raise RunError(f"actions contain NaN or infinity (instances {bad}): check the policy's outputs")
         return np.clip(actions, -1.0, 1.0)
 
     def raw_state(self) -> dict[str, np.ndarray]:

@@ -30,6 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from vcrl.checkpoints import RunError
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 FEATURE_DIMS = {"efficientnet-lite0": 1280, "densenet121": 1024}
@@ -43,7 +45,7 @@ RUNTIMES = ("auto", "torch", "openvino")
 OPENVINO_IR_REVISION = 1  # of how vcrl converts: a new one gets new cache entries
 
 
-class BackboneError(ValueError):
+class BackboneError(RunError):
     """A backbone that cannot be built as asked (unknown name, missing or wrong weights)."""
 
 
@@ -248,7 +250,7 @@ class Backbone:
         """(B, H, W, 3) uint8 frames -> (B, feature_dim) float32 features, in batches."""
         images = torch.as_tensor(images)
         if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
-            raise ValueError(f"backbone input must be uint8 images (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
+            raise RunError(f"backbone input must be uint8 images (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
         out = np.empty((len(images), self.feature_dim), dtype=np.float32)
         for start in range(0, len(images), self.batch_size):
             x = preprocess(images[start : start + self.batch_size].to(self.device))

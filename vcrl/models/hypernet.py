@@ -19,6 +19,8 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from vcrl.checkpoints import RunError
+
 EMBEDDING_DIM = 32  # thesis Table 4.4
 HIDDEN = (256, 256)
 BETA = 1.0  # SPEC section 4
@@ -93,7 +95,7 @@ def task_position(tasks, task: str | int, owner: str) -> int:
     if isinstance(task, int):
         return task
     if task not in tasks:
-        raise ValueError(f"this {owner} knows the tasks {tasks}, not {task!r}")
+        raise RunError(f"this {owner} knows the tasks {tasks}, not {task!r}")
     return tasks.index(task)
 
 

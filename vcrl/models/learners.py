@@ -28,6 +28,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from vcrl.checkpoints import RunError
 from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
 from vcrl.models.probe import Probe
 from vcrl.models.srl import INVERSE_WEIGHT_DECAY, LOSS_VERSION, Encoder, InverseModel, RewardModel, srl_loss
@@ -54,7 +55,7 @@ class SRLLearner(pl.LightningModule):
         run gives the probe too few steps to read what the latent holds; the encoder never sees them)."""
         super().__init__()
         if mode not in MODES:
-            raise ValueError(f"unknown SRL mode {mode!r}: choose one of {', '.join(MODES)}")
+            raise RunError(f"unknown SRL mode {mode!r}: choose one of {', '.join(MODES)}")
         self.save_hyperparameters()
         self.automatic_optimization = False
         self.tasks, self.mode = list(tasks), mode
@@ -108,7 +109,7 @@ class SRLLearner(pl.LightningModule):
         """Latent states (batch, 128) of raw ``features`` (batch, D) and previous actions (batch, 3)."""
         k = self.task_index(task)
         if features.shape[-1] != self.hparams.feature_dim:
-            raise ValueError(f"features have width {features.shape[-1]}, but this SRL checkpoint was trained on "
+            raise RunError(f"features have width {features.shape[-1]}, but this SRL checkpoint was trained on "
                              f"{self.hparams.feature_dim}-d features: use the backbone it was trained with")
         f, a = self.normalise(k, features, prev_action)
         return self.shell(f, a, self.encoder_weights(k) if weights is None else weights)

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from vcrl.checkpoints import RunError
 from vcrl.models.priors import priors_loss
 
 ACTION_DIM = 3
@@ -56,7 +57,7 @@ class Encoder(nn.Module):
         """Latent states (batch, 128); ``weights`` in the order of ``param_shapes`` (default: its own)."""
         w1, b1, w2, b2 = self.weights if weights is None else weights
         if features.shape[-1] != self.feature_dim:
-            raise ValueError(f"features have width {features.shape[-1]}, but this encoder expects {self.feature_dim}")
+            raise RunError(f"features have width {features.shape[-1]}, but this encoder expects {self.feature_dim}")
         hidden = F.leaky_relu(F.linear(torch.cat([features, prev_action], dim=-1), w1, b1), LEAKY_SLOPE)
         return F.linear(hidden, w2, b2)
 
