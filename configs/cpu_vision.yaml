@@ -16,6 +16,7 @@ overrides:
   vision_eval_episodes: 4
   vision_eval_final_only: true
   hyperfit_epochs: 8      # the demo's 4 leave the regenerated agents at the edge of 5 % of their sources
+  hyperfit_seeds: 1       # one hypernetwork seed per input (the demo's 2: a few minutes more)
 tasks: [reaching, pushing]
 inputs: [numeric, features, srl, csrl]
 seeds: 1

@@ -316,7 +316,7 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     import vcrl.hyperfit
     from vcrl.pipeline import SCALES, Scale, stage_hyperfit
 
-    assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 1, 5] and Scale("x", "y").hyperfit_seeds == 5
+    assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 2, 5] and Scale("x", "y").hyperfit_seeds == 5
     run = tmp_path / "run"
     shutil.copytree(fitted / "ppo", run / "ppo")
     shutil.copytree(fitted / "eval" / "ppo", run / "eval" / "ppo")
