@@ -46,6 +46,8 @@ POINTS = 250_000
 NUM_ENVS = 100
 KEEP_IMAGES_UP_TO_POINTS = 50_000  # images cost ~15 kB a frame compressed: kept by default below this
 RERUN_EVERY_STEPS = 5
+
+
 def same_action_sources(num_envs: int, rng: np.random.Generator) -> np.ndarray:
     """(num_envs,) the instance whose sampled action each instance applies at one step.
 

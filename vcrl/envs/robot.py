@@ -171,8 +171,9 @@ class IiwaWorld:
         try:
             # the trimmed pack draws minimal's frames bit for bit, faster (vcrl/envs/shaders.py)
             sapien.render.set_camera_shader_dir(colour_pack(sapien))
-            # 8-bit colour straight from the renderer: lavapipe's float -> unorm store rounds to nearest,
-            # the same bytes as round(x * 255) of the float picture, read back with a quarter of the bytes
+            # 8-bit colour straight from the renderer, read back with a quarter of the bytes: lavapipe's
+            # float -> unorm store rounds to nearest itself (one level off our rounding of the float
+            # picture on ~1 subpixel in 20 million, tests/envs/test_render.py)
             sapien.render.set_picture_format("Color", PICTURE_FORMAT)
             built = [_new_scene(sapien) for _ in range(num_envs if render else 1)]
         except RuntimeError as err:
@@ -341,21 +342,14 @@ class IiwaWorld:
         if not self.render:
             raise RuntimeError("this world was built without cameras (obs_mode='numeric')")
         frames = np.empty((self.num_envs, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
-        scaled = None
         for scene in self.scenes:
             scene.update_render()
         for k, inst in enumerate(self.instances):
             inst.camera.take_picture()
             rgba = inst.camera.get_picture("Color")
-            if rgba.dtype == np.uint8:
-                frames[k] = rgba[..., :3]
-                continue
-            # a float picture (FLOAT_PICTURE_FORMAT): the shader clamps colours to [0, 1], so
-            # x * 255 + 0.5 truncates to round(x * 255)
-            scaled = np.empty((IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.float32) if scaled is None else scaled
-            np.multiply(rgba[..., :3], 255.0, out=scaled)
-            scaled += 0.5
-            frames[k] = scaled
+            # a float picture (FLOAT_PICTURE_FORMAT, the benchmarks' old path): the shader clamps colours
+            # to [0, 1], so x * 255 + 0.5, in float32, truncates to round(x * 255)
+            frames[k] = rgba[..., :3] if rgba.dtype == np.uint8 else rgba[..., :3] * np.float32(255) + np.float32(0.5)
         return frames
 
     def close(self) -> None:

@@ -110,7 +110,7 @@ class SRLLearner(pl.LightningModule):
         k = self.task_index(task)
         if features.shape[-1] != self.hparams.feature_dim:
             raise RunError(f"features have width {features.shape[-1]}, but this SRL checkpoint was trained on "
-                             f"{self.hparams.feature_dim}-d features: use the backbone it was trained with")
+                           f"{self.hparams.feature_dim}-d features: use the backbone it was trained with")
         f, a = self.normalise(k, features, prev_action)
         return self.shell(f, a, self.encoder_weights(k) if weights is None else weights)
 
@@ -168,9 +168,13 @@ class SRLLearner(pl.LightningModule):
         reward = (batch["reward"] - getattr(self, f"reward_mean_{k}")) / getattr(self, f"reward_scale_{k}")
         loss, terms = srl_loss(s_prev, s, action, reward, self.inverse[k], self.reward_models[k], batch["pairs"])
         latent = s.detach()
-        probe_loss = F.l1_loss(self.probes[k](latent), batch["state"])
+        probe_loss = self.probe_loss(latent, batch["state"])
         terms["probe"] = probe_loss
         return loss, probe_loss, terms, latent
+
+    def probe_loss(self, latent: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The current task's probe's L1 error on detached ``latent``s against the normalised ``state``s."""
+        return F.l1_loss(self.probes[self.current](latent), state)
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         optimizer, probe_optimizer = self.optimizers()
@@ -194,15 +198,15 @@ class SRLLearner(pl.LightningModule):
             terms["regulariser"] = regulariser.detach()
         optimizer.step()
         if self.hparams.train_probes:
-            # the plain torch optimiser: Lightning counts every step of a LightningOptimizer in global_step,
-            # which is to count SRL steps alone (the probe errors' iteration axis, the resume offsets)
-            self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm")
-            probe_optimizer.optimizer.step()
-            probe = self.probes[self.current]
-            for _ in range(self.hparams.probe_steps - 1):  # more steps on the same latents
-                probe_optimizer.zero_grad()
-                self.backward_averaged(F.l1_loss(probe(latent), batch["state"]), list(probe.parameters()))
-                self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm")
+            probe_params = list(self.probes[self.current].parameters())
+            for update in range(self.hparams.probe_steps):
+                if update:  # more updates on the same latents (the first has its gradient from the pass above)
+                    probe_optimizer.zero_grad()
+                    self.backward_averaged(self.probe_loss(latent, batch["state"]), probe_params)
+                self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP,
+                                    gradient_clip_algorithm="norm")
+                # the plain torch optimiser: Lightning counts every step of a LightningOptimizer in global_step,
+                # which is to count SRL steps alone (the probe errors' iteration axis, the resume offsets)
                 probe_optimizer.optimizer.step()
         task = self.tasks[self.current]
         self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
