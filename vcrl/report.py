@@ -10,8 +10,13 @@ from __future__ import annotations
 import base64
 import csv
 import html
-import re
+import mimetypes
 from pathlib import Path
+from xml.etree import ElementTree
+
+import markdown
+from markdown.extensions import Extension
+from markdown.treeprocessors import Treeprocessor
 
 from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any
 
@@ -61,9 +66,9 @@ def forgetting_summary(run: Path) -> list[dict]:
     return out
 
 
-def _nested(markdown: str) -> str:
+def _nested(text: str) -> str:
     """A stage's markdown file inside the report: its title dropped, its headings one level down."""
-    lines = markdown.strip().splitlines()
+    lines = text.strip().splitlines()
     if lines and lines[0].startswith("# "):
         lines = lines[1:]
     return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip()
@@ -160,46 +165,61 @@ def report_markdown(run: str | Path) -> str:
     return "\n\n".join(p for p in parts if p) + "\n"
 
 
-def markdown_to_html(markdown: str, run: Path, title: str) -> str:
-    """The report's markdown subset (headings, paragraphs, tables, images, **bold**, `code`) as one HTML page."""
+class _EmbeddedImages(Treeprocessor):
+    """Images become data URIs of their files in the run directory (a URL, or a file that is not there,
+    keeps its address), and an image alone in its paragraph a ``<figure>`` captioned with its alt text."""
 
-    def inline(text: str) -> str:
-        text = html.escape(text)
-        text = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
-        return re.sub(r"`(.+?)`", r"<code>\1</code>", text)
+    def __init__(self, md: markdown.Markdown, directory: Path):
+        super().__init__(md)
+        self.directory = directory
 
-    body = []
-    for block in markdown.strip().split("\n\n"):
-        lines = block.splitlines()
-        if block.startswith("#"):
-            level = len(block) - len(block.lstrip("#"))
-            body.append(f"<h{level}>{inline(block.lstrip('#').strip())}</h{level}>")
-        elif block.startswith("!["):
-            caption, relative = re.match(r"!\[(.*?)\]\((.*?)\)", block).groups()
-            data = base64.b64encode((run / relative).read_bytes()).decode()
-            body.append(f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(caption)}">'
-                        f"<figcaption>{html.escape(caption)}</figcaption></figure>")
-        elif lines[0].startswith("|"):
-            rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in lines if not re.match(r"^\|[-|: ]+\|$", line)]
-            head = "".join(f"<th>{inline(c)}</th>" for c in rows[0])
-            cells = "".join("<tr>" + "".join(f"<td>{inline(c)}</td>" for c in row) + "</tr>" for row in rows[1:])
-            body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{cells}</tbody></table>")
-        else:
-            body.append(f"<p>{inline(' '.join(lines))}</p>")
+    def run(self, root):
+        for image in root.iter("img"):
+            source = image.get("src", "")
+            path = self.directory / source
+            if source and ":" not in source.split("/")[0] and path.is_file():  # not a URL nor a data URI
+                kind = mimetypes.guess_type(path.name)[0] or "image/png"
+                image.set("src", f"data:{kind};base64,{base64.b64encode(path.read_bytes()).decode()}")
+        for paragraph in root.iter("p"):
+            if len(paragraph) == 1 and paragraph[0].tag == "img" and not (paragraph.text or "").strip() \
+                    and not (paragraph[0].tail or "").strip():
+                paragraph.tag = "figure"
+                caption = paragraph[0].get("alt", "")
+                if caption:
+                    ElementTree.SubElement(paragraph, "figcaption").text = caption
+
+
+class _ReportExtension(Extension):
+    """Raw HTML in the markdown shows as text (a run name or description is never markup); images are embedded."""
+
+    def __init__(self, run: Path):
+        super().__init__()
+        self.run_directory = run
+
+    def extendMarkdown(self, md: markdown.Markdown) -> None:  # noqa: N802 (Python-Markdown's name)
+        md.preprocessors.deregister("html_block")
+        md.inlinePatterns.deregister("html")
+        md.treeprocessors.register(_EmbeddedImages(md, self.run_directory), "vcrl_embedded_images", 15)  # after "inline"
+
+
+def markdown_to_html(text: str, run: Path, title: str) -> str:
+    """``text`` (markdown, images as paths relative to ``run``) as one self-contained HTML page, rendered by
+    Python-Markdown with its tables extension."""
+    body = markdown.markdown(text, extensions=["tables", _ReportExtension(Path(run))], output_format="html")
     style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
              "th{background:#f3f3f3}img{max-width:100%}figcaption{color:#666;font-size:90%}code{background:#f3f3f3}")
     return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n")
+            f"<style>{style}</style></head><body>\n{body}\n</body></html>\n")
 
 
 def build_report(run: str | Path) -> tuple[Path, Path]:
     """Write RUN/report.md and RUN/report.html; returns their paths."""
     run = Path(run)
-    markdown = report_markdown(run)
+    text = report_markdown(run)
     md_path, html_path = run / "report.md", run / "report.html"
     with atomic_path(md_path) as tmp:
-        tmp.write_text(markdown)
+        tmp.write_text(text)
     with atomic_path(html_path) as tmp:
-        tmp.write_text(markdown_to_html(markdown, run, f"vcrl report: {run.name}"))
+        tmp.write_text(markdown_to_html(text, run, f"vcrl report: {run.name}"))
     return md_path, html_path
