@@ -36,6 +36,7 @@ its training). Goals (issue 6, 2 cores): vcrl >= 8x naive, and >= 80 % of the ba
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import tempfile
@@ -71,7 +72,7 @@ def vcrl_steps_per_s(obs: str, n: int, steps: int, learner, workers: int = 1, en
                      before: bool = False) -> float:
     from vcrl.envs.sharded import ShardedVecEnv
     from vcrl.envs.vec import make_vec_env, observation_space
-    from vcrl.envs.vision import ObservationSource, VisionObserver
+    from vcrl.observers import ObservationSource, VisionObserver, make_observer
     from vcrl.models.backbone import Backbone
 
     from vcrl.envs import robot
@@ -86,7 +87,7 @@ def vcrl_steps_per_s(obs: str, n: int, steps: int, learner, workers: int = 1, en
     else:  # what `vcrl ppo` does on the CPU: one single-threaded worker per core
         source = ObservationSource(obs, "reaching", encoder=str(encoder) if obs == "csrl" else None,
                                    backbone_runtime=runtime)
-        env = ShardedVecEnv("reaching", n, obs, 0, source, observation_space(obs, observer), workers,
+        env = ShardedVecEnv("reaching", n, obs, 0, functools.partial(make_observer, source), observation_space(obs, observer), workers,
                             max(1, torch.get_num_threads() // workers))
     robot.PICTURE_FORMAT = shipped
     os.environ.pop("VCRL_PICTURE_FORMAT", None)

@@ -9,7 +9,9 @@ import torch
 
 from tests.conftest import TASKS, rerun_rows
 from vcrl.checkpoints import RunError
-from vcrl.encode import EncodeConfig, TaskData, checkpoint_path, load_encoder, load_learner, train_encoders
+from vcrl.checkpoints import encoder_checkpoint_path
+from vcrl.encode import EncodeConfig, TaskData, config_for_scale, load_encoder, train_encoders
+from vcrl.models.learners import load_learner
 from vcrl.models.srl import InverseModel, RewardModel, srl_loss
 
 
@@ -17,7 +19,7 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
     run, out = encoded
     for mode in ("oracle", "forgetting", "csrl"):
         for k, task in enumerate(TASKS):
-            assert checkpoint_path(run, mode, 0, k, task).is_file()
+            assert encoder_checkpoint_path(run, mode, 0, k, task).is_file()
     lines = (out / "probe_errors.csv").read_text().splitlines()
     header = lines[0].split(",")
     assert {"learner", "eval_task", "iteration", "ee_pos_x_m", "object_dir_z", "mean_abs_error"} <= set(header)
@@ -50,7 +52,7 @@ def test_checkpoint_reloads_alone_and_gives_identical_latents(encoded):
     run, _ = encoded
     data = TaskData.load(run, "reaching")
     for mode in ("oracle", "csrl"):
-        path = checkpoint_path(run, mode, 0, 1, "pushing")
+        path = encoder_checkpoint_path(run, mode, 0, 1, "pushing")
         encode = load_encoder(path)
         again = load_learner(path)
         features, prev_action = data.val["features"][:50], data.val["prev_action"][:50]
@@ -66,7 +68,7 @@ def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encod
     features, prev_action = data.val["features"], data.val["prev_action"]
     drift = {}
     for mode in ("forgetting", "csrl"):
-        before, after = load_learner(checkpoint_path(run, mode, 0, 0, "reaching")), load_learner(checkpoint_path(run, mode, 0, 1, "pushing"))
+        before, after = load_learner(encoder_checkpoint_path(run, mode, 0, 0, "reaching")), load_learner(encoder_checkpoint_path(run, mode, 0, 1, "pushing"))
         with torch.no_grad():
             w0 = torch.cat([w.flatten() for w in before.encoder_weights("reaching")])
             w1 = torch.cat([w.flatten() for w in after.encoder_weights("reaching")])
@@ -80,7 +82,7 @@ def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encod
 
 def test_finished_tasks_are_not_trained_again(encoded):
     run, _ = encoded
-    path = checkpoint_path(run, "csrl", 0, 1, "pushing")
+    path = encoder_checkpoint_path(run, "csrl", 0, 1, "pushing")
     stamp = path.stat().st_mtime_ns
     # summary=False: the shared run's probe_errors.csv and manifest stay those of all three learners
     train_encoders(run, EncodeConfig(modes=["csrl"], tasks=TASKS, seeds=1, epochs=3), progress=False, summary=False)
@@ -98,7 +100,7 @@ def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
     shutil.copytree(run / "data", tmp_path / "data")
     args = [sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "csrl", "--epochs", "4", "--quiet"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    last = checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
+    last = encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
     deadline = time.time() + 300
     while not last.is_file() and time.time() < deadline:
         assert proc.poll() is None, proc.stderr.read().decode()
@@ -106,20 +108,20 @@ def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     epoch_at_kill = torch.load(last, weights_only=False)["epoch"]
-    assert not checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").exists()
+    assert not encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").exists()
     done = subprocess.run(args, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    final = torch.load(checkpoint_path(tmp_path, "csrl", 0, 1, "pushing"), weights_only=False)
-    first = torch.load(checkpoint_path(tmp_path, "csrl", 0, 0, "reaching"), weights_only=False)
+    final = torch.load(encoder_checkpoint_path(tmp_path, "csrl", 0, 1, "pushing"), weights_only=False)
+    first = torch.load(encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching"), weights_only=False)
     assert epoch_at_kill < 4 and first["epoch"] == 4 and final["epoch"] == 4  # the reaching phase went on, not over
     assert not last.parent.exists()  # the partial checkpoint is cleaned up once the task is done
-    rows = json.loads(checkpoint_path(tmp_path, "csrl", 0, 1, "pushing").with_suffix(".probe.json").read_text())
+    rows = json.loads(encoder_checkpoint_path(tmp_path, "csrl", 0, 1, "pushing").with_suffix(".probe.json").read_text())
     assert rows and all(r["training_task"] == "pushing" for r in rows)
 
 
 def test_bad_encode_input_is_named(encoded):
     run, _ = encoded
-    encode = load_encoder(checkpoint_path(run, "oracle", 0, 0, "reaching"))
+    encode = load_encoder(encoder_checkpoint_path(run, "oracle", 0, 0, "reaching"))
     with pytest.raises(ValueError, match="trained on 1280-d features"):
         encode(np.zeros((2, 1024), np.float32), np.zeros((2, 3), np.float32), "reaching")
     with pytest.raises(ValueError, match="knows the tasks \\['reaching', 'pushing'\\], not 'stacking'"):
@@ -159,7 +161,7 @@ def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encode
                            "--tasks", "reaching", "--epochs", "1", "--quiet"], check=False, capture_output=True, text=True)
     assert done.returncode == 2 and done.stderr.strip().count("\n") == 0, done.stderr[-2000:]
     assert "reaching step 0" in done.stderr and "is nan" in done.stderr
-    assert not checkpoint_path(tmp_path, "oracle", 0, 0, "reaching").exists()
+    assert not encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching").exists()
 
 
 def test_a_dataset_without_same_action_pairs_is_refused_with_how_to_record_one(encoded, tmp_path):
@@ -190,7 +192,7 @@ def test_the_accelerator_asked_for_is_the_one_recorded_with_the_loss_version(enc
     assert manifest["config"]["modes"] == ["oracle", "forgetting", "csrl"] and manifest["config"]["epochs"] == 3
     with open(out / "probe_errors.csv", newline="") as f:
         assert {r["device"] for r in csv.DictReader(f)} == {"cpu"}  # the torch device each phase trained on
-    checkpoint = torch.load(checkpoint_path(run, "oracle", 0, 1, "pushing"), map_location="cpu", mmap=True, weights_only=True)
+    checkpoint = torch.load(encoder_checkpoint_path(run, "oracle", 0, 1, "pushing"), map_location="cpu", mmap=True, weights_only=True)
     assert checkpoint["hyper_parameters"]["loss_version"] == LOSS_VERSION
 
 
@@ -198,15 +200,15 @@ def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path,
     import vcrl.encode
     from vcrl import pipeline, sweep
 
-    assert pipeline.encode_config(pipeline.SCALES["demo"], "cuda").accelerator == "gpu"
-    assert pipeline.encode_config(pipeline.SCALES["demo"], "cpu").accelerator == "cpu"
-    demo = pipeline.encode_config(pipeline.SCALES["demo"], "cuda")
+    assert config_for_scale(pipeline.SCALES["demo"], "cuda").accelerator == "gpu"
+    assert config_for_scale(pipeline.SCALES["demo"], "cpu").accelerator == "cpu"
+    demo = config_for_scale(pipeline.SCALES["demo"], "cuda")
     assert (demo.epochs, demo.seeds, demo.tasks) == (5, 1, ["reaching", "pushing"])
     with pytest.raises(RunError, match="unknown device 'tpu'"):
-        pipeline.encode_config(pipeline.SCALES["demo"], "tpu")
+        config_for_scale(pipeline.SCALES["demo"], "tpu")
     asked = []
     monkeypatch.setattr(vcrl.encode, "train_encoders", lambda run, config, **kw: asked.append((config, kw)))
-    pipeline.stage_encode(tmp_path, pipeline.SCALES["smoke"], "cuda", False, None)  # what `vcrl run --device cuda` does
+    pipeline.stage_encode(tmp_path, pipeline.SCALES["smoke"], pipeline.StageContext("cuda"))  # what `vcrl run --device cuda` does
     job = sweep.Job("encode-csrl-seed0", "encode", {"learner": "csrl", "seed": 0}, (), 2.0, 1.0)
     sweep._run_kind(tmp_path, pipeline.SCALES["smoke"], ["oracle", "csrl"], job, "cuda")  # a job given a GPU
     summary = sweep.Job("encode-summary", "encode", {"learner": "all"}, (), 2.0, 0.0)
@@ -252,9 +254,9 @@ def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, t
 
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    old = checkpoint_path(tmp_path, "oracle", 0, 0, "reaching")
+    old = encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching")
     old.parent.mkdir(parents=True)
-    checkpoint = torch.load(checkpoint_path(run, "oracle", 0, 0, "reaching"), map_location="cpu", weights_only=True)
+    checkpoint = torch.load(encoder_checkpoint_path(run, "oracle", 0, 0, "reaching"), map_location="cpu", weights_only=True)
     del checkpoint["hyper_parameters"]["loss_version"]  # as vcrl wrote it before the loss version
     torch.save(checkpoint, old)
     expected = (f"{old} was trained with SRL loss version 1 (older priors and pairs), this vcrl computes version "

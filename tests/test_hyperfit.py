@@ -22,7 +22,7 @@ from stable_baselines3 import PPO
 
 from tests.conftest import WideEnv
 from vcrl.checkpoints import RunError, agent_dir, hyperfit_dir, snapshots
-from vcrl.evaluate import evaluate_run, evaluate_snapshot
+from vcrl.evaluate import EvalConfig, evaluate_run, evaluate_snapshot
 from vcrl.hyperfit import (
     CHECKPOINT,
     LOSSES,
@@ -53,7 +53,7 @@ def fitted(tmp_path_factory):
     """A run with agents, their evaluation, and a regularised and an unregularised fit, both regenerated."""
     run = tmp_path_factory.mktemp("run")
     _train(run)
-    evaluate_run(run, episodes=EPISODES, progress=False)
+    evaluate_run(run, EvalConfig(episodes=EPISODES), progress=False)
     started = time.perf_counter()
     fit_hypernetwork(run, HyperfitConfig(**SMALL), progress=False)
     print(f"one small fit (2 tasks x 500 steps): {time.perf_counter() - started:.1f} s")
@@ -198,7 +198,7 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
 
 def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
     run = fitted
-    report = evaluate_run(run, episodes=EPISODES, progress=False)
+    report = evaluate_run(run, EvalConfig(episodes=EPISODES), progress=False)
     out = run / "eval"
     assert (out / "comparison.png").stat().st_size > 10_000
     assert (out / "ppo" / "learning_curves.png").is_file() and (out / "ppo" / "table.md").is_file()  # as before
@@ -314,7 +314,7 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     import functools
 
     import vcrl.hyperfit
-    from vcrl.pipeline import SCALES, Scale, stage_hyperfit
+    from vcrl.pipeline import SCALES, Scale, StageContext, stage_hyperfit
 
     assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 2, 5] and Scale("x", "y").hyperfit_seeds == 5
     run = tmp_path / "run"
@@ -323,7 +323,7 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     monkeypatch.setattr(vcrl.hyperfit, "HyperfitConfig", functools.partial(HyperfitConfig, **SMALL))  # the stage's, small
     scale = Scale("test", "two hypernetwork seeds", hyperfit_obs=("numeric",), hyperfit_epochs=1, hyperfit_seeds=2,
                   eval_episodes=EPISODES)
-    stage_hyperfit(run, scale, "cpu", False, None)
+    stage_hyperfit(run, scale, StageContext("cpu"))
 
     fits = [hyperfit_dir(run, "numeric", seed) for seed in (0, 1)]
     manifests = [json.loads((d / "manifest.json").read_text()) for d in fits]
@@ -337,7 +337,7 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
         assert _weights_of(agents[0]).keys() == _weights_of(agents[1]).keys()
         assert snapshots(agents[0])[-1][1] != snapshots(agents[1])[-1][1]
 
-    report = evaluate_run(run, episodes=EPISODES, progress=False)
+    report = evaluate_run(run, EvalConfig(episodes=EPISODES), progress=False)
     scored = {(r["task"], r["hyperfit_seed"]): r for r in report["hypernetwork"]}
     assert set(scored) == {(t, s) for t in ("reaching", "pushing") for s in (0, 1)}
     assert {r["fit"] for r in report["hypernetwork"]} == {"numeric-seed0", "numeric-seed1"}

@@ -5,9 +5,11 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
+from tests.artefacts import artefacts, differences, machine
 from tests.conftest import rerun_rows
 from vcrl.checkpoints import RunError
 from vcrl.pipeline import SCALES, STAGES, run_pipeline
@@ -67,6 +69,22 @@ def test_every_stage_left_its_artefacts(smoke_run):
     for task in ("reaching", "pushing"):
         assert any(f.startswith(f"hyperfit/csrl-seed0/agents/{task}/snapshots/") for f in files)
     assert "hyperfit/csrl-seed0/hypernet.ckpt" in files and "eval/ratios.md" in files
+
+
+GOLDEN = Path(__file__).parent / "golden" / "smoke_artefacts.json"
+
+
+def test_the_smoke_run_writes_the_files_and_numbers_it_wrote_before_the_restructuring(smoke_run):
+    """Issue 16: restructuring changes no artefact. tests/golden/smoke_artefacts.json holds an uninterrupted smoke
+    run of the code before it (``python -m tests.artefacts RUN``); this run was interrupted and continued, which
+    must not change a number either. Numbers are compared only on a machine like the one that wrote them (the
+    bf16 backbone's kernels depend on the processor); file names everywhere."""
+    golden = json.loads(GOLDEN.read_text())
+    ours = artefacts(smoke_run[0])
+    assert sorted(ours) == sorted(golden["artefacts"])
+    if golden["machine"] != machine():
+        pytest.skip(f"numbers were recorded on {golden['machine']}, this is {machine()}")
+    assert differences(golden["artefacts"], ours) == []
 
 
 def test_report_holds_every_table_and_plot_and_no_placeholder(smoke_run):

@@ -18,7 +18,7 @@ from stable_baselines3 import PPO
 from tests.conftest import WideEnv
 from vcrl.checkpoints import RunError, agent_dir, snapshots
 from vcrl.cli import main
-from vcrl.evaluate import evaluate_run
+from vcrl.evaluate import EvalConfig, evaluate_run
 from vcrl.models.policy import StudyActorCritic, parameter_count
 from vcrl.ppo import ExponentialDecay, PPOConfig, train_ppo
 
@@ -68,7 +68,7 @@ def test_tiny_run_writes_snapshots_manifest_and_logs(tiny_run):
 
 def test_eval_scores_every_snapshot_and_writes_its_files(tiny_run):
     run, directory = tiny_run
-    report = evaluate_run(run, episodes=4, progress=False)
+    report = evaluate_run(run, EvalConfig(episodes=4), progress=False)
     out = run / "eval" / "ppo"
     rows = list(csv.DictReader(open(out / "ppo_eval.csv")))
     assert [int(r["step"]) for r in rows] == [0, 1_000, 2_000]
@@ -78,7 +78,7 @@ def test_eval_scores_every_snapshot_and_writes_its_files(tiny_run):
     assert json.loads((out / "ppo_eval.json").read_text())["final"] == report["final"]
     assert (out / "learning_curves.png").stat().st_size > 10_000
     assert "| reaching | numeric | 1 | 2,000 |" in (out / "table.md").read_text()
-    again = evaluate_run(run, episodes=4, progress=False)  # cached: same numbers
+    again = evaluate_run(run, EvalConfig(episodes=4), progress=False)  # cached: same numbers
     assert again["final"] == report["final"]
 
 
@@ -132,15 +132,15 @@ def test_bad_ppo_options_give_one_line_errors(tmp_path):
 
 def test_eval_refuses_a_directory_that_is_not_a_run(tmp_path):
     with pytest.raises(RunError, match="holds no PPO agents"):
-        evaluate_run(tmp_path, episodes=2, progress=False)
+        evaluate_run(tmp_path, EvalConfig(episodes=2), progress=False)
 
 
 def test_eval_refuses_a_task_or_input_the_run_does_not_have(tiny_run):
     run, _ = tiny_run
     with pytest.raises(RunError, match="has no agents with task pushing \\(it has reaching\\)"):
-        evaluate_run(run, episodes=2, progress=False, tasks=["pushing"])
+        evaluate_run(run, EvalConfig(episodes=2, tasks=["pushing"]), progress=False)
     with pytest.raises(RunError, match="has no agents with obs csrl \\(it has numeric\\)"):
-        evaluate_run(run, episodes=2, progress=False, obs=["csrl"])
+        evaluate_run(run, EvalConfig(episodes=2, obs=["csrl"]), progress=False)
 
 
 def test_eval_names_a_corrupt_or_foreign_snapshot(tiny_run, tmp_path):
@@ -152,20 +152,20 @@ def test_eval_names_a_corrupt_or_foreign_snapshot(tiny_run, tmp_path):
     victim = snapshots(agent_dir(copy, "reaching", "numeric", 0))[1][1]
     victim.write_bytes(victim.read_bytes()[:300])  # truncated
     with pytest.raises(RunError, match=f"{victim.name} is not a readable PPO snapshot"):
-        evaluate_run(copy, episodes=2, progress=False)
+        evaluate_run(copy, EvalConfig(episodes=2), progress=False)
 
     foreign = snapshots(agent_dir(copy, "reaching", "numeric", 0))[2][1]
     wide = PPO(StudyActorCritic, WideEnv(), n_steps=8, batch_size=8, device="cpu")
     wide.save(foreign)
     victim.unlink()
     with pytest.raises(RunError, match="expects observations of shape \\(40,\\).*belongs to another agent"):
-        evaluate_run(copy, episodes=2, progress=False)
+        evaluate_run(copy, EvalConfig(episodes=2), progress=False)
 
 
 @pytest.mark.slow
 def test_numeric_reaching_agent_beats_the_random_agent_by_far(tmp_path):
     train_ppo(tmp_path, PPOConfig(task="reaching", steps=300_000, snapshot_every=100_000), progress=False)
-    report = evaluate_run(tmp_path, episodes=100, progress=False)
+    report = evaluate_run(tmp_path, EvalConfig(episodes=100), progress=False)
     final, floor = report["final"][0], report["random"]["reaching"]["mean_distance_m"]
     print(f"reaching after 300k steps: {final['mean_distance_m']:.3f} m vs random {floor:.3f} m")
     assert final["mean_distance_m"] < 0.5 * floor

@@ -10,14 +10,28 @@ from pathlib import Path
 import click
 
 from vcrl.checkpoints import DEFAULT_RUNS_DIR, write_json
+from vcrl.names import INPUTS, LEARNERS
 from vcrl.rerun_io import SINK_HELP, parse_sink
 
-TASK_CHOICES = ["reaching", "pushing", "all"]
+STUDY_SEQUENCE = "reaching,pushing"  # vcrl.envs.task.STUDY_TASKS, spelt out so that `vcrl --help` does not import the envs
 # models/backbone.RUNTIMES, spelt out so that `vcrl --help` does not import torch
 backbone_runtime_option = click.option(
     "--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True,
     help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the "
          "CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
+
+
+class TaskChoice(click.Choice):
+    """The registered tasks (``vcrl.envs.task``), read when an option is parsed or its help shown."""
+
+    def __init__(self, *extra: str):
+        self.extra, self.case_sensitive = extra, True
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        from vcrl.envs.task import task_names
+
+        return tuple(task_names()) + self.extra
 
 
 class _RerunSinkType(click.ParamType):
@@ -37,7 +51,7 @@ def main() -> None:
 
 
 @main.command()
-@click.option("--task", type=click.Choice(TASK_CHOICES), default="all", show_default=True, help="Task to roll out; 'all' runs reaching then pushing.")
+@click.option("--task", type=TaskChoice("all"), default="all", show_default=True, help="Task to roll out; 'all' runs every registered task.")
 @click.option("--policy", type=click.Choice(["random", "scripted"]), default="random", show_default=True, help="random: uniform actions (the study's floor); scripted: the task's hand-written controller.")
 @click.option("--episodes", type=click.IntRange(min=1), default=1, show_default=True, help="Episodes per task (250 steps of 20 ms each).")
 @click.option("--num-envs", type=click.IntRange(min=1), default=1, show_default=True, help="Instances simulated side by side.")
@@ -51,7 +65,9 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     from vcrl.rollout import rollout as run_rollout
     from vcrl.rollout import summaries_json, summary_table
 
-    tasks = ["reaching", "pushing"] if task == "all" else [task]
+    from vcrl.envs.task import task_names
+
+    tasks = task_names() if task == "all" else [task]
     summaries = run_rollout(tasks, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, progress=not quiet)
     write_json(summary, summaries_json(summaries))
     click.echo(summary_table(summaries))
@@ -62,8 +78,8 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 
 
 @main.command()
-@click.option("--task", type=click.Choice(["reaching", "pushing"]), required=True, help="Task to learn.")
-@click.option("--obs", type=click.Choice(["numeric", "features", "srl", "csrl"]), default="numeric", show_default=True, help="Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode.")
+@click.option("--task", type=TaskChoice(), required=True, help="Task to learn.")
+@click.option("--obs", type=click.Choice(INPUTS), default="numeric", show_default=True, help="Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode.")
 @click.option("--steps", type=click.IntRange(min=1), default=1_000_000, show_default=True, help="Environment steps in all (the study: 1,000,000).")
 @click.option("--num-envs", type=click.IntRange(min=1), default=100, show_default=True, help="Instances simulated in lockstep (the study: 100).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the network, PPO and the spawns.")
@@ -94,22 +110,23 @@ def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, backb
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory whose PPO agents (RUN/ppo/*) are evaluated.")
 @click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True, help="Evaluation episodes per snapshot (the study: 100).")
 @click.option("--seed", type=int, default=None, help="Evaluation seed (default: the fixed vcrl evaluation seed, never a training seed).")
-@click.option("--task", "tasks", multiple=True, type=click.Choice(["reaching", "pushing"]), help="Only agents of this task (repeatable; default: all).")
+@click.option("--task", "tasks", multiple=True, type=TaskChoice(), help="Only agents of this task (repeatable; default: all).")
 @click.option("--obs", "obs", multiple=True, help="Only agents with this input (repeatable; default: all).")
 @click.option("--vision-episodes", type=click.IntRange(min=1), default=None, help="Episodes per snapshot of image-based agents (default: --episodes); each of their steps renders and runs the backbone.")
 @click.option("--vision-final-only", is_flag=True, help="Score only the final snapshot of image-based agents.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, quiet) -> None:
     """Score every snapshot of every agent: mean distance, success, return; random agent as the floor."""
-    from vcrl.evaluate import EVAL_SEED, evaluate_run, final_table
+    from vcrl.evaluate import EVAL_SEED, EvalConfig, evaluate_run, final_table
 
-    report = evaluate_run(run_dir, episodes, EVAL_SEED if seed is None else seed, progress=not quiet,
-                          tasks=list(tasks) or None, obs=list(obs) or None, vision_episodes=vision_episodes,
-                          vision_final_only=vision_final_only)
+    config = EvalConfig(episodes=episodes, seed=EVAL_SEED if seed is None else seed, tasks=list(tasks), obs=list(obs),
+                        vision_episodes=vision_episodes, vision_final_only=vision_final_only)
+    report = evaluate_run(run_dir, config, progress=not quiet)
     click.echo(final_table(report))
-    out = run_dir / "eval" / "ppo"
-    click.echo(f"written: {out}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
-    click.echo(f"         {run_dir / 'eval'}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
+    from vcrl.checkpoints import eval_dir, ppo_eval_dir
+
+    click.echo(f"written: {ppo_eval_dir(run_dir)}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
+    click.echo(f"         {eval_dir(run_dir)}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
                "(baselines beside hypernetwork agents, mean ± std over seeds)")
 
 
@@ -132,7 +149,7 @@ STRATEGY_HELP = ("With --devices N > 1: ddp (auto) starts the other processes by
 @main.command()
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory with PPO agents and their evaluation (RUN/eval/ppo); the fit goes to RUN/hyperfit/OBS-seedS.")
 @click.option("--obs", default="numeric", show_default=True, help="Input type whose agents are fitted (numeric, features, srl or csrl); the best agent per task is the target.")
-@click.option("--tasks", default="reaching,pushing", show_default=True, help="Task sequence, comma-separated, fitted in this order.")
+@click.option("--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, fitted in this order.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the hypernetwork's initialisation and task embeddings (the study: 5 seeds).")
 @click.option("--no-regulariser", is_flag=True, help="Fit each task without protecting the earlier ones (the drift comparison); goes to RUN/hyperfit/OBS-noreg-seedS.")
 @click.option("--epochs", type=click.IntRange(min=1), default=20, show_default=True, help="Epochs per task; the learning rate drops x0.25 every 5 epochs (thesis Table 4.6).")
@@ -173,7 +190,7 @@ def hyperfit(run_dir, obs, tasks, seed, no_regulariser, epochs, steps_per_epoch,
 
 
 @main.command()
-@click.option("--task", type=click.Choice(["reaching", "pushing"]), required=True, help="Task to record.")
+@click.option("--task", type=TaskChoice(), required=True, help="Task to record.")
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory; the dataset goes to RUN/data/TASK.")
 @click.option("--policy", default="random", show_default=True, help="'random' (uniform actions) or the path of a numeric PPO snapshot (.zip) of this task, which samples its actions.")
 @click.option("--points", type=click.IntRange(min=1), default=250_000, show_default=True, help="Points to record, rounded up to whole batch-episodes of num-envs x 249 points (the study: ~250,000).")
@@ -204,7 +221,7 @@ def record(task, run_dir, policy, points, num_envs, val_fraction, seed, backbone
 
 
 @main.command()
-@click.option("--task", type=click.Choice(["reaching", "pushing"]), required=True, help="Task whose dataset gets new features.")
+@click.option("--task", type=TaskChoice(), required=True, help="Task whose dataset gets new features.")
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory holding RUN/data/TASK.")
 @click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), required=True, help="Backbone of the new feature set.")
 @click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone.")
@@ -223,8 +240,8 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
 
 @main.command()
 @click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory with the recorded datasets (RUN/data/TASK); results go to RUN/encode.")
-@click.option("--mode", type=click.Choice(["oracle", "forgetting", "csrl", "all"]), default="all", show_default=True, help="Which SRL learner(s) to train.")
-@click.option("--tasks", default="reaching,pushing", show_default=True, help="Task sequence, comma-separated, learnt in this order.")
+@click.option("--mode", type=click.Choice(LEARNERS + ("all",)), default="all", show_default=True, help="Which SRL learner(s) to train.")
+@click.option("--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, learnt in this order.")
 @click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5).")
 @click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50).")
 @click.option("--probe-steps", type=click.IntRange(min=1), default=1, show_default=True, help="Updates of the ground-truth probe per training batch, on the batch's detached latents: more for short runs, whose few batches leave the probe unfit (the encoders train the same either way).")
@@ -241,7 +258,7 @@ def encode(run_dir, mode, tasks, seeds, epochs, probe_steps, backbone, force, re
     from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.parallel import is_rank_zero
 
-    config = EncodeConfig(modes=["oracle", "forgetting", "csrl"] if mode == "all" else [mode],
+    config = EncodeConfig(modes=list(LEARNERS) if mode == "all" else [mode],
                           tasks=[t.strip() for t in tasks.split(",") if t.strip()], seeds=seeds, epochs=epochs,
                           backbone=backbone, devices=devices, strategy=strategy, accelerator=accelerator,
                           probe_steps=probe_steps)
@@ -256,18 +273,20 @@ def encode(run_dir, mode, tasks, seeds, epochs, probe_steps, backbone, force, re
 @click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default=None, help=f"Where the run's recording goes (default: save:RUN/run.rrd): {SINK_HELP}.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks and the backbone.")
 @click.option("--force", is_flag=True, help="Delete a run directory made with another scale, other numbers or another vcrl version, and start over.")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
-def run_command(scale, run_dir, rerun_sink, device, force, quiet) -> None:
+@click.option("--quiet", is_flag=True, help="No progress bars: only each stage's start, end and summary.")
+@click.option("--verbose", is_flag=True, help="Also Lightning's banners and the per-epoch bars of the SRL and hypernetwork fits.")
+def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose) -> None:
     """Run the whole study: ppo (numeric) -> record -> encode -> ppo (vision) -> hyperfit -> eval -> report.
 
     Finished stages are skipped, so an interrupted run continues where it stopped.
     """
+    from vcrl.checkpoints import RECORDING, REPORT_HTML, REPORT_MD
     from vcrl.pipeline import run_pipeline
 
-    run_pipeline(run_dir, scale, device, rerun_sink, force=force, progress=not quiet, echo=click.echo)
-    click.echo(f"report:    {run_dir / 'report.md'}  and  {run_dir / 'report.html'}")
-    if (run_dir / "run.rrd").is_file():
-        click.echo(f"recording: {run_dir / 'run.rrd'}  (open it with: rerun {run_dir / 'run.rrd'})")
+    run_pipeline(run_dir, scale, device, rerun_sink, force=force, progress=not quiet, echo=click.echo, verbose=verbose)
+    click.echo(f"report:    {run_dir / REPORT_MD}  and  {run_dir / REPORT_HTML}")
+    if (run_dir / RECORDING).is_file():
+        click.echo(f"recording: {run_dir / RECORDING}  (open it with: rerun {run_dir / RECORDING})")
 
 
 @main.command()
@@ -286,11 +305,12 @@ def sweep(config_path, executor, address, cpus, directory, device, force) -> Non
     is never run again, so running the same command after an interruption continues the sweep.
     `vcrl eval --run DIR` and `vcrl report DIR` read its directory as a whole.
     """
+    from vcrl.checkpoints import REPORT_HTML, REPORT_MD
     from vcrl.sweep import load_sweep, run_sweep
 
     spec = load_sweep(config_path, directory)
     run_sweep(spec, executor, address, cpus, device, force=force, echo=click.echo)
-    click.echo(f"report: {spec.directory / 'report.md'}  and  {spec.directory / 'report.html'}")
+    click.echo(f"report: {spec.directory / REPORT_MD}  and  {spec.directory / REPORT_HTML}")
 
 
 @main.command()

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import MANIFEST, RunError, atomic_path
+from vcrl.checkpoints import MANIFEST, RunError, atomic_path, data_dir
 
 SCHEMA_VERSION = 1
 SCHEMA = {  # per shard: name -> (shape with E = instances, T = 250 steps, dtype, meaning)
@@ -58,10 +58,6 @@ def has_current_pairing(manifest: dict) -> bool:
 
 class DatasetError(RunError):
     """A dataset that is missing, truncated or of another kind than asked."""
-
-
-def data_dir(run: str | os.PathLike, task: str) -> Path:
-    return Path(run) / "data" / task
 
 
 def shard_path(directory: Path, index: int) -> Path:

@@ -20,9 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, load_module, package_versions, save_weights, write_csv, write_json
+from vcrl.checkpoints import PROBE_ERRORS, RunError, encode_dir, encoder_checkpoint_path, package_versions, save_weights, write_csv, write_json
 from vcrl.dataset import Dataset, DatasetError
-from vcrl.models.learners import MODES, SRLLearner
+from vcrl.envs.task import STUDY_TASKS, check_tasks
+from vcrl.models.learners import SRLLearner, check_loss_version, checkpoint_header, load_learner
+from vcrl.names import LEARNERS
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
 from vcrl.models.srl import LOSS_VERSION
@@ -41,8 +43,8 @@ VAL_SAMPLE_SEED = 0  # ... drawn with this seed over all of them: the same point
 class EncodeConfig:
     """Everything that decides ``vcrl encode``'s learners and where they train; stored in its manifest."""
 
-    modes: list[str] = field(default_factory=lambda: list(MODES))
-    tasks: list[str] = field(default_factory=lambda: ["reaching", "pushing"])
+    modes: list[str] = field(default_factory=lambda: list(LEARNERS))
+    tasks: list[str] = field(default_factory=lambda: list(STUDY_TASKS))
     seeds: int | list[int] = 1  # a count (seeds 0 .. seeds-1) or the seeds themselves
     epochs: int = EPOCHS  # per task
     backbone: str | None = None  # the datasets' feature set; None: the one they were recorded with
@@ -58,11 +60,12 @@ class EncodeConfig:
     def validate(self) -> None:
         """RunError, in one line naming the option, for a value no learner can be trained with."""
         for mode in self.modes:
-            if mode not in MODES:
-                raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(MODES)} or all")
+            if mode not in LEARNERS:
+                raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(LEARNERS)} or all")
         if not self.modes:
-            raise RunError(f"--mode must name at least one learner ({', '.join(MODES)} or all)")
-        if len(set(self.tasks)) != len(self.tasks) or not self.tasks:
+            raise RunError(f"--mode must name at least one learner ({', '.join(LEARNERS)} or all)")
+        check_tasks(self.tasks)
+        if len(set(self.tasks)) != len(self.tasks):
             raise RunError(f"--tasks must name each task once, got {self.tasks}")
         if isinstance(self.seeds, bool) or (isinstance(self.seeds, int) and self.seeds < 1):
             raise RunError(f"--seeds must be a positive number of seeds, got {self.seeds!r}")
@@ -253,8 +256,18 @@ def _probe_callback(datas, rows, label, seed, every, rec=None, offset=0):
     return ProbeCurve()
 
 
-def checkpoint_path(run: str | Path, mode: str, seed: int, k: int, task: str) -> Path:
-    return Path(run) / "encode" / f"{mode}-seed{seed}" / f"task-{k}-{task}.ckpt"
+ACCELERATOR_OF_DEVICE = {"cpu": "cpu", "cuda": "gpu", "auto": "auto"}  # torch device -> Lightning accelerator
+
+
+def config_for_scale(scale, device: str = "cpu", modes: list[str] | None = None,
+                     seeds: int | list[int] | None = None) -> EncodeConfig:
+    """The ``EncodeConfig`` of a ``pipeline.Scale``'s SRL learners (every learner and encoder seed unless ``modes``
+    or ``seeds`` say otherwise), trained on ``device`` (cpu or cuda: one CPU process or one GPU)."""
+    if device not in ACCELERATOR_OF_DEVICE:
+        raise RunError(f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}")
+    return EncodeConfig(modes=list(modes or LEARNERS), tasks=list(scale.tasks),
+                        seeds=scale.encode_seeds if seeds is None else seeds, epochs=scale.encode_epochs,
+                        probe_steps=scale.probe_steps, accelerator=ACCELERATOR_OF_DEVICE[device])
 
 
 def train_encoders(run: str | Path, config: EncodeConfig, progress: bool = True, force: bool = False,
@@ -283,18 +296,18 @@ def train_encoders(run: str | Path, config: EncodeConfig, progress: bool = True,
         for mode in config.modes:
             for seed in config.seed_list:
                 for k, task in enumerate(config.tasks):
-                    shutil.rmtree(checkpoint_path(run, mode, seed, k, task).with_suffix(".partial"), ignore_errors=True)
+                    shutil.rmtree(encoder_checkpoint_path(run, mode, seed, k, task).with_suffix(".partial"), ignore_errors=True)
     if not force:  # before any training: an old checkpoint found after an hour of training would waste it
         for mode in config.modes:
             for seed in config.seed_list:
                 for k, task in enumerate(config.tasks):
-                    path = checkpoint_path(run, mode, seed, k, task)
+                    path = encoder_checkpoint_path(run, mode, seed, k, task)
                     for found in (path, path.with_suffix(".partial") / "last.ckpt"):
-                        _check_loss_version(found)
+                        check_loss_version(found)
     args = (run, config, progress, force, rerun, where, summary)
     if where.strategy == "ddp_spawn":
         spawn(where, _train_encoders, *args)
-        return Path(run) / "encode"
+        return encode_dir(run)
     return _train_encoders(*args)
 
 
@@ -320,26 +333,26 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
     if len(set(backbones.values())) > 1:
         raise RunError(f"the datasets hold features of different backbones ({backbones}): pass --backbone to pick one")
     backbone_info = datas[tasks[0]].backbone
-    out = Path(run) / "encode"
+    out = encode_dir(run)
     rows: list[dict] = []
     started = time.perf_counter()
     for mode in config.modes:
         for seed in config.seed_list:
             pl.seed_everything(seed, verbose=False)
-            _check_sequence(checkpoint_path(run, mode, seed, 0, tasks[0]).parent, tasks, force)
+            _check_sequence(encoder_checkpoint_path(run, mode, seed, 0, tasks[0]).parent, tasks, force)
             learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info,  # carries LOSS_VERSION
                                  probe_steps=config.probe_steps)
             rng = _batch_rng(seed, where)
             offset = 0  # training steps of the tasks before this one: probe rows count iterations from the sequence's start
             for k, task in enumerate(tasks):
-                path = checkpoint_path(run, mode, seed, k, task)
+                path = encoder_checkpoint_path(run, mode, seed, k, task)
                 rows_path = path.with_suffix(".probe.json")
                 partial = path.with_suffix(".partial")  # Lightning's last.ckpt while the task trains
                 if not force and path.is_file():
                     learner = load_learner(path)  # this task is done: not trained again
                     learner.start_task(k)
                     rows += json.loads(rows_path.read_text()) if rows_path.is_file() else []
-                    offset += _checkpoint_header(path)["global_step"]
+                    offset += checkpoint_header(path)["global_step"]
                     continue
                 learner.set_normalisation(k, datas[task].stats)
                 learner.start_task(k)
@@ -393,41 +406,6 @@ def _check_sequence(directory: Path, tasks: list[str], force: bool) -> None:
         shutil.rmtree(path.with_suffix(".partial"), ignore_errors=True)
 
 
-def _checkpoint_header(path: Path) -> dict:
-    """A Lightning checkpoint's hyperparameters and global step, its tensors memory-mapped, not read."""
-    try:
-        checkpoint = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
-    except RuntimeError:  # torch's legacy (non-zip) format cannot be memory-mapped: read it whole
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    return {"hyper_parameters": dict(checkpoint.get("hyper_parameters") or {}), "global_step": int(checkpoint.get("global_step", 0))}
-
-
-def _check_loss_version(path: str | Path) -> None:
-    """RunError in one line if the SRL checkpoint at ``path`` was trained by other SRL maths than this
-    vcrl's (``LOSS_VERSION``; a checkpoint without one is of version 1). A missing or unreadable file
-    passes: ``load_module`` names it."""
-    path = Path(path)
-    if not path.is_file():
-        return
-    try:
-        version = _checkpoint_header(path)["hyper_parameters"].get("loss_version", 1)
-    except Exception:  # not a checkpoint torch reads: load_module says so
-        return
-    if version != LOSS_VERSION:
-        directory = path.parent if path.parent.suffix != ".partial" else path.parent.parent
-        again = (f"vcrl encode --run {directory.parent.parent} --mode {directory.name.rsplit('-seed', 1)[0]} --force"
-                 if directory.parent.name == "encode" and "-seed" in directory.name else "vcrl encode ... --force")
-        raise RunError(f"{path} was trained with SRL loss version {version} (older priors and pairs), this vcrl computes "
-                       f"version {LOSS_VERSION}: train it again with `{again}`")
-
-
-def load_learner(path: str | Path) -> SRLLearner:
-    """An SRL learner from its checkpoint; RunError naming the file if it is not one, or if it was
-    trained with another SRL loss version than this vcrl's."""
-    _check_loss_version(path)
-    return load_module(SRLLearner, path, "SRL", "train it with `vcrl encode`")
-
-
 def load_encoder(path: str | Path):
     """``encode(features (B, D), prev_action (B, 3), task) -> (B, 128)`` numpy, from a checkpoint."""
     learner = load_learner(path)
@@ -454,7 +432,7 @@ def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str], referenc
     if not rows:
         return
     columns = list(PROBE_KEYS) + list(error_columns(np.zeros(len(ENTRY_NAMES))))  # rows read back from JSON come sorted
-    write_csv(out / "probe_errors.csv", [{c: row.get(c, "") for c in columns} for row in rows])
+    write_csv(out / PROBE_ERRORS, [{c: row.get(c, "") for c in columns} for row in rows])
     from vcrl.plots import forgetting_curves
 
     forgetting_curves(rows, tasks, out / "forgetting.png", reference)

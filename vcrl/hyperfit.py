@@ -24,9 +24,10 @@ import csv
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import lightning.pytorch as pl
 import torch
 
 from vcrl.checkpoints import (
@@ -36,6 +37,7 @@ from vcrl.checkpoints import (
     agent_dirs,
     hyperfit_dir,
     load_module,
+    ppo_eval_path,
     package_versions,
     read_manifest,
     save_weights,
@@ -44,7 +46,7 @@ from vcrl.checkpoints import (
     write_csv,
     write_json,
 )
-from vcrl.envs.vec import TASKS
+from vcrl.envs.task import STUDY_TASKS, check_tasks
 from vcrl.models.agent_hypernet import (
     EPOCHS,
     GRADIENT_CLIP,
@@ -69,7 +71,7 @@ class HyperfitConfig:
     """Everything that decides a hypernetwork fit; stored in its manifest."""
 
     obs: str = "numeric"
-    tasks: list[str] = field(default_factory=lambda: ["reaching", "pushing"])
+    tasks: list[str] = field(default_factory=lambda: list(STUDY_TASKS))
     seed: int = 0
     regulariser: bool = True
     epochs: int = EPOCHS
@@ -81,9 +83,7 @@ class HyperfitConfig:
     def validate(self) -> None:
         if not self.tasks or len(set(self.tasks)) != len(self.tasks):
             raise RunError(f"--tasks must name each task once, got {','.join(self.tasks)}")
-        unknown = [t for t in self.tasks if t not in TASKS]
-        if unknown:
-            raise RunError(f"unknown task {unknown[0]!r} in --tasks: choose from {', '.join(TASKS)}")
+        check_tasks(self.tasks)
         if self.epochs < 1 or self.steps_per_epoch < 1:
             raise RunError(f"--epochs and --steps-per-epoch must be positive, got {self.epochs} and {self.steps_per_epoch}")
         if not self.hidden or min(self.hidden) < 1 or self.embedding_dim < 1:
@@ -109,6 +109,12 @@ class Target:
     mean_distance_m: float
 
 
+def config_for_scale(scale, obs: str, seed: int, device: str = "cpu") -> HyperfitConfig:
+    """The ``HyperfitConfig`` of a ``pipeline.Scale``'s hypernetwork over ``obs`` agents, seed ``seed``."""
+    config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), seed=seed, device=device)
+    return config if scale.hyperfit_epochs is None else replace(config, epochs=scale.hyperfit_epochs)
+
+
 def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
     """Per task, the agent of input ``obs`` whose final snapshot scored the lowest mean distance."""
     run = Path(run)
@@ -118,7 +124,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
             have = sorted({f"{c['task']}/{c['obs']}" for c in configs.values()}) or ["none"]
             raise RunError(f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
                            f"train one with `vcrl ppo --task {task} --obs {obs} --run {run}`")
-    eval_path = run / "eval" / "ppo" / "ppo_eval.json"
+    eval_path = ppo_eval_path(run)
     if not eval_path.is_file():
         raise RunError(f"{run} has no evaluation ({eval_path} is missing): run `vcrl eval --run {run}` first")
     try:
@@ -210,64 +216,108 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
 
 def _fit(config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted: dict, directory: Path, progress: bool,
          where: Devices) -> Path:
-    import lightning.pytorch as pl
+    """Fit every task of ``config`` not done yet, one after the other; global rank 0 alone writes."""
+    module, rows, manifest = _start_or_resume(config, weights, wanted, directory)
+    manifest["devices"] = where.count
+    for k in range(module.tasks_done, len(config.tasks)):
+        task_rows, seconds, trainer = _fit_task(module, k, weights[k], config, where, progress, directory)
+        rows += task_rows
+        _record_task(module, k, weights, config, manifest, rows, seconds, trainer, directory)
+    manifest.update(status="finished")
+    manifest["timings"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    _write(directory, manifest)
+    return directory
 
-    param_shapes = [(name, list(t.shape)) for name, t in weights[0].items()]
+
+def _start_or_resume(config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted: dict,
+                     directory: Path) -> tuple[AgentHyperNet, list[dict], dict]:
+    """(module, loss rows, manifest): a new fit's, or those of an interrupted one at the first task it had not
+    finished (the rows and matches of later tasks dropped)."""
     ckpt = directory / CHECKPOINT
-    if ckpt.is_file():  # resume at the first task it has not finished
+    if ckpt.is_file():
         module = load_hypernetwork(ckpt)
         rows = [r for r in _read_losses(directory / LOSSES) if r["task_index"] < module.tasks_done]
         manifest = read_manifest(directory)
         manifest["match"] = [m for m in manifest.get("match", []) if m["after_task_index"] < module.tasks_done]
         manifest["tasks_done"] = module.tasks_done
-    else:
-        pl.seed_everything(config.seed, verbose=False)
-        module = AgentHyperNet(param_shapes, config.tasks, config.hidden, config.embedding_dim, regulariser=config.regulariser,
-                               seed=config.seed)
-        rows = []
-        manifest = {"stage": "hyperfit", **wanted, "status": "running", "tasks_done": 0, "match": [],
-                    "hyperparameters": {"learning_rate": LEARNING_RATE, "step_decay_epochs": STEP_EPOCHS, "step_decay_gamma": STEP_GAMMA,
-                                        "gradient_clip": GRADIENT_CLIP, "huber_delta": HUBER_DELTA, "optimizer": "Adam (fused)"},
-                    "num_parameters": sum(p.numel() for p in module.parameters()), "num_outputs": module.hnet.num_outputs,
-                    "versions": package_versions(), "timings": {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "fit_seconds": {}}}
-        if is_rank_zero():
-            directory.mkdir(parents=True, exist_ok=True)
-            write_json(directory / MANIFEST, manifest)
-    manifest["devices"] = where.count
-    for k in range(module.tasks_done, len(config.tasks)):
-        task = config.tasks[k]
-        module.start_task(k, weights[k])
-        module.loss_rows = []
-        trainer = pl.Trainer(max_epochs=config.epochs, **where.trainer_options(), gradient_clip_val=GRADIENT_CLIP,
-                             gradient_clip_algorithm="norm", logger=False, enable_checkpointing=False,
-                             enable_model_summary=False, enable_progress_bar=progress, default_root_dir=directory)
-        started = time.perf_counter()
-        fit(trainer, module, train_dataloaders=_Steps(config.steps_per_epoch))
-        seconds = time.perf_counter() - started
-        module.finish_task()
-        module.cpu()
-        rows += module.loss_rows
-        if trainer.is_global_zero:
-            for t in range(k + 1):  # how well every task fitted so far is regenerated now
-                manifest["match"].append({"after_task_index": k, "after_task": task, "task": config.tasks[t],
-                                          **weight_match(module.generate(t), weights[t])})
-            manifest["timings"]["fit_seconds"][task] = seconds
-            manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
-            # losses and match rows go first: a resume keeps those of the tasks the checkpoint has done, drops the rest
-            write_csv(directory / LOSSES, rows)
-            write_json(directory / MANIFEST, manifest)
-        save_weights(trainer, ckpt)
-        manifest["tasks_done"] = k + 1
-        if trainer.is_global_zero:
-            write_json(directory / MANIFEST, manifest)
-        # the module still references this Trainer: free Adam's moments (2x the hypernetwork, 760 MB at the
-        # features size) before the next task allocates its own (measured peak 3.0 -> 2.3 GB)
-        trainer.strategy.optimizers, trainer.strategy.lr_scheduler_configs = [], []
-    manifest.update(status="finished")
-    manifest["timings"]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        return module, rows, manifest
+    pl.seed_everything(config.seed, verbose=False)
+    param_shapes = [(name, list(t.shape)) for name, t in weights[0].items()]
+    module = AgentHyperNet(param_shapes, config.tasks, config.hidden, config.embedding_dim, regulariser=config.regulariser,
+                           seed=config.seed)
+    manifest = {"stage": "hyperfit", **wanted, "status": "running", "tasks_done": 0, "match": [],
+                "hyperparameters": {"learning_rate": LEARNING_RATE, "step_decay_epochs": STEP_EPOCHS, "step_decay_gamma": STEP_GAMMA,
+                                    "gradient_clip": GRADIENT_CLIP, "huber_delta": HUBER_DELTA, "optimizer": "Adam (fused)"},
+                "num_parameters": sum(p.numel() for p in module.parameters()), "num_outputs": module.hnet.num_outputs,
+                "versions": package_versions(), "timings": {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "fit_seconds": {}}}
     if is_rank_zero():
-        write_json(directory / MANIFEST, manifest)
-    return directory
+        directory.mkdir(parents=True, exist_ok=True)
+    _write(directory, manifest)
+    return module, [], manifest
+
+
+class LossRows(pl.Callback):
+    """Keeps one row per step: the task, epoch, step, learning rate and every loss term
+    ``AgentHyperNet.training_step`` returns (task loss, regulariser, their sum)."""
+
+    def __init__(self):
+        self.rows: list[dict] = []
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        # the step and learning rate this batch trains with (at its end the epoch's last batch has already
+        # stepped the step-decay schedule, and global_step counts the step)
+        self.step, self.lr = trainer.global_step, trainer.optimizers[0].param_groups[0]["lr"]
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+        self.rows.append({"task": module.tasks[module.current], "task_index": module.current,
+                          "epoch": trainer.current_epoch, "step": self.step, "lr": self.lr,
+                          **{name: float(outputs[name].detach()) for name in ("task_loss", "regulariser", "loss")}})
+
+
+def _fit_task(module: AgentHyperNet, k: int, target: dict[str, torch.Tensor], config: HyperfitConfig, where: Devices,
+              progress: bool, directory: Path):
+    """Fit task ``k`` toward its agent's weights ``target``; returns (its loss rows, seconds, the Trainer)."""
+    module.start_task(k, target)
+    losses = LossRows()
+    trainer = pl.Trainer(max_epochs=config.epochs, **where.trainer_options(), gradient_clip_val=GRADIENT_CLIP,
+                         gradient_clip_algorithm="norm", logger=False, enable_checkpointing=False,
+                         enable_model_summary=False, enable_progress_bar=progress, default_root_dir=directory,
+                         callbacks=[losses])
+    started = time.perf_counter()
+    fit(trainer, module, train_dataloaders=_Steps(config.steps_per_epoch))
+    seconds = time.perf_counter() - started
+    module.finish_task()
+    module.cpu()
+    return losses.rows, seconds, trainer
+
+
+def _record_task(module: AgentHyperNet, k: int, weights: list[dict[str, torch.Tensor]], config: HyperfitConfig,
+                 manifest: dict, rows: list[dict], seconds: float, trainer, directory: Path) -> None:
+    """After task ``k``: how well every task so far is regenerated, the losses, the checkpoint, the manifest."""
+    task = config.tasks[k]
+    if trainer.is_global_zero:
+        for t in range(k + 1):  # how well every task fitted so far is regenerated now
+            manifest["match"].append({"after_task_index": k, "after_task": task, "task": config.tasks[t],
+                                      **weight_match(module.generate(t), weights[t])})
+        manifest["timings"]["fit_seconds"][task] = seconds
+        manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
+    # losses and match rows go first: a resume keeps those of the tasks the checkpoint has done, drops the rest
+    _write(directory, manifest, rows)
+    save_weights(trainer, directory / CHECKPOINT)  # every rank takes part; rank 0 writes
+    manifest["tasks_done"] = k + 1
+    _write(directory, manifest)
+    # the module still references this Trainer: free Adam's moments (2x the hypernetwork, 760 MB at the
+    # features size) before the next task allocates its own (measured peak 3.0 -> 2.3 GB)
+    trainer.strategy.optimizers, trainer.strategy.lr_scheduler_configs = [], []
+
+
+def _write(directory: Path, manifest: dict, rows: list[dict] | None = None) -> None:
+    """The manifest (and the loss rows), on global rank 0 alone."""
+    if not is_rank_zero():
+        return
+    if rows is not None:
+        write_csv(directory / LOSSES, rows)
+    write_json(directory / MANIFEST, manifest)
 
 
 def fit_summary(directory: str | Path) -> str:

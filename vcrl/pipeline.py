@@ -20,14 +20,24 @@ of a scale is in ``SCALES`` below and printed into the report.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
-from vcrl.checkpoints import RunError, claim_directory, jsonable, package_versions, read_manifest_if_any, write_json
+from vcrl.checkpoints import (
+    PIPELINE_MANIFEST,
+    RECORDING,
+    STAGES,
+    RunError,
+    claim_directory,
+    jsonable,
+    package_versions,
+    read_manifest_if_any,
+    write_json,
+)
+from vcrl.envs.task import STUDY_TASKS
 from vcrl.rerun_io import RerunSink
 
-PIPELINE_MANIFEST = "pipeline.json"
-STAGES = ("ppo-numeric", "record", "encode", "ppo-vision", "hyperfit", "eval", "rerun", "report")
 
 
 @dataclass(frozen=True)
@@ -36,7 +46,7 @@ class Scale:
 
     name: str
     description: str
-    tasks: tuple[str, ...] = ("reaching", "pushing")
+    tasks: tuple[str, ...] = STUDY_TASKS
     seeds: int = 5  # PPO seeds per task for numeric agents
     vision_seeds: int = 5  # PPO seeds per task for each image-based input
     numeric_steps: int = 1_000_000
@@ -106,42 +116,17 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
 
 
 # --- the stages ---------------------------------------------------------------------------
-def agent_config(scale: Scale, task: str, obs: str, seed: int, device: str = "cpu"):
-    """The ``PPOConfig`` of ``scale``'s agent for ``task``, ``obs`` and ``seed``."""
-    from vcrl.ppo import PPOConfig
-
-    vision = obs != "numeric"
-    return PPOConfig(task=task, obs=obs, steps=scale.vision_steps if vision else scale.numeric_steps,
-                     num_envs=scale.vision_envs if vision else scale.numeric_envs, seed=seed,
-                     snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
-                     device=device, encoder_seed=seed % scale.encode_seeds)
-
-
-ACCELERATOR_OF_DEVICE = {"cpu": "cpu", "cuda": "gpu", "auto": "auto"}  # torch device -> Lightning accelerator
-
-
-def encode_config(scale: Scale, device: str = "cpu", modes: list[str] | None = None, seeds: int | list[int] | None = None):
-    """The ``EncodeConfig`` of ``scale``'s SRL learners (every learner and encoder seed unless ``modes``
-    or ``seeds`` say otherwise), trained on ``device`` (cpu or cuda: one CPU process or one GPU)."""
-    from vcrl.encode import MODES, EncodeConfig
-
-    if device not in ACCELERATOR_OF_DEVICE:
-        raise RunError(f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}")
-    return EncodeConfig(modes=list(modes or MODES), tasks=list(scale.tasks),
-                        seeds=scale.encode_seeds if seeds is None else seeds, epochs=scale.encode_epochs,
-                        probe_steps=scale.probe_steps,
-                        accelerator=ACCELERATOR_OF_DEVICE[device])
-
-
+# Each stage module derives its own config from a scale (``config_for_scale``): vcrl run's stages here and
+# vcrl sweep's jobs (sweep._run_kind) both go through these functions, so the two cannot drift.
 def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device: str, progress: bool) -> dict:
     """One PPO agent of ``scale``, trained, resumed from its last snapshot, or skipped when finished.
 
     Returns what was done: ``{"resumed_from": steps or None, "skipped": bool}``.
     """
     from vcrl.checkpoints import agent_dir, snapshots
-    from vcrl.ppo import train_ppo
+    from vcrl.ppo import config_for_scale, train_ppo
 
-    config = agent_config(scale, task, obs, seed, device)
+    config = config_for_scale(scale, task, obs, seed, device)
     directory = agent_dir(run, task, obs, seed)
     manifest = read_manifest_if_any(directory)
     if manifest is not None and manifest["status"] == "finished" and config.same_run_as(manifest["config"]):
@@ -159,78 +144,101 @@ def _ppo_agents(run: Path, scale: Scale, obs_list, device, progress, seeds: int)
                 train_agent(run, scale, task, obs, seed, device, progress)
 
 
-def stage_ppo_numeric(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    _ppo_agents(run, scale, ["numeric"], device, progress, scale.seeds)
+@dataclass(frozen=True)
+class StageContext:
+    """How ``vcrl run`` runs its stages: the torch device, progress bars (one per agent, dataset or
+    evaluation), ``verbose`` (also Lightning's banners and the per-epoch bars of the SRL and hypernetwork
+    fits), the run's Rerun sink and where stage summaries are printed."""
+
+    device: str = "cpu"
+    progress: bool = False
+    verbose: bool = False
+    rerun: RerunSink | None = None
+    echo: Callable[[str], None] = print
+
+    @property
+    def fit_progress(self) -> bool:
+        return self.progress and self.verbose
+
+
+def stage_ppo_numeric(run: Path, scale: Scale, ctx: StageContext) -> None:
+    _ppo_agents(run, scale, ["numeric"], ctx.device, ctx.progress, scale.seeds)
 
 
 def record_task(run: Path, scale: Scale, task: str, device: str, progress: bool) -> None:
     """The SRL dataset of ``task``, sampled from its numeric agent of seed 0 (resumed if interrupted)."""
-    from vcrl.checkpoints import agent_dir, snapshots
-    from vcrl.dataset import data_dir
-    from vcrl.record import RecordConfig, record
+    from vcrl.checkpoints import agent_dir, data_dir, snapshots
+    from vcrl.record import config_for_scale, record
 
     policy = snapshots(agent_dir(run, task, "numeric", 0))[-1][1]
-    config = RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs,
-                          device=device)  # already resolved to cpu or cuda
+    config = config_for_scale(scale, task, policy, device)
     manifest = read_manifest_if_any(data_dir(run, task))
     if manifest is not None and manifest["status"] == "finished":
         return
     record(run, config, resume=manifest is not None, progress=progress)
 
 
-def stage_record(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+def stage_record(run: Path, scale: Scale, ctx: StageContext) -> None:
     for task in scale.tasks:
-        record_task(run, scale, task, device, progress)
+        record_task(run, scale, task, ctx.device, ctx.progress)
 
 
-def stage_encode(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    from vcrl.encode import train_encoders
+def stage_encode(run: Path, scale: Scale, ctx: StageContext) -> None:
+    from vcrl.encode import config_for_scale, train_encoders
 
-    train_encoders(run, encode_config(scale, device), progress=progress)
+    from vcrl.report import forgetting_summary
 
-
-def stage_ppo_vision(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    _ppo_agents(run, scale, scale.vision_obs, device, progress, scale.vision_seeds)
-
-
-def evaluate_scale(run: Path, scale: Scale, progress: bool) -> None:
-    """Score every agent and regenerated agent of ``run`` with ``scale``'s episode counts."""
-    from vcrl.evaluate import evaluate_run
-
-    evaluate_run(run, scale.eval_episodes, progress=progress, vision_episodes=scale.vision_eval_episodes,
-                 vision_final_only=scale.vision_eval_final_only)
+    train_encoders(run, config_for_scale(scale, ctx.device), progress=ctx.fit_progress)
+    for row in forgetting_summary(run):
+        ctx.echo(f"  {row['learner']}: {row['task']}'s probe error {row['after_own']:.3f} at the end of its phase, "
+                 f"{row['after_sequence']:.3f} after {row['last_task']}")
 
 
-def fit_and_regenerate(run: Path, scale: Scale, obs: str, seed: int, device: str, progress: bool) -> None:
+def stage_ppo_vision(run: Path, scale: Scale, ctx: StageContext) -> None:
+    _ppo_agents(run, scale, scale.vision_obs, ctx.device, ctx.progress, scale.vision_seeds)
+
+
+def evaluate_scale(run: Path, scale: Scale, progress: bool) -> dict:
+    """Score every agent and regenerated agent of ``run`` with ``scale``'s episode counts; returns the report."""
+    from vcrl.evaluate import config_for_scale, evaluate_run
+
+    return evaluate_run(run, config_for_scale(scale), progress=progress)
+
+
+def fit_and_regenerate(run: Path, scale: Scale, obs: str, seed: int, device: str, progress: bool) -> Path:
     """The agent hypernetwork of ``obs`` and ``seed`` over ``scale``'s tasks (after an evaluation), and its
-    regenerated agents (RUN/hyperfit/OBS-seedS/agents/TASK)."""
-    from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork, regenerate
+    regenerated agents (RUN/hyperfit/OBS-seedS/agents/TASK); returns the fit's directory."""
+    from vcrl.hyperfit import config_for_scale, fit_hypernetwork, regenerate
 
-    config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), seed=seed, device=device)
-    if scale.hyperfit_epochs is not None:
-        config = replace(config, epochs=scale.hyperfit_epochs)
-    fit_hypernetwork(run, config, progress=progress)  # continues a fit interrupted between tasks
+    config = config_for_scale(scale, obs, seed, device)
+    directory = fit_hypernetwork(run, config, progress=progress)  # continues a fit interrupted between tasks
     regenerate(run, obs, seed)
+    return directory
 
 
-def stage_hyperfit(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    evaluate_scale(run, scale, progress)  # hyperfit picks the best agent per task by its evaluation
+def stage_hyperfit(run: Path, scale: Scale, ctx: StageContext) -> None:
+    from vcrl.hyperfit import fit_summary
+
+    evaluate_scale(run, scale, ctx.progress)  # hyperfit picks the best agent per task by its evaluation
     for obs in scale.hyperfit_obs:
         for seed in range(scale.hyperfit_seeds):  # the same target agents, another hypernetwork initialisation
-            fit_and_regenerate(run, scale, obs, seed, device, progress)
+            directory = fit_and_regenerate(run, scale, obs, seed, ctx.device, ctx.fit_progress)
+            ctx.echo("\n".join(f"  {directory.name}: {line}" for line in fit_summary(directory).splitlines()))
 
 
-def stage_eval(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
-    evaluate_scale(run, scale, progress)
+def stage_eval(run: Path, scale: Scale, ctx: StageContext) -> None:
+    from vcrl.evaluate import final_table
+
+    ctx.echo(final_table(evaluate_scale(run, scale, ctx.progress)))
 
 
-def stage_rerun(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+def stage_rerun(run: Path, scale: Scale, ctx: StageContext) -> None:
     from vcrl.run_recording import write_run_recording
 
-    write_run_recording(run, rerun)
+    write_run_recording(run, ctx.rerun)
 
 
-def stage_report(run: Path, scale: Scale, device: str, progress: bool, rerun: RerunSink) -> None:
+def stage_report(run: Path, scale: Scale, ctx: StageContext) -> None:
     from vcrl.report import build_report
 
     build_report(run)
@@ -241,13 +249,22 @@ STAGE_FUNCTIONS = {"ppo-numeric": stage_ppo_numeric, "record": stage_record, "en
                    "rerun": stage_rerun, "report": stage_report}
 
 
+def quiet_lightning() -> None:
+    """Lightning's INFO lines (the GPU/TPU banners, its tips) stay out of the terminal; warnings still show."""
+    import logging
+
+    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
 def default_recording(run: Path) -> RerunSink:
-    return RerunSink("save", str(Path(run) / "run.rrd"))
+    return RerunSink("save", str(Path(run) / RECORDING))
 
 
 def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: RerunSink | None = None,
-                 force: bool = False, progress: bool = True, echo=print) -> dict:
-    """Run (or continue) every stage of ``scale_name`` in ``run``; returns the pipeline manifest."""
+                 force: bool = False, progress: bool = True, echo=print, verbose: bool = False) -> dict:
+    """Run (or continue) every stage of ``scale_name`` in ``run``; returns the pipeline manifest. ``progress``:
+    a bar per agent, dataset and evaluation; ``verbose``: also Lightning's banners and per-epoch bars."""
     import vcrl
     from vcrl.ppo import resolve_device
 
@@ -268,7 +285,9 @@ def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: 
         cost = estimated_cost(scale, device == "cuda")
         echo(f"paper scale: estimated {sum(cost.values()):.1f} h on this machine ({device}); "
              + ", ".join(f"{k} {v:.1f} h" for k, v in cost.items()))
-    sink = rerun if rerun is not None else default_recording(run)
+    if not verbose:
+        quiet_lightning()
+    ctx = StageContext(device, progress, verbose, rerun if rerun is not None else default_recording(run), echo)
     for name in STAGES:
         done = manifest["stages"].get(name, {})
         if done.get("status") == "finished":
@@ -280,7 +299,7 @@ def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: 
         manifest["stages"][name] = {"status": "running", "seconds": previous}
         write_json(path, manifest)
         try:
-            STAGE_FUNCTIONS[name](run, scale, device, progress, sink)
+            STAGE_FUNCTIONS[name](run, scale, ctx)
         except BaseException as err:
             status = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
             manifest["stages"][name] = {"status": status, "seconds": previous + time.perf_counter() - started}

@@ -35,7 +35,9 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = sorted({key.split("|")[0] for key in report["curves"]}, key=lambda t: t != "reaching")
+    from vcrl.envs.task import task_order
+
+    tasks = sorted({key.split("|")[0] for key in report["curves"]}, key=task_order)
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for key, curve in sorted(report["curves"].items()):
@@ -74,12 +76,12 @@ def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLik
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from vcrl.names import LEARNERS
     from vcrl.state_layout import FIGURE_GROUPS, group_column
 
     fig, axes = plt.subplots(len(tasks), len(FIGURE_GROUPS), figsize=(3.3 * len(FIGURE_GROUPS), 2.9 * len(tasks)),
                              squeeze=False, sharex=True)  # every row over the whole sequence
-    order = ("oracle", "forgetting", "csrl")  # vcrl.models.learners.MODES
-    learners = sorted({r["learner"] for r in rows}, key=lambda name: (order.index(name) if name in order else len(order), name))
+    learners = sorted({r["learner"] for r in rows}, key=lambda name: (LEARNERS.index(name) if name in LEARNERS else 99, name))
     starts = sorted({int(r["iteration"]) - int(r["phase_step"]) for r in rows if r["training_task"] != tasks[0]})
     for i, eval_task in enumerate(tasks):
         for j, (group, (_, unit, title)) in enumerate(FIGURE_GROUPS.items()):

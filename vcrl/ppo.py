@@ -6,6 +6,7 @@ instance (n_steps = episode length), so snapshots and resumes fall on episode bo
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import shutil
@@ -28,7 +29,9 @@ from vcrl.checkpoints import (
     write_json,
 )
 from vcrl.envs.robot import EPISODE_STEPS
-from vcrl.envs.vec import ACTION_DIM, TASKS, make_vec_env
+from vcrl.envs.task import check_tasks
+from vcrl.envs.vec import ACTION_DIM, make_vec_env
+from vcrl.names import INPUTS
 
 # --- thesis Table 4.5 ------------------------------------------------------------------
 LEARNING_RATE = 1e-3
@@ -40,7 +43,6 @@ N_EPOCHS = 10
 NUM_ENVS = 100
 TOTAL_STEPS = 1_000_000
 SNAPSHOT_EVERY = 100_000  # 11 snapshots with the initial one
-OBS_INPUTS = ("numeric", "features", "srl", "csrl")  # thesis 5.1; image-based ones via envs/vision.py
 STUDY_HYPERPARAMETERS = {"learning_rate": LEARNING_RATE, "lr_decay_factor": LR_DECAY_FACTOR, "max_grad_norm": MAX_GRAD_NORM,
                          "n_steps": N_STEPS, "batch_size": BATCH_SIZE, "n_epochs": N_EPOCHS}
 
@@ -75,18 +77,17 @@ class PPOConfig:
 
     @property
     def rollout_steps(self) -> int:
-        return self.num_envs * N_STEPS
+        return self.num_envs * self.hyperparameters["n_steps"]
 
     def validate(self) -> None:
-        if self.task not in TASKS:
-            raise RunError(f"unknown task {self.task!r}: choose one of {', '.join(TASKS)}")
-        if self.obs not in OBS_INPUTS:
-            raise RunError(f"--obs {self.obs!r} is not available yet: choose one of {', '.join(OBS_INPUTS)}")
+        check_tasks([self.task], "--task")
+        if self.obs not in INPUTS:
+            raise RunError(f"--obs {self.obs!r} is not available yet: choose one of {', '.join(INPUTS)}")
         if self.num_envs < 1:
             raise RunError(f"--num-envs must be positive, got {self.num_envs}")
         if self.steps < self.rollout_steps:
             raise RunError(
-                f"--steps {self.steps} is smaller than one rollout ({self.num_envs} instances x {N_STEPS} steps "
+                f"--steps {self.steps} is smaller than one rollout ({self.num_envs} instances x {self.hyperparameters['n_steps']} steps "
                 f"= {self.rollout_steps}); ask for at least that many"
             )
         if self.snapshot_every < 1 or self.snapshot_every % self.rollout_steps:
@@ -102,23 +103,13 @@ class PPOConfig:
         return all(mine[key] == other.get(key) for key in keys)
 
 
-def agent_source(run: str | Path, config: dict, device: str = "cpu"):
-    """The ``ObservationSource`` of an agent with manifest ``config`` (None for numeric)."""
-    from vcrl.envs.vision import ENCODER_MODES, ObservationSource, encoder_checkpoint
-
-    if config["obs"] == "numeric":
-        return None
-    encoder = encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_MODES else None
-    return ObservationSource(config["obs"], config["task"], config.get("backbone"), config.get("backbone_weights"),
-                             str(encoder) if encoder else None, device, config.get("backbone_runtime", "auto"))
-
-
-def agent_observer(run: str | Path, config: dict, device: str = "cpu"):
-    """The ``VisionObserver`` an agent with manifest ``config`` acts through (None for numeric)."""
-    from vcrl.envs.vision import make_observer
-
-    source = agent_source(run, config, device)
-    return None if source is None else make_observer(source)
+def config_for_scale(scale, task: str, obs: str, seed: int, device: str = "cpu") -> PPOConfig:
+    """The ``PPOConfig`` of a ``pipeline.Scale``'s agent for ``task``, ``obs`` and ``seed``."""
+    vision = obs != "numeric"
+    return PPOConfig(task=task, obs=obs, steps=scale.vision_steps if vision else scale.numeric_steps,
+                     num_envs=scale.vision_envs if vision else scale.numeric_envs, seed=seed,
+                     snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
+                     device=device, encoder_seed=seed % scale.encode_seeds)
 
 
 def env_workers(config: PPOConfig, device: str) -> int:
@@ -138,7 +129,7 @@ def training_env(run: str | Path, config: PPOConfig, device: str):
     """The agent's SB3 environment: one process, or its instances split over workers."""
     from vcrl.envs.sharded import ShardedVecEnv
     from vcrl.envs.vec import observation_space
-    from vcrl.envs.vision import make_observer
+    from vcrl.observers import agent_source, make_observer
 
     source = agent_source(run, asdict(config), device)
     observer = None if source is None else make_observer(source)  # a bad encoder fails here, in the parent
@@ -148,7 +139,8 @@ def training_env(run: str | Path, config: PPOConfig, device: str):
     space = observation_space(config.obs, observer)
     del observer  # each worker builds its own
     threads = max(1, torch.get_num_threads() // workers)
-    return ShardedVecEnv(config.task, config.num_envs, config.obs, config.seed, source, space, workers, threads)
+    factory = None if source is None else functools.partial(make_observer, source)
+    return ShardedVecEnv(config.task, config.num_envs, config.obs, config.seed, factory, space, workers, threads)
 
 
 def resolve_device(device: str) -> str:

@@ -24,21 +24,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import MANIFEST, RunError, package_versions, write_json
+from vcrl.checkpoints import MANIFEST, RunError, data_dir, package_versions, write_json
 from vcrl.dataset import (
     PAIRING,
     SCHEMA,
     SCHEMA_VERSION,
     Dataset,
     DatasetError,
-    data_dir,
     has_current_pairing,
     shard_path,
     write_features,
     write_shard,
 )
 from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
-from vcrl.envs.vec import ACTION_DIM, TASKS, IiwaBatch
+from vcrl.envs.task import check_tasks
+from vcrl.envs.vec import ACTION_DIM, IiwaBatch
 from vcrl.rerun_io import RerunSink, open_recording
 
 VAL_FRACTION = 0.2  # thesis: ~200k training and ~50k validation points per task
@@ -86,8 +86,7 @@ class RecordConfig:
         return math.ceil(self.points / self.points_per_shard)
 
     def validate(self) -> None:
-        if self.task not in TASKS:
-            raise RunError(f"unknown task {self.task!r}: choose one of {', '.join(TASKS)}")
+        check_tasks([self.task], "--task")
         if self.num_envs < 2:
             raise RunError(f"--num-envs must be at least 2 (half act, half apply their actions), got {self.num_envs}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -118,6 +117,12 @@ def _policy(config: RecordConfig):
         if trained_on != config.task:
             raise RunError(f"{config.policy} was trained on {trained_on}, not {config.task}: pick a {config.task} agent")
     return lambda states, rng: model.predict(states, deterministic=False)[0]
+
+
+def config_for_scale(scale, task: str, policy: str | Path, device: str = "cpu") -> RecordConfig:
+    """The ``RecordConfig`` of a ``pipeline.Scale``'s dataset of ``task``, sampled from the snapshot ``policy``
+    (``device`` already resolved to cpu or cuda)."""
+    return RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs, device=device)
 
 
 def record(run: str | Path, config: RecordConfig, resume: bool = False, force: bool = False,

@@ -18,7 +18,22 @@ import markdown
 from markdown.extensions import Extension
 from markdown.treeprocessors import Treeprocessor
 
-from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any
+from vcrl.checkpoints import (
+    PIPELINE_MANIFEST,
+    RECORDING,
+    REPORT_HTML,
+    REPORT_MD,
+    STAGES,
+    SWEEP_MANIFEST,
+    RunError,
+    atomic_path,
+    encode_dir,
+    eval_dir,
+    ppo_eval_dir,
+    probe_errors_path,
+    read_manifest,
+    read_manifest_if_any,
+)
 
 
 def _table(header: list[str], rows: list[list]) -> str:
@@ -38,7 +53,7 @@ def forgetting_summary(run: Path) -> list[dict]:
     """Per learner: the first task's probe error at the end of its own phase and at the end of the sequence
     (``after_own``, ``after_sequence``: mean absolute error of the normalised state, averaged over seeds),
     and its position errors in metres then (``positions_own``, ``positions_after``: POSITION_COLUMNS)."""
-    path = run / "encode" / "probe_errors.csv"
+    path = probe_errors_path(run)
     if not path.is_file():
         return []
     with open(path, newline="") as f:
@@ -77,9 +92,6 @@ def _nested(text: str) -> str:
 def report_markdown(run: str | Path) -> str:
     """The report of ``run`` as markdown (images as paths relative to the run directory)."""
     run = Path(run)
-    from vcrl.pipeline import PIPELINE_MANIFEST, STAGES
-    from vcrl.sweep import SWEEP_MANIFEST
-
     names = [n for n in (PIPELINE_MANIFEST, SWEEP_MANIFEST) if (run / n).is_file()]
     if not names:
         raise RunError(f"{run} has neither {PIPELINE_MANIFEST} nor {SWEEP_MANIFEST}: it was not made by `vcrl run` or "
@@ -96,7 +108,7 @@ def report_markdown(run: str | Path) -> str:
                      "over each stage's jobs, which ran side by side. Every job's status: `sweep.json`.")
 
     parts.append("## Results: PPO agents (thesis 5.1)")
-    table = run / "eval" / "ppo" / "table.md"
+    table = ppo_eval_dir(run) / "table.md"
     if table.is_file():
         parts.append("Mean distance over the episode (lower is better), final snapshot, mean ± std over seeds; "
                      "the random agent is the floor and the thesis column is the study's value at full scale.")
@@ -104,7 +116,7 @@ def report_markdown(run: str | Path) -> str:
     parts.append(_image(run, "eval/ppo/learning_curves.png", "learning curves") or "")
 
     comparison = [p for p in ("eval/comparison.md", "eval/ratios.md") if (run / p).is_file()]
-    if comparison or (run / "eval" / "comparison.png").is_file():
+    if comparison or (eval_dir(run) / "comparison.png").is_file():
         parts.append("## Results: hypernetwork continual RL (thesis 5.3, Tables 5.1 and 5.2)")
         for p in comparison:
             parts.append(_nested((run / p).read_text()))
@@ -119,7 +131,7 @@ def report_markdown(run: str | Path) -> str:
                      "the mean absolute error of the end-effector, target and object positions in cm (its own phase → "
                      f"after {last}). The oracle is frozen after its task; CSRL should stay close to it while the "
                      "forgetting model drifts. Last row: always predicting the training data's mean state.")
-        reference = (read_manifest_if_any(run / "encode") or {}).get("probe_reference", {})
+        reference = (read_manifest_if_any(encode_dir(run)) or {}).get("probe_reference", {})
         first_reference = reference.get(summary[0]["task"])
         if isinstance(first_reference, (int, float)):  # a manifest of vcrl before the errors in physical units
             first_reference = {"mean_abs_error": first_reference}
@@ -156,9 +168,9 @@ def report_markdown(run: str | Path) -> str:
     stages = {name: pipeline["stages"][name] for name in STAGES[:-1] if name in pipeline.get("stages", {})}
     parts.append(_table(["stage", "status", "seconds"], [[k, v["status"], f"{v['seconds']:.0f}"] for k, v in stages.items()]
                         + [["total", "", f"{sum(v['seconds'] for v in stages.values()):.0f}"]]))
-    if (run / "run.rrd").is_file():
+    if (run / RECORDING).is_file():
         parts.append("## Rerun recording")
-        parts.append(f"`{run / 'run.rrd'}` — open it with `rerun {run / 'run.rrd'}`: camera frames beside the latents of "
+        parts.append(f"`{run / RECORDING}` — open it with `rerun {run / RECORDING}`: camera frames beside the latents of "
                      "one episode per task, probe errors, SRL losses, PPO rewards and learning curves.")
     parts.append("## Package versions")
     parts.append(_table(["package", "version"], sorted(pipeline.get("versions", {}).items())))
@@ -217,7 +229,7 @@ def build_report(run: str | Path) -> tuple[Path, Path]:
     """Write RUN/report.md and RUN/report.html; returns their paths."""
     run = Path(run)
     text = report_markdown(run)
-    md_path, html_path = run / "report.md", run / "report.html"
+    md_path, html_path = run / REPORT_MD, run / REPORT_HTML
     with atomic_path(md_path) as tmp:
         tmp.write_text(text)
     with atomic_path(html_path) as tmp:

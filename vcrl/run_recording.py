@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import agent_dir, agent_dirs, read_manifest, snapshots
+from vcrl.checkpoints import agent_dir, agent_dirs, encode_dir, ppo_eval_path, probe_errors_path, read_manifest, snapshots
+from vcrl.envs.task import task_order
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import FIGURE_GROUPS, group_column
 
@@ -89,7 +90,7 @@ def _tasks(run: Path) -> list[str]:
         task = read_manifest(directory)["config"]["task"]
         if task not in tasks:
             tasks.append(task)
-    return sorted(tasks, key=["reaching", "pushing"].index) if set(tasks) <= {"reaching", "pushing"} else tasks
+    return sorted(tasks, key=task_order)
 
 
 class _KeepFrames:
@@ -109,7 +110,8 @@ def _log_episode(rec, run: Path, task: str) -> None:
     from vcrl.envs.robot import EPISODE_STEPS
     from vcrl.envs.vec import IiwaBatch
     from vcrl.evaluate import EVAL_SEED
-    from vcrl.ppo import agent_observer, load_snapshot
+    from vcrl.observers import agent_observer
+    from vcrl.ppo import load_snapshot
 
     directory = showcase_agent(run, task)
     if directory is None:
@@ -138,7 +140,7 @@ def _log_episode(rec, run: Path, task: str) -> None:
 def _log_encode(rec, run: Path) -> None:
     import rerun as rr
 
-    probe = run / "encode" / "probe_errors.csv"
+    probe = probe_errors_path(run)
     if probe.is_file():
         rows = sorted(_rows(probe), key=lambda r: (r["learner"], r["seed"], int(r["order"])))
         ticks: dict[tuple, int] = {}
@@ -154,7 +156,7 @@ def _log_encode(rec, run: Path) -> None:
                 rec.set_time("srl_iteration", sequence=int(row["iteration"]))
                 for group in FIGURE_GROUPS:
                     rec.log(f"{prefix}/probe_group_error/{row['eval_task']}/{group}", rr.Scalars(float(row[group_column(group)])))
-    for metrics in sorted((run / "encode").glob("*-seed*/logs/version_*/metrics.csv")):
+    for metrics in sorted(encode_dir(run).glob("*-seed*/logs/version_*/metrics.csv")):
         learner = metrics.parents[2].name
         for row in _rows(metrics):
             step = _float(row.get("step"))
@@ -188,7 +190,7 @@ def _log_eval(rec, run: Path) -> None:
 
     import rerun as rr
 
-    path = run / "eval" / "ppo" / "ppo_eval.json"
+    path = ppo_eval_path(run)
     if not path.is_file():
         return
     for group, curve in json.loads(path.read_text())["curves"].items():

@@ -43,19 +43,16 @@ import traceback
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from vcrl.checkpoints import RunError, claim_directory, jsonable, package_versions, write_json
-from vcrl.pipeline import SCALES, Scale, agent_config
+from vcrl.checkpoints import SWEEP_MANIFEST, RunError, claim_directory, jsonable, package_versions, write_json
+from vcrl.envs.task import task_names
+from vcrl.names import ENCODER_OF, INPUTS, LEARNERS
+from vcrl.pipeline import SCALES, Scale
 
-SWEEP_MANIFEST = "sweep.json"
-INPUTS = ("numeric", "features", "srl", "csrl")
-LEARNERS = ("oracle", "forgetting", "csrl")
-TASKS = ("reaching", "pushing")
 JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "rerun", "report")
 KEYS = ("directory", "scale", "overrides", "tasks", "inputs", "seeds", "learners", "encode_seeds", "hyperfit",
         "resources", "retries", "recording")
 GRID_FIELDS = ("name", "description", "tasks", "seeds", "vision_seeds", "vision_obs", "hyperfit_obs", "encode_seeds")
 GROWABLE = GRID_FIELDS + ("hyperfit_seeds",)  # may change in a directory swept before: they add (or drop) jobs
-ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the SRL learner an image-based input observes through
 DEFAULT_RETRIES = 2
 
 
@@ -191,7 +188,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         elif isinstance(default, int) or default is None:
             _count(value, f"overrides.{key}", 1)
 
-    tasks = _names(source.get("tasks", list(SCALES[base].tasks)), "tasks", TASKS)
+    tasks = _names(source.get("tasks", list(SCALES[base].tasks)), "tasks", task_names())
     inputs = _names(source.get("inputs", ["numeric"]), "inputs", INPUTS)
     seeds_value = source.get("seeds", 1)
     if isinstance(seeds_value, list):
@@ -236,9 +233,11 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
                     tasks=tuple(tasks), seeds=len(seeds), vision_seeds=len(seeds),
                     vision_obs=tuple(i for i in inputs if i != "numeric"), hyperfit_obs=tuple(fits),
                     encode_seeds=encode_seeds)
+    from vcrl.ppo import config_for_scale as ppo_config_for_scale
+
     for obs in inputs:  # numbers PPO refuses (a snapshot interval that is no whole rollout, ...) fail here, not later
         try:
-            agent_config(scale, tasks[0], obs, seeds[0]).validate()
+            ppo_config_for_scale(scale, tasks[0], obs, seeds[0]).validate()
         except RunError as err:
             prefix = "numeric" if obs == "numeric" else "vision"
             _fail(f"the sweep's {obs} agents cannot train ({prefix}_steps, {prefix}_envs, {prefix}_snapshot_every): {err}")
@@ -316,11 +315,11 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
     if job.kind == "record":
         pipeline.record_task(run, scale, a["task"], device, progress=False)
     elif job.kind == "encode":
-        from vcrl.encode import train_encoders
+        from vcrl.encode import config_for_scale, train_encoders
 
         summary = a["learner"] == "all"  # the summary trains nothing: it loads every learner's finished tasks
-        config = pipeline.encode_config(scale, device, modes=learners if summary else [a["learner"]],
-                                        seeds=None if summary else [a["seed"]])  # a job given gpus trains on one
+        config = config_for_scale(scale, device, modes=learners if summary else [a["learner"]],
+                                  seeds=None if summary else [a["seed"]])  # a job given gpus trains on one
         train_encoders(run, config, progress=False, summary=summary)
     elif job.kind == "eval":
         pipeline.evaluate_scale(run, scale, progress=False)

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 import vcrl.envs.robot as robot
+from vcrl.envs.task import task_names
 from vcrl.envs import shaders
 from vcrl.envs.vec import IiwaBatch
 
 
-@pytest.mark.parametrize("task", ["reaching", "pushing"])
+@pytest.mark.parametrize("task", task_names())
 def test_the_colour_pack_in_8_bits_draws_the_minimal_frames(task, monkeypatch, rng):
     pack = shaders.colour_pack(robot.import_sapien())
     assert pack != shaders.FALLBACK_PACK, "the colour pack was not built: frames would come from minimal"

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from vcrl.envs.task import task_names
 from vcrl.envs.robot import (
     EPISODE_STEPS,
     IMAGE_SIZE,
@@ -14,7 +15,7 @@ from vcrl.envs.robot import (
 from vcrl.envs.vec import IiwaBatch
 
 
-@pytest.mark.parametrize("task", ["reaching", "pushing"])
+@pytest.mark.parametrize("task", task_names())
 def test_numeric_entries_stay_in_range_over_random_rollouts(task, rng):
     batch = IiwaBatch(task, num_envs=8, obs_mode="numeric", seed=0)
     obs, _ = batch.reset()

@@ -1,5 +1,6 @@
 """An environment split over worker processes is its shards side by side, and fails loudly."""
 
+import functools
 import os
 import signal
 
@@ -11,7 +12,7 @@ from vcrl.checkpoints import RunError
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.sharded import ShardedVecEnv, shard_seed, shard_sizes
 from vcrl.envs.vec import make_vec_env, observation_space
-from vcrl.envs.vision import ObservationSource, make_observer
+from vcrl.observers import ObservationSource, make_observer
 from vcrl.ppo import PPOConfig, env_workers
 
 
@@ -53,7 +54,7 @@ def test_a_numeric_sharded_env_steps_exactly_like_its_shards_through_an_episode_
 def test_a_features_sharded_env_gives_its_shards_backbone_features(rng):
     source = ObservationSource("features", "reaching")
     observer = make_observer(source)
-    sharded = ShardedVecEnv("reaching", 3, "features", 2, source, observation_space("features", observer), workers=2)
+    sharded = ShardedVecEnv("reaching", 3, "features", 2, functools.partial(make_observer, source), observation_space("features", observer), workers=2)
     shards = _shards("reaching", [2, 1], "features", 2, observer)
     assert sharded.observation_space.shape == (1280,)
     ours, theirs = sharded.reset(), np.concatenate([s.reset() for s in shards])
@@ -73,7 +74,7 @@ def test_a_features_sharded_env_gives_its_shards_backbone_features(rng):
 def test_a_worker_that_cannot_start_or_dies_is_a_one_line_error(rng):
     bad = ObservationSource("srl", "reaching", encoder="/nonexistent/oracle.ckpt")
     with pytest.raises(RunError, match=r"environment worker 0 failed during start: .*nonexistent"):
-        ShardedVecEnv("reaching", 2, "srl", 0, bad, observation_space("numeric"), workers=2)
+        ShardedVecEnv("reaching", 2, "srl", 0, functools.partial(make_observer, bad), observation_space("numeric"), workers=2)
 
     env = ShardedVecEnv("reaching", 4, "numeric", 0, None, observation_space("numeric"), workers=2)
     env.reset()

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import sapien
 
+from vcrl.envs.task import task_names
 from vcrl.envs.pushing import BOX_HALF_SIZE_M, SPAWN_ANGLE_RANGE_RAD, SPAWN_RADIUS_M, Pushing
 from vcrl.envs.reaching import Reaching
 from vcrl.envs.robot import EPISODE_STEPS
@@ -39,7 +40,7 @@ def test_pushing_spawns_box_between_arm_and_target_on_both_sides():
     assert set(np.concatenate(sides)) == {-1.0, 1.0}
 
 
-@pytest.mark.parametrize("task", ["reaching", "pushing"])
+@pytest.mark.parametrize("task", task_names())
 def test_simulated_props_stand_where_they_were_spawned(task):
     batch = IiwaBatch(task, num_envs=6, seed=11)
     batch.reset()
@@ -81,7 +82,7 @@ def test_pushing_reward_at_constructed_states():
     assert _reward_with(batch, box, target, floor_contact=True)[0] == pytest.approx(2.0, abs=1e-4)
 
 
-@pytest.mark.parametrize("task", ["reaching", "pushing"])
+@pytest.mark.parametrize("task", task_names())
 def test_scripted_controller_solves_most_of_20_seeded_episodes(task):
     batch = IiwaBatch(task, num_envs=20, seed=2024)
     batch.reset()

@@ -6,6 +6,7 @@ import pytest
 from stable_baselines3.common.env_checker import check_env
 
 import vcrl.envs  # noqa: F401  (registers the gymnasium ids)
+from vcrl.envs.task import task_names
 from vcrl.envs import IiwaBatch, make_vec_env
 from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
 
@@ -28,7 +29,7 @@ def test_vecenv_episodes_are_exactly_250_steps_and_auto_reset():
     assert done_steps == [EPISODE_STEPS, 2 * EPISODE_STEPS]
 
 
-@pytest.mark.parametrize("task", ["reaching", "pushing"])
+@pytest.mark.parametrize("task", task_names())
 def test_same_seed_gives_the_same_trajectory(task):
     def trajectory(seed):
         env = make_vec_env(task, num_envs=2, seed=seed)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from vcrl.envs.robot import VELOCITY_MULTIPLIER_RAD_S
+from vcrl.envs.task import register_task
 
 NAME = "pushing"
 INITIAL_ANGLES_DEG = (0.0, -118.8, 0.0, -18.0, 90.0, 0.0, 0.0)
@@ -51,6 +52,7 @@ def _on_circle(angle: np.ndarray, height: float) -> np.ndarray:
     )
 
 
+@register_task
 class Pushing:
     """The pushing task: props, spawn, reward and a scripted solver."""
 
@@ -58,6 +60,7 @@ class Pushing:
     initial_angles_deg = INITIAL_ANGLES_DEG
     controlled_joints = CONTROLLED_JOINTS
     has_object = True
+    penalises_floor_contact = False
 
     def build_props(self, sapien, scene):
         """The red target square (visual, drawn on the floor) and the green box."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from vcrl.envs.robot import VELOCITY_MULTIPLIER_RAD_S
+from vcrl.envs.task import register_task
 
 NAME = "reaching"
 INITIAL_ANGLES_DEG = (0.0, 0.0, 0.0, 0.0, 90.0, 0.0, 0.0)
@@ -32,6 +33,7 @@ UPPER_ARM_M = 0.42
 FOREARM_TO_TIP_M = 0.4 + 0.081 + 0.045
 
 
+@register_task
 class Reaching:
     """The reaching task: props, spawn, reward and a scripted solver."""
 
@@ -39,6 +41,7 @@ class Reaching:
     initial_angles_deg = INITIAL_ANGLES_DEG
     controlled_joints = CONTROLLED_JOINTS
     has_object = False
+    penalises_floor_contact = True
 
     def build_props(self, sapien, scene):
         """The target disk (a thin visual cylinder turned upright); no object."""

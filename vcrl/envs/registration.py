@@ -1,4 +1,4 @@
-"""Gymnasium front ends: ``vcrl/Reaching-v0`` and ``vcrl/Pushing-v0``.
+"""Gymnasium front ends: ``vcrl/Reaching-v0``, ``vcrl/Pushing-v0`` and one id per registered task (``task.gym_id``).
 
 ``gym.make("vcrl/Reaching-v0", obs_mode="image")`` gives one instance;
 ``gym.make_vec("vcrl/Reaching-v0", num_envs=16)`` gives a batched gymnasium ``VectorEnv``
@@ -13,6 +13,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from vcrl.checkpoints import RunError
+from vcrl.envs.task import gym_id, task_names
 from vcrl.envs.vec import IiwaBatch, observation_space
 
 
@@ -91,8 +92,9 @@ def _first(info: dict) -> dict:
 
 
 def register() -> None:
-    """Register the two task ids with gymnasium (idempotent)."""
-    for env_id, task in (("vcrl/Reaching-v0", "reaching"), ("vcrl/Pushing-v0", "pushing")):
+    """Register every task's id with gymnasium (idempotent)."""
+    for task in task_names():
+        env_id = gym_id(task)
         if env_id not in gym.registry:
             gym.register(
                 id=env_id,

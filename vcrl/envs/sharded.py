@@ -7,7 +7,7 @@ backbone: on 2 cores the features environment gets close to the backbone alone
 (``benchmarks/vision_env_throughput.py``, the 2-worker rows).
 
 Each worker holds an ``IiwaVecEnv`` over its share of the instances, with its own renderer,
-backbone and encoder (built from the agent's ``ObservationSource`` in the worker), and one
+backbone and encoder (built in the worker by the picklable observer factory it is given), and one
 torch and one lavapipe thread per core it is given. Shard ``k`` of a seed-``s`` environment
 is seeded with ``SeedSequence([s, k])``, so a run is reproducible for a given number of
 workers; its trajectories differ from a single-process environment's.
@@ -38,7 +38,7 @@ def shard_seed(seed: int | None, k: int) -> int | None:
     return None if seed is None else int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
 
 
-def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, source, threads: int) -> None:
+def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, observer_factory, threads: int) -> None:
     os.environ["LP_NUM_THREADS"] = str(threads)  # before lavapipe starts: one rendering thread per core given
     try:
         import torch
@@ -46,11 +46,7 @@ def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, sou
         from vcrl.envs.vec import IiwaVecEnv
 
         torch.set_num_threads(threads)
-        observer = None
-        if source is not None:
-            from vcrl.envs.vision import make_observer
-
-            observer = make_observer(source)
+        observer = None if observer_factory is None else observer_factory()
         env = IiwaVecEnv(task, num_envs, obs_mode, seed, observer)
         pipe.send(("ready", None))
     except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises it
@@ -83,12 +79,13 @@ def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, sou
 class ShardedVecEnv(BatchVecEnv):
     """``num_envs`` instances of ``task`` over ``workers`` processes of ``threads`` threads each.
 
-    ``source`` (an ``ObservationSource``) says how image-based observations are made; its
-    observation width comes from ``observation_space`` (validated by the caller in the
-    parent process, so a bad encoder is an error before any worker starts).
+    ``observer_factory`` (picklable, called once in each worker; None for numeric and image
+    observations) builds the observer that turns frames into image-based observations; their
+    width comes from ``observation_space`` (validated by the caller in the parent process, so a
+    bad encoder is an error before any worker starts).
     """
 
-    def __init__(self, task: str, num_envs: int, obs_mode: str, seed: int | None, source, observation_space,
+    def __init__(self, task: str, num_envs: int, obs_mode: str, seed: int | None, observer_factory, observation_space,
                  workers: int, threads: int = 1):
         from vcrl.envs.vec import ACTION_SPACE
 
@@ -103,7 +100,7 @@ class ShardedVecEnv(BatchVecEnv):
         self.pipes, self.processes = [], []
         for k, size in enumerate(self.sizes):
             parent, child = context.Pipe()
-            process = context.Process(target=_worker, args=(child, task, size, obs_mode, shard_seed(seed, k), source, threads),
+            process = context.Process(target=_worker, args=(child, task, size, obs_mode, shard_seed(seed, k), observer_factory, threads),
                                       daemon=True, name=f"vcrl-env-{k}")
             process.start()
             child.close()

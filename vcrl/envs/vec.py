@@ -15,34 +15,24 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from vcrl.checkpoints import RunError
-from vcrl.envs.pushing import Pushing
-from vcrl.envs.reaching import Reaching
 from vcrl.envs.robot import EPISODE_STEPS, IMAGE_SIZE, STATE_DIM, IiwaWorld
+from vcrl.envs.task import make_task
 
-TASKS = {"reaching": Reaching, "pushing": Pushing}
-OBS_MODES = ("numeric", "image")
-IMAGE_INPUTS = ("features", "srl", "csrl")  # rendered, then turned into vectors by a vision.VisionObserver
+OBS_MODES = ("numeric", "image")  # what the simulation gives; an observer turns frames into other inputs
 ACTION_DIM = 3
 
 
-def make_task(name: str):
-    """The task object for ``name`` ('reaching' or 'pushing')."""
-    if name not in TASKS:
-        raise RunError(f"unknown task {name!r}: choose one of {', '.join(TASKS)}")
-    return TASKS[name]()
-
-
 def observation_space(obs_mode: str, observer=None) -> gym.spaces.Box:
-    """The space of one instance's observation in ``obs_mode`` (image-based inputs: ``observer``'s width)."""
+    """The space of one instance's observation in ``obs_mode``: the numeric state, the camera image, or
+    (any other name, with an ``observer``) the observer's vectors of the images."""
     if obs_mode == "numeric":
         return gym.spaces.Box(-1.0, 1.0, (STATE_DIM,), np.float32)
     if obs_mode == "image":
         return gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
-    if obs_mode in IMAGE_INPUTS:
-        if observer is None:
-            raise RunError(f"obs_mode {obs_mode!r} needs an observer (vcrl.envs.vision.make_observer)")
-        return gym.spaces.Box(-np.inf, np.inf, (observer.dim,), np.float32)
-    raise RunError(f"unknown obs_mode {obs_mode!r}: choose one of {', '.join(OBS_MODES + IMAGE_INPUTS)}")
+    if observer is None:
+        raise RunError(f"unknown obs_mode {obs_mode!r} without an observer: choose {' or '.join(OBS_MODES)}, or pass the "
+                       "observer of an image-based input (features, srl, csrl: vcrl.observers.make_observer)")
+    return gym.spaces.Box(-np.inf, np.inf, (observer.dim,), np.float32)
 
 
 ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -55,7 +45,7 @@ class IiwaBatch:
     """
 
     def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None, observer=None):
-        """``observer`` (a ``vision.VisionObserver``) turns frames and previous actions into the
+        """``observer`` (a ``vcrl.observers.VisionObserver``) turns frames and previous actions into the
         observations of the image-based inputs ``features``, ``srl`` and ``csrl``."""
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise RunError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -63,7 +53,7 @@ class IiwaBatch:
         self.observation_space = observation_space(obs_mode, observer)
         self.action_space = ACTION_SPACE
         self.num_envs, self.obs_mode = int(num_envs), obs_mode
-        self.observer = observer if obs_mode in IMAGE_INPUTS else None
+        self.observer = observer if obs_mode not in OBS_MODES else None
         self.prev_action = np.zeros((self.num_envs, ACTION_DIM), np.float32)
         self.world = IiwaWorld(self.task, self.num_envs, render=obs_mode != "numeric")
         self.rng = np.random.default_rng(seed)
@@ -101,7 +91,7 @@ class IiwaBatch:
 
     def _observe(self):
         raw = self.world.refresh()
-        contact = self.world.floor_contact() if self.task.name == "reaching" else np.zeros(self.num_envs, bool)
+        contact = self.world.floor_contact() if self.task.penalises_floor_contact else np.zeros(self.num_envs, bool)
         distance = self.task.distance(raw)
         reward, success = self.task.reward(distance, contact)
         state = self.world.normalised_state()
@@ -204,5 +194,5 @@ class IiwaVecEnv(BatchVecEnv):
 def make_vec_env(task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None,
                  observer=None) -> IiwaVecEnv:
     """``num_envs`` instances of ``task`` as one SB3 ``VecEnv`` (the study uses 100); image-based
-    inputs (features, srl, csrl) need ``observer`` (``vision.make_observer``)."""
+    inputs (features, srl, csrl) need ``observer`` (``vcrl.observers.make_observer``)."""
     return IiwaVecEnv(task, num_envs, obs_mode, seed, observer)

@@ -66,7 +66,6 @@ class AgentHyperNet(pl.LightningModule):
         self.tasks_done = 0
         self.target: torch.Tensor | None = None  # (N,) Theta of the current task: not a buffer, never saved
         self.frozen: torch.Tensor | None = None  # (current, N) h*(e_t) of the earlier tasks
-        self.loss_rows: list[dict] = []
 
     # --- generation --------------------------------------------------------------------
     def task_index(self, task: str | int) -> int:
@@ -125,12 +124,9 @@ class AgentHyperNet(pl.LightningModule):
         regulariser = huber_norm(outputs[:-1], self.frozen) if earlier else outputs.new_zeros(())
         return {"task_loss": task, "regulariser": regulariser, "loss": task + regulariser}
 
-    def training_step(self, batch, batch_idx: int) -> torch.Tensor:
-        terms = self.loss_terms()
-        self.loss_rows.append({"task": self.tasks[self.current], "task_index": self.current, "epoch": self.current_epoch,
-                               "step": self.global_step, "lr": self.trainer.optimizers[0].param_groups[0]["lr"],
-                               **{name: float(value.detach()) for name, value in terms.items()}})
-        return terms["loss"]
+    def training_step(self, batch, batch_idx: int) -> dict[str, torch.Tensor]:
+        """The loss terms of one full-batch step (``loss`` is optimised; ``hyperfit.LossRows`` records them all)."""
+        return self.loss_terms()
 
 
 def weight_match(generated: dict[str, torch.Tensor], original: dict[str, torch.Tensor]) -> dict:

@@ -23,17 +23,19 @@ before the step, so the task part the optimiser applies is the gradient dTheta w
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import lightning.pytorch as pl
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-from vcrl.checkpoints import RunError
+from vcrl.checkpoints import RunError, load_module
 from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
 from vcrl.models.probe import Probe
+from vcrl.names import LEARNERS
 from vcrl.models.srl import INVERSE_WEIGHT_DECAY, LOSS_VERSION, Encoder, InverseModel, RewardModel, srl_loss
 
-MODES = ("oracle", "forgetting", "csrl")
 LEARNING_RATE = 3e-3
 STEP_EPOCHS, STEP_GAMMA = 5, 0.25
 GRADIENT_CLIP = 5.0
@@ -54,8 +56,8 @@ class SRLLearner(pl.LightningModule):
         ``probe_steps``: probe updates per training batch, on the batch's detached latents (a short
         run gives the probe too few steps to read what the latent holds; the encoder never sees them)."""
         super().__init__()
-        if mode not in MODES:
-            raise RunError(f"unknown SRL mode {mode!r}: choose one of {', '.join(MODES)}")
+        if mode not in LEARNERS:
+            raise RunError(f"unknown SRL mode {mode!r}: choose one of {', '.join(LEARNERS)}")
         self.save_hyperparameters()
         self.automatic_optimization = False
         self.tasks, self.mode = list(tasks), mode
@@ -233,3 +235,45 @@ class SRLLearner(pl.LightningModule):
 
     def on_train_epoch_end(self) -> None:
         self.lr_schedulers().step()
+
+
+def checkpoint_header(path: Path) -> dict:
+    """A Lightning checkpoint's hyperparameters and global step, its tensors memory-mapped, not read."""
+    try:
+        checkpoint = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
+    except RuntimeError:  # torch's legacy (non-zip) format cannot be memory-mapped: read it whole
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    return {"hyper_parameters": dict(checkpoint.get("hyper_parameters") or {}), "global_step": int(checkpoint.get("global_step", 0))}
+
+
+def check_loss_version(path: str | Path) -> None:
+    """RunError in one line if the SRL checkpoint at ``path`` was trained by other SRL maths than this
+    vcrl's (``LOSS_VERSION``; a checkpoint without one is of version 1). A missing or unreadable file
+    passes: ``load_module`` names it."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    try:
+        version = checkpoint_header(path)["hyper_parameters"].get("loss_version", 1)
+    except Exception:  # not a checkpoint torch reads: load_module says so
+        return
+    if version != LOSS_VERSION:
+        directory = path.parent if path.parent.suffix != ".partial" else path.parent.parent
+        again = (f"vcrl encode --run {directory.parent.parent} --mode {directory.name.rsplit('-seed', 1)[0]} --force"
+                 if directory.parent.name == "encode" and "-seed" in directory.name else "vcrl encode ... --force")
+        raise RunError(f"{path} was trained with SRL loss version {version} (older priors and pairs), this vcrl computes "
+                       f"version {LOSS_VERSION}: train it again with `{again}`")
+
+
+def load_learner(path: str | Path) -> SRLLearner:
+    """An SRL learner from its checkpoint; RunError naming the file if it is not one, or if it was
+    trained with another SRL loss version than this vcrl's."""
+    check_loss_version(path)
+    return load_module(SRLLearner, path, "SRL", "train it with `vcrl encode`")
+
+
+def load_learner(path: str | Path) -> SRLLearner:
+    """An SRL learner from its checkpoint; RunError naming the file if it is not one, or if it was
+    trained with another SRL loss version than this vcrl's."""
+    check_loss_version(path)
+    return load_module(SRLLearner, path, "SRL", "train it with `vcrl encode`")

@@ -1,6 +1,7 @@
 """Image-based observations for PPO: backbone features and (C)SRL latents of the camera frames.
 
-Every step, ``IiwaBatch`` renders all instances and hands the frames, with each instance's
+This module sits above the environments (``vcrl/envs``, simulation only) and the models: an
+environment is handed an observer and calls it; it never builds one. Every step, ``IiwaBatch`` renders all instances and hands the frames, with each instance's
 previous action, to a ``VisionObserver``, which turns the whole batch into observations at
 once (thesis 5.1, SPEC section 5):
 
@@ -21,9 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.envs.vec import IMAGE_INPUTS
-
-ENCODER_MODES = {"srl": "oracle", "csrl": "csrl"}  # which `vcrl encode` learner serves each input
+from vcrl.checkpoints import RunError, encoder_checkpoints
+from vcrl.names import ENCODER_OF, IMAGE_INPUTS
 
 
 @dataclass
@@ -65,21 +65,22 @@ class VisionObserver:
 
 
 def make_observer(source: ObservationSource) -> VisionObserver:
-    """The observer of ``source``, with its backbone and encoder loaded; RunError on a mismatch."""
-    from vcrl.checkpoints import RunError
+    """The observer of ``source``, with its backbone and encoder loaded; RunError on a mismatch.
+    Module-level and called with a picklable ``source``: ``functools.partial(make_observer, source)`` is the
+    factory a worker process of ``envs.sharded.ShardedVecEnv`` builds its own observer with."""
     from vcrl.models.backbone import DEFAULT_BACKBONE, Backbone
 
     if source.obs not in IMAGE_INPUTS:
         raise RunError(f"{source.obs!r} is not an image-based input: choose one of {', '.join(IMAGE_INPUTS)}")
     learner = None
     backbone_name = source.backbone or DEFAULT_BACKBONE
-    if source.obs in ENCODER_MODES:
-        from vcrl.encode import load_learner
+    if source.obs in ENCODER_OF:
+        from vcrl.models.learners import load_learner
 
         if source.encoder is None:
             raise RunError(f"--obs {source.obs} needs an SRL checkpoint: train one with `vcrl encode`")
         learner = load_learner(source.encoder)
-        want = ENCODER_MODES[source.obs]
+        want = ENCODER_OF[source.obs]
         if learner.mode != want:
             raise RunError(f"{source.encoder} is a {learner.mode} checkpoint, but --obs {source.obs} needs a {want} one")
         if source.task not in learner.tasks:
@@ -104,12 +105,24 @@ def make_observer(source: ObservationSource) -> VisionObserver:
 def encoder_checkpoint(run: str | Path, obs: str, seed: int = 0) -> Path:
     """The SRL checkpoint an ``srl`` / ``csrl`` agent observes through: the encoder learner's
     checkpoint after the last task of its sequence (it holds every task's encoder)."""
-    from vcrl.checkpoints import RunError
-
-    mode = ENCODER_MODES[obs]
-    directory = Path(run) / "encode" / f"{mode}-seed{seed}"
-    done = sorted(directory.glob("task-*-*.ckpt"), key=lambda p: int(p.name.split("-")[1]))
+    mode = ENCODER_OF[obs]
+    done = encoder_checkpoints(run, mode, seed)
     if not done:
-        raise RunError(f"no {mode} encoder in {directory}: train one with `vcrl encode --run {run} --mode {mode}`"
+        raise RunError(f"no {mode} encoder in {Path(run) / 'encode'}: train one with `vcrl encode --run {run} --mode {mode}`"
                        + (f" --seeds {seed + 1}" if seed else ""))
     return done[-1]
+
+
+def agent_source(run: str | Path, config: dict, device: str = "cpu") -> ObservationSource | None:
+    """The ``ObservationSource`` of an agent with manifest ``config`` (None for numeric)."""
+    if config["obs"] == "numeric":
+        return None
+    encoder = encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_OF else None
+    return ObservationSource(config["obs"], config["task"], config.get("backbone"), config.get("backbone_weights"),
+                             str(encoder) if encoder else None, device, config.get("backbone_runtime", "auto"))
+
+
+def agent_observer(run: str | Path, config: dict, device: str = "cpu") -> VisionObserver | None:
+    """The ``VisionObserver`` an agent with manifest ``config`` acts through (None for numeric)."""
+    source = agent_source(run, config, device)
+    return None if source is None else make_observer(source)

@@ -9,7 +9,7 @@ import pytest
 from vcrl.checkpoints import RunError, agent_dir, snapshots
 from vcrl.encode import load_encoder
 from vcrl.envs.vec import IiwaBatch, make_vec_env
-from vcrl.envs.vision import ObservationSource, encoder_checkpoint, make_observer
+from vcrl.observers import ObservationSource, encoder_checkpoint, make_observer
 from vcrl.evaluate import evaluate_snapshot
 from vcrl.models.backbone import Backbone
 from vcrl.ppo import PPOConfig, train_ppo

@@ -1,0 +1,104 @@
+"""The task registry: every task is one file under vcrl/envs/ that the CLI, gymnasium and the stages pick up."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+import vcrl
+from vcrl.checkpoints import RunError
+from vcrl.envs.task import STUDY_TASKS, check_tasks, gym_id, make_task, register_task, task_names
+
+HERE = Path(__file__).parent
+
+
+def test_the_study_tasks_are_registered_in_their_order_with_gymnasium_ids():
+    assert task_names()[:2] == ["reaching", "pushing"] == list(STUDY_TASKS)
+    for name in task_names():
+        assert gym.spec(gym_id(name)).kwargs == {"task": name}
+    assert gym_id("ball_rolling") == "vcrl/BallRolling-v0"
+    assert make_task("reaching").penalises_floor_contact and not make_task("pushing").penalises_floor_contact
+
+
+def test_the_cli_spells_the_study_sequence_as_the_registry_does():
+    from vcrl.cli import STUDY_SEQUENCE
+
+    assert STUDY_SEQUENCE == ",".join(STUDY_TASKS)
+
+
+def test_unknown_tasks_are_one_line_errors_naming_the_registered_ones():
+    with pytest.raises(RunError, match=r"unknown task 'lifting' in --tasks: choose from reaching, pushing"):
+        check_tasks(["reaching", "lifting"])
+    with pytest.raises(RunError, match="names no task"):
+        check_tasks([])
+
+
+def test_a_task_class_that_lacks_a_hook_or_reuses_a_name_is_refused():
+    class NoReward:
+        name, initial_angles_deg, controlled_joints = "broken", (0.0,) * 7, (0, 1, 3)
+        has_object = penalises_floor_contact = False
+
+        def build_props(self, sapien, scene): ...
+        def sample_spawn(self, rng, n): ...
+        def distance(self, raw): ...
+        def scripted_action(self, raw): ...
+
+    with pytest.raises(TypeError, match="lacks reward"):
+        register_task(NoReward)
+
+    class Impostor(type(make_task("reaching"))):
+        pass
+
+    with pytest.raises(TypeError, match="two tasks are named 'reaching'"):
+        register_task(type("Reaching2", (Impostor,), {}))
+    assert "broken" not in task_names()
+
+
+@pytest.fixture(scope="module")
+def package_with_one_more_file(tmp_path_factory):
+    """A copy of the vcrl package with tests/envs/one_file_task.py dropped into its envs/ folder, and nothing else."""
+    root = tmp_path_factory.mktemp("plugin")
+    shutil.copytree(Path(vcrl.__file__).parent, root / "vcrl", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(HERE / "one_file_task.py", root / "vcrl" / "envs" / "low_reaching.py")
+    env = dict(os.environ, PYTHONPATH=str(root))
+    return root, env
+
+
+def _run(root, env, *args):
+    done = subprocess.run([sys.executable, *args], cwd=root, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
+
+
+def test_a_new_task_file_is_all_rollout_ppo_record_and_gymnasium_need(package_with_one_more_file, tmp_path):
+    root, env = package_with_one_more_file
+    probe = _run(root, env, "-c", "import json, gymnasium as gym, vcrl, vcrl.envs; env = gym.make('vcrl/LowReaching-v0'); "
+                                  "obs, _ = env.reset(seed=1); print(json.dumps([vcrl.__file__, obs.shape, "
+                                  "float(env.unwrapped.batch.raw_state()['target_pos'][0, 2])]))")
+    where, shape, height = json.loads(probe.stdout)
+    assert where.startswith(str(root)) and shape == [32] and height == pytest.approx(0.3, abs=1e-5)
+
+    help_text = _run(root, env, "-m", "vcrl.cli", "rollout", "--help").stdout
+    assert "reaching|pushing|low_reaching|all" in help_text.replace("\n", "").replace(" ", "")
+    summary = tmp_path / "summary.json"
+    _run(root, env, "-m", "vcrl.cli", "rollout", "--task", "low_reaching", "--policy", "scripted", "--num-envs", "4",
+         "--rerun", "none", "--contact-sheet", str(tmp_path / "sheet.png"), "--summary", str(summary), "--quiet")
+    (rolled,) = json.loads(summary.read_text())["rollouts"]
+    assert rolled["task"] == "low_reaching" and rolled["success_rate"] >= 0.75  # reaching's controller solves it
+
+    run = tmp_path / "run"
+    _run(root, env, "-m", "vcrl.cli", "ppo", "--task", "low_reaching", "--steps", "500", "--num-envs", "2",
+         "--run", str(run), "--quiet")
+    agent = run / "ppo" / "low_reaching-numeric-seed0"
+    assert json.loads((agent / "manifest.json").read_text())["config"]["task"] == "low_reaching"
+    snapshot = sorted((agent / "snapshots").glob("*.zip"))[-1]
+    _run(root, env, "-m", "vcrl.cli", "record", "--task", "low_reaching", "--run", str(run), "--policy", str(snapshot),
+         "--points", "10", "--num-envs", "2", "--quiet")
+    data = json.loads((run / "data" / "low_reaching" / "manifest.json").read_text())
+    assert data["task"] == "low_reaching" and data["status"] == "finished"
+    assert (run / "data" / "low_reaching" / "shard_00000.h5").is_file()
