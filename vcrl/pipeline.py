@@ -78,12 +78,13 @@ SCALES = {
         hyperfit_obs=("csrl",), hyperfit_epochs=2, hyperfit_seeds=1, eval_episodes=2, vision_eval_episodes=1),
     "demo": Scale(
         "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
-        # numeric PPO: 10 instances give 140 PPO updates in 350k steps (100 instances, 14); image agents: 4 updates
+        # numeric PPO: 10 instances give 140 PPO updates in 350k steps (100 instances, 14); hyperfit: 8 epochs fit the
+        # reaching agents within 5 % (4 did not: +7-8 %), ~1 min more; image agents: 4 updates
         # of 4 instances, which shows the stage run but not agents better than random (README: what that costs)
         seeds=1, vision_seeds=1, numeric_steps=350_000, numeric_envs=10, numeric_snapshot_every=50_000,
         record_points=1_992, record_envs=8, encode_epochs=5, encode_seeds=1, probe_steps=30,
         vision_obs=("features", "srl", "csrl"), vision_steps=4_000, vision_envs=4, vision_snapshot_every=4_000,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=4, hyperfit_seeds=2, eval_episodes=50, vision_eval_episodes=4,
+        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, hyperfit_seeds=2, eval_episodes=50, vision_eval_episodes=4,
         vision_eval_final_only=True),
     "paper": Scale(
         "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
