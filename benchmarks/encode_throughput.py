@@ -44,8 +44,13 @@ def camera_frames(n: int) -> np.ndarray:
 
 
 def naive_features(net, frames: np.ndarray) -> np.ndarray:
-    transform = v2.Compose([v2.ToImage(), v2.ToDtype(torch.float32, scale=True),
-                            v2.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
+    transform = v2.Compose(
+        [
+            v2.ToImage(),
+            v2.ToDtype(torch.float32, scale=True),
+            v2.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225]),
+        ]
+    )
     with torch.no_grad():
         x = torch.stack([transform(frame) for frame in frames])
         return net(x).numpy()
@@ -86,9 +91,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--densenet-weights", default=None)
     args = parser.parse_args()
-    from vcrl.models.backbone import Backbone
-
     import tempfile
+
+    from vcrl.models.backbone import Backbone
 
     frames = camera_frames(args.batch)
     report = {"batch": args.batch, "threads": torch.get_num_threads(), "backbones": {}}
@@ -113,7 +118,9 @@ def main() -> None:
             "torch_runtime_relative_feature_error": float(np.linalg.norm(f_torch - f_naive) / np.linalg.norm(f_naive)),
             "runtime": shipped.runtime,
             "precision": shipped.precision,
-            "weights": "ImageNet" if name == "efficientnet-lite0" or args.densenet_weights else "random, BN calibrated on the frames",
+            "weights": "ImageNet"
+            if name == "efficientnet-lite0" or args.densenet_weights
+            else "random, BN calibrated on the frames",
         }
     report["goals"] = {"densenet121_speedup_min": 4.0, "densenet121_relative_error_max": 0.01}
     print(json.dumps(report, indent=2))

@@ -74,7 +74,9 @@ def run_pybullet(obs: str, n: int, steps: int) -> float:
     def step():
         actions = rng.uniform(-1, 1, (n, 3)) * 2.0
         for (c, robot, _), a in zip(robots, actions):
-            c.setJointMotorControlArray(robot, [0, 1, 3], pb.VELOCITY_CONTROL, targetVelocities=a.tolist(), forces=[300] * 3)
+            c.setJointMotorControlArray(
+                robot, [0, 1, 3], pb.VELOCITY_CONTROL, targetVelocities=a.tolist(), forces=[300] * 3
+            )
         for _ in range(5):
             for c in worlds:
                 c.stepSimulation()
@@ -112,15 +114,21 @@ def main() -> None:
                 steps = steps_for(obs, n, args.quick)
                 out = subprocess.run(
                     [sys.executable, __file__, "--child", engine, obs, str(n), str(steps)],
-                    capture_output=True, text=True, check=True,
+                    capture_output=True,
+                    text=True,
+                    check=True,
                 )
                 results.append(json.loads(out.stdout.strip().splitlines()[-1]))
-                print(f"# {engine:8s} {obs:7s} x{n:<3d} {results[-1]['steps_per_s']:9.1f} steps/s  "
-                      f"{results[-1]['peak_rss_mb']:7.0f} MB", file=sys.stderr)
+                print(
+                    f"# {engine:8s} {obs:7s} x{n:<3d} {results[-1]['steps_per_s']:9.1f} steps/s  "
+                    f"{results[-1]['peak_rss_mb']:7.0f} MB",
+                    file=sys.stderr,
+                )
     by = {(r["engine"], r["obs"], r["instances"]): r for r in results}
     ratios = {
         f"{obs}_x{n}": by[("vcrl", obs, n)]["steps_per_s"] / by[("pybullet", obs, n)]["steps_per_s"]
-        for obs in ("numeric", "image") for n in INSTANCES
+        for obs in ("numeric", "image")
+        for n in INSTANCES
     }
     report = {
         "results": results,

@@ -29,8 +29,18 @@ def build(env, seed=0):
     from vcrl.models.policy import StudyActorCritic
     from vcrl.ppo import BATCH_SIZE, MAX_GRAD_NORM, N_EPOCHS, N_STEPS, ExponentialDecay
 
-    return PPO(StudyActorCritic, env, learning_rate=ExponentialDecay(), n_steps=N_STEPS, batch_size=BATCH_SIZE,
-               n_epochs=N_EPOCHS, max_grad_norm=MAX_GRAD_NORM, seed=seed, device="cpu", verbose=0)
+    return PPO(
+        StudyActorCritic,
+        env,
+        learning_rate=ExponentialDecay(),
+        n_steps=N_STEPS,
+        batch_size=BATCH_SIZE,
+        n_epochs=N_EPOCHS,
+        max_grad_norm=MAX_GRAD_NORM,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
 
 
 def time_iterations(model, iterations: int) -> tuple[float, float]:
@@ -88,7 +98,11 @@ def main() -> None:
         "collection_cost_over_bare": vcrl_collect / bare_s,
         "vcrl_over_plain_sb3": (plain_collect + plain_update) / (vcrl_collect + vcrl_update),
         "estimated_1m_step_run_min": 1_000_000 / steps_per_iter * (vcrl_collect + vcrl_update) / 60,
-        "goals": {"collection_cost_over_bare_max": 1.25, "vcrl_over_plain_sb3_min": 1.0, "estimated_1m_step_run_min_max": 20},
+        "goals": {
+            "collection_cost_over_bare_max": 1.25,
+            "vcrl_over_plain_sb3_min": 1.0,
+            "estimated_1m_step_run_min_max": 20,
+        },
     }
     print(json.dumps(report, indent=2))
 

@@ -24,8 +24,9 @@ def timed_record(task: str, num_envs: int, before: bool) -> dict:
     from vcrl.envs import robot
     from vcrl.record import RecordConfig, record
 
-    config = RecordConfig(task=task, points=1, num_envs=num_envs, keep_images=True,
-                          backbone_runtime="torch" if before else "auto")
+    config = RecordConfig(
+        task=task, points=1, num_envs=num_envs, keep_images=True, backbone_runtime="torch" if before else "auto"
+    )
     shipped = robot.PICTURE_FORMAT
     robot.PICTURE_FORMAT = robot.FLOAT_PICTURE_FORMAT if before else shipped
     try:
@@ -33,13 +34,19 @@ def timed_record(task: str, num_envs: int, before: bool) -> dict:
             started = time.perf_counter()
             directory = record(tmp, config, progress=False)
             seconds = time.perf_counter() - started
-            sizes = {kind: sum(p.stat().st_size for p in Path(directory).glob(pattern))
-                     for kind, pattern in (("features", "*.features.*.h5"), ("steps_and_images", "shard_?????.h5"))}
+            sizes = {
+                kind: sum(p.stat().st_size for p in Path(directory).glob(pattern))
+                for kind, pattern in (("features", "*.features.*.h5"), ("steps_and_images", "shard_?????.h5"))
+            }
     finally:
         robot.PICTURE_FORMAT = shipped
     points = config.points_per_shard
-    return {"points": points, "seconds": seconds, "points_per_s": points / seconds,
-            "bytes_per_point": {kind: size / points for kind, size in sizes.items()}}
+    return {
+        "points": points,
+        "seconds": seconds,
+        "points_per_s": points / seconds,
+        "bytes_per_point": {kind: size / points for kind, size in sizes.items()},
+    }
 
 
 def main() -> None:
@@ -49,14 +56,22 @@ def main() -> None:
     args = parser.parse_args()
     before = timed_record(args.task, args.num_envs, before=True)
     shipped = timed_record(args.task, args.num_envs, before=False)
-    report = {"task": args.task, "num_envs": args.num_envs, "shipped": shipped, "before": before,
-              "speedup": shipped["points_per_s"] / before["points_per_s"], "goal_speedup_min": 2.0,
-              "note": "steps_and_images holds the gzip-compressed 224x224 frames and the step arrays"}
+    report = {
+        "task": args.task,
+        "num_envs": args.num_envs,
+        "shipped": shipped,
+        "before": before,
+        "speedup": shipped["points_per_s"] / before["points_per_s"],
+        "goal_speedup_min": 2.0,
+        "note": "steps_and_images holds the gzip-compressed 224x224 frames and the step arrays",
+    }
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(report, indent=2))
-    print(f"\nvcrl record, {args.task}, {args.num_envs} instances: {shipped['points_per_s']:.1f} points/s "
-          f"vs {before['points_per_s']:.1f} before ({report['speedup']:.2f}x)")
+    print(
+        f"\nvcrl record, {args.task}, {args.num_envs} instances: {shipped['points_per_s']:.1f} points/s "
+        f"vs {before['points_per_s']:.1f} before ({report['speedup']:.2f}x)"
+    )
 
 
 if __name__ == "__main__":

@@ -29,18 +29,29 @@ from vcrl.models.priors import PRIOR_WEIGHTS, priors_loss
 
 def loop_priors(s_prev, s, pairs):
     """The same priors, one sample at a time (the habit this project does not keep)."""
+
     def norm(x):
         return torch.sqrt(torch.sum(x * x) + 1e-6)
+
     ds = s - s_prev
     slowness = sum(torch.sum(ds[i] ** 2) for i in range(len(ds))) / len(ds)
     a, b = pairs["random"]
     variability = sum(torch.exp(-norm(s[i] - s[j])) for i, j in zip(a.tolist(), b.tolist())) / len(a)
     a, b = pairs["same_action"]
     prop = sum((norm(ds[j]) - norm(ds[i])) ** 2 for i, j in zip(a.tolist(), b.tolist())) / len(a)
-    rep = sum(torch.exp(-torch.sum((s[i] - s[j]) ** 2)) * torch.sum((ds[i] - ds[j]) ** 2) for i, j in zip(a.tolist(), b.tolist())) / len(a)
+    rep = sum(
+        torch.exp(-torch.sum((s[i] - s[j]) ** 2)) * torch.sum((ds[i] - ds[j]) ** 2)
+        for i, j in zip(a.tolist(), b.tolist())
+    ) / len(a)
     a, b = pairs["same_action_other_reward"]
     caus = sum(torch.exp(-torch.sum((s[i] - s[j]) ** 2)) for i, j in zip(a.tolist(), b.tolist())) / len(a)
-    terms = {"slowness": slowness, "variability": variability, "proportionality": prop, "repeatability": rep, "causality": caus}
+    terms = {
+        "slowness": slowness,
+        "variability": variability,
+        "proportionality": prop,
+        "repeatability": rep,
+        "causality": caus,
+    }
     return sum(PRIOR_WEIGHTS[k] * v for k, v in terms.items())
 
 
@@ -76,8 +87,11 @@ def main() -> None:
     torch.manual_seed(0)
     batch = 512  # 256 anchors + 256 partners
     idx = torch.arange(256)
-    pairs = {"random": (torch.arange(batch), torch.randperm(batch)), "same_action": (idx, idx + 256),
-             "same_action_other_reward": (idx[:128], idx[:128] + 256)}
+    pairs = {
+        "random": (torch.arange(batch), torch.randperm(batch)),
+        "same_action": (idx, idx + 256),
+        "same_action_other_reward": (idx[:128], idx[:128] + 256),
+    }
     s_prev = torch.randn(batch, 128, requires_grad=True)
     s = torch.randn(batch, 128, requires_grad=True)
 
@@ -96,9 +110,15 @@ def main() -> None:
     learner.start_task(1)  # the second task: the regulariser is active
     trainable = [p for p in learner.parameters() if p.requires_grad]
     optimizers = {"vcrl": torch.optim.Adam(trainable, lr=3e-3, fused=True)}
-    data = {"prev_features": torch.randn(batch, args.feature_dim), "features": torch.randn(batch, args.feature_dim),
-            "prev_prev_action": torch.rand(batch, 3), "prev_action": torch.rand(batch, 3), "reward": torch.rand(batch),
-            "state": torch.rand(batch, 32), "pairs": pairs}
+    data = {
+        "prev_features": torch.randn(batch, args.feature_dim),
+        "features": torch.randn(batch, args.feature_dim),
+        "prev_prev_action": torch.rand(batch, 3),
+        "prev_action": torch.rand(batch, 3),
+        "reward": torch.rand(batch),
+        "state": torch.rand(batch, 32),
+        "pairs": pairs,
+    }
     from vcrl.models.hypernet import adam_candidate_step, output_regulariser
 
     def step(lookahead: bool, kind: str = "vcrl"):
@@ -136,8 +156,12 @@ def main() -> None:
         "lookahead_step_speedup_over_before": before_look_s / look_s,
         "peak_rss_gb": peak_rss_gb,
         "feature_dim": args.feature_dim,
-        "goals": {"priors_speedup_min": 20, "lookahead_over_plain_max": 2.5, "peak_rss_gb_max": 4,
-                  "csrl_step_s_lookahead_max": 1.0},
+        "goals": {
+            "priors_speedup_min": 20,
+            "lookahead_over_plain_max": 2.5,
+            "peak_rss_gb_max": 4,
+            "csrl_step_s_lookahead_max": 1.0,
+        },
     }
     print(json.dumps(report, indent=2))
     assert math.isfinite(report["lookahead_over_plain"])

@@ -54,7 +54,9 @@ def make_learner():
     from vcrl.models.backbone import DEFAULT_BACKBONE, FEATURE_DIMS
     from vcrl.models.learners import SRLLearner
 
-    learner = SRLLearner(FEATURE_DIMS[DEFAULT_BACKBONE], ["reaching", "pushing"], "csrl", backbone={"name": DEFAULT_BACKBONE})
+    learner = SRLLearner(
+        FEATURE_DIMS[DEFAULT_BACKBONE], ["reaching", "pushing"], "csrl", backbone={"name": DEFAULT_BACKBONE}
+    )
     learner.current = 1
     return learner.eval()
 
@@ -63,19 +65,25 @@ def save_learner(learner, path: Path) -> Path:
     """The learner as the Lightning checkpoint `vcrl encode` would write (for the sharded workers)."""
     import lightning
 
-    torch.save({"state_dict": learner.state_dict(), "hyper_parameters": dict(learner.hparams),
-                "pytorch-lightning_version": lightning.__version__}, path)
+    torch.save(
+        {
+            "state_dict": learner.state_dict(),
+            "hyper_parameters": dict(learner.hparams),
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        path,
+    )
     return path
 
 
-def vcrl_steps_per_s(obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None,
-                     before: bool = False) -> float:
+def vcrl_steps_per_s(
+    obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None, before: bool = False
+) -> float:
+    from vcrl.envs import robot
     from vcrl.envs.sharded import ShardedVecEnv
     from vcrl.envs.vec import make_vec_env, observation_space
-    from vcrl.observers import ObservationSource, VisionObserver, make_observer
     from vcrl.models.backbone import Backbone
-
-    from vcrl.envs import robot
+    from vcrl.observers import ObservationSource, VisionObserver, make_observer
 
     runtime = "torch" if before else "auto"
     shipped = robot.PICTURE_FORMAT
@@ -85,10 +93,19 @@ def vcrl_steps_per_s(obs: str, n: int, steps: int, learner, workers: int = 1, en
     if workers == 1:
         env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
     else:  # what `vcrl ppo` does on the CPU: one single-threaded worker per core
-        source = ObservationSource(obs, "reaching", encoder=str(encoder) if obs == "csrl" else None,
-                                   backbone_runtime=runtime)
-        env = ShardedVecEnv("reaching", n, obs, 0, functools.partial(make_observer, source), observation_space(obs, observer), workers,
-                            max(1, torch.get_num_threads() // workers))
+        source = ObservationSource(
+            obs, "reaching", encoder=str(encoder) if obs == "csrl" else None, backbone_runtime=runtime
+        )
+        env = ShardedVecEnv(
+            "reaching",
+            n,
+            obs,
+            0,
+            functools.partial(make_observer, source),
+            observation_space(obs, observer),
+            workers,
+            max(1, torch.get_num_threads() // workers),
+        )
     robot.PICTURE_FORMAT = shipped
     os.environ.pop("VCRL_PICTURE_FORMAT", None)
     env.reset()
@@ -180,31 +197,55 @@ def main() -> None:
             before = vcrl_steps_per_s(obs, n, steps, learner, min(n, workers), encoder, before=True)
             for shards in sorted({1, min(n, workers)}):
                 ours = vcrl_steps_per_s(obs, n, steps, learner, shards, encoder)
-                results.append({"obs": obs, "instances": n, "workers": shards, "vcrl_steps_per_s": ours,
-                                "before_steps_per_s": before, "speedup_vs_before": ours / before,
-                                "ceiling_slower_alone": min(limit, env_rate),
-                                "fraction_of_slower_alone": ours / min(limit, env_rate),
-                                "ceiling_all_cores_busy": 1.0 / best_step_s,
-                                "fraction_of_all_cores_busy": ours * best_step_s,
-                                "naive_steps_per_s": naive,
-                                "backbone_images_per_s": limit, "speedup_vs_naive": ours / naive,
-                                "fraction_of_backbone": ours / limit, "env_alone_steps_per_s": env_rate,
-                                "backbone_cpu_ms_per_frame": 1e3 * backbone_cpu, "env_cpu_ms_per_frame": 1e3 * env_cpu,
-                                "ceiling_fraction_of_backbone": backbone_cpu / (backbone_cpu + env_cpu),
-                                "ceiling_speedup_vs_naive": 1.0 / (naive * best_step_s)})
+                results.append(
+                    {
+                        "obs": obs,
+                        "instances": n,
+                        "workers": shards,
+                        "vcrl_steps_per_s": ours,
+                        "before_steps_per_s": before,
+                        "speedup_vs_before": ours / before,
+                        "ceiling_slower_alone": min(limit, env_rate),
+                        "fraction_of_slower_alone": ours / min(limit, env_rate),
+                        "ceiling_all_cores_busy": 1.0 / best_step_s,
+                        "fraction_of_all_cores_busy": ours * best_step_s,
+                        "naive_steps_per_s": naive,
+                        "backbone_images_per_s": limit,
+                        "speedup_vs_naive": ours / naive,
+                        "fraction_of_backbone": ours / limit,
+                        "env_alone_steps_per_s": env_rate,
+                        "backbone_cpu_ms_per_frame": 1e3 * backbone_cpu,
+                        "env_cpu_ms_per_frame": 1e3 * env_cpu,
+                        "ceiling_fraction_of_backbone": backbone_cpu / (backbone_cpu + env_cpu),
+                        "ceiling_speedup_vs_naive": 1.0 / (naive * best_step_s),
+                    }
+                )
                 print(json.dumps(results[-1]), flush=True)
-    report = {"threads": torch.get_num_threads(), "results": results,
-              "goals": {"speedup_vs_naive_min": 8.0, "fraction_of_backbone_min": 0.8,
-                        "speedup_vs_before_min": 2.0, "fraction_of_slower_alone_min": 0.9}}
+    report = {
+        "threads": torch.get_num_threads(),
+        "results": results,
+        "goals": {
+            "speedup_vs_naive_min": 8.0,
+            "fraction_of_backbone_min": 0.8,
+            "speedup_vs_before_min": 2.0,
+            "fraction_of_slower_alone_min": 0.9,
+        },
+    }
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"\n{'obs':9} {'instances':>9} {'workers':>7} {'vcrl/s':>8} {'before/s':>8} {'x before':>8} {'naive/s':>8} "
-          f"{'x naive':>8} {'backbone/s':>10} {'env/s':>7} {'of slower':>9} {'all cores/s':>11} {'of it':>6}")
+    print(
+        f"\n{'obs':9} {'instances':>9} {'workers':>7} {'vcrl/s':>8} {'before/s':>8} {'x before':>8} {'naive/s':>8} "
+        f"{'x naive':>8} {'backbone/s':>10} {'env/s':>7} {'of slower':>9} {'all cores/s':>11} {'of it':>6}"
+    )
     for r in results:
-        print(f"{r['obs']:9} {r['instances']:9d} {r['workers']:7d} {r['vcrl_steps_per_s']:8.1f} {r['before_steps_per_s']:8.1f} "
-              f"{r['speedup_vs_before']:8.2f} {r['naive_steps_per_s']:8.1f} {r['speedup_vs_naive']:8.2f} "
-              f"{r['backbone_images_per_s']:10.1f} {r['env_alone_steps_per_s']:7.1f} {r['fraction_of_slower_alone']:9.0%} "
-              f"{r['ceiling_all_cores_busy']:11.1f} {r['fraction_of_all_cores_busy']:6.0%}")
+        print(
+            f"{r['obs']:9} {r['instances']:9d} {r['workers']:7d} {r['vcrl_steps_per_s']:8.1f} "
+            f"{r['before_steps_per_s']:8.1f} "
+            f"{r['speedup_vs_before']:8.2f} {r['naive_steps_per_s']:8.1f} {r['speedup_vs_naive']:8.2f} "
+            f"{r['backbone_images_per_s']:10.1f} {r['env_alone_steps_per_s']:7.1f} "
+            f"{r['fraction_of_slower_alone']:9.0%} "
+            f"{r['ceiling_all_cores_busy']:11.1f} {r['fraction_of_all_cores_busy']:6.0%}"
+        )
 
 
 if __name__ == "__main__":

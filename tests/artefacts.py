@@ -17,8 +17,25 @@ import re
 from pathlib import Path
 
 TEXT_SUFFIXES = {".json", ".csv", ".md"}
-VOLATILE_KEYS = {"seconds", "time", "started", "finished", "created", "elapsed_s", "wall_s", "versions", "vcrl_version",
-                 "hostname", "pid", "path", "run", "directory", "encoder", "cache", "timings"}
+VOLATILE_KEYS = {
+    "seconds",
+    "time",
+    "started",
+    "finished",
+    "created",
+    "elapsed_s",
+    "wall_s",
+    "versions",
+    "vcrl_version",
+    "hostname",
+    "pid",
+    "path",
+    "run",
+    "directory",
+    "encoder",
+    "cache",
+    "timings",
+}
 _TIMESTAMP = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d")
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
 
@@ -46,9 +63,16 @@ def _json_numbers(value, out: list) -> None:
 
 def _text_numbers(text: str, run: Path) -> list:
     text = text.replace(str(run), "RUN").replace(run.name, "RUN")
-    lines = [line for line in text.splitlines()
-             if not re.search(r"\b(seconds|min|versions?|time|timings|torch|sapien|lightning|numpy|gymnasium|rerun-sdk|"
-                              r"stable-baselines3|vcrl \d)\b| s \||\d s\b|\| (finished|total) \|", line, re.IGNORECASE)]
+    lines = [
+        line
+        for line in text.splitlines()
+        if not re.search(
+            r"\b(seconds|min|versions?|time|timings|torch|sapien|lightning|numpy|gymnasium|rerun-sdk|"
+            r"stable-baselines3|vcrl \d)\b| s \||\d s\b|\| (finished|total) \|",
+            line,
+            re.IGNORECASE,
+        )
+    ]
     return [float(x) for x in _NUMBER.findall("\n".join(lines))]
 
 
@@ -81,8 +105,11 @@ def differences(a: dict, b: dict, rel: float = 1e-6) -> list[str]:
             problems.append(f"{name}: {len(x)} values vs {len(y)}")
             continue
         for i, (u, v) in enumerate(zip(x, y)):
-            same = (u == v) if not (isinstance(u, float) and isinstance(v, float)) else \
-                math.isclose(u, v, rel_tol=rel, abs_tol=1e-9) or (math.isnan(u) and math.isnan(v))
+            same = (
+                (u == v)
+                if not (isinstance(u, float) and isinstance(v, float))
+                else math.isclose(u, v, rel_tol=rel, abs_tol=1e-9) or (math.isnan(u) and math.isnan(v))
+            )
             if not same:
                 problems.append(f"{name}: value {i} is {u!r} vs {v!r}")
                 break
@@ -95,11 +122,16 @@ def machine() -> dict:
     from importlib import metadata
 
     info = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").is_file() else []
-    model = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), platform.processor())
+    model = next(
+        (line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), platform.processor()
+    )
     flags = set(next((line.split(":", 1)[1].split() for line in info if line.startswith("flags")), []))
-    kernels = sorted(flags & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "fma"})  # what picks the kernels
+    kernels = sorted(
+        flags & {"avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "fma"}
+    )  # what picks the kernels
     return {"cpu": model, "cpu_flags": kernels, "cores": os.cpu_count()} | {
-        name: metadata.version(name) for name in ("torch", "openvino", "numpy", "sapien")}
+        name: metadata.version(name) for name in ("torch", "openvino", "numpy", "sapien")
+    }
 
 
 if __name__ == "__main__":  # python -m tests.artefacts RUN > tests/golden/smoke_artefacts.json

@@ -38,8 +38,12 @@ def encoded(tmp_path_factory):
     run = tmp_path_factory.mktemp("encoded-run")
     for task in TASKS:
         record(run, RecordConfig(task=task, points=1, num_envs=4, seed=1), progress=False)
-    out = train_encoders(run, EncodeConfig(tasks=TASKS, seeds=1, epochs=3), progress=False,
-                         rerun=RerunSink("save", str(run / "encode.rrd")))
+    out = train_encoders(
+        run,
+        EncodeConfig(tasks=TASKS, seeds=1, epochs=3),
+        progress=False,
+        rerun=RerunSink("save", str(run / "encode.rrd")),
+    )
     return run, out
 
 

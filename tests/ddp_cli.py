@@ -24,10 +24,14 @@ def _observed(save):
         saved = save(trainer, path)
         dumps = Path(os.environ["VCRL_RANK_DUMPS"])
         dumps.mkdir(parents=True, exist_ok=True)
-        record = {"world_size": trainer.world_size,
-                  "digest": {name: _digest(t) for name, t in trainer.lightning_module.state_dict().items()},
-                  "metrics": {name: float(value) for name, value in trainer.callback_metrics.items()}}
-        (dumps / f"{Path(path).parent.name}-{Path(path).stem}.rank{trainer.global_rank}.json").write_text(json.dumps(record))
+        record = {
+            "world_size": trainer.world_size,
+            "digest": {name: _digest(t) for name, t in trainer.lightning_module.state_dict().items()},
+            "metrics": {name: float(value) for name, value in trainer.callback_metrics.items()},
+        }
+        (dumps / f"{Path(path).parent.name}-{Path(path).stem}.rank{trainer.global_rank}.json").write_text(
+            json.dumps(record)
+        )
         return saved
 
     return save_and_dump

@@ -15,8 +15,13 @@ def _frames(n=4, seed=0):
 
 def test_preprocessing_matches_torchvisions_reference_transform():
     frames = _frames()
-    reference = v2.Compose([v2.ToImage(), v2.ToDtype(torch.float32, scale=True),
-                            v2.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225])])
+    reference = v2.Compose(
+        [
+            v2.ToImage(),
+            v2.ToDtype(torch.float32, scale=True),
+            v2.Normalize(mean=[0.485, 0.456, 0.406], std=[0.229, 0.224, 0.225]),
+        ]
+    )
     expected = torch.stack([reference(frame) for frame in frames])
     torch.testing.assert_close(preprocess(torch.from_numpy(frames)), expected, rtol=1e-5, atol=1e-5)
 

@@ -67,8 +67,10 @@ def test_openvino_features_match_torch_fp32_on_camera_frames(name, camera_frames
     weights = _densenet_weights(tmp_path_factory, camera_frames) if name == "densenet121" else None
     reference, ov32, ov16 = _pair(name, weights)
     for net in (ov32, ov16):
-        assert torch.equal(torch.cat([p.flatten() for p in net.net.parameters()]),
-                           torch.cat([p.flatten() for p in reference.net.parameters()]))
+        assert torch.equal(
+            torch.cat([p.flatten() for p in net.net.parameters()]),
+            torch.cat([p.flatten() for p in reference.net.parameters()]),
+        )
     exact = reference(camera_frames)
     assert _relative_error(ov32(camera_frames), exact) < 0.01
     assert _relative_error(ov16(camera_frames), exact) < 0.05
@@ -101,7 +103,9 @@ def test_a_broken_openvino_is_one_line_naming_the_fallback(monkeypatch, tmp_path
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))  # nothing cached: it must convert
     monkeypatch.setattr(openvino, "convert_model", broken)
-    with pytest.raises(BackboneError, match=r"OpenVINO could not run the efficientnet-lite0 backbone .*--backbone-runtime torch$") as caught:
+    with pytest.raises(
+        BackboneError, match=r"OpenVINO could not run the efficientnet-lite0 backbone .*--backbone-runtime torch$"
+    ) as caught:
         Backbone(runtime="openvino")
     assert "\n" not in str(caught.value)
 

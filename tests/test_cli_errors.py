@@ -42,11 +42,29 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
 
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    args = [sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "oracle", "--tasks", "reaching",
-            "--epochs", "12", "--quiet"]
+    args = [
+        sys.executable,
+        "-m",
+        "vcrl.cli",
+        "encode",
+        "--run",
+        str(tmp_path),
+        "--mode",
+        "oracle",
+        "--tasks",
+        "reaching",
+        "--epochs",
+        "12",
+        "--quiet",
+    ]
     # a shell's background jobs inherit SIGINT ignored: give the command the default, as in a terminal
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     last = tmp_path / "encode" / "oracle-seed0" / "task-0-reaching.partial" / "last.ckpt"
     deadline = time.time() + 300
     while not last.exists() and time.time() < deadline:
@@ -55,15 +73,19 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, (out, err)
-    assert err.strip().splitlines() == ["interrupted: what was finished is kept; run the same command again to continue"]
+    assert err.strip().splitlines() == [
+        "interrupted: what was finished is kept; run the same command again to continue"
+    ]
     assert last.exists() or last.parent.exists()  # the epoch checkpoint is kept
     done = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "encode" / "oracle-seed0" / "task-0-reaching.ckpt").is_file()
 
 
-@pytest.mark.parametrize("raised, one_line", [(RunError("--episodes must be at least 1, got 0"), True),
-                                              (ValueError("math domain error"), False)])
+@pytest.mark.parametrize(
+    "raised, one_line",
+    [(RunError("--episodes must be at least 1, got 0"), True), (ValueError("math domain error"), False)],
+)
 def test_vcrls_errors_are_one_line_and_a_bug_keeps_its_traceback(raised, one_line, monkeypatch, capsys):
     """A ValueError from inside numpy, torch or SB3 is a bug: it must reach the user with its traceback."""
     import sys

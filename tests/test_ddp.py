@@ -31,18 +31,39 @@ DUMPS = "rank-dumps"
 
 
 def _ddp_encode(run: Path, *options: str) -> list[str]:
-    return [sys.executable, str(REPO / "tests" / "ddp_cli.py"), "encode", "--run", str(run), "--mode", "csrl",
-            "--devices", "2", "--strategy", "ddp", "--accelerator", "cpu", "--quiet", *options]
+    return [
+        sys.executable,
+        str(REPO / "tests" / "ddp_cli.py"),
+        "encode",
+        "--run",
+        str(run),
+        "--mode",
+        "csrl",
+        "--devices",
+        "2",
+        "--strategy",
+        "ddp",
+        "--accelerator",
+        "cpu",
+        "--quiet",
+        *options,
+    ]
 
 
 def _env(run: Path) -> dict:
-    return dict(os.environ, VCRL_RANK_DUMPS=str(run / DUMPS),
-                PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
+    return dict(
+        os.environ,
+        VCRL_RANK_DUMPS=str(run / DUMPS),
+        PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    )
 
 
 def _probe_rows(run: Path, mode: str) -> list[dict]:
-    return [row for k, task in enumerate(TASKS)
-            for row in json.loads(encoder_checkpoint_path(run, mode, 0, k, task).with_suffix(".probe.json").read_text())]
+    return [
+        row
+        for k, task in enumerate(TASKS)
+        for row in json.loads(encoder_checkpoint_path(run, mode, 0, k, task).with_suffix(".probe.json").read_text())
+    ]
 
 
 def _ranks(run: Path, k: int, task: str) -> list[dict]:
@@ -71,7 +92,9 @@ def test_encode_under_ddp_keeps_the_ranks_identical_and_writes_once(encoded, tmp
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
     started = time.perf_counter()
-    done = subprocess.run(_ddp_encode(tmp_path, "--epochs", "1"), check=False, capture_output=True, text=True, env=_env(tmp_path))
+    done = subprocess.run(
+        _ddp_encode(tmp_path, "--epochs", "1"), check=False, capture_output=True, text=True, env=_env(tmp_path)
+    )
     assert done.returncode == 0, done.stderr
     print(f"csrl, 2 tasks x 1 epoch on 2 CPU processes: {time.perf_counter() - started:.0f} s")
     assert done.stdout.count("encoders:") == 1  # rank 0 reports, rank 1 only trains
@@ -79,13 +102,21 @@ def test_encode_under_ddp_keeps_the_ranks_identical_and_writes_once(encoded, tmp
         rank0, rank1 = _ranks(tmp_path, k, task)
         assert rank0["world_size"] == rank1["world_size"] == 2
         assert rank0["digest"] == rank1["digest"]  # every weight and buffer bitwise equal after each task
-        assert rank0["metrics"][f"{task}/total"] != rank1["metrics"][f"{task}/total"]  # ... learnt from different batches
+        assert (
+            rank0["metrics"][f"{task}/total"] != rank1["metrics"][f"{task}/total"]
+        )  # ... learnt from different batches
     assert rank0["metrics"]["pushing/regulariser"] > 0  # the look-ahead regulariser took part
 
     out = tmp_path / "encode"
     written = sorted(str(p.relative_to(out)) for p in out.rglob("*") if "logs" not in p.parts)
     per_task = [f"csrl-seed0/task-{k}-{task}.{ext}" for k, task in enumerate(TASKS) for ext in ("ckpt", "probe.json")]
-    assert written == ["csrl-seed0", *per_task, "forgetting.png", "manifest.json", "probe_errors.csv"]  # no temporary or partial files
+    assert written == [
+        "csrl-seed0",
+        *per_task,
+        "forgetting.png",
+        "manifest.json",
+        "probe_errors.csv",
+    ]  # no temporary or partial files
     rows = _probe_rows(tmp_path, "csrl")
     evaluations = [(r["order"], r["eval_task"]) for r in rows]
     assert rows and len(evaluations) == len(set(evaluations))  # one row per probe evaluation, not one per rank
@@ -104,7 +135,9 @@ def test_encode_under_ddp_keeps_the_ranks_identical_and_writes_once(encoded, tmp
 def test_encode_under_ddp_spawn_runs_from_python_and_streams_once(encoded, tmp_path):
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    config = EncodeConfig(modes=["forgetting"], tasks=TASKS, epochs=2, devices=2, strategy="ddp_spawn", accelerator="cpu")
+    config = EncodeConfig(
+        modes=["forgetting"], tasks=TASKS, epochs=2, devices=2, strategy="ddp_spawn", accelerator="cpu"
+    )
     out = train_encoders(tmp_path, config, progress=False, rerun=RerunSink("save", str(tmp_path / "encode.rrd")))
     assert json.loads((out / "manifest.json").read_text())["devices"] == 2
     assert not list(out.rglob("*.partial*"))
@@ -120,8 +153,13 @@ def test_an_interrupted_ddp_task_resumes_from_its_last_epoch(encoded, tmp_path):
     shutil.copytree(run / "data", tmp_path / "data")
     last = encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
     # its own process group: the rank Lightning starts joins it, so one signal stops both
-    proc = subprocess.Popen(_ddp_encode(tmp_path, "--epochs", "4"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            env=_env(tmp_path), start_new_session=True)
+    proc = subprocess.Popen(
+        _ddp_encode(tmp_path, "--epochs", "4"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env=_env(tmp_path),
+        start_new_session=True,
+    )
     deadline = time.time() + 600
     while not last.is_file() and time.time() < deadline:
         assert proc.poll() is None, proc.stderr.read().decode()
@@ -129,7 +167,9 @@ def test_an_interrupted_ddp_task_resumes_from_its_last_epoch(encoded, tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     epoch_at_kill = torch.load(last, weights_only=False)["epoch"]
-    done = subprocess.run(_ddp_encode(tmp_path, "--epochs", "4"), check=False, capture_output=True, text=True, env=_env(tmp_path))
+    done = subprocess.run(
+        _ddp_encode(tmp_path, "--epochs", "4"), check=False, capture_output=True, text=True, env=_env(tmp_path)
+    )
     assert done.returncode == 0, done.stderr
     first = torch.load(encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching"), weights_only=False)
     assert epoch_at_kill < 4 and first["epoch"] == 4 and not last.parent.exists()
@@ -144,11 +184,23 @@ def test_devices_that_are_not_here_are_named_in_one_line(tmp_path, monkeypatch, 
     cores = len(os.sched_getaffinity(0))
     gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
     if gpus == 0:
-        gpu_case = (["encode", "--devices", "2", "--accelerator", "gpu"], "--accelerator gpu needs a CUDA GPU, and torch sees none here")
+        gpu_case = (
+            ["encode", "--devices", "2", "--accelerator", "gpu"],
+            "--accelerator gpu needs a CUDA GPU, and torch sees none here",
+        )
     else:
-        gpu_case = (["encode", "--devices", str(gpus + 1), "--accelerator", "gpu"], f"--devices {gpus + 1} asks for more GPUs than the {gpus}")
-    too_many = f"--devices {cores + 1} asks for more CPU processes than the {cores} cores here: use --devices {cores} or fewer"
-    cases = [(["encode", "--devices", str(cores + 1)], too_many), gpu_case, (["hyperfit", "--devices", str(cores + 1)], too_many)]
+        gpu_case = (
+            ["encode", "--devices", str(gpus + 1), "--accelerator", "gpu"],
+            f"--devices {gpus + 1} asks for more GPUs than the {gpus}",
+        )
+    too_many = (
+        f"--devices {cores + 1} asks for more CPU processes than the {cores} cores here: use --devices {cores} or fewer"
+    )
+    cases = [
+        (["encode", "--devices", str(cores + 1)], too_many),
+        gpu_case,
+        (["hyperfit", "--devices", str(cores + 1)], too_many),
+    ]
     for args, message in cases:
         monkeypatch.setattr(sys, "argv", ["vcrl", *args, "--run", str(tmp_path)])
         with pytest.raises(SystemExit) as exit_:

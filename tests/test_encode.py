@@ -8,8 +8,7 @@ import pytest
 import torch
 
 from tests.conftest import TASKS, rerun_rows
-from vcrl.checkpoints import RunError
-from vcrl.checkpoints import encoder_checkpoint_path
+from vcrl.checkpoints import RunError, encoder_checkpoint_path
 from vcrl.encode import EncodeConfig, TaskData, config_for_scale, load_encoder, train_encoders
 from vcrl.models.learners import load_learner
 from vcrl.models.srl import InverseModel, RewardModel, srl_loss
@@ -34,8 +33,10 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
     assert max(float(r["mean_abs_error"]) for r in rows) < 0.5
     for learner in ("oracle", "forgetting", "csrl"):
         for task in TASKS:
-            own = sorted((r for r in rows if r["learner"] == learner and r["training_task"] == task == r["eval_task"]),
-                         key=lambda r: int(r["order"]))
+            own = sorted(
+                (r for r in rows if r["learner"] == learner and r["training_task"] == task == r["eval_task"]),
+                key=lambda r: int(r["order"]),
+            )
             assert float(own[-1]["mean_abs_error"]) < float(own[0]["mean_abs_error"]), (learner, task)
 
 
@@ -43,7 +44,9 @@ def test_probe_errors_latents_and_losses_stream_to_rerun(encoded):
     run, _ = encoded
     rows = rerun_rows(run / "encode.rrd")
     for mode in ("oracle", "forgetting", "csrl"):
-        assert rows[f"/encode/{mode}-seed0/probe_error/reaching"] > rows[f"/encode/{mode}-seed0/probe_error/pushing"] > 0
+        assert (
+            rows[f"/encode/{mode}-seed0/probe_error/reaching"] > rows[f"/encode/{mode}-seed0/probe_error/pushing"] > 0
+        )
         assert rows[f"/encode/{mode}-seed0/latents/reaching"] > 0
     assert any("/loss/pushing/inverse" in path for path in rows)
 
@@ -68,7 +71,10 @@ def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encod
     features, prev_action = data.val["features"], data.val["prev_action"]
     drift = {}
     for mode in ("forgetting", "csrl"):
-        before, after = load_learner(encoder_checkpoint_path(run, mode, 0, 0, "reaching")), load_learner(encoder_checkpoint_path(run, mode, 0, 1, "pushing"))
+        before, after = (
+            load_learner(encoder_checkpoint_path(run, mode, 0, 0, "reaching")),
+            load_learner(encoder_checkpoint_path(run, mode, 0, 1, "pushing")),
+        )
         with torch.no_grad():
             w0 = torch.cat([w.flatten() for w in before.encoder_weights("reaching")])
             w1 = torch.cat([w.flatten() for w in after.encoder_weights("reaching")])
@@ -76,7 +82,10 @@ def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encod
         drift[mode] = ((w1 - w0).norm() / w0.norm()).item(), ((z1 - z0).norm() / z0.norm()).item()
     weight_ratio = drift["csrl"][0] / drift["forgetting"][0]
     latent_ratio = drift["csrl"][1] / drift["forgetting"][1]
-    print(f"reaching encoder drift after pushing, csrl / forgetting: weights {weight_ratio:.4f}, latents {latent_ratio:.4f}")
+    print(
+        f"reaching encoder drift after pushing, csrl / forgetting: weights {weight_ratio:.4f}, latents "
+        f"{latent_ratio:.4f}"
+    )
     assert weight_ratio < 0.3 and latent_ratio < 0.3  # well below 1: at least 3x closer
 
 
@@ -98,7 +107,19 @@ def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
 
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    args = [sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "csrl", "--epochs", "4", "--quiet"]
+    args = [
+        sys.executable,
+        "-m",
+        "vcrl.cli",
+        "encode",
+        "--run",
+        str(tmp_path),
+        "--mode",
+        "csrl",
+        "--epochs",
+        "4",
+        "--quiet",
+    ]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     last = encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
     deadline = time.time() + 300
@@ -130,7 +151,9 @@ def test_bad_encode_input_is_named(encoded):
         train_encoders(run, EncodeConfig(modes=["ewc"], tasks=TASKS))
     with pytest.raises(RunError, match="no dataset for pushing"):
         train_encoders(run / "elsewhere", EncodeConfig(modes=["oracle"], tasks=["pushing"]))
-    with pytest.raises(RunError, match="holds a learner of the task sequence reaching -> pushing, not pushing -> reaching"):
+    with pytest.raises(
+        RunError, match="holds a learner of the task sequence reaching -> pushing, not pushing -> reaching"
+    ):
         train_encoders(run, EncodeConfig(modes=["csrl"], tasks=["pushing", "reaching"], epochs=1), progress=False)
 
 
@@ -155,10 +178,30 @@ def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encode
         rewards = f["rewards"][...]
         rewards[1, 7] = np.nan
         f["rewards"][...] = rewards
-    with pytest.raises(FloatingPointError, match=r"reaching step 0 \(epoch 0, batch 0\): the SRL loss term '\w+' is nan"):
+    with pytest.raises(
+        FloatingPointError, match=r"reaching step 0 \(epoch 0, batch 0\): the SRL loss term '\w+' is nan"
+    ):
         train_encoders(tmp_path, EncodeConfig(modes=["oracle"], tasks=["reaching"], epochs=1), progress=False)
-    done = subprocess.run([sys.executable, "-m", "vcrl.cli", "encode", "--run", str(tmp_path), "--mode", "oracle",
-                           "--tasks", "reaching", "--epochs", "1", "--quiet"], check=False, capture_output=True, text=True)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vcrl.cli",
+            "encode",
+            "--run",
+            str(tmp_path),
+            "--mode",
+            "oracle",
+            "--tasks",
+            "reaching",
+            "--epochs",
+            "1",
+            "--quiet",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 2 and done.stderr.strip().count("\n") == 0, done.stderr[-2000:]
     assert "reaching step 0" in done.stderr and "is nan" in done.stderr
     assert not encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching").exists()
@@ -173,11 +216,15 @@ def test_a_dataset_without_same_action_pairs_is_refused_with_how_to_record_one(e
 
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    with h5py.File(tmp_path / "data" / "reaching" / "shard_00000.h5", "r+") as f:  # as if no instance had copied another
+    with h5py.File(
+        tmp_path / "data" / "reaching" / "shard_00000.h5", "r+"
+    ) as f:  # as if no instance had copied another
         source = f["action_source"][...]
         source[...] = np.arange(source.shape[0])[:, None]
         f["action_source"][...] = source
-    with pytest.raises(DatasetError, match="has no same-action pairs in its training split: record it with `vcrl record`"):
+    with pytest.raises(
+        DatasetError, match="has no same-action pairs in its training split: record it with `vcrl record`"
+    ):
         train_encoders(tmp_path, EncodeConfig(modes=["csrl"], tasks=["reaching"], epochs=1), progress=False)
     assert not (tmp_path / "encode").exists()
 
@@ -192,7 +239,9 @@ def test_the_accelerator_asked_for_is_the_one_recorded_with_the_loss_version(enc
     assert manifest["config"]["modes"] == ["oracle", "forgetting", "csrl"] and manifest["config"]["epochs"] == 3
     with open(out / "probe_errors.csv", newline="") as f:
         assert {r["device"] for r in csv.DictReader(f)} == {"cpu"}  # the torch device each phase trained on
-    checkpoint = torch.load(encoder_checkpoint_path(run, "oracle", 0, 1, "pushing"), map_location="cpu", mmap=True, weights_only=True)
+    checkpoint = torch.load(
+        encoder_checkpoint_path(run, "oracle", 0, 1, "pushing"), map_location="cpu", mmap=True, weights_only=True
+    )
     assert checkpoint["hyper_parameters"]["loss_version"] == LOSS_VERSION
 
 
@@ -208,7 +257,9 @@ def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path,
         config_for_scale(pipeline.SCALES["demo"], "tpu")
     asked = []
     monkeypatch.setattr(vcrl.encode, "train_encoders", lambda run, config, **kw: asked.append((config, kw)))
-    pipeline.stage_encode(tmp_path, pipeline.SCALES["smoke"], pipeline.StageContext("cuda"))  # what `vcrl run --device cuda` does
+    pipeline.stage_encode(
+        tmp_path, pipeline.SCALES["smoke"], pipeline.StageContext("cuda")
+    )  # what `vcrl run --device cuda` does
     job = sweep.Job("encode-csrl-seed0", "encode", {"learner": "csrl", "seed": 0}, (), 2.0, 1.0)
     sweep._run_kind(tmp_path, pipeline.SCALES["smoke"], ["oracle", "csrl"], job, "cuda")  # a job given a GPU
     summary = sweep.Job("encode-summary", "encode", {"learner": "all"}, (), 2.0, 0.0)
@@ -219,16 +270,19 @@ def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path,
     assert (summary_config.modes, summary_config.seeds, summary_kw["summary"]) == (["oracle", "csrl"], 1, True)
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"modes": []}, "--mode must name at least one learner"),
-    ({"tasks": []}, "--tasks must name each task once"),
-    ({"seeds": 0}, "--seeds must be a positive number of seeds, got 0"),
-    ({"seeds": [1, 1]}, "seeds must be distinct non-negative integers"),
-    ({"epochs": 0}, "--epochs must be a positive number of epochs per task, got 0"),
-    ({"devices": 0}, "--devices must be a positive number of devices, got 0"),
-    ({"strategy": "ring"}, "unknown --strategy 'ring': choose one of auto, ddp, ddp_spawn"),
-    ({"accelerator": "tpu"}, "unknown --accelerator 'tpu': choose one of auto, cpu, gpu"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"modes": []}, "--mode must name at least one learner"),
+        ({"tasks": []}, "--tasks must name each task once"),
+        ({"seeds": 0}, "--seeds must be a positive number of seeds, got 0"),
+        ({"seeds": [1, 1]}, "seeds must be distinct non-negative integers"),
+        ({"epochs": 0}, "--epochs must be a positive number of epochs per task, got 0"),
+        ({"devices": 0}, "--devices must be a positive number of devices, got 0"),
+        ({"strategy": "ring"}, "unknown --strategy 'ring': choose one of auto, ddp, ddp_spawn"),
+        ({"accelerator": "tpu"}, "unknown --accelerator 'tpu': choose one of auto, cpu, gpu"),
+    ],
+)
 def test_bad_encode_config_values_are_one_line_errors(tmp_path, change, message):
     with pytest.raises(RunError, match=message) as err:
         train_encoders(tmp_path, EncodeConfig(**change))
@@ -256,11 +310,15 @@ def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, t
     shutil.copytree(run / "data", tmp_path / "data")
     old = encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching")
     old.parent.mkdir(parents=True)
-    checkpoint = torch.load(encoder_checkpoint_path(run, "oracle", 0, 0, "reaching"), map_location="cpu", weights_only=True)
+    checkpoint = torch.load(
+        encoder_checkpoint_path(run, "oracle", 0, 0, "reaching"), map_location="cpu", weights_only=True
+    )
     del checkpoint["hyper_parameters"]["loss_version"]  # as vcrl wrote it before the loss version
     torch.save(checkpoint, old)
-    expected = (f"{old} was trained with SRL loss version 1 (older priors and pairs), this vcrl computes version "
-                f"{LOSS_VERSION}: train it again with `vcrl encode --run {tmp_path} --mode oracle --force`")
+    expected = (
+        f"{old} was trained with SRL loss version 1 (older priors and pairs), this vcrl computes version "
+        f"{LOSS_VERSION}: train it again with `vcrl encode --run {tmp_path} --mode oracle --force`"
+    )
     with pytest.raises(RunError) as err:
         load_learner(old)
     assert str(err.value) == expected

@@ -45,7 +45,11 @@ AGENTS = [("reaching", 0), ("reaching", 1), ("pushing", 2)]  # pushing's own see
 
 def _train(run):
     for task, seed in AGENTS:
-        train_ppo(run, PPOConfig(task=task, steps=1_000, num_envs=4, snapshot_every=1_000, seed=seed, device="cpu"), progress=False)
+        train_ppo(
+            run,
+            PPOConfig(task=task, steps=1_000, num_envs=4, snapshot_every=1_000, seed=seed, device="cpu"),
+            progress=False,
+        )
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +73,9 @@ def _weights_of(directory):
 
 def test_default_hypernetwork_has_the_study_size():
     for width, outputs in ((32, 115_719), (1024, 369_671), (128, 140_295)):
-        policy = StudyActorCritic(gym.spaces.Box(-1, 1, (width,), np.float32), gym.spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3)
+        policy = StudyActorCritic(
+            gym.spaces.Box(-1, 1, (width,), np.float32), gym.spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3
+        )
         shapes = [(name, list(p.shape)) for name, p in policy.named_parameters()]
         with torch.device("meta"):  # sizes without allocating the 95 M parameters
             module = AgentHyperNet(shapes, ["reaching", "pushing"])
@@ -89,7 +95,10 @@ def test_targets_are_the_best_final_agents_and_only_the_hypernetwork_is_stored(f
     manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
     targets = {t["task"]: t for t in manifest["targets"]}
     assert targets["reaching"]["seed"] == min(reaching, key=reaching.get) and targets["pushing"]["seed"] == 2
-    assert targets["reaching"]["snapshot"] == f"ppo/reaching-numeric-seed{targets['reaching']['seed']}/snapshots/step_000001000.zip"
+    assert (
+        targets["reaching"]["snapshot"]
+        == f"ppo/reaching-numeric-seed{targets['reaching']['seed']}/snapshots/step_000001000.zip"
+    )
     assert manifest["status"] == "finished" and manifest["config"]["hidden"] == [16, 16]
     ckpt = torch.load(hyperfit_dir(run, "numeric", 0) / CHECKPOINT, weights_only=False)
     assert all(key.startswith("hnet.") for key in ckpt["state_dict"]) and "optimizer_states" not in ckpt
@@ -114,8 +123,15 @@ def test_regenerated_agents_match_their_originals_and_act_alike(fitted):
         print(f"{target['task']}: relative error {match['relative_error']:.2e}, largest {match['max_abs_error']:.2e}")
         assert match["relative_error"] < RELATIVE_TOLERANCE and match["max_abs_error"] < ABSOLUTE_TOLERANCE
         mine = json.loads((regenerated / "manifest.json").read_text())
-        assert mine["config"] == json.loads((agent_dir(run, target["task"], "numeric", target["seed"]) / "manifest.json").read_text())["config"]
-        assert mine["regenerated"]["source_snapshot"] == target["snapshot"] and mine["regenerated"]["regulariser"] is True
+        assert (
+            mine["config"]
+            == json.loads((agent_dir(run, target["task"], "numeric", target["seed"]) / "manifest.json").read_text())[
+                "config"
+            ]
+        )
+        assert (
+            mine["regenerated"]["source_snapshot"] == target["snapshot"] and mine["regenerated"]["regulariser"] is True
+        )
         a = PPO.load(snapshots(regenerated)[-1][1], device="cpu").predict(observations, deterministic=True)[0]
         b = PPO.load(original_zip, device="cpu").predict(observations, deterministic=True)[0]
         assert np.abs(a - b).max() < ACTION_TOLERANCE
@@ -125,13 +141,22 @@ def test_regulariser_keeps_reaching_while_the_unregularised_fit_drifts(fitted):
     run = fitted
     manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
     original = agent_weights(run / manifest["targets"][0]["snapshot"])
-    drift = {reg: weight_match(_weights_of(hyperfit_dir(run, "numeric", 0, reg) / "agents" / "reaching"), original)["relative_error"]
-             for reg in (True, False)}
+    drift = {
+        reg: weight_match(_weights_of(hyperfit_dir(run, "numeric", 0, reg) / "agents" / "reaching"), original)[
+            "relative_error"
+        ]
+        for reg in (True, False)
+    }
     ratio = drift[True] / drift[False]
-    print(f"reaching weights after fitting pushing: regularised {drift[True]:.2e}, unregularised {drift[False]:.2e}, ratio {ratio:.1e}")
+    print(
+        f"reaching weights after fitting pushing: regularised {drift[True]:.2e}, unregularised {drift[False]:.2e}, "
+        f"ratio {ratio:.1e}"
+    )
     assert ratio < 0.3 and drift[False] > 0.1
     pushing = json.loads((hyperfit_dir(run, "numeric", 0, False) / "manifest.json").read_text())["match"][-1]
-    assert pushing["task"] == "pushing" and pushing["relative_error"] < RELATIVE_TOLERANCE  # the new task is learnt either way
+    assert (
+        pushing["task"] == "pushing" and pushing["relative_error"] < RELATIVE_TOLERANCE
+    )  # the new task is learnt either way
 
 
 def test_bad_input_is_named_in_one_line(fitted, tmp_path):
@@ -153,7 +178,9 @@ def test_bad_input_is_named_in_one_line(fitted, tmp_path):
     pushing = agent_dir(copy, "pushing", "numeric", 2)
     wide = PPO(StudyActorCritic, WideEnv(), n_steps=8, batch_size=8, device="cpu")
     wide.save(snapshots(pushing)[-1][1])
-    with pytest.raises(RunError, match="has observation width 40, but the numeric agent of reaching has width 32: .*must share shapes"):
+    with pytest.raises(
+        RunError, match="has observation width 40, but the numeric agent of reaching has width 32: .*must share shapes"
+    ):
         fit_hypernetwork(copy, HyperfitConfig(**SMALL), progress=False)
     shutil.copy(snapshots(pushing)[-1][1], pushing / "snapshots" / "step_000002000.zip")
     with pytest.raises(RunError, match="no score for the last snapshot of pushing-numeric-seed2: run `vcrl eval"):
@@ -172,7 +199,9 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
     deadline = time.time() + 240
     while time.time() < deadline:
         assert proc.poll() is None, proc.stderr.read().decode()
-        if (directory / "manifest.json").is_file() and json.loads((directory / "manifest.json").read_text())["tasks_done"] == 1:
+        if (directory / "manifest.json").is_file() and json.loads((directory / "manifest.json").read_text())[
+            "tasks_done"
+        ] == 1:
             break
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
@@ -216,7 +245,9 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
     ratios = report["ratios"]["reaching"]
     assert ratios["agents"] == ["numeric", "numeric hypernetwork", "numeric hypernetwork-noreg"]
     baseline, hypernet = final["reaching"]["mean_distance_m"], hyper[("reaching", "hypernetwork")]["mean_distance_m"]
-    assert ratios["matrix"][0][1] == pytest.approx(hypernet / baseline) and ratios["matrix"][1][0] == pytest.approx(baseline / hypernet)
+    assert ratios["matrix"][0][1] == pytest.approx(hypernet / baseline) and ratios["matrix"][1][0] == pytest.approx(
+        baseline / hypernet
+    )
     assert np.allclose(np.diag(ratios["matrix"]), 1.0)
     with open(out / "ratios_reaching.csv") as f:
         rows = {r["agent"]: r for r in csv.DictReader(f)}
@@ -224,7 +255,10 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
     assert float(rows["numeric"]["mean_distance_m"]) == pytest.approx(baseline) and rows["numeric"]["seeds"] == "2"
     markdown = (out / "ratios.md").read_text()
     assert "## reaching" in markdown and "## pushing" in markdown
-    assert f"| numeric | 2 | {baseline:.3f} ± {final['reaching']['std_distance_m']:.3f} | 100.0% | {100 * hypernet / baseline:.1f}% |" in markdown
+    assert (
+        f"| numeric | 2 | {baseline:.3f} ± {final['reaching']['std_distance_m']:.3f} | 100.0% | "
+        f"{100 * hypernet / baseline:.1f}% |" in markdown
+    )
     kinds = {(g["task"], g["kind"]) for g in report["comparison"]}
     assert ("pushing", "baseline") in kinds and ("pushing", "hypernetwork") in kinds
     assert json.loads((out / "ppo" / "ppo_eval.json").read_text())["ratios"] == report["ratios"]
@@ -242,9 +276,15 @@ def test_a_fit_on_two_processes_matches_the_single_device_fit(fitted, tmp_path):
         shutil.copytree(run / "eval" / "ppo", tmp_path / copy / "eval" / "ppo")
     reference = fit_hypernetwork(tmp_path / "single", short, progress=False)
     started = time.perf_counter()
-    directory = fit_hypernetwork(tmp_path / "ddp", short, progress=False, devices=2, strategy="ddp_spawn", accelerator="cpu")
+    directory = fit_hypernetwork(
+        tmp_path / "ddp", short, progress=False, devices=2, strategy="ddp_spawn", accelerator="cpu"
+    )
     print(f"2 tasks x 20 steps on 2 CPU processes (ddp_spawn): {time.perf_counter() - started:.0f} s")
-    assert sorted(p.name for p in directory.iterdir()) == [CHECKPOINT, LOSSES, "manifest.json"]  # one writer, no temporary files
+    assert sorted(p.name for p in directory.iterdir()) == [
+        CHECKPOINT,
+        LOSSES,
+        "manifest.json",
+    ]  # one writer, no temporary files
     mine, theirs = (json.loads((d / "manifest.json").read_text()) for d in (directory, reference))
     assert mine["status"] == "finished" and mine["devices"] == 2 and theirs["devices"] == 1
     a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
@@ -259,9 +299,19 @@ def test_a_fit_on_two_processes_matches_the_single_device_fit(fitted, tmp_path):
 
 # --- hypernetwork seeds (thesis Figure 5.3: mean and one std "over 5 training seeds") ---
 def _regenerated_row(seed: int, kind: str, distance_m: float, success: float) -> dict:
-    return {"fit": f"numeric-{'' if kind == 'hypernetwork' else 'noreg-'}seed{seed}", "task": "reaching", "obs": "numeric",
-            "hyperfit_seed": seed, "kind": kind, "source_agent": "reaching-numeric-seed1", "step": 1_000,
-            "weight_relative_error": 1e-7, "mean_distance_m": distance_m, "success_rate": success, "mean_return": -10.0}
+    return {
+        "fit": f"numeric-{'' if kind == 'hypernetwork' else 'noreg-'}seed{seed}",
+        "task": "reaching",
+        "obs": "numeric",
+        "hyperfit_seed": seed,
+        "kind": kind,
+        "source_agent": "reaching-numeric-seed1",
+        "step": 1_000,
+        "weight_relative_error": 1e-7,
+        "mean_distance_m": distance_m,
+        "success_rate": success,
+        "mean_return": -10.0,
+    }
 
 
 def test_comparison_is_mean_and_std_over_the_hypernetwork_seeds(tmp_path):
@@ -270,11 +320,25 @@ def test_comparison_is_mean_and_std_over_the_hypernetwork_seeds(tmp_path):
     from vcrl.evaluate import _write_comparison, comparison, comparison_table
     from vcrl.plots import comparison_bars
 
-    report = {"episodes": 4, "random": {"reaching": {"mean_distance_m": 1.0, "success_rate": 0.0, "mean_return": -50.0}},
-              "final": [{"task": "reaching", "obs": "numeric", "seeds": 2, "mean_distance_m": 0.25, "std_distance_m": 0.05,
-                         "success_rate": 0.5}]}
-    regenerated = [_regenerated_row(1, "hypernetwork", 0.3, 0.0), _regenerated_row(0, "hypernetwork", 0.1, 1.0),
-                   _regenerated_row(0, "hypernetwork-noreg", 0.9, 0.0)]
+    report = {
+        "episodes": 4,
+        "random": {"reaching": {"mean_distance_m": 1.0, "success_rate": 0.0, "mean_return": -50.0}},
+        "final": [
+            {
+                "task": "reaching",
+                "obs": "numeric",
+                "seeds": 2,
+                "mean_distance_m": 0.25,
+                "std_distance_m": 0.05,
+                "success_rate": 0.5,
+            }
+        ],
+    }
+    regenerated = [
+        _regenerated_row(1, "hypernetwork", 0.3, 0.0),
+        _regenerated_row(0, "hypernetwork", 0.1, 1.0),
+        _regenerated_row(0, "hypernetwork-noreg", 0.9, 0.0),
+    ]
     report |= comparison(report, regenerated)
     groups = {g["kind"]: g for g in report["comparison"]}
     hyper = groups["hypernetwork"]
@@ -316,13 +380,23 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     import vcrl.hyperfit
     from vcrl.pipeline import SCALES, Scale, StageContext, stage_hyperfit
 
-    assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 2, 5] and Scale("x", "y").hyperfit_seeds == 5
+    assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 2, 5] and Scale(
+        "x", "y"
+    ).hyperfit_seeds == 5
     run = tmp_path / "run"
     shutil.copytree(fitted / "ppo", run / "ppo")
     shutil.copytree(fitted / "eval" / "ppo", run / "eval" / "ppo")
-    monkeypatch.setattr(vcrl.hyperfit, "HyperfitConfig", functools.partial(HyperfitConfig, **SMALL))  # the stage's, small
-    scale = Scale("test", "two hypernetwork seeds", hyperfit_obs=("numeric",), hyperfit_epochs=1, hyperfit_seeds=2,
-                  eval_episodes=EPISODES)
+    monkeypatch.setattr(
+        vcrl.hyperfit, "HyperfitConfig", functools.partial(HyperfitConfig, **SMALL)
+    )  # the stage's, small
+    scale = Scale(
+        "test",
+        "two hypernetwork seeds",
+        hyperfit_obs=("numeric",),
+        hyperfit_epochs=1,
+        hyperfit_seeds=2,
+        eval_episodes=EPISODES,
+    )
     stage_hyperfit(run, scale, StageContext("cpu"))
 
     fits = [hyperfit_dir(run, "numeric", seed) for seed in (0, 1)]
@@ -342,7 +416,9 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     assert set(scored) == {(t, s) for t in ("reaching", "pushing") for s in (0, 1)}
     assert {r["fit"] for r in report["hypernetwork"]} == {"numeric-seed0", "numeric-seed1"}
     cache = json.loads((run / "eval" / "ppo" / "cache.json").read_text())
-    assert sum(key.startswith(f"{run.resolve()}/hyperfit/numeric-seed") for key in cache) == 4  # one per regenerated agent
+    assert (
+        sum(key.startswith(f"{run.resolve()}/hyperfit/numeric-seed") for key in cache) == 4
+    )  # one per regenerated agent
     for task in ("reaching", "pushing"):
         group = next(g for g in report["comparison"] if g["task"] == task and g["kind"] == "hypernetwork")
         d = np.array([scored[(task, s)]["mean_distance_m"] for s in (0, 1)])

@@ -9,9 +9,9 @@ import pytest
 from vcrl.checkpoints import RunError, agent_dir, snapshots
 from vcrl.encode import load_encoder
 from vcrl.envs.vec import IiwaBatch, make_vec_env
-from vcrl.observers import ObservationSource, encoder_checkpoint, make_observer
 from vcrl.evaluate import evaluate_snapshot
 from vcrl.models.backbone import Backbone
+from vcrl.observers import ObservationSource, encoder_checkpoint, make_observer
 from vcrl.ppo import PPOConfig, train_ppo
 
 VCRL = [sys.executable, "-m", "vcrl.cli"]
@@ -81,8 +81,26 @@ def test_bad_image_inputs_get_one_line_errors(encoded_run, tmp_path):
     with pytest.raises(RunError, match=r"expects observations of shape \(32,\).*\(1280,\).*another agent"):
         evaluate_snapshot(tmp_path, {"task": "reaching", "obs": "features"}, snapshots(numeric)[-1][1], episodes=1)
     # from the command line: an srl agent in a run without encoders
-    proc = subprocess.run(VCRL + ["ppo", "--task", "reaching", "--obs", "srl", "--run", str(tmp_path), "--steps", "250",
-                                  "--num-envs", "1", "--quiet"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        VCRL
+        + [
+            "ppo",
+            "--task",
+            "reaching",
+            "--obs",
+            "srl",
+            "--run",
+            str(tmp_path),
+            "--steps",
+            "250",
+            "--num-envs",
+            "1",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("error: no oracle encoder in")
     assert not agent_dir(tmp_path, "reaching", "srl", 0).exists()  # nothing half-made is left behind

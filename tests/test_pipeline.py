@@ -29,8 +29,13 @@ def smoke_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("smoke") / "run"
     args = VCRL + ["run", "--scale", "smoke", "--run", str(run), "--quiet"]
     # a shell's background jobs inherit SIGINT ignored: give the run the default, as in a terminal
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     marker = run / "data" / "reaching" / "manifest.json"
     deadline = time.time() + 600
     while not marker.is_file() and time.time() < deadline:
@@ -63,8 +68,16 @@ def test_every_stage_left_its_artefacts(smoke_run):
         assert f"ppo/{task}-csrl-seed0/snapshots/step_000000500.zip" in files
         for mode in ("oracle", "forgetting", "csrl"):
             assert any(f.startswith(f"encode/{mode}-seed0/task-") and f.endswith(f"-{task}.ckpt") for f in files)
-    for name in ("eval/ppo/ppo_eval.json", "eval/ppo/table.md", "eval/ppo/learning_curves.png", "encode/forgetting.png",
-                 "encode/probe_errors.csv", "report.md", "report.html", "run.rrd"):
+    for name in (
+        "eval/ppo/ppo_eval.json",
+        "eval/ppo/table.md",
+        "eval/ppo/learning_curves.png",
+        "encode/forgetting.png",
+        "encode/probe_errors.csv",
+        "report.md",
+        "report.html",
+        "run.rrd",
+    ):
         assert name in files, name
     for task in ("reaching", "pushing"):
         assert any(f.startswith(f"hyperfit/csrl-seed0/agents/{task}/snapshots/") for f in files)
@@ -90,8 +103,15 @@ def test_the_smoke_run_writes_the_files_and_numbers_it_wrote_before_the_restruct
 def test_report_holds_every_table_and_plot_and_no_placeholder(smoke_run):
     run = smoke_run[0]
     report = (run / "report.md").read_text()
-    for heading in ("PPO agents", "hypernetwork continual RL", "continual state representation learning",
-                    "Configuration", "Timings", "Rerun recording", "Package versions"):
+    for heading in (
+        "PPO agents",
+        "hypernetwork continual RL",
+        "continual state representation learning",
+        "Configuration",
+        "Timings",
+        "Rerun recording",
+        "Package versions",
+    ):
         assert heading in report, heading
     for image in ("eval/ppo/learning_curves.png", "encode/forgetting.png", "eval/comparison.png"):
         assert f"]({image})" in report, image
@@ -134,7 +154,9 @@ def test_a_run_of_another_scale_or_version_is_refused(smoke_run, tmp_path):
     with pytest.raises(RunError, match="not empty and was not made by `vcrl run`"):
         run_pipeline(tmp_path / "mine", "smoke", progress=False, echo=lambda _: None)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
-    proc = subprocess.run(VCRL + ["run", "--scale", "huge", "--run", str(tmp_path / "x")], capture_output=True, text=True)
+    proc = subprocess.run(
+        VCRL + ["run", "--scale", "huge", "--run", str(tmp_path / "x")], capture_output=True, text=True
+    )
     assert proc.returncode == 2 and "'huge' is not one of" in proc.stderr
 
 

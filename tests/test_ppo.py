@@ -27,7 +27,9 @@ TINY = dict(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000)  # 2
 
 @pytest.mark.parametrize("width, expected", [(32, 115_719), (1024, 369_671), (128, 140_295)])
 def test_actor_critic_has_the_study_parameter_count(width, expected):
-    policy = StudyActorCritic(gym.spaces.Box(-1, 1, (width,), np.float32), gym.spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3)
+    policy = StudyActorCritic(
+        gym.spaces.Box(-1, 1, (width,), np.float32), gym.spaces.Box(-1, 1, (3,), np.float32), lambda _: 1e-3
+    )
     assert parameter_count(policy) == expected
     latent_pi, latent_vf = policy.mlp_extractor(torch.zeros(5, width))
     assert latent_pi.shape == latent_vf.shape == (5, 64)
@@ -93,8 +95,25 @@ def test_existing_agent_is_never_overwritten_without_force(tiny_run):
 
 
 def test_killed_run_resumes_from_its_last_snapshot(tmp_path):
-    args = [sys.executable, "-m", "vcrl.cli", "ppo", "--task", "pushing", "--steps", "4000", "--num-envs", "4",
-            "--snapshot-every", "1000", "--run", str(tmp_path), "--quiet", "--device", "cpu"]
+    args = [
+        sys.executable,
+        "-m",
+        "vcrl.cli",
+        "ppo",
+        "--task",
+        "pushing",
+        "--steps",
+        "4000",
+        "--num-envs",
+        "4",
+        "--snapshot-every",
+        "1000",
+        "--run",
+        str(tmp_path),
+        "--quiet",
+        "--device",
+        "cpu",
+    ]
     directory = agent_dir(tmp_path, "pushing", "numeric", 0)
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
@@ -118,9 +137,28 @@ def test_killed_run_resumes_from_its_last_snapshot(tmp_path):
 
 def test_bad_ppo_options_give_one_line_errors(tmp_path):
     runner = CliRunner()
-    result = runner.invoke(main, ["ppo", "--task", "reaching", "--steps", "500", "--num-envs", "4", "--run", str(tmp_path)])
-    assert isinstance(result.exception, RunError) and "smaller than one rollout (4 instances x 250 steps = 1000)" in str(result.exception)
-    result = runner.invoke(main, ["ppo", "--task", "reaching", "--steps", "2000", "--num-envs", "4", "--snapshot-every", "1500", "--run", str(tmp_path)])
+    result = runner.invoke(
+        main, ["ppo", "--task", "reaching", "--steps", "500", "--num-envs", "4", "--run", str(tmp_path)]
+    )
+    assert isinstance(
+        result.exception, RunError
+    ) and "smaller than one rollout (4 instances x 250 steps = 1000)" in str(result.exception)
+    result = runner.invoke(
+        main,
+        [
+            "ppo",
+            "--task",
+            "reaching",
+            "--steps",
+            "2000",
+            "--num-envs",
+            "4",
+            "--snapshot-every",
+            "1500",
+            "--run",
+            str(tmp_path),
+        ],
+    )
     assert "must be a positive multiple of one rollout (1000 steps)" in str(result.exception)
     result = runner.invoke(main, ["ppo", "--task", "stacking"])
     assert result.exit_code == 2 and "'stacking' is not one of" in result.output

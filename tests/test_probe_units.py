@@ -25,7 +25,9 @@ def test_a_normalised_probe_error_becomes_metres_radians_and_radians_per_second(
     assert columns["joint_pos_1_rad"] == pytest.approx(0.05 * np.deg2rad(126.0))  # odd joints: +-126 deg
     assert columns["joint_vel_0_rad_s"] == pytest.approx(0.5)  # velocities: +-10 rad/s
     assert columns["object_pos_x_m"] == pytest.approx(0.1) and columns["target_pos_x_m"] == 0.0
-    assert columns["ee_pos_mean_m"] == pytest.approx(0.1 / 3) and columns["joint_vel_mean_rad_s"] == pytest.approx(0.5 / 7)
+    assert columns["ee_pos_mean_m"] == pytest.approx(0.1 / 3) and columns["joint_vel_mean_rad_s"] == pytest.approx(
+        0.5 / 7
+    )
     assert columns["directions_mean"] == pytest.approx(0.05 / 9)  # the three direction vectors pooled
     assert columns["mean_abs_error"] == pytest.approx(0.3 / 32)  # normalised, as before
     assert list(columns)[-STATE_DIM:] == list(ENTRY_NAMES)
@@ -62,7 +64,9 @@ def test_the_validation_sample_spreads_over_every_validation_shard(encoded, tmp_
     assert np.all(np.diff(data.val_indices) > 0)
     np.testing.assert_array_equal(TaskData.load(tmp_path, "reaching").val_indices, data.val_indices)  # every learner's
     indices = np.arange(10_000)
-    assert len(validation_sample(indices, 4096)) == 4096 and validation_sample(indices[:50], 100).tolist() == list(range(50))
+    assert len(validation_sample(indices, 4096)) == 4096 and validation_sample(indices[:50], 100).tolist() == list(
+        range(50)
+    )
 
 
 def test_probe_csv_has_physical_and_group_columns_against_iterations_and_the_figure_a_panel_per_group(encoded):
@@ -73,7 +77,16 @@ def test_probe_csv_has_physical_and_group_columns_against_iterations_and_the_fig
         rows = list(csv.DictReader(f))
     header = set(rows[0])
     groups = {group_column(g) for g in FIGURE_GROUPS} | {group_column(g) for g in STATE_LAYOUT}
-    assert {"learner", "seed", "training_task", "phase_step", "iteration", "order", "eval_task", "mean_abs_error"} <= header
+    assert {
+        "learner",
+        "seed",
+        "training_task",
+        "phase_step",
+        "iteration",
+        "order",
+        "eval_task",
+        "mean_abs_error",
+    } <= header
     assert groups | set(ENTRY_NAMES) <= header and "directions_mean" in groups and "joint_vel_mean_rad_s" in groups
     for learner in ("oracle", "forgetting", "csrl"):
         mine = [r for r in rows if r["learner"] == learner]

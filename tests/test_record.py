@@ -57,8 +57,13 @@ def test_every_point_of_the_shared_half_has_a_same_action_partner(recorded):
     sources = data.action_sources()  # (shards, E, T)
     assert np.all(sources[:, : E // 2] == np.arange(E // 2)[None, :, None])  # the first half acts itself
     # the second half applies a permutation of the first half's actions at every step
-    np.testing.assert_array_equal(np.sort(sources[:, E // 2 :], axis=1), np.broadcast_to(np.arange(E // 2)[None, :, None], sources[:, E // 2 :].shape))
-    assert len({tuple(sources[0, E // 2 :, t]) for t in range(EPISODE_STEPS)}) == 2  # both orders occur: it is drawn anew
+    np.testing.assert_array_equal(
+        np.sort(sources[:, E // 2 :], axis=1),
+        np.broadcast_to(np.arange(E // 2)[None, :, None], sources[:, E // 2 :].shape),
+    )
+    assert (
+        len({tuple(sources[0, E // 2 :, t]) for t in range(EPISODE_STEPS)}) == 2
+    )  # both orders occur: it is drawn anew
     points = data.points(np.arange(len(data)))
     per_episode = points.action.reshape(2, E, 249, 3)
     states = points.state.reshape(2, E, 249, 32)
@@ -141,8 +146,24 @@ def test_kept_images_give_back_the_recorded_features(recorded):
 
 def test_interrupted_recording_resumes_to_the_same_points(recorded, tmp_path):
     _, reference = recorded
-    args = [sys.executable, "-m", "vcrl.cli", "record", "--task", "reaching", "--run", str(tmp_path), "--points",
-            str(SMALL["points"]), "--num-envs", str(E), "--seed", "5", "--keep-images", "--quiet"]
+    args = [
+        sys.executable,
+        "-m",
+        "vcrl.cli",
+        "record",
+        "--task",
+        "reaching",
+        "--run",
+        str(tmp_path),
+        "--points",
+        str(SMALL["points"]),
+        "--num-envs",
+        str(E),
+        "--seed",
+        "5",
+        "--keep-images",
+        "--quiet",
+    ]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     directory = tmp_path / "data" / "reaching"
     deadline = time.time() + 300
@@ -186,10 +207,14 @@ def test_bad_record_input_gives_one_line_errors(recorded, tmp_path):
         text = str(error) if error else result.output
         assert message in text, text
 
-    fails(["--task", "pushing", "--run", str(tmp_path), "--policy", str(tmp_path / "nope.zip")], "nope.zip does not exist")
+    fails(
+        ["--task", "pushing", "--run", str(tmp_path), "--policy", str(tmp_path / "nope.zip")], "nope.zip does not exist"
+    )
     fails(["--task", "stacking"], "'stacking' is not one of")
     fails(["--task", "pushing", "--backbone", "resnet9000"], "'resnet9000' is not one of")
-    fails(["--task", "pushing", "--run", str(tmp_path), "--backbone-weights", str(tmp_path / "w.pth")], "does not exist")
+    fails(
+        ["--task", "pushing", "--run", str(tmp_path), "--backbone-weights", str(tmp_path / "w.pth")], "does not exist"
+    )
     fails(["--task", "reaching", "--run", str(run), "--num-envs", str(E)], "already holds a dataset: pass --resume")
     (tmp_path / "data" / "pushing").mkdir(parents=True)
     manifest = json.loads((run / "data" / "reaching" / "manifest.json").read_text())
@@ -201,7 +226,9 @@ def test_bad_record_input_gives_one_line_errors(recorded, tmp_path):
 def test_policy_for_another_task_or_width_is_refused(tmp_path):
     from vcrl.ppo import PPOConfig, train_ppo
 
-    agent = train_ppo(tmp_path, PPOConfig(task="pushing", steps=1_000, num_envs=4, snapshot_every=1_000), progress=False)
+    agent = train_ppo(
+        tmp_path, PPOConfig(task="pushing", steps=1_000, num_envs=4, snapshot_every=1_000), progress=False
+    )
     snapshot = agent / "snapshots" / "step_000000000.zip"
     with pytest.raises(RunError, match="was trained on pushing, not reaching"):
         record(tmp_path, RecordConfig(task="reaching", policy=str(snapshot), points=10, num_envs=2), progress=False)
@@ -215,8 +242,20 @@ def test_features_recomputes_another_backbone_beside_the_old_one(recorded, tmp_p
     run, original = recorded
     shutil.copytree(run / "data", tmp_path / "data")
     torch.manual_seed(0)  # the untrained backbone's random weights: the same again below
-    result = CliRunner().invoke(main, ["features", "--task", "reaching", "--run", str(tmp_path), "--backbone", "densenet121",
-                                       "--untrained-backbone", "--quiet"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "features",
+            "--task",
+            "reaching",
+            "--run",
+            str(tmp_path),
+            "--backbone",
+            "densenet121",
+            "--untrained-backbone",
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     old, new = Dataset(tmp_path, "reaching"), Dataset(tmp_path, "reaching", backbone="densenet121")
     assert old.feature_dim == 1280 and new.feature_dim == 1024

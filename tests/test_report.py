@@ -56,16 +56,35 @@ class Page(HTMLParser):
 def minimal_run(directory):
     """A run directory with what `vcrl report` reads: pipeline.json, the PPO table, its plot, a recording."""
     directory.mkdir()
-    config = {"name": "tiny", "description": "a hand-written run <b>not</b> markup & co", "seeds": 2,
-              "record_points": 1992, "tasks": ["reaching", "pushing"], "vision_steps": 4000}
-    (directory / "pipeline.json").write_text(json.dumps({
-        "config": config, "device": "cpu", "scale": "tiny", "stage": "pipeline", "vcrl_version": "0.1.0",
-        "stages": {"ppo-numeric": {"seconds": 12.4, "status": "finished"}, "eval": {"seconds": 3.0, "status": "finished"}},
-        "versions": {"torch": "2.4.0", "vcrl": "0.1.0"}}))
+    config = {
+        "name": "tiny",
+        "description": "a hand-written run <b>not</b> markup & co",
+        "seeds": 2,
+        "record_points": 1992,
+        "tasks": ["reaching", "pushing"],
+        "vision_steps": 4000,
+    }
+    (directory / "pipeline.json").write_text(
+        json.dumps(
+            {
+                "config": config,
+                "device": "cpu",
+                "scale": "tiny",
+                "stage": "pipeline",
+                "vcrl_version": "0.1.0",
+                "stages": {
+                    "ppo-numeric": {"seconds": 12.4, "status": "finished"},
+                    "eval": {"seconds": 3.0, "status": "finished"},
+                },
+                "versions": {"torch": "2.4.0", "vcrl": "0.1.0"},
+            }
+        )
+    )
     (directory / "eval" / "ppo").mkdir(parents=True)
     (directory / "eval" / "ppo" / "table.md").write_text(
         "| task | input | seeds | mean distance (m) | random agent (m) |\n|---|---|---|---|---|\n"
-        "| reaching | numeric | 2 | 0.122 ± 0.003 | 1.134 |\n| pushing | csrl | 2 | 0.612 ± 0.000 | 0.583 |\n")
+        "| reaching | numeric | 2 | 0.122 ± 0.003 | 1.134 |\n| pushing | csrl | 2 | 0.612 ± 0.000 | 0.583 |\n"
+    )
     Image.new("RGB", (8, 4), (200, 30, 30)).save(directory / "eval" / "ppo" / "learning_curves.png")
     (directory / "run.rrd").write_bytes(b"")
     return directory
@@ -79,7 +98,12 @@ def test_report_html_shows_the_reports_tables_plots_headings_and_code(tmp_path):
     assert page.title == "vcrl report: tiny"
     assert page.headings[0] == ("h1", "vcrl run report: tiny")
     assert [text for tag, text in page.headings if tag == "h2"] == [
-        "Results: PPO agents (thesis 5.1)", "Configuration", "Timings", "Rerun recording", "Package versions"]
+        "Results: PPO agents (thesis 5.1)",
+        "Configuration",
+        "Timings",
+        "Rerun recording",
+        "Package versions",
+    ]
     assert page.bold == ["tiny"]  # Scale **tiny**
     # every markdown table is a <table>: a header row of <th>, then rows with one <td> per column
     assert len(page.tables) == report.count("\n|---") == 4
@@ -90,14 +114,20 @@ def test_report_html_shows_the_reports_tables_plots_headings_and_code(tmp_path):
     assert [text for _, text in ppo[0]] == ["task", "input", "seeds", "mean distance (m)", "random agent (m)"]
     assert [text for _, text in ppo[1]] == ["reaching", "numeric", "2", "0.122 ± 0.003", "1.134"]
     assert [[text for _, text in row] for row in configuration[1:]] == [
-        ["seeds", "2"], ["record_points", "1,992"], ["tasks", "reaching, pushing"], ["vision_steps", "4,000"]]
+        ["seeds", "2"],
+        ["record_points", "1,992"],
+        ["tasks", "reaching, pushing"],
+        ["vision_steps", "4,000"],
+    ]
     assert [text for _, text in timings[-1]] == ["total", "", "15"]  # an empty cell stays a cell
     assert len(versions) == 3
     # the plot is embedded (the page needs no file beside it) as a figure with its caption
     assert len(page.images) == report.count("![") == 1
     image = page.images[0]
     assert image["src"].startswith("data:image/png;base64,") and image["alt"] == "learning curves"
-    assert base64.b64decode(image["src"].split(",", 1)[1]) == (run / "eval" / "ppo" / "learning_curves.png").read_bytes()
+    assert (
+        base64.b64decode(image["src"].split(",", 1)[1]) == (run / "eval" / "ppo" / "learning_curves.png").read_bytes()
+    )
     assert page.captions == ["learning curves"]
     assert page.code == [str(run / "run.rrd"), f"rerun {run / 'run.rrd'}"]
     # text from the run (its description) is text, not markup
@@ -106,14 +136,19 @@ def test_report_html_shows_the_reports_tables_plots_headings_and_code(tmp_path):
 
 
 def test_markdown_to_html_keeps_a_pipe_inside_code_in_its_cell_and_renders_links_and_lists(tmp_path):
-    markdown = ("## Notes\n\nSee [the thesis](https://example.org/thesis.pdf) and `a < b`.\n\n"
-                "| command | meaning |\n|---|---|\n| `sort | uniq` | one cell |\n| a \\| b | escaped pipe |\n\n"
-                "- first\n- second\n\n![remote](https://example.org/plot.png)\n")
+    markdown = (
+        "## Notes\n\nSee [the thesis](https://example.org/thesis.pdf) and `a < b`.\n\n"
+        "| command | meaning |\n|---|---|\n| `sort | uniq` | one cell |\n| a \\| b | escaped pipe |\n\n"
+        "- first\n- second\n\n![remote](https://example.org/plot.png)\n"
+    )
     page = Page(markdown_to_html(markdown, tmp_path, "notes"))
     assert page.headings == [("h2", "Notes")]
     assert page.links == ["https://example.org/thesis.pdf"]
     assert [[text for _, text in row] for row in page.tables[0]] == [
-        ["command", "meaning"], ["sort | uniq", "one cell"], ["a | b", "escaped pipe"]]
+        ["command", "meaning"],
+        ["sort | uniq", "one cell"],
+        ["a | b", "escaped pipe"],
+    ]
     assert page.code == ["a < b", "sort | uniq"]
     assert "<li>first</li>" in markdown_to_html(markdown, tmp_path, "notes")
     assert page.images == [{"alt": "remote", "src": "https://example.org/plot.png"}]  # a URL is left as it is

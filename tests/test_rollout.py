@@ -20,8 +20,20 @@ def test_rollout_writes_a_recording_with_camera_and_state_entities(tmp_path):
     rrd, sheet, summary = tmp_path / "r.rrd", tmp_path / "sheet.png", tmp_path / "summary.json"
     result = CliRunner().invoke(
         main,
-        ["rollout", "--task", "reaching", "--policy", "scripted", "--rerun", f"save:{rrd}",
-         "--contact-sheet", str(sheet), "--summary", str(summary), "--quiet"],
+        [
+            "rollout",
+            "--task",
+            "reaching",
+            "--policy",
+            "scripted",
+            "--rerun",
+            f"save:{rrd}",
+            "--contact-sheet",
+            str(sheet),
+            "--summary",
+            str(summary),
+            "--quiet",
+        ],
     )
     assert result.exit_code == 0, result.output
     rows = rerun_rows(rrd)
@@ -65,9 +77,23 @@ def test_bad_options_give_one_line_errors(tmp_path):
 def test_missing_vulkan_driver_names_the_setup_command(tmp_path):
     env = dict(os.environ, VK_ICD_FILENAMES=str(tmp_path / "no-such-driver.json"))
     proc = subprocess.run(
-        VCRL + ["rollout", "--task", "reaching", "--rerun", "none", "--quiet",
-                "--contact-sheet", str(tmp_path / "s.png"), "--summary", str(tmp_path / "s.json")],
-        env=env, capture_output=True, text=True, timeout=120,
+        VCRL
+        + [
+            "rollout",
+            "--task",
+            "reaching",
+            "--rerun",
+            "none",
+            "--quiet",
+            "--contact-sheet",
+            str(tmp_path / "s.png"),
+            "--summary",
+            str(tmp_path / "s.json"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2
     last = proc.stderr.strip().splitlines()[-1]
@@ -78,5 +104,14 @@ def test_missing_vulkan_driver_names_the_setup_command(tmp_path):
 def test_help_explains_every_option():
     result = CliRunner().invoke(main, ["rollout", "--help"])
     assert result.exit_code == 0
-    for option in ("--task", "--policy", "--episodes", "--num-envs", "--seed", "--rerun", "--contact-sheet", "--summary"):
+    for option in (
+        "--task",
+        "--policy",
+        "--episodes",
+        "--num-envs",
+        "--seed",
+        "--rerun",
+        "--contact-sheet",
+        "--summary",
+    ):
         assert option in result.output

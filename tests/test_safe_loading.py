@@ -37,7 +37,9 @@ class Payload:
 @pytest.fixture(scope="module")
 def agent(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    directory = train_ppo(run, PPOConfig(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000), progress=False)
+    directory = train_ppo(
+        run, PPOConfig(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000), progress=False
+    )
     return run, directory
 
 
@@ -54,8 +56,10 @@ def _in_data(zip_path: Path, marker: Path) -> None:
     """The payload in the JSON ``data`` entry, where SB3 keeps cloudpickled objects."""
     with zipfile.ZipFile(zip_path) as archive:
         data = json.loads(archive.read("data"))
-    data["learning_rate"] = {":type:": "<class 'Payload'>",
-                             ":serialized:": base64.b64encode(cloudpickle.dumps(Payload(marker))).decode()}
+    data["learning_rate"] = {
+        ":type:": "<class 'Payload'>",
+        ":serialized:": base64.b64encode(cloudpickle.dumps(Payload(marker))).decode(),
+    }
     _rewrite(zip_path, "data", json.dumps(data).encode())
 
 
@@ -106,17 +110,68 @@ def test_a_payload_in_data_never_runs_and_the_weights_still_load(agent, tmp_path
     runner = CliRunner()
     result = runner.invoke(main, ["eval", "--run", str(run), "--episodes", "1", "--quiet"])
     assert result.exit_code == 0, result.output
-    result = runner.invoke(main, ["hyperfit", "--run", str(run), "--obs", "numeric", "--tasks", "reaching", "--epochs", "1",
-                                  "--steps-per-epoch", "2", "--hidden", "8,8", "--quiet"])
+    result = runner.invoke(
+        main,
+        [
+            "hyperfit",
+            "--run",
+            str(run),
+            "--obs",
+            "numeric",
+            "--tasks",
+            "reaching",
+            "--epochs",
+            "1",
+            "--steps-per-epoch",
+            "2",
+            "--hidden",
+            "8,8",
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     final.unlink()  # as if killed before its last snapshot: --resume trains on from the crafted 1,000-step one
     final.with_suffix(".pt").unlink()
-    result = runner.invoke(main, ["ppo", "--task", "reaching", "--steps", "2000", "--num-envs", "4", "--snapshot-every", "1000",
-                                  "--run", str(run), "--resume", "--quiet", "--device", "cpu"])
+    result = runner.invoke(
+        main,
+        [
+            "ppo",
+            "--task",
+            "reaching",
+            "--steps",
+            "2000",
+            "--num-envs",
+            "4",
+            "--snapshot-every",
+            "1000",
+            "--run",
+            str(run),
+            "--resume",
+            "--quiet",
+            "--device",
+            "cpu",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert load_snapshot(final).num_timesteps == 2_000
-    result = runner.invoke(main, ["record", "--task", "reaching", "--run", str(run), "--policy", str(final), "--points", "10",
-                                  "--num-envs", "2", "--untrained-backbone", "--quiet"])
+    result = runner.invoke(
+        main,
+        [
+            "record",
+            "--task",
+            "reaching",
+            "--run",
+            str(run),
+            "--policy",
+            str(final),
+            "--points",
+            "10",
+            "--num-envs",
+            "2",
+            "--untrained-backbone",
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert not marker.exists()
 
@@ -130,8 +185,24 @@ def test_a_payload_in_the_weights_is_refused_in_one_line(agent, tmp_path, entry)
     with pytest.raises(RunError, match=f"{final.name} is not a readable PPO snapshot") as caught:
         load_snapshot(final)
     assert "\n" not in str(caught.value)
-    result = CliRunner().invoke(main, ["record", "--task", "reaching", "--run", str(run), "--policy", str(final), "--points", "10",
-                                       "--num-envs", "2", "--untrained-backbone", "--quiet"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "record",
+            "--task",
+            "reaching",
+            "--run",
+            str(run),
+            "--policy",
+            str(final),
+            "--points",
+            "10",
+            "--num-envs",
+            "2",
+            "--untrained-backbone",
+            "--quiet",
+        ],
+    )
     assert result.exit_code != 0 and "is not a readable PPO snapshot" in str(result.exception or result.output)
     assert not marker.exists()
 
@@ -140,7 +211,9 @@ def test_ppo_resume_skips_a_cut_newest_snapshot(agent, tmp_path, capfd):
     run, directory = _copy_run(agent, tmp_path)
     newest = snapshots(directory)[-1][1]
     newest.write_bytes(newest.read_bytes()[:400])  # the crash came while it was written
-    train_ppo(run, PPOConfig(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000), resume=True, progress=False)
+    train_ppo(
+        run, PPOConfig(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000), resume=True, progress=False
+    )
     assert f"skipped: {newest}" in capfd.readouterr().err
     assert [step for step, _ in snapshots(directory)] == [0, 1_000, 2_000]
     assert load_snapshot(newest).num_timesteps == 2_000  # rewritten by the resumed run
@@ -174,8 +247,14 @@ def test_a_lightning_checkpoint_carrying_a_payload_is_refused_in_one_line(tmp_pa
     learner = SRLLearner(12, ["reaching"], "oracle")
     path = tmp_path / "task-0-reaching.ckpt"
     marker = tmp_path / "ran"
-    torch.save({"state_dict": learner.state_dict(), "pytorch-lightning_version": pl.__version__,
-                "hyper_parameters": dict(learner.hparams) | {"backbone": Payload(marker)}}, path)
+    torch.save(
+        {
+            "state_dict": learner.state_dict(),
+            "pytorch-lightning_version": pl.__version__,
+            "hyper_parameters": dict(learner.hparams) | {"backbone": Payload(marker)},
+        },
+        path,
+    )
     with pytest.raises(RunError, match="is not a readable SRL checkpoint") as caught:
         load_module(SRLLearner, path, "SRL", "train it with `vcrl encode`")
     assert "\n" not in str(caught.value) and not marker.exists()

@@ -22,10 +22,23 @@ from vcrl.sweep import load_sweep, parse_sweep, run_sweep
 
 VCRL = [sys.executable, "-m", "vcrl.cli"]
 # 2 seeds x 2 input types at smoke scale, one task, with a hyperfit of the numeric agents
-SMALL = {"scale": "smoke", "tasks": ["reaching"], "inputs": ["numeric", "features"], "seeds": 2, "hyperfit": ["numeric"],
-         "recording": False,  # the slow SRL sweep writes one; the smoke pipeline test checks its content
-         "overrides": {"numeric_steps": 6000, "numeric_snapshot_every": 1000, "vision_steps": 250, "vision_envs": 1,
-                       "vision_snapshot_every": 250, "vision_eval_final_only": True, "eval_episodes": 2}}
+SMALL = {
+    "scale": "smoke",
+    "tasks": ["reaching"],
+    "inputs": ["numeric", "features"],
+    "seeds": 2,
+    "hyperfit": ["numeric"],
+    "recording": False,  # the slow SRL sweep writes one; the smoke pipeline test checks its content
+    "overrides": {
+        "numeric_steps": 6000,
+        "numeric_snapshot_every": 1000,
+        "vision_steps": 250,
+        "vision_envs": 1,
+        "vision_snapshot_every": 250,
+        "vision_eval_final_only": True,
+        "eval_episodes": 2,
+    },
+}
 VICTIM = "ppo-reaching-numeric-seed1"  # the job whose worker each sweep kills once it has a snapshot past the start
 
 
@@ -64,8 +77,11 @@ def swept(tmp_path_factory):
 
 def _files(directory: Path) -> set[str]:
     skip = ("sweep/logs/", "logs/")  # logs hold timings and pids
-    return {str(p.relative_to(directory)) for p in directory.rglob("*")
-            if p.is_file() and not any(part in str(p.relative_to(directory)) for part in skip)}
+    return {
+        str(p.relative_to(directory))
+        for p in directory.rglob("*")
+        if p.is_file() and not any(part in str(p.relative_to(directory)) for part in skip)
+    }
 
 
 def _scores(directory: Path) -> dict:
@@ -77,7 +93,12 @@ def test_local_and_ray_executors_produce_the_same_artefacts(swept):
     _, results = swept
     local, ray = results["local"][0], results["ray"][0]
     assert _files(local) == _files(ray)
-    for agent in ("reaching-numeric-seed0", "reaching-numeric-seed1", "reaching-features-seed0", "reaching-features-seed1"):
+    for agent in (
+        "reaching-numeric-seed0",
+        "reaching-numeric-seed1",
+        "reaching-features-seed0",
+        "reaching-features-seed1",
+    ):
         assert [s for s, _ in snapshots(local / "ppo" / agent)] == [s for s, _ in snapshots(ray / "ppo" / agent)]
     a, b = _scores(local), _scores(ray)
     assert a.keys() == b.keys()
@@ -107,7 +128,9 @@ def test_the_sweep_directory_reads_as_a_whole_and_finished_jobs_never_run_again(
     config, results = swept
     directory = results["local"][0]
     report = (directory / "report.md").read_text()
-    assert "sweep report" in report and "| reaching | numeric | 2 |" in report and "| reaching | features | 2 |" in report
+    assert (
+        "sweep report" in report and "| reaching | numeric | 2 |" in report and "| reaching | features | 2 |" in report
+    )
     assert " ± " in report  # mean ± std over the sweep's seeds
     stamps = {p: p.stat().st_mtime_ns for p in (directory / "ppo").rglob("*.zip")}
     lines: list[str] = []
@@ -120,9 +143,18 @@ def test_the_sweep_directory_reads_as_a_whole_and_finished_jobs_never_run_again(
 
 
 def test_jobs_wait_for_what_they_need():
-    sweep = parse_sweep({"directory": "x", "tasks": ["reaching", "pushing"], "inputs": ["numeric", "srl", "csrl"],
-                         "seeds": 2, "learners": ["oracle", "forgetting", "csrl"], "hyperfit": ["csrl"],
-                         "overrides": {"hyperfit_seeds": 2}, "resources": {"encode": {"cpus": 2, "gpus": 1}}})
+    sweep = parse_sweep(
+        {
+            "directory": "x",
+            "tasks": ["reaching", "pushing"],
+            "inputs": ["numeric", "srl", "csrl"],
+            "seeds": 2,
+            "learners": ["oracle", "forgetting", "csrl"],
+            "hyperfit": ["csrl"],
+            "overrides": {"hyperfit_seeds": 2},
+            "resources": {"encode": {"cpus": 2, "gpus": 1}},
+        }
+    )
     jobs = sweep.jobs()
     order = list(jobs)
     for job in jobs.values():  # every job comes after what it needs
@@ -131,7 +163,10 @@ def test_jobs_wait_for_what_they_need():
     assert set(jobs["encode-forgetting-seed0"].deps) == {"record-reaching", "record-pushing"}
     assert jobs["ppo-reaching-srl-seed1"].deps == ("encode-oracle-seed0",)  # encoder seed = seed mod encode_seeds
     assert jobs["ppo-pushing-csrl-seed0"].deps == ("encode-csrl-seed0",)
-    assert set(jobs["eval-agents"].deps) == {j for j in jobs if j.startswith("ppo-")} and len(jobs["eval-agents"].deps) == 12
+    assert (
+        set(jobs["eval-agents"].deps) == {j for j in jobs if j.startswith("ppo-")}
+        and len(jobs["eval-agents"].deps) == 12
+    )
     fits = [j for j in jobs if jobs[j].kind == "hyperfit"]  # one per input and hypernetwork seed
     assert fits == ["hyperfit-csrl-seed0", "hyperfit-csrl-seed1"] and [jobs[j].args["seed"] for j in fits] == [0, 1]
     assert all(jobs[j].deps == ("eval-agents",) for j in fits)
@@ -153,30 +188,41 @@ def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
     before = {"stage": "sweep", "vcrl_version": vcrl.__version__, "config": config()}
     assert before["config"]["hyperfit_seeds"] == 1  # the smoke scale's
     assert _mismatch(before, config(hyperfit_seeds=3), vcrl.__version__) is None
-    assert _mismatch(before, config(eval_episodes=3), vcrl.__version__) == "was swept with other numbers (eval_episodes)"
+    assert (
+        _mismatch(before, config(eval_episodes=3), vcrl.__version__) == "was swept with other numbers (eval_episodes)"
+    )
 
 
-@pytest.mark.parametrize("source, message", [
-    ({"inputs": ["numeric"], "seed": 3}, "unknown sweep key 'seed'"),
-    ({"inputs": ["pixels"]}, "unknown 'pixels'"),
-    ({"inputs": ["numeric", "srl"], "learners": ["csrl"]}, "input 'srl' observes through the 'oracle' learner"),
-    ({"inputs": ["features", "csrl"]}, "sampled from each task's numeric agent of seed 0"),
-    ({"inputs": ["numeric"], "seeds": [1, 2], "learners": ["oracle"]}, "add numeric to 'inputs' and seed 0"),
-    ({"inputs": ["numeric"], "hyperfit": ["features"]}, "hyperfit of 'features' needs 'features' agents"),
-    ({"overrides": {"numeric_step": 10}}, "unknown override 'numeric_step'"),
-    ({"overrides": {"seeds": 3}}, "override 'seeds' is part of the grid"),
-    ({"overrides": {"numeric_steps": -5}}, "overrides.numeric_steps' must be an integer >= 1"),
-    ({"overrides": {"hyperfit_seeds": 0}}, "overrides.hyperfit_seeds' must be an integer >= 1"),
-    ({"resources": {"ppo": {"cpu": 1}}}, "resources.ppo takes cpus and gpus"),
-    ({"resources": {"train": {"cpus": 1}}}, "unknown job kind 'train'"),
-    ({"seeds": 0}, "'seeds' must be an integer >= 1"),
-    ({"recording": "yes"}, "'recording' must be true or false"),
-    ({"scale": "huge"}, "unknown scale 'huge'"),
-    ({"inputs": ["numeric", "features"], "overrides": {"vision_envs": 8, "vision_steps": 24000, "vision_snapshot_every": 5000}},
-     "features agents cannot train (vision_steps, vision_envs, vision_snapshot_every): --snapshot-every 5000 must be "
-     "a positive multiple of one rollout (2000 steps)"),
-    ({"overrides": {"numeric_steps": 100}}, "numeric agents cannot train"),
-])
+@pytest.mark.parametrize(
+    "source, message",
+    [
+        ({"inputs": ["numeric"], "seed": 3}, "unknown sweep key 'seed'"),
+        ({"inputs": ["pixels"]}, "unknown 'pixels'"),
+        ({"inputs": ["numeric", "srl"], "learners": ["csrl"]}, "input 'srl' observes through the 'oracle' learner"),
+        ({"inputs": ["features", "csrl"]}, "sampled from each task's numeric agent of seed 0"),
+        ({"inputs": ["numeric"], "seeds": [1, 2], "learners": ["oracle"]}, "add numeric to 'inputs' and seed 0"),
+        ({"inputs": ["numeric"], "hyperfit": ["features"]}, "hyperfit of 'features' needs 'features' agents"),
+        ({"overrides": {"numeric_step": 10}}, "unknown override 'numeric_step'"),
+        ({"overrides": {"seeds": 3}}, "override 'seeds' is part of the grid"),
+        ({"overrides": {"numeric_steps": -5}}, "overrides.numeric_steps' must be an integer >= 1"),
+        ({"overrides": {"hyperfit_seeds": 0}}, "overrides.hyperfit_seeds' must be an integer >= 1"),
+        ({"resources": {"ppo": {"cpu": 1}}}, "resources.ppo takes cpus and gpus"),
+        ({"resources": {"train": {"cpus": 1}}}, "unknown job kind 'train'"),
+        ({"seeds": 0}, "'seeds' must be an integer >= 1"),
+        ({"recording": "yes"}, "'recording' must be true or false"),
+        ({"scale": "huge"}, "unknown scale 'huge'"),
+        (
+            {
+                "inputs": ["numeric", "features"],
+                "overrides": {"vision_envs": 8, "vision_steps": 24000, "vision_snapshot_every": 5000},
+            },
+            "features agents cannot train (vision_steps, vision_envs, vision_snapshot_every): --snapshot-every 5000 "
+            "must be "
+            "a positive multiple of one rollout (2000 steps)",
+        ),
+        ({"overrides": {"numeric_steps": 100}}, "numeric agents cannot train"),
+    ],
+)
 def test_bad_sweep_files_are_named(source, message):
     with pytest.raises(RunError, match=re.escape(message)):
         parse_sweep({"directory": "x", **source})
@@ -185,7 +231,9 @@ def test_bad_sweep_files_are_named(source, message):
 def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("directory: out\ninputs: [numeric\n")
-    done = subprocess.run(VCRL + ["sweep", "--config", str(bad)], check=False, capture_output=True, text=True, cwd=tmp_path)
+    done = subprocess.run(
+        VCRL + ["sweep", "--config", str(bad)], check=False, capture_output=True, text=True, cwd=tmp_path
+    )
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "is not valid YAML at line" in done.stderr
     good = tmp_path / "good.yaml"
     good.write_text(yaml.safe_dump({"directory": str(tmp_path / "out"), **SMALL}))
@@ -193,22 +241,41 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     started = time.perf_counter()
-    done = subprocess.run(VCRL + ["sweep", "--config", str(good), "--executor", "ray", "--address", f"127.0.0.1:{port}"],
-                          check=False, capture_output=True, text=True)
+    done = subprocess.run(
+        VCRL + ["sweep", "--config", str(good), "--executor", "ray", "--address", f"127.0.0.1:{port}"],
+        check=False,
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
     assert f"cannot reach the Ray cluster at 127.0.0.1:{port}" in done.stderr and "ray start --head" in done.stderr
     assert time.perf_counter() - started < 60 and not (tmp_path / "out").exists()  # nothing started, nothing written
-    done = subprocess.run(VCRL + ["sweep", "--config", str(tmp_path / "missing.yaml")], check=False, capture_output=True, text=True)
+    done = subprocess.run(
+        VCRL + ["sweep", "--config", str(tmp_path / "missing.yaml")], check=False, capture_output=True, text=True
+    )
     assert done.returncode == 2 and "no sweep file" in done.stderr
 
 
 @pytest.mark.slow
 def test_a_sweep_with_srl_inputs_records_and_encodes_first(tmp_path):
-    """The SRL branch of the graph on the local executor: record -> encode (per learner) -> summary -> srl/csrl agents."""
-    sweep = parse_sweep({"directory": str(tmp_path / "run"), "scale": "smoke", "tasks": ["reaching", "pushing"],
-                         "inputs": ["numeric", "srl", "csrl"], "seeds": 1, "learners": ["oracle", "forgetting", "csrl"],
-                         "overrides": {"vision_steps": 250, "vision_envs": 1, "vision_snapshot_every": 250,
-                                       "vision_eval_final_only": True}})
+    """The SRL branch of the graph on the local executor: record -> encode (per learner) -> summary -> srl/csrl
+    agents."""
+    sweep = parse_sweep(
+        {
+            "directory": str(tmp_path / "run"),
+            "scale": "smoke",
+            "tasks": ["reaching", "pushing"],
+            "inputs": ["numeric", "srl", "csrl"],
+            "seeds": 1,
+            "learners": ["oracle", "forgetting", "csrl"],
+            "overrides": {
+                "vision_steps": 250,
+                "vision_envs": 1,
+                "vision_snapshot_every": 250,
+                "vision_eval_final_only": True,
+            },
+        }
+    )
     lines: list[str] = []
     manifest = run_sweep(sweep, "local", cpus=2, echo=lines.append)
     assert all(j["status"] == "finished" and j["attempts"] == 1 for j in manifest["jobs"].values()), manifest["jobs"]
@@ -224,10 +291,22 @@ def test_a_sweep_with_srl_inputs_records_and_encodes_first(tmp_path):
 
 def test_a_killed_driver_takes_its_jobs_with_it_and_the_sweep_continues(tmp_path):
     config = tmp_path / "sweep.yaml"
-    config.write_text(yaml.safe_dump({"directory": str(tmp_path / "run"), "scale": "smoke", "tasks": ["reaching"],
-                                      "inputs": ["numeric"], "seeds": 1, "recording": False,
-                                      "overrides": {"numeric_steps": 20000, "eval_episodes": 1}}))
-    driver = subprocess.Popen(VCRL + ["sweep", "--config", str(config)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "directory": str(tmp_path / "run"),
+                "scale": "smoke",
+                "tasks": ["reaching"],
+                "inputs": ["numeric"],
+                "seeds": 1,
+                "recording": False,
+                "overrides": {"numeric_steps": 20000, "eval_episodes": 1},
+            }
+        )
+    )
+    driver = subprocess.Popen(
+        VCRL + ["sweep", "--config", str(config)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     marker = tmp_path / "run" / "sweep" / "jobs" / "ppo-reaching-numeric-seed0.json"
     deadline = time.time() + 300
     while time.time() < deadline and not (marker.is_file() and json.loads(marker.read_text())["status"] == "running"):
@@ -236,7 +315,11 @@ def test_a_killed_driver_takes_its_jobs_with_it_and_the_sweep_continues(tmp_path
     driver.kill()  # SIGKILL: the driver cannot clean up
     driver.wait()
     gone = time.time() + 5  # the orphan would train on for ~20 s
-    while time.time() < gone and Path(f"/proc/{pid}").exists() and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]:
+    while (
+        time.time() < gone
+        and Path(f"/proc/{pid}").exists()
+        and "Z" not in Path(f"/proc/{pid}/stat").read_text().split()[2]
+    ):
         time.sleep(0.05)
     assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
     done = subprocess.run(VCRL + ["sweep", "--config", str(config)], check=False, capture_output=True, text=True)

@@ -11,8 +11,8 @@ import contextlib
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 DEFAULT_RUNS_DIR = Path("runs")
 
@@ -87,7 +87,16 @@ MANIFEST = "manifest.json"
 SNAPSHOT_DIR = "snapshots"
 PIPELINE_MANIFEST = "pipeline.json"
 SWEEP_MANIFEST = "sweep.json"
-STAGES = ("ppo-numeric", "record", "encode", "ppo-vision", "hyperfit", "eval", "rerun", "report")  # vcrl run's, in order
+STAGES = (
+    "ppo-numeric",
+    "record",
+    "encode",
+    "ppo-vision",
+    "hyperfit",
+    "eval",
+    "rerun",
+    "report",
+)  # vcrl run's, in order
 RECORDING = "run.rrd"
 PPO_EVAL = "ppo_eval.json"
 PROBE_ERRORS = "probe_errors.csv"
@@ -146,7 +155,9 @@ def read_manifest(directory: str | os.PathLike, name: str = MANIFEST) -> dict:
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:
-        raise RunError(f"{path} is corrupt ({err.msg} at line {err.lineno}); delete that directory or rerun with --force") from err
+        raise RunError(
+            f"{path} is corrupt ({err.msg} at line {err.lineno}); delete that directory or rerun with --force"
+        ) from err
 
 
 def read_manifest_if_any(directory: str | os.PathLike, name: str = MANIFEST) -> dict | None:
@@ -154,8 +165,9 @@ def read_manifest_if_any(directory: str | os.PathLike, name: str = MANIFEST) -> 
     return read_manifest(directory, name) if (Path(directory) / name).is_file() else None
 
 
-def claim_directory(directory: str | os.PathLike, name: str, problem_of, made_by: str, elsewhere: str,
-                    force: bool) -> dict | None:
+def claim_directory(
+    directory: str | os.PathLike, name: str, problem_of, made_by: str, elsewhere: str, force: bool
+) -> dict | None:
     """The manifest ``name`` of ``directory`` where it may be continued; None for a new directory.
 
     ``problem_of(manifest)`` says why it may not (None where it may); a non-empty directory without
@@ -171,8 +183,10 @@ def claim_directory(directory: str | os.PathLike, name: str, problem_of, made_by
             raise RunError(f"{directory} {problem}: use another {elsewhere}, or --force to delete it and start over")
     elif directory.is_dir() and any(directory.iterdir()):
         if not force:
-            raise RunError(f"{directory} is not empty and was not made by `{made_by}`: use another {elsewhere}, "
-                           "or --force to delete it")
+            raise RunError(
+                f"{directory} is not empty and was not made by `{made_by}`: use another {elsewhere}, "
+                "or --force to delete it"
+            )
     else:
         return None
     shutil.rmtree(directory)
@@ -195,7 +209,9 @@ def load_module(module_class, path: str | os.PathLike, kind: str, train_with: st
         module = module_class.load_from_checkpoint(path, map_location="cpu", weights_only=True)
     except Exception as err:  # Lightning and torch raise many kinds for a foreign or truncated file
         first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
-        raise RunError(f"{path} is not a readable {kind} checkpoint ({type(err).__name__}: {first_line}){unreadable_hint}") from None
+        raise RunError(
+            f"{path} is not a readable {kind} checkpoint ({type(err).__name__}: {first_line}){unreadable_hint}"
+        ) from None
     return module.eval()
 
 

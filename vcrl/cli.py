@@ -13,12 +13,18 @@ from vcrl.checkpoints import DEFAULT_RUNS_DIR, write_json
 from vcrl.names import INPUTS, LEARNERS
 from vcrl.rerun_io import SINK_HELP, parse_sink
 
-STUDY_SEQUENCE = "reaching,pushing"  # vcrl.envs.task.STUDY_TASKS, spelt out so that `vcrl --help` does not import the envs
+STUDY_SEQUENCE = (
+    "reaching,pushing"  # vcrl.envs.task.STUDY_TASKS, spelt out so that `vcrl --help` does not import the envs
+)
 # models/backbone.RUNTIMES, spelt out so that `vcrl --help` does not import torch
 backbone_runtime_option = click.option(
-    "--backbone-runtime", type=click.Choice(["auto", "torch", "openvino"]), default="auto", show_default=True,
+    "--backbone-runtime",
+    type=click.Choice(["auto", "torch", "openvino"]),
+    default="auto",
+    show_default=True,
     help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the "
-         "CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).")
+    "CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).",
+)
 
 
 class TaskChoice(click.Choice):
@@ -51,21 +57,59 @@ def main() -> None:
 
 
 @main.command()
-@click.option("--task", type=TaskChoice("all"), default="all", show_default=True, help="Task to roll out; 'all' runs every registered task.")
-@click.option("--policy", type=click.Choice(["random", "scripted"]), default="random", show_default=True, help="random: uniform actions (the study's floor); scripted: the task's hand-written controller.")
-@click.option("--episodes", type=click.IntRange(min=1), default=1, show_default=True, help="Episodes per task (250 steps of 20 ms each).")
-@click.option("--num-envs", type=click.IntRange(min=1), default=1, show_default=True, help="Instances simulated side by side.")
+@click.option(
+    "--task",
+    type=TaskChoice("all"),
+    default="all",
+    show_default=True,
+    help="Task to roll out; 'all' runs every registered task.",
+)
+@click.option(
+    "--policy",
+    type=click.Choice(["random", "scripted"]),
+    default="random",
+    show_default=True,
+    help="random: uniform actions (the study's floor); scripted: the task's hand-written controller.",
+)
+@click.option(
+    "--episodes",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Episodes per task (250 steps of 20 ms each).",
+)
+@click.option(
+    "--num-envs", type=click.IntRange(min=1), default=1, show_default=True, help="Instances simulated side by side."
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for spawns and random actions.")
-@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default=f"save:{DEFAULT_RUNS_DIR}/rollout/rollout.rrd", show_default=True, help=f"Where to stream camera frames, states, actions and rewards: {SINK_HELP}.")
-@click.option("--contact-sheet", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "rollout" / "contact_sheet.png", show_default=True, help="PNG grid of camera frames of the first episode (every 0.5 s).")
-@click.option("--summary", type=click.Path(dir_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "rollout" / "summary.json", show_default=True, help="JSON file with the per-task results.")
+@click.option(
+    "--rerun",
+    "rerun_sink",
+    type=_RerunSinkType(),
+    default=f"save:{DEFAULT_RUNS_DIR}/rollout/rollout.rrd",
+    show_default=True,
+    help=f"Where to stream camera frames, states, actions and rewards: {SINK_HELP}.",
+)
+@click.option(
+    "--contact-sheet",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "rollout" / "contact_sheet.png",
+    show_default=True,
+    help="PNG grid of camera frames of the first episode (every 0.5 s).",
+)
+@click.option(
+    "--summary",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "rollout" / "summary.json",
+    show_default=True,
+    help="JSON file with the per-task results.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, summary, quiet) -> None:
     """Roll a policy out on a task and stream it to Rerun, so you can look at the task."""
+    from vcrl.envs.task import task_names
     from vcrl.rollout import rollout as run_rollout
     from vcrl.rollout import summaries_json, summary_table
-
-    from vcrl.envs.task import task_names
 
     tasks = task_names() if task == "all" else [task]
     summaries = run_rollout(tasks, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, progress=not quiet)
@@ -79,55 +123,178 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 
 @main.command()
 @click.option("--task", type=TaskChoice(), required=True, help="Task to learn.")
-@click.option("--obs", type=click.Choice(INPUTS), default="numeric", show_default=True, help="Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode.")
-@click.option("--steps", type=click.IntRange(min=1), default=1_000_000, show_default=True, help="Environment steps in all (the study: 1,000,000).")
-@click.option("--num-envs", type=click.IntRange(min=1), default=100, show_default=True, help="Instances simulated in lockstep (the study: 100).")
+@click.option(
+    "--obs",
+    type=click.Choice(INPUTS),
+    default="numeric",
+    show_default=True,
+    help="Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
+    "the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode.",
+)
+@click.option(
+    "--steps",
+    type=click.IntRange(min=1),
+    default=1_000_000,
+    show_default=True,
+    help="Environment steps in all (the study: 1,000,000).",
+)
+@click.option(
+    "--num-envs",
+    type=click.IntRange(min=1),
+    default=100,
+    show_default=True,
+    help="Instances simulated in lockstep (the study: 100).",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the network, PPO and the spawns.")
-@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory; the agent goes to RUN/ppo/TASK-OBS-seedS.")
-@click.option("--snapshot-every", type=click.IntRange(min=1), default=100_000, show_default=True, help="Steps between snapshots (a multiple of num-envs x 250); the initial agent is snapshot too.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks.")
-@click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default=None, help="Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 for features).")
-@click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Image-based inputs: a local weights file for the backbone.")
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "main",
+    show_default=True,
+    help="Run directory; the agent goes to RUN/ppo/TASK-OBS-seedS.",
+)
+@click.option(
+    "--snapshot-every",
+    type=click.IntRange(min=1),
+    default=100_000,
+    show_default=True,
+    help="Steps between snapshots (a multiple of num-envs x 250); the initial agent is snapshot too.",
+)
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="auto",
+    show_default=True,
+    help="Torch device for the networks.",
+)
+@click.option(
+    "--backbone",
+    type=click.Choice(["efficientnet-lite0", "densenet121"]),
+    default=None,
+    help="Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 "
+    "for features).",
+)
+@click.option(
+    "--backbone-weights",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Image-based inputs: a local weights file for the backbone.",
+)
 @backbone_runtime_option
-@click.option("--encoder-seed", type=click.IntRange(min=0), default=0, show_default=True, help="srl / csrl: the seed of the `vcrl encode` learner to observe through.")
-@click.option("--env-workers", type=click.IntRange(min=0), default=0, show_default=True, help="Processes the instances are split over, each rendering and encoding its share while the others do theirs; 0: one single-threaded worker per torch thread for image-based inputs on the CPU, else 1.")
+@click.option(
+    "--encoder-seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="srl / csrl: the seed of the `vcrl encode` learner to observe through.",
+)
+@click.option(
+    "--env-workers",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Processes the instances are split over, each rendering and encoding its share while the others do theirs; "
+    "0: one single-threaded worker per torch thread for image-based inputs on the CPU, else 1.",
+)
 @click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
 @click.option("--force", is_flag=True, help="Delete an existing agent of the same task, obs and seed and start over.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def ppo(task, obs, steps, num_envs, seed, run_dir, snapshot_every, device, backbone, backbone_weights, backbone_runtime,
-        encoder_seed, env_workers, resume, force, quiet) -> None:
+def ppo(
+    task,
+    obs,
+    steps,
+    num_envs,
+    seed,
+    run_dir,
+    snapshot_every,
+    device,
+    backbone,
+    backbone_weights,
+    backbone_runtime,
+    encoder_seed,
+    env_workers,
+    resume,
+    force,
+    quiet,
+) -> None:
     """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5)."""
     from vcrl.ppo import PPOConfig, train_ppo
 
-    config = PPOConfig(task=task, obs=obs, steps=steps, num_envs=num_envs, seed=seed, snapshot_every=snapshot_every, device=device,
-                       backbone=backbone, backbone_weights=backbone_weights, backbone_runtime=backbone_runtime,
-                       encoder_seed=encoder_seed, env_workers=env_workers)
+    config = PPOConfig(
+        task=task,
+        obs=obs,
+        steps=steps,
+        num_envs=num_envs,
+        seed=seed,
+        snapshot_every=snapshot_every,
+        device=device,
+        backbone=backbone,
+        backbone_weights=backbone_weights,
+        backbone_runtime=backbone_runtime,
+        encoder_seed=encoder_seed,
+        env_workers=env_workers,
+    )
     directory = train_ppo(run_dir, config, resume=resume, force=force, progress=not quiet)
     click.echo(f"agent: {directory}  (snapshots in {directory / 'snapshots'}, logs in {directory / 'logs'})")
 
 
 @main.command("eval")
-@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory whose PPO agents (RUN/ppo/*) are evaluated.")
-@click.option("--episodes", type=click.IntRange(min=1), default=100, show_default=True, help="Evaluation episodes per snapshot (the study: 100).")
-@click.option("--seed", type=int, default=None, help="Evaluation seed (default: the fixed vcrl evaluation seed, never a training seed).")
-@click.option("--task", "tasks", multiple=True, type=TaskChoice(), help="Only agents of this task (repeatable; default: all).")
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "main",
+    show_default=True,
+    help="Run directory whose PPO agents (RUN/ppo/*) are evaluated.",
+)
+@click.option(
+    "--episodes",
+    type=click.IntRange(min=1),
+    default=100,
+    show_default=True,
+    help="Evaluation episodes per snapshot (the study: 100).",
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=None,
+    help="Evaluation seed (default: the fixed vcrl evaluation seed, never a training seed).",
+)
+@click.option(
+    "--task", "tasks", multiple=True, type=TaskChoice(), help="Only agents of this task (repeatable; default: all)."
+)
 @click.option("--obs", "obs", multiple=True, help="Only agents with this input (repeatable; default: all).")
-@click.option("--vision-episodes", type=click.IntRange(min=1), default=None, help="Episodes per snapshot of image-based agents (default: --episodes); each of their steps renders and runs the backbone.")
+@click.option(
+    "--vision-episodes",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Episodes per snapshot of image-based agents (default: --episodes); each of their steps renders and runs "
+    "the backbone.",
+)
 @click.option("--vision-final-only", is_flag=True, help="Score only the final snapshot of image-based agents.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, quiet) -> None:
     """Score every snapshot of every agent: mean distance, success, return; random agent as the floor."""
     from vcrl.evaluate import EVAL_SEED, EvalConfig, evaluate_run, final_table
 
-    config = EvalConfig(episodes=episodes, seed=EVAL_SEED if seed is None else seed, tasks=list(tasks), obs=list(obs),
-                        vision_episodes=vision_episodes, vision_final_only=vision_final_only)
+    config = EvalConfig(
+        episodes=episodes,
+        seed=EVAL_SEED if seed is None else seed,
+        tasks=list(tasks),
+        obs=list(obs),
+        vision_episodes=vision_episodes,
+        vision_final_only=vision_final_only,
+    )
     report = evaluate_run(run_dir, config, progress=not quiet)
     click.echo(final_table(report))
     from vcrl.checkpoints import eval_dir, ppo_eval_dir
 
     click.echo(f"written: {ppo_eval_dir(run_dir)}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
-    click.echo(f"         {eval_dir(run_dir)}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
-               "(baselines beside hypernetwork agents, mean ± std over seeds)")
+    click.echo(
+        f"         {eval_dir(run_dir)}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
+        "(baselines beside hypernetwork agents, mean ± std over seeds)"
+    )
 
 
 def _widths(ctx, param, value: str) -> tuple[int, ...]:
@@ -142,27 +309,108 @@ def _widths(ctx, param, value: str) -> tuple[int, ...]:
 
 # hyperfit and encode: several devices (vcrl.parallel)
 STRATEGY_CHOICES = ["auto", "ddp", "ddp_spawn"]
-STRATEGY_HELP = ("With --devices N > 1: ddp (auto) starts the other processes by running this command again; "
-                 "ddp_spawn starts them from this one.")
+STRATEGY_HELP = (
+    "With --devices N > 1: ddp (auto) starts the other processes by running this command again; "
+    "ddp_spawn starts them from this one."
+)
 
 
 @main.command()
-@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory with PPO agents and their evaluation (RUN/eval/ppo); the fit goes to RUN/hyperfit/OBS-seedS.")
-@click.option("--obs", default="numeric", show_default=True, help="Input type whose agents are fitted (numeric, features, srl or csrl); the best agent per task is the target.")
-@click.option("--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, fitted in this order.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the hypernetwork's initialisation and task embeddings (the study: 5 seeds).")
-@click.option("--no-regulariser", is_flag=True, help="Fit each task without protecting the earlier ones (the drift comparison); goes to RUN/hyperfit/OBS-noreg-seedS.")
-@click.option("--epochs", type=click.IntRange(min=1), default=20, show_default=True, help="Epochs per task; the learning rate drops x0.25 every 5 epochs (thesis Table 4.6).")
-@click.option("--steps-per-epoch", type=click.IntRange(min=1), default=25, show_default=True, help="Full-batch steps per epoch (each step regresses the whole agent).")
-@click.option("--hidden", default="256,256", show_default=True, callback=_widths, help="Hidden widths of the hypernetwork (the study: 256,256).")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu", show_default=True, help="Torch device of the hypernetwork.")
-@click.option("--devices", type=click.IntRange(min=1), default=1, show_default=True, help="Fit on this many devices of --device's kind (DDP: every one regresses the same agents, so this adds no data, only averages identical gradients).")
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "main",
+    show_default=True,
+    help="Run directory with PPO agents and their evaluation (RUN/eval/ppo); the fit goes to RUN/hyperfit/OBS-seedS.",
+)
+@click.option(
+    "--obs",
+    default="numeric",
+    show_default=True,
+    help="Input type whose agents are fitted (numeric, features, srl or csrl); the best agent per task is the target.",
+)
+@click.option(
+    "--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, fitted in this order."
+)
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Seed of the hypernetwork's initialisation and task embeddings (the study: 5 seeds).",
+)
+@click.option(
+    "--no-regulariser",
+    is_flag=True,
+    help="Fit each task without protecting the earlier ones (the drift comparison); goes to "
+    "RUN/hyperfit/OBS-noreg-seedS.",
+)
+@click.option(
+    "--epochs",
+    type=click.IntRange(min=1),
+    default=20,
+    show_default=True,
+    help="Epochs per task; the learning rate drops x0.25 every 5 epochs (thesis Table 4.6).",
+)
+@click.option(
+    "--steps-per-epoch",
+    type=click.IntRange(min=1),
+    default=25,
+    show_default=True,
+    help="Full-batch steps per epoch (each step regresses the whole agent).",
+)
+@click.option(
+    "--hidden",
+    default="256,256",
+    show_default=True,
+    callback=_widths,
+    help="Hidden widths of the hypernetwork (the study: 256,256).",
+)
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="cpu",
+    show_default=True,
+    help="Torch device of the hypernetwork.",
+)
+@click.option(
+    "--devices",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Fit on this many devices of --device's kind (DDP: every one regresses the same agents, so this adds no "
+    "data, only averages identical gradients).",
+)
 @click.option("--strategy", type=click.Choice(STRATEGY_CHOICES), default="auto", show_default=True, help=STRATEGY_HELP)
-@click.option("--regenerate", is_flag=True, help="Instead of fitting: write an SB3 agent per task generated by the finished fit to RUN/hyperfit/OBS-seedS/agents/TASK (scored by `vcrl eval`).")
-@click.option("--force", is_flag=True, help="Delete an existing fit of the same obs and seed (with its regenerated agents) and fit anew.")
+@click.option(
+    "--regenerate",
+    is_flag=True,
+    help="Instead of fitting: write an SB3 agent per task generated by the finished fit to "
+    "RUN/hyperfit/OBS-seedS/agents/TASK (scored by `vcrl eval`).",
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Delete an existing fit of the same obs and seed (with its regenerated agents) and fit anew.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def hyperfit(run_dir, obs, tasks, seed, no_regulariser, epochs, steps_per_epoch, hidden, device, devices, strategy, regenerate,
-             force, quiet) -> None:
+def hyperfit(
+    run_dir,
+    obs,
+    tasks,
+    seed,
+    no_regulariser,
+    epochs,
+    steps_per_epoch,
+    hidden,
+    device,
+    devices,
+    strategy,
+    regenerate,
+    force,
+    quiet,
+) -> None:
     """Fit a hypernetwork to the best PPO agent of every task (continual RL, thesis 4.3.3), or regenerate its agents."""
     import logging
 
@@ -178,103 +426,316 @@ def hyperfit(run_dir, obs, tasks, seed, no_regulariser, epochs, steps_per_epoch,
         return
     if quiet:
         logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
-    config = HyperfitConfig(obs=obs, tasks=[t.strip() for t in tasks.split(",") if t.strip()], seed=seed,
-                            regulariser=not no_regulariser, epochs=epochs, steps_per_epoch=steps_per_epoch, hidden=hidden,
-                            device=device)
+    config = HyperfitConfig(
+        obs=obs,
+        tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+        seed=seed,
+        regulariser=not no_regulariser,
+        epochs=epochs,
+        steps_per_epoch=steps_per_epoch,
+        hidden=hidden,
+        device=device,
+    )
     directory = fit_hypernetwork(run_dir, config, force=force, progress=not quiet, devices=devices, strategy=strategy)
     if not is_rank_zero():  # under ddp every rank runs this command
         return
     click.echo(fit_summary(directory))
-    click.echo(f"hypernetwork: {directory}  (hypernet.ckpt, manifest.json, losses.csv); next: "
-               f"`vcrl hyperfit --run {run_dir} --obs {obs} --seed {seed}{' --no-regulariser' if no_regulariser else ''} --regenerate`")
+    click.echo(
+        f"hypernetwork: {directory}  (hypernet.ckpt, manifest.json, losses.csv); next: "
+        f"`vcrl hyperfit --run {run_dir} --obs {obs} --seed {seed}{' --no-regulariser' if no_regulariser else ''} "
+        "--regenerate`"
+    )
 
 
 @main.command()
 @click.option("--task", type=TaskChoice(), required=True, help="Task to record.")
-@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory; the dataset goes to RUN/data/TASK.")
-@click.option("--policy", default="random", show_default=True, help="'random' (uniform actions) or the path of a numeric PPO snapshot (.zip) of this task, which samples its actions.")
-@click.option("--points", type=click.IntRange(min=1), default=250_000, show_default=True, help="Points to record, rounded up to whole batch-episodes of num-envs x 249 points (the study: ~250,000).")
-@click.option("--num-envs", type=click.IntRange(min=2), default=100, show_default=True, help="Instances in lockstep (half act on their own samples, half apply a permutation of those actions; an odd last instance applies a random first-half one).")
-@click.option("--val-fraction", type=float, default=0.2, show_default=True, help="Fraction of episodes in the validation split.")
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "main",
+    show_default=True,
+    help="Run directory; the dataset goes to RUN/data/TASK.",
+)
+@click.option(
+    "--policy",
+    default="random",
+    show_default=True,
+    help="'random' (uniform actions) or the path of a numeric PPO snapshot (.zip) of this task, which samples its "
+    "actions.",
+)
+@click.option(
+    "--points",
+    type=click.IntRange(min=1),
+    default=250_000,
+    show_default=True,
+    help="Points to record, rounded up to whole batch-episodes of num-envs x 249 points (the study: ~250,000).",
+)
+@click.option(
+    "--num-envs",
+    type=click.IntRange(min=2),
+    default=100,
+    show_default=True,
+    help="Instances in lockstep (half act on their own samples, half apply a permutation of those actions; an odd "
+    "last instance applies a random first-half one).",
+)
+@click.option(
+    "--val-fraction", type=float, default=0.2, show_default=True, help="Fraction of episodes in the validation split."
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of spawns, action sampling and the split.")
-@click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), default="efficientnet-lite0", show_default=True, help="Frozen ImageNet backbone for the features.")
-@click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone (e.g. torchvision's densenet121-a639ec97.pth).")
-@click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
+@click.option(
+    "--backbone",
+    type=click.Choice(["efficientnet-lite0", "densenet121"]),
+    default="efficientnet-lite0",
+    show_default=True,
+    help="Frozen ImageNet backbone for the features.",
+)
+@click.option(
+    "--backbone-weights",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Local weights file for the backbone (e.g. torchvision's densenet121-a639ec97.pth).",
+)
+@click.option(
+    "--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest)."
+)
 @backbone_runtime_option
-@click.option("--keep-images/--no-keep-images", default=None, help="Keep the uint8 frames (default: only up to 50,000 points).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
-@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream a subsample of frames, actions and rewards: {SINK_HELP}.")
+@click.option(
+    "--keep-images/--no-keep-images", default=None, help="Keep the uint8 frames (default: only up to 50,000 points)."
+)
+@click.option(
+    "--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone."
+)
+@click.option(
+    "--rerun",
+    "rerun_sink",
+    type=_RerunSinkType(),
+    default="none",
+    show_default=True,
+    help=f"Stream a subsample of frames, actions and rewards: {SINK_HELP}.",
+)
 @click.option("--resume", is_flag=True, help="Continue an interrupted recording.")
 @click.option("--force", is_flag=True, help="Delete an existing dataset of this task and record anew.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def record(task, run_dir, policy, points, num_envs, val_fraction, seed, backbone, backbone_weights, untrained_backbone,
-           backbone_runtime, keep_images, device, rerun_sink, resume, force, quiet) -> None:
+def record(
+    task,
+    run_dir,
+    policy,
+    points,
+    num_envs,
+    val_fraction,
+    seed,
+    backbone,
+    backbone_weights,
+    untrained_backbone,
+    backbone_runtime,
+    keep_images,
+    device,
+    rerun_sink,
+    resume,
+    force,
+    quiet,
+) -> None:
     """Record the SRL dataset of a task: actions, features, rewards, numeric states (thesis 4.2)."""
     from vcrl.record import RecordConfig
     from vcrl.record import record as run_record
 
-    config = RecordConfig(task=task, policy=policy, points=points, num_envs=num_envs, val_fraction=val_fraction, seed=seed,
-                          backbone=backbone, backbone_weights=backbone_weights, untrained_backbone=untrained_backbone,
-                          backbone_runtime=backbone_runtime, keep_images=keep_images, device=device)
+    config = RecordConfig(
+        task=task,
+        policy=policy,
+        points=points,
+        num_envs=num_envs,
+        val_fraction=val_fraction,
+        seed=seed,
+        backbone=backbone,
+        backbone_weights=backbone_weights,
+        untrained_backbone=untrained_backbone,
+        backbone_runtime=backbone_runtime,
+        keep_images=keep_images,
+        device=device,
+    )
     directory = run_record(run_dir, config, resume=resume, force=force, rerun=rerun_sink, progress=not quiet)
-    click.echo(f"dataset: {directory}  ({config.num_shards} shards, {config.num_shards * config.points_per_shard:,} points)")
+    click.echo(
+        f"dataset: {directory}  ({config.num_shards} shards, {config.num_shards * config.points_per_shard:,} points)"
+    )
 
 
 @main.command()
 @click.option("--task", type=TaskChoice(), required=True, help="Task whose dataset gets new features.")
-@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory holding RUN/data/TASK.")
-@click.option("--backbone", type=click.Choice(["efficientnet-lite0", "densenet121"]), required=True, help="Backbone of the new feature set.")
-@click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone.")
-@click.option("--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest).")
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "main",
+    show_default=True,
+    help="Run directory holding RUN/data/TASK.",
+)
+@click.option(
+    "--backbone",
+    type=click.Choice(["efficientnet-lite0", "densenet121"]),
+    required=True,
+    help="Backbone of the new feature set.",
+)
+@click.option(
+    "--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone."
+)
+@click.option(
+    "--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest)."
+)
 @backbone_runtime_option
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone.")
+@click.option(
+    "--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone."
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def features(task, run_dir, backbone, backbone_weights, untrained_backbone, backbone_runtime, device, quiet) -> None:
     """Recompute features from a dataset's kept images, into a new feature set beside the old one."""
     from vcrl.record import recompute_features
 
-    directory = recompute_features(run_dir, task, backbone, backbone_weights, untrained_backbone, device, progress=not quiet,
-                                   runtime=backbone_runtime)
+    directory = recompute_features(
+        run_dir,
+        task,
+        backbone,
+        backbone_weights,
+        untrained_backbone,
+        device,
+        progress=not quiet,
+        runtime=backbone_runtime,
+    )
     click.echo(f"features {backbone}: {directory}")
 
 
 @main.command()
-@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "main", show_default=True, help="Run directory with the recorded datasets (RUN/data/TASK); results go to RUN/encode.")
-@click.option("--mode", type=click.Choice(LEARNERS + ("all",)), default="all", show_default=True, help="Which SRL learner(s) to train.")
-@click.option("--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, learnt in this order.")
-@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5).")
-@click.option("--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50).")
-@click.option("--probe-steps", type=click.IntRange(min=1), default=1, show_default=True, help="Updates of the ground-truth probe per training batch, on the batch's detached latents: more for short runs, whose few batches leave the probe unfit (the encoders train the same either way).")
-@click.option("--backbone", default=None, help="Feature set of the datasets to train on (default: the one they were recorded with).")
-@click.option("--force", is_flag=True, help="Train again even where a task's checkpoint exists (needed where one was trained with an older SRL loss version).")
-@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default="none", show_default=True, help=f"Stream probe errors, latents and loss terms: {SINK_HELP}.")
-@click.option("--devices", type=click.IntRange(min=1), default=1, show_default=True, help="Train each learner data-parallel on this many devices (DDP; each draws its own batches of 256, so the effective batch is N x 256).")
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "main",
+    show_default=True,
+    help="Run directory with the recorded datasets (RUN/data/TASK); results go to RUN/encode.",
+)
+@click.option(
+    "--mode",
+    type=click.Choice(LEARNERS + ("all",)),
+    default="all",
+    show_default=True,
+    help="Which SRL learner(s) to train.",
+)
+@click.option(
+    "--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, learnt in this order."
+)
+@click.option(
+    "--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5)."
+)
+@click.option(
+    "--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50)."
+)
+@click.option(
+    "--probe-steps",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Updates of the ground-truth probe per training batch, on the batch's detached latents: more for short "
+    "runs, whose few batches leave the probe unfit (the encoders train the same either way).",
+)
+@click.option(
+    "--backbone",
+    default=None,
+    help="Feature set of the datasets to train on (default: the one they were recorded with).",
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Train again even where a task's checkpoint exists (needed where one was trained with an older SRL loss "
+    "version).",
+)
+@click.option(
+    "--rerun",
+    "rerun_sink",
+    type=_RerunSinkType(),
+    default="none",
+    show_default=True,
+    help=f"Stream probe errors, latents and loss terms: {SINK_HELP}.",
+)
+@click.option(
+    "--devices",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Train each learner data-parallel on this many devices (DDP; each draws its own batches of 256, so the "
+    "effective batch is N x 256).",
+)
 @click.option("--strategy", type=click.Choice(STRATEGY_CHOICES), default="auto", show_default=True, help=STRATEGY_HELP)
-@click.option("--accelerator", type=click.Choice(["auto", "cpu", "gpu"]), default="cpu", show_default=True, help="Device kind: cpu (N processes with --devices N), gpu (N GPUs), auto (GPUs where there are any).")
+@click.option(
+    "--accelerator",
+    type=click.Choice(["auto", "cpu", "gpu"]),
+    default="cpu",
+    show_default=True,
+    help="Device kind: cpu (N processes with --devices N), gpu (N GPUs), auto (GPUs where there are any).",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def encode(run_dir, mode, tasks, seeds, epochs, probe_steps, backbone, force, rerun_sink, devices, strategy, accelerator,
-           quiet) -> None:
+def encode(
+    run_dir, mode, tasks, seeds, epochs, probe_steps, backbone, force, rerun_sink, devices, strategy, accelerator, quiet
+) -> None:
     """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
     from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.parallel import is_rank_zero
 
-    config = EncodeConfig(modes=list(LEARNERS) if mode == "all" else [mode],
-                          tasks=[t.strip() for t in tasks.split(",") if t.strip()], seeds=seeds, epochs=epochs,
-                          backbone=backbone, devices=devices, strategy=strategy, accelerator=accelerator,
-                          probe_steps=probe_steps)
+    config = EncodeConfig(
+        modes=list(LEARNERS) if mode == "all" else [mode],
+        tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+        seeds=seeds,
+        epochs=epochs,
+        backbone=backbone,
+        devices=devices,
+        strategy=strategy,
+        accelerator=accelerator,
+        probe_steps=probe_steps,
+    )
     out = train_encoders(run_dir, config, progress=not quiet, force=force, rerun=rerun_sink)
     if is_rank_zero():  # under ddp every rank runs this command
         click.echo(f"encoders: {out}  (checkpoints per learner and task, probe_errors.csv, forgetting.png)")
 
 
 @main.command("run")
-@click.option("--scale", type=click.Choice(["smoke", "demo", "paper"]), default="demo", show_default=True, help="smoke: every stage in minutes (a check); demo: the README's main job, under 20 min on 2 cores; paper: the study's full setting, for a GPU (its cost is printed first).")
-@click.option("--run", "run_dir", type=click.Path(file_okay=False, path_type=Path), default=DEFAULT_RUNS_DIR / "demo", show_default=True, help="Run directory for every stage's outputs, the report and the recording.")
-@click.option("--rerun", "rerun_sink", type=_RerunSinkType(), default=None, help=f"Where the run's recording goes (default: save:RUN/run.rrd): {SINK_HELP}.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Torch device for the networks and the backbone.")
-@click.option("--force", is_flag=True, help="Delete a run directory made with another scale, other numbers or another vcrl version, and start over.")
+@click.option(
+    "--scale",
+    type=click.Choice(["smoke", "demo", "paper"]),
+    default="demo",
+    show_default=True,
+    help="smoke: every stage in minutes (a check); demo: the README's main job, under 20 min on 2 cores; paper: the "
+    "study's full setting, for a GPU (its cost is printed first).",
+)
+@click.option(
+    "--run",
+    "run_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=DEFAULT_RUNS_DIR / "demo",
+    show_default=True,
+    help="Run directory for every stage's outputs, the report and the recording.",
+)
+@click.option(
+    "--rerun",
+    "rerun_sink",
+    type=_RerunSinkType(),
+    default=None,
+    help=f"Where the run's recording goes (default: save:RUN/run.rrd): {SINK_HELP}.",
+)
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="auto",
+    show_default=True,
+    help="Torch device for the networks and the backbone.",
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Delete a run directory made with another scale, other numbers or another vcrl version, and start over.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bars: only each stage's start, end and summary.")
-@click.option("--verbose", is_flag=True, help="Also Lightning's banners and the per-epoch bars of the SRL and hypernetwork fits.")
+@click.option(
+    "--verbose", is_flag=True, help="Also Lightning's banners and the per-epoch bars of the SRL and hypernetwork fits."
+)
 def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose) -> None:
     """Run the whole study: ppo (numeric) -> record -> encode -> ppo (vision) -> hyperfit -> eval -> report.
 
@@ -290,13 +751,51 @@ def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose) -> No
 
 
 @main.command()
-@click.option("--config", "config_path", type=click.Path(dir_okay=False, path_type=Path), required=True, help="The sweep file (YAML): directory, scale, overrides, tasks, inputs, seeds, learners, encode_seeds, hyperfit, resources, retries; see docs/sweep.md.")
-@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True, help="local: each job in its own process on this machine; ray: each job a Ray task with its CPU/GPU resources.")
-@click.option("--address", default=None, help="Ray cluster to submit to (HOST:PORT, ray://HOST:PORT or auto); default: start a Ray instance on this machine.")
-@click.option("--cpus", type=click.IntRange(min=1), default=None, help="Cores the jobs may use at once on this machine (local executor, or the Ray instance it starts; default: all).")
-@click.option("--dir", "directory", type=click.Path(file_okay=False, path_type=Path), default=None, help="Directory of the sweep's results (default: the file's `directory`).")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA for jobs given gpus in the file's resources, the CPU for the others.")
-@click.option("--force", is_flag=True, help="Delete a directory swept with other numbers or another vcrl version, and start over.")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The sweep file (YAML): directory, scale, overrides, tasks, inputs, seeds, learners, encode_seeds, "
+    "hyperfit, resources, retries; see docs/sweep.md.",
+)
+@click.option(
+    "--executor",
+    type=click.Choice(["local", "ray"]),
+    default="local",
+    show_default=True,
+    help="local: each job in its own process on this machine; ray: each job a Ray task with its CPU/GPU resources.",
+)
+@click.option(
+    "--address",
+    default=None,
+    help="Ray cluster to submit to (HOST:PORT, ray://HOST:PORT or auto); default: start a Ray instance on this "
+    "machine.",
+)
+@click.option(
+    "--cpus",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Cores the jobs may use at once on this machine (local executor, or the Ray instance it starts; default: "
+    "all).",
+)
+@click.option(
+    "--dir",
+    "directory",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Directory of the sweep's results (default: the file's `directory`).",
+)
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="auto",
+    show_default=True,
+    help="auto: CUDA for jobs given gpus in the file's resources, the CPU for the others.",
+)
+@click.option(
+    "--force", is_flag=True, help="Delete a directory swept with other numbers or another vcrl version, and start over."
+)
 def sweep(config_path, executor, address, cpus, directory, device, force) -> None:
     """Run a grid of stage jobs (tasks x inputs x seeds x learners), locally or on Ray.
 
@@ -358,8 +857,11 @@ def run(hard_exit: bool = True) -> None:
     except OSError as err:
         if err.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
             raise
-        leave(2, f"error: no room to write ({_no_room(err)}); nothing half-written counts "
-                 "as finished: free some space and run the same command again (with --resume where the stage has it)")
+        leave(
+            2,
+            f"error: no room to write ({_no_room(err)}); nothing half-written counts "
+            "as finished: free some space and run the same command again (with --resume where the stage has it)",
+        )
 
 
 def _no_room(err: OSError) -> str:

@@ -47,8 +47,10 @@ SCHEMA = {  # per shard: name -> (shape with E = instances, T = 250 steps, dtype
 # How a recording assigns the second half's actions (record.same_action_sources), kept in the manifest:
 # datasets recorded before it (copies drawn with replacement, about a third of the first-half actions
 # without a partner) are refused.
-PAIRING = {"scheme": "permutation",
-           "odd_instance": "with an odd instance count the last instance applies the action of a random first-half instance"}
+PAIRING = {
+    "scheme": "permutation",
+    "odd_instance": "with an odd instance count the last instance applies the action of a random first-half instance",
+}
 
 
 def has_current_pairing(manifest: dict) -> bool:
@@ -78,7 +80,9 @@ def write_shard(directory: Path, index: int, steps: dict[str, np.ndarray], image
             for name, array in steps.items():
                 f.create_dataset(name, data=array)
             if images is not None:
-                f.create_dataset("images", data=images, chunks=(1, 1) + images.shape[2:], compression="gzip", compression_opts=4)
+                f.create_dataset(
+                    "images", data=images, chunks=(1, 1) + images.shape[2:], compression="gzip", compression_opts=4
+                )
 
 
 def write_features(directory: Path, index: int, backbone: str, features: np.ndarray) -> None:
@@ -100,7 +104,9 @@ def _open(path: Path):
     try:
         return h5py.File(path, "r")
     except OSError as err:
-        raise DatasetError(f"{path} is truncated or corrupt ({err}); delete it and rerun `vcrl record --resume`") from err
+        raise DatasetError(
+            f"{path} is truncated or corrupt ({err}); delete it and rerun `vcrl record --resume`"
+        ) from err
 
 
 def _memmap(path: Path, name: str) -> np.ndarray:
@@ -113,7 +119,10 @@ def _memmap(path: Path, name: str) -> np.ndarray:
         shape, dtype = ds.shape, ds.dtype
     expected = offset + int(np.prod(shape)) * dtype.itemsize
     if os.path.getsize(path) < expected:
-        raise DatasetError(f"{path} is truncated ({os.path.getsize(path)} of {expected} bytes); delete it and rerun `vcrl record --resume`")
+        raise DatasetError(
+            f"{path} is truncated ({os.path.getsize(path)} of {expected} bytes); delete it and rerun `vcrl record "
+            "--resume`"
+        )
     return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)
 
 
@@ -144,15 +153,20 @@ class Dataset:
         self.directory = data_dir(run, task)
         path = self.directory / MANIFEST
         if not path.is_file():
-            raise DatasetError(f"no dataset for {task} in {run} (no {path}): record one with `vcrl record --task {task} --run {run}`")
+            raise DatasetError(
+                f"no dataset for {task} in {run} (no {path}): record one with `vcrl record --task {task} --run {run}`"
+            )
         self.manifest = json.loads(path.read_text())
         if self.manifest.get("task") != task:
             raise DatasetError(f"{path} holds a {self.manifest.get('task')} dataset, not {task}")
         self.task = task
         self.backbone = backbone or self.manifest["backbone"]["name"]
         if self.backbone not in self.manifest["feature_sets"]:
-            raise DatasetError(f"{self.directory} has no {self.backbone} features (it has {', '.join(self.manifest['feature_sets'])}); "
-                               f"compute them with `vcrl features --backbone {self.backbone}`")
+            raise DatasetError(
+                f"{self.directory} has no {self.backbone} features (it has "
+                f"{', '.join(self.manifest['feature_sets'])}); "
+                f"compute them with `vcrl features --backbone {self.backbone}`"
+            )
         self.shards = sorted(self.manifest["shards"])
         if not self.shards:
             raise DatasetError(f"{self.directory} holds no finished shard yet: run `vcrl record --resume`")
@@ -162,7 +176,12 @@ class Dataset:
         self._steps = []
         for s in self.shards:
             with _open(shard_path(self.directory, s)) as f:
-                self._steps.append({name: f[name][()] for name in ("actions", "action_source", "rewards", "states", "distance_m", "validation")})
+                self._steps.append(
+                    {
+                        name: f[name][()]
+                        for name in ("actions", "action_source", "rewards", "states", "distance_m", "validation")
+                    }
+                )
 
     def __len__(self) -> int:
         return len(self.shards) * self.num_envs * self.points_per_episode
@@ -183,8 +202,19 @@ class Dataset:
         """The points at ``indices`` (any order), assembled from their episodes' steps."""
         shard, env, step, episode = self._locate(indices)
         n, dim = len(shard), self.feature_dim
-        out = {k: np.empty(s, np.float32) for k, s in (("prev_prev_action", (n, 3)), ("prev_action", (n, 3)), ("action", (n, 3)), ("prev_features", (n, dim)),
-                                                        ("features", (n, dim)), ("reward", n), ("prev_state", (n, 32)), ("state", (n, 32)))}
+        out = {
+            k: np.empty(s, np.float32)
+            for k, s in (
+                ("prev_prev_action", (n, 3)),
+                ("prev_action", (n, 3)),
+                ("action", (n, 3)),
+                ("prev_features", (n, dim)),
+                ("features", (n, dim)),
+                ("reward", n),
+                ("prev_state", (n, 32)),
+                ("state", (n, 32)),
+            )
+        }
         validation = np.empty(n, bool)
         for k in np.unique(shard):
             sel = np.nonzero(shard == k)[0]
@@ -213,8 +243,10 @@ class Dataset:
         step, so partners never come from another episode's step.
         """
         if not has_current_pairing(self.manifest):
-            raise DatasetError(f"{self.directory} was recorded with the old same-action pairing (copies drawn with "
-                               f"replacement): record it again with `vcrl record --task {self.task} --force`")
+            raise DatasetError(
+                f"{self.directory} was recorded with the old same-action pairing (copies drawn with "
+                f"replacement): record it again with `vcrl record --task {self.task} --force`"
+            )
         shard, env, step, _ = self._locate(indices)
         source = self.action_sources()[shard, env, step - 1].astype(np.int64)
         return (shard * self.manifest["frames_per_episode"] + step) * self.num_envs + source

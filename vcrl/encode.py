@@ -20,14 +20,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import PROBE_ERRORS, RunError, encode_dir, encoder_checkpoint_path, package_versions, save_weights, write_csv, write_json
+from vcrl.checkpoints import (
+    PROBE_ERRORS,
+    RunError,
+    encode_dir,
+    encoder_checkpoint_path,
+    package_versions,
+    save_weights,
+    write_csv,
+    write_json,
+)
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.envs.task import STUDY_TASKS, check_tasks
 from vcrl.models.learners import SRLLearner, check_loss_version, checkpoint_header, load_learner
-from vcrl.names import LEARNERS
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
 from vcrl.models.srl import LOSS_VERSION
+from vcrl.names import LEARNERS
 from vcrl.parallel import ACCELERATORS, STRATEGIES, Devices, fit, global_rank, is_rank_zero, resolve_devices, spawn
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
@@ -69,13 +78,18 @@ class EncodeConfig:
             raise RunError(f"--tasks must name each task once, got {self.tasks}")
         if isinstance(self.seeds, bool) or (isinstance(self.seeds, int) and self.seeds < 1):
             raise RunError(f"--seeds must be a positive number of seeds, got {self.seeds!r}")
-        if not isinstance(self.seeds, int) and (not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(
-                isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds)):
+        if not isinstance(self.seeds, int) and (
+            not self.seeds
+            or len(set(self.seeds)) != len(self.seeds)
+            or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds)
+        ):
             raise RunError(f"seeds must be distinct non-negative integers, got {self.seeds!r}")
         if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
             raise RunError(f"--epochs must be a positive number of epochs per task, got {self.epochs!r}")
         if isinstance(self.probe_steps, bool) or not isinstance(self.probe_steps, int) or self.probe_steps < 1:
-            raise RunError(f"--probe-steps must be a positive number of probe updates per batch, got {self.probe_steps!r}")
+            raise RunError(
+                f"--probe-steps must be a positive number of probe updates per batch, got {self.probe_steps!r}"
+            )
         if isinstance(self.devices, bool) or not isinstance(self.devices, int) or self.devices < 1:
             raise RunError(f"--devices must be a positive number of devices, got {self.devices!r}")
         if self.strategy not in STRATEGIES:
@@ -106,7 +120,7 @@ class TaskData:
     val_indices: np.ndarray  # the dataset's point indices of ``val``
 
     @classmethod
-    def load(cls, run: str | Path, task: str, backbone: str | None = None) -> "TaskData":
+    def load(cls, run: str | Path, task: str, backbone: str | None = None) -> TaskData:
         data = Dataset(run, task, backbone)
         train_idx, val_idx = data.split_indices(False), data.split_indices(True)
         if len(val_idx) == 0:
@@ -115,13 +129,20 @@ class TaskData:
         train, val = _tensors(data, train_idx), _tensors(data, val_idx)
         sampler = PairSampler(data.transition_groups(train_idx), train["reward"].numpy())
         if len(sampler.pairs(np.random.default_rng(0))["same_action"][0]) == 0:
-            raise DatasetError(f"{data.directory} has no same-action pairs in its training split: record it with "
-                               "`vcrl record` (half the instances copy the others' actions) and at least 2 instances")
+            raise DatasetError(
+                f"{data.directory} has no same-action pairs in its training split: record it with "
+                "`vcrl record` (half the instances copy the others' actions) and at least 2 instances"
+            )
         f, a, r = train["features"], train["prev_action"], train["reward"]
         # mean normalisation: (x - mean) / (max - min), per entry
-        stats = {"feature_mean": f.mean(0), "feature_scale": (f.max(0).values - f.min(0).values).clamp_min(1e-6),
-                 "action_mean": a.mean(0), "action_scale": (a.max(0).values - a.min(0).values).clamp_min(1e-6),
-                 "reward_mean": r.mean(), "reward_scale": (r.max() - r.min()).clamp_min(1e-6)}
+        stats = {
+            "feature_mean": f.mean(0),
+            "feature_scale": (f.max(0).values - f.min(0).values).clamp_min(1e-6),
+            "action_mean": a.mean(0),
+            "action_scale": (a.max(0).values - a.min(0).values).clamp_min(1e-6),
+            "reward_mean": r.mean(),
+            "reward_scale": (r.max() - r.min()).clamp_min(1e-6),
+        }
         return cls(train, val, sampler, stats, data.manifest["feature_sets"][data.backbone], val_idx)
 
     def batches(self, rng: np.random.Generator, batch_size: int = BATCH_SIZE, count: int | None = None):
@@ -143,16 +164,20 @@ class TaskData:
             keep = other[with_partner]
             batch = {k: v[idx] for k, v in self.train.items()}
             perm = rng.permutation(len(idx))
-            batch["pairs"] = {"random": (torch.from_numpy(np.arange(len(idx))), torch.from_numpy(perm)),
-                              "same_action": (torch.from_numpy(a), torch.from_numpy(b)),
-                              "same_action_other_reward": (torch.from_numpy(a[keep]), torch.from_numpy(b[keep]))}
+            batch["pairs"] = {
+                "random": (torch.from_numpy(np.arange(len(idx))), torch.from_numpy(perm)),
+                "same_action": (torch.from_numpy(a), torch.from_numpy(b)),
+                "same_action_other_reward": (torch.from_numpy(a[keep]), torch.from_numpy(b[keep])),
+            }
             yield batch
 
 
 def _tensors(data: Dataset, indices: np.ndarray) -> dict[str, torch.Tensor]:
     p = data.points(indices)
-    return {name: torch.from_numpy(np.ascontiguousarray(getattr(p, name))) for name in
-            ("prev_features", "features", "prev_prev_action", "prev_action", "reward", "state")}
+    return {
+        name: torch.from_numpy(np.ascontiguousarray(getattr(p, name)))
+        for name in ("prev_features", "features", "prev_prev_action", "prev_action", "reward", "state")
+    }
 
 
 class _EpochLoader:
@@ -180,7 +205,9 @@ def _batch_rng(seed: int, devices: Devices) -> np.random.Generator:
     return np.random.default_rng([seed, global_rank()] if devices.distributed else seed)
 
 
-def probe_errors(learner: SRLLearner, datas: dict[str, TaskData], upto: int) -> dict[str, tuple[np.ndarray, torch.Tensor]]:
+def probe_errors(
+    learner: SRLLearner, datas: dict[str, TaskData], upto: int
+) -> dict[str, tuple[np.ndarray, torch.Tensor]]:
     """Per task started so far: ((32,) per-entry probe error on its validation sample, in the normalised
     state's units, the latents on the CPU)."""
     out = {}
@@ -200,8 +227,11 @@ def error_columns(normalised_error: np.ndarray) -> dict[str, float]:
     (``ee_pos_mean_m``, ..., ``directions_mean``: vcrl.state_layout.group_errors) and every entry in its
     unit (``ee_pos_x_m``, ``joint_pos_0_rad``, ``joint_vel_0_rad_s``, ``ee_dir_x``, ...)."""
     physical = denormalise_state(normalised_error)
-    return {"mean_abs_error": float(np.mean(normalised_error)), **group_errors(physical),
-            **{name: float(e) for name, e in zip(ENTRY_NAMES, physical)}}
+    return {
+        "mean_abs_error": float(np.mean(normalised_error)),
+        **group_errors(physical),
+        **{name: float(e) for name, e in zip(ENTRY_NAMES, physical)},
+    }
 
 
 RERUN_LATENTS = 64  # latents of this many validation points go to Rerun at each probe evaluation
@@ -232,9 +262,19 @@ def _probe_callback(datas, rows, label, seed, every, rec=None, offset=0):
             device = trainer.strategy.root_device.type  # where it trains: cpu or cuda
             for task, (error, latent) in probe_errors(learner, datas, learner.current).items():
                 columns = error_columns(error)
-                rows.append({"learner": label, "seed": seed, "training_task": learner.tasks[learner.current],
-                             "phase_step": trainer.global_step, "iteration": offset + trainer.global_step,
-                             "order": step, "eval_task": task, "device": device, **columns})
+                rows.append(
+                    {
+                        "learner": label,
+                        "seed": seed,
+                        "training_task": learner.tasks[learner.current],
+                        "phase_step": trainer.global_step,
+                        "iteration": offset + trainer.global_step,
+                        "order": step,
+                        "eval_task": task,
+                        "device": device,
+                        **columns,
+                    }
+                )
                 if rec is not None:
                     self.log_rerun(learner, task, columns, latent, offset + trainer.global_step)
 
@@ -248,7 +288,9 @@ def _probe_callback(datas, rows, label, seed, every, rec=None, offset=0):
             rec.log(f"{prefix}/probe_error/{task}", rr.Scalars(columns["mean_abs_error"]))
             for group in FIGURE_GROUPS:  # physical units (vcrl.state_layout)
                 rec.log(f"{prefix}/probe_group_error/{task}/{group}", rr.Scalars(columns[group_column(group)]))
-            rec.log(f"{prefix}/latents/{task}", rr.Tensor(latent[:RERUN_LATENTS].numpy(), dim_names=["point", "latent"]))
+            rec.log(
+                f"{prefix}/latents/{task}", rr.Tensor(latent[:RERUN_LATENTS].numpy(), dim_names=["point", "latent"])
+            )
             metrics = learner.trainer.callback_metrics if learner._trainer is not None else {}
             for name, value in metrics.items():
                 rec.log(f"{prefix}/loss/{name}", rr.Scalars(float(value)))
@@ -259,19 +301,33 @@ def _probe_callback(datas, rows, label, seed, every, rec=None, offset=0):
 ACCELERATOR_OF_DEVICE = {"cpu": "cpu", "cuda": "gpu", "auto": "auto"}  # torch device -> Lightning accelerator
 
 
-def config_for_scale(scale, device: str = "cpu", modes: list[str] | None = None,
-                     seeds: int | list[int] | None = None) -> EncodeConfig:
+def config_for_scale(
+    scale, device: str = "cpu", modes: list[str] | None = None, seeds: int | list[int] | None = None
+) -> EncodeConfig:
     """The ``EncodeConfig`` of a ``pipeline.Scale``'s SRL learners (every learner and encoder seed unless ``modes``
     or ``seeds`` say otherwise), trained on ``device`` (cpu or cuda: one CPU process or one GPU)."""
     if device not in ACCELERATOR_OF_DEVICE:
-        raise RunError(f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}")
-    return EncodeConfig(modes=list(modes or LEARNERS), tasks=list(scale.tasks),
-                        seeds=scale.encode_seeds if seeds is None else seeds, epochs=scale.encode_epochs,
-                        probe_steps=scale.probe_steps, accelerator=ACCELERATOR_OF_DEVICE[device])
+        raise RunError(
+            f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}"
+        )
+    return EncodeConfig(
+        modes=list(modes or LEARNERS),
+        tasks=list(scale.tasks),
+        seeds=scale.encode_seeds if seeds is None else seeds,
+        epochs=scale.encode_epochs,
+        probe_steps=scale.probe_steps,
+        accelerator=ACCELERATOR_OF_DEVICE[device],
+    )
 
 
-def train_encoders(run: str | Path, config: EncodeConfig, progress: bool = True, force: bool = False,
-                   rerun: RerunSink = RerunSink("none"), summary: bool = True) -> Path:
+def train_encoders(
+    run: str | Path,
+    config: EncodeConfig,
+    progress: bool = True,
+    force: bool = False,
+    rerun: RerunSink = RerunSink("none"),
+    summary: bool = True,
+) -> Path:
     """Train every learner of ``config.modes`` over ``config.tasks`` for its seeds; returns RUN/encode.
 
     Probe errors, latents and loss terms stream to ``rerun`` at every probe evaluation. With
@@ -296,7 +352,9 @@ def train_encoders(run: str | Path, config: EncodeConfig, progress: bool = True,
         for mode in config.modes:
             for seed in config.seed_list:
                 for k, task in enumerate(config.tasks):
-                    shutil.rmtree(encoder_checkpoint_path(run, mode, seed, k, task).with_suffix(".partial"), ignore_errors=True)
+                    shutil.rmtree(
+                        encoder_checkpoint_path(run, mode, seed, k, task).with_suffix(".partial"), ignore_errors=True
+                    )
     if not force:  # before any training: an old checkpoint found after an hour of training would waste it
         for mode in config.modes:
             for seed in config.seed_list:
@@ -340,10 +398,18 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
         for seed in config.seed_list:
             pl.seed_everything(seed, verbose=False)
             _check_sequence(encoder_checkpoint_path(run, mode, seed, 0, tasks[0]).parent, tasks, force)
-            learner = SRLLearner(feature_dim, tasks, mode, seed=seed, backbone=backbone_info,  # carries LOSS_VERSION
-                                 probe_steps=config.probe_steps)
+            learner = SRLLearner(
+                feature_dim,
+                tasks,
+                mode,
+                seed=seed,
+                backbone=backbone_info,  # carries LOSS_VERSION
+                probe_steps=config.probe_steps,
+            )
             rng = _batch_rng(seed, where)
-            offset = 0  # training steps of the tasks before this one: probe rows count iterations from the sequence's start
+            offset = (
+                0  # training steps of the tasks before this one: probe rows count iterations from the sequence's start
+            )
             for k, task in enumerate(tasks):
                 path = encoder_checkpoint_path(run, mode, seed, k, task)
                 rows_path = path.with_suffix(".probe.json")
@@ -361,12 +427,25 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
                 steps_per_epoch = len(loader)
                 every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
                 last = partial / "last.ckpt"
-                trainer = pl.Trainer(max_epochs=epochs, **where.trainer_options(), log_every_n_steps=min(50, steps_per_epoch),
-                                     logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
-                                     enable_progress_bar=progress, enable_model_summary=False,
-                                     callbacks=[_probe_callback(datas, phase_rows, mode, seed, every, rec, offset),
-                                                pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1)])
-                fit(trainer, learner, train_dataloaders=loader, ckpt_path=last if last.is_file() else None, weights_only=True)
+                trainer = pl.Trainer(
+                    max_epochs=epochs,
+                    **where.trainer_options(),
+                    log_every_n_steps=min(50, steps_per_epoch),
+                    logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
+                    enable_progress_bar=progress,
+                    enable_model_summary=False,
+                    callbacks=[
+                        _probe_callback(datas, phase_rows, mode, seed, every, rec, offset),
+                        pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1),
+                    ],
+                )
+                fit(
+                    trainer,
+                    learner,
+                    train_dataloaders=loader,
+                    ckpt_path=last if last.is_file() else None,
+                    weights_only=True,
+                )
                 save_weights(trainer, path)
                 if trainer.is_global_zero:
                     write_json(rows_path, phase_rows)
@@ -377,12 +456,26 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
         return out
     reference = {task: error_columns(mean_state_error(d)) for task, d in datas.items()}
     _write_probe_outputs(out, rows, tasks, reference)
-    write_json(out / "manifest.json", {
-        "stage": "encode", "config": asdict(config), "accelerator": where.accelerator,
-        "trained_on": sorted({r["device"] for r in rows if "device" in r}),  # torch device types that trained the learners
-        "loss_version": LOSS_VERSION, "feature_dim": feature_dim, "backbone": backbone_info, "versions": package_versions(),
-        "devices": where.count, "batch_size": BATCH_SIZE * where.count, "probe_points": {t: len(d.val_indices) for t, d in datas.items()},
-        "probe_reference": reference, "train_seconds": time.perf_counter() - started})
+    write_json(
+        out / "manifest.json",
+        {
+            "stage": "encode",
+            "config": asdict(config),
+            "accelerator": where.accelerator,
+            "trained_on": sorted(
+                {r["device"] for r in rows if "device" in r}
+            ),  # torch device types that trained the learners
+            "loss_version": LOSS_VERSION,
+            "feature_dim": feature_dim,
+            "backbone": backbone_info,
+            "versions": package_versions(),
+            "devices": where.count,
+            "batch_size": BATCH_SIZE * where.count,
+            "probe_points": {t: len(d.val_indices) for t, d in datas.items()},
+            "probe_reference": reference,
+            "train_seconds": time.perf_counter() - started,
+        },
+    )
     return out
 
 
@@ -397,8 +490,10 @@ def _check_sequence(directory: Path, tasks: list[str], force: bool) -> None:
         return
     if not force:
         had = " -> ".join(found[k][0] for k in sorted(found))
-        raise RunError(f"{directory} holds a learner of the task sequence {had}, not {' -> '.join(tasks)}: pass the "
-                       "same --tasks, use another --run, or --force to train it anew")
+        raise RunError(
+            f"{directory} holds a learner of the task sequence {had}, not {' -> '.join(tasks)}: pass the "
+            "same --tasks, use another --run, or --force to train it anew"
+        )
     for k in wrong:  # missing_ok: under ddp_spawn every rank gets here
         path = found[k][1]
         path.unlink(missing_ok=True)
@@ -412,8 +507,9 @@ def load_encoder(path: str | Path):
 
     def encode(features, prev_action, task):
         with torch.no_grad():
-            return learner.encode(torch.as_tensor(features, dtype=torch.float32),
-                                  torch.as_tensor(prev_action, dtype=torch.float32), task).numpy()
+            return learner.encode(
+                torch.as_tensor(features, dtype=torch.float32), torch.as_tensor(prev_action, dtype=torch.float32), task
+            ).numpy()
 
     encode.learner = learner
     return encode

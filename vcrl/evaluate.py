@@ -39,10 +39,16 @@ from vcrl.names import input_order
 EVAL_SEED = 1_000_003  # never a training seed
 EVAL_EPISODES = 100
 MAX_INSTANCES = 100  # episodes run side by side, one per instance
-THESIS_MEAN_DISTANCE_M = {("reaching", "numeric"): 0.114, ("pushing", "numeric"): 0.219,
-                          ("reaching", "features"): 0.452, ("pushing", "features"): 0.246,
-                          ("reaching", "srl"): 0.429, ("pushing", "srl"): 0.194,
-                          ("reaching", "csrl"): 0.408, ("pushing", "csrl"): 0.203}  # thesis 5.1 (SPEC 7)
+THESIS_MEAN_DISTANCE_M = {
+    ("reaching", "numeric"): 0.114,
+    ("pushing", "numeric"): 0.219,
+    ("reaching", "features"): 0.452,
+    ("pushing", "features"): 0.246,
+    ("reaching", "srl"): 0.429,
+    ("pushing", "srl"): 0.194,
+    ("reaching", "csrl"): 0.408,
+    ("pushing", "csrl"): 0.203,
+}  # thesis 5.1 (SPEC 7)
 
 
 @dataclass
@@ -74,12 +80,16 @@ class Score:
 
 def config_for_scale(scale) -> EvalConfig:
     """The ``EvalConfig`` of a ``pipeline.Scale``: its episode counts; every task and input."""
-    return EvalConfig(episodes=scale.eval_episodes, vision_episodes=scale.vision_eval_episodes,
-                      vision_final_only=scale.vision_eval_final_only)
+    return EvalConfig(
+        episodes=scale.eval_episodes,
+        vision_episodes=scale.vision_eval_episodes,
+        vision_final_only=scale.vision_eval_final_only,
+    )
 
 
-def evaluate_policy(task: str, obs_mode: str, act, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED,
-                    observer=None) -> Score:
+def evaluate_policy(
+    task: str, obs_mode: str, act, episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED, observer=None
+) -> Score:
     """Score ``act`` ((N, ...) observations -> (N, 3) actions) over ``episodes`` episodes
     (image-based inputs observe through ``observer``)."""
     instances = min(episodes, MAX_INSTANCES)
@@ -109,8 +119,14 @@ def snapshot_actor(model):
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 
-def evaluate_snapshot(run: str | Path, config: dict, path: str | Path, episodes: int = EVAL_EPISODES,
-                      seed: int = EVAL_SEED, observers: dict | None = None) -> Score:
+def evaluate_snapshot(
+    run: str | Path,
+    config: dict,
+    path: str | Path,
+    episodes: int = EVAL_EPISODES,
+    seed: int = EVAL_SEED,
+    observers: dict | None = None,
+) -> Score:
     """Score one agent snapshot on ``config["task"]`` with the observations of ``config``
     (an agent manifest's config: its ``obs`` and, for image inputs, where they come from).
     ``observers``: a cache of loaded observers (backbone + encoder) shared between calls."""
@@ -125,8 +141,10 @@ def evaluate_snapshot(run: str | Path, config: dict, path: str | Path, episodes:
     observer = observers[key]
     expected = IiwaBatch.observation_shape(config["obs"], observer)
     if tuple(model.observation_space.shape) != expected:
-        raise RunError(f"{path} expects observations of shape {model.observation_space.shape}, "
-                       f"but {config['obs']} observations have shape {expected}: the snapshot belongs to another agent")
+        raise RunError(
+            f"{path} expects observations of shape {model.observation_space.shape}, "
+            f"but {config['obs']} observations have shape {expected}: the snapshot belongs to another agent"
+        )
     return evaluate_policy(config["task"], config["obs"], snapshot_actor(model), episodes, seed, observer)
 
 
@@ -144,7 +162,9 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
     run = Path(run)
     agents = agent_dirs(run)
     if not agents:
-        raise RunError(f"{run} holds no PPO agents (no {run}/ppo/*/manifest.json): train one with `vcrl ppo --run {run}`")
+        raise RunError(
+            f"{run} holds no PPO agents (no {run}/ppo/*/manifest.json): train one with `vcrl ppo --run {run}`"
+        )
     out_dir = ppo_eval_dir(run)
     cache_path = out_dir / "cache.json"
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
@@ -157,8 +177,11 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
             if missing:
                 raise RunError(f"{run} has no agents with {key} {', '.join(missing)} (it has {', '.join(have)})")
             configs = {a: c for a, c in configs.items() if c[key] in wanted}
-    work = [(a, cfg, step, path) for a, cfg in configs.items()
-            for step, path in (snapshots(a)[-1:] if vision_final_only and cfg["obs"] != "numeric" else snapshots(a))]
+    work = [
+        (a, cfg, step, path)
+        for a, cfg in configs.items()
+        for step, path in (snapshots(a)[-1:] if vision_final_only and cfg["obs"] != "numeric" else snapshots(a))
+    ]
     observers: dict = {}  # one backbone and encoder per input source, not one per snapshot
     for task in sorted({cfg["task"] for _, cfg, _, _ in work}):
         key = f"random|{task}|{episodes}|{seed}"
@@ -167,8 +190,12 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
         floors[task] = cache[key]
     for agent, cfg, step, path in tqdm(work, desc="eval snapshots", disable=not progress, unit="snapshot"):
         score = _cached_score(cache, cache_path, run, cfg, path, episodes, seed, vision_episodes, observers)
-        rows.append({"agent": agent.name, "task": cfg["task"], "obs": cfg["obs"], "seed": cfg["seed"], "step": step} | score)
-    regenerated = _score_regenerated(run, cache, cache_path, episodes, seed, tasks, obs, progress, vision_episodes, observers)
+        rows.append(
+            {"agent": agent.name, "task": cfg["task"], "obs": cfg["obs"], "seed": cfg["seed"], "step": step} | score
+        )
+    regenerated = _score_regenerated(
+        run, cache, cache_path, episodes, seed, tasks, obs, progress, vision_episodes, observers
+    )
     write_json(cache_path, cache)
     report = {"config": asdict(config)} | _aggregate(rows, floors, episodes, seed)
     report |= comparison(report, regenerated)
@@ -177,8 +204,17 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
     return report
 
 
-def _cached_score(cache: dict, cache_path: Path, run: Path, cfg: dict, path: Path, episodes: int, seed: int,
-                  vision_episodes: int | None = None, observers: dict | None = None) -> dict:
+def _cached_score(
+    cache: dict,
+    cache_path: Path,
+    run: Path,
+    cfg: dict,
+    path: Path,
+    episodes: int,
+    seed: int,
+    vision_episodes: int | None = None,
+    observers: dict | None = None,
+) -> dict:
     """The score of one snapshot, from the cache when this file was scored before with these settings."""
     stat = path.stat()
     n = episodes if cfg["obs"] == "numeric" or vision_episodes is None else vision_episodes
@@ -196,37 +232,57 @@ def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int) -> dict
     curves = defaultdict(list)
     for (task, obs, step), group in sorted(by_group_step.items()):
         d = np.array([r["mean_distance_m"] for r in group])
-        curves[(task, obs)].append({
-            "step": step, "seeds": len(group),
-            "mean_distance_m": float(d.mean()), "std_distance_m": float(d.std()),
-            "success_rate": float(np.mean([r["success_rate"] for r in group])),
-            "mean_return": float(np.mean([r["mean_return"] for r in group])),
-        })
+        curves[(task, obs)].append(
+            {
+                "step": step,
+                "seeds": len(group),
+                "mean_distance_m": float(d.mean()),
+                "std_distance_m": float(d.std()),
+                "success_rate": float(np.mean([r["success_rate"] for r in group])),
+                "mean_return": float(np.mean([r["mean_return"] for r in group])),
+            }
+        )
     final = []
     for task, obs in sorted(curves):
         last_step = max(r["step"] for r in rows if r["task"] == task and r["obs"] == obs)
         last = [r for r in rows if r["task"] == task and r["obs"] == obs and r["step"] == last_step]
         d = np.array([r["mean_distance_m"] for r in last])
-        final.append({
-            "task": task, "obs": obs, "seeds": len(last), "step": last_step,
-            "mean_distance_m": float(d.mean()), "std_distance_m": float(d.std()),
-            "success_rate": float(np.mean([r["success_rate"] for r in last])),
-            "mean_return": float(np.mean([r["mean_return"] for r in last])),
-            "random_mean_distance_m": floors[task]["mean_distance_m"],
-            "thesis_mean_distance_m": THESIS_MEAN_DISTANCE_M.get((task, obs)),
-        })
-    return {"episodes": episodes, "eval_seed": seed, "final": final, "random": floors,
-            "curves": {f"{t}|{o}": c for (t, o), c in curves.items()}}
+        final.append(
+            {
+                "task": task,
+                "obs": obs,
+                "seeds": len(last),
+                "step": last_step,
+                "mean_distance_m": float(d.mean()),
+                "std_distance_m": float(d.std()),
+                "success_rate": float(np.mean([r["success_rate"] for r in last])),
+                "mean_return": float(np.mean([r["mean_return"] for r in last])),
+                "random_mean_distance_m": floors[task]["mean_distance_m"],
+                "thesis_mean_distance_m": THESIS_MEAN_DISTANCE_M.get((task, obs)),
+            }
+        )
+    return {
+        "episodes": episodes,
+        "eval_seed": seed,
+        "final": final,
+        "random": floors,
+        "curves": {f"{t}|{o}": c for (t, o), c in curves.items()},
+    }
 
 
 def final_table(report: dict) -> str:
     """Markdown table of the final snapshots, beside the random floor and the thesis."""
-    lines = ["| task | input | seeds | steps | mean distance (m) | success | return | random agent (m) | thesis (m) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| task | input | seeds | steps | mean distance (m) | success | return | random agent (m) | thesis (m) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in report["final"]:
         thesis = f"{r['thesis_mean_distance_m']:.3f}" if r["thesis_mean_distance_m"] is not None else "–"
-        lines.append(f"| {r['task']} | {r['obs']} | {r['seeds']} | {r['step']:,} | {r['mean_distance_m']:.3f} ± {r['std_distance_m']:.3f} "
-                     f"| {r['success_rate']:.2f} | {r['mean_return']:.1f} | {r['random_mean_distance_m']:.3f} | {thesis} |")
+        lines.append(
+            f"| {r['task']} | {r['obs']} | {r['seeds']} | {r['step']:,} | {r['mean_distance_m']:.3f} ± "
+            f"{r['std_distance_m']:.3f} "
+            f"| {r['success_rate']:.2f} | {r['mean_return']:.1f} | {r['random_mean_distance_m']:.3f} | {thesis} |"
+        )
     return "\n".join(lines)
 
 
@@ -244,9 +300,18 @@ def _write_outputs(out_dir: Path, rows: list[dict], report: dict) -> None:
 KINDS = ("baseline", "hypernetwork", "hypernetwork-noreg")  # noreg: fitted without the output regulariser
 
 
-def _score_regenerated(run: Path, cache: dict, cache_path: Path, episodes: int, seed: int, tasks: list[str] | None,
-                       obs: list[str] | None, progress: bool, vision_episodes: int | None = None,
-                       observers: dict | None = None) -> list[dict]:
+def _score_regenerated(
+    run: Path,
+    cache: dict,
+    cache_path: Path,
+    episodes: int,
+    seed: int,
+    tasks: list[str] | None,
+    obs: list[str] | None,
+    progress: bool,
+    vision_episodes: int | None = None,
+    observers: dict | None = None,
+) -> list[dict]:
     """Score every agent regenerated by ``vcrl hyperfit --regenerate`` on its task (RUN/hyperfit/*/agents/*)."""
     from tqdm import tqdm
 
@@ -258,16 +323,27 @@ def _score_regenerated(run: Path, cache: dict, cache_path: Path, episodes: int, 
             continue
         taken = snapshots(directory)
         if not taken:
-            raise RunError(f"{directory} holds no snapshot (an interrupted regeneration): rerun "
-                           f"`vcrl hyperfit --run {run} --obs {cfg['obs']} --seed {info['hyperfit_seed']} --regenerate`")
+            raise RunError(
+                f"{directory} holds no snapshot (an interrupted regeneration): rerun "
+                f"`vcrl hyperfit --run {run} --obs {cfg['obs']} --seed {info['hyperfit_seed']} --regenerate`"
+            )
         work.append((cfg, info, *taken[-1]))
     rows = []
     for cfg, info, step, path in tqdm(work, desc="eval regenerated agents", disable=not progress, unit="agent"):
         score = _cached_score(cache, cache_path, run, cfg, path, episodes, seed, vision_episodes, observers)
-        rows.append({"fit": info["fit"], "task": cfg["task"], "obs": cfg["obs"], "hyperfit_seed": info["hyperfit_seed"],
-                     "kind": "hypernetwork" if info["regulariser"] else "hypernetwork-noreg",
-                     "source_agent": info["source_agent"], "step": step,
-                     "weight_relative_error": info["weight_match"]["relative_error"]} | score)
+        rows.append(
+            {
+                "fit": info["fit"],
+                "task": cfg["task"],
+                "obs": cfg["obs"],
+                "hyperfit_seed": info["hyperfit_seed"],
+                "kind": "hypernetwork" if info["regulariser"] else "hypernetwork-noreg",
+                "source_agent": info["source_agent"],
+                "step": step,
+                "weight_relative_error": info["weight_match"]["relative_error"],
+            }
+            | score
+        )
     return rows
 
 
@@ -285,61 +361,110 @@ def comparison(report: dict, regenerated: list[dict]) -> dict:
     per task, cell [row][col] = distance_col / distance_row (thesis Tables 5.1 and 5.2, so a
     better row agent gives more than 1).
     """
-    groups = [{"task": r["task"], "obs": r["obs"], "kind": "baseline", "seeds": r["seeds"], "hyperfit_seeds": [],
-               "mean_distance_m": r["mean_distance_m"], "std_distance_m": r["std_distance_m"], "success_rate": r["success_rate"]}
-              for r in report["final"]]
+    groups = [
+        {
+            "task": r["task"],
+            "obs": r["obs"],
+            "kind": "baseline",
+            "seeds": r["seeds"],
+            "hyperfit_seeds": [],
+            "mean_distance_m": r["mean_distance_m"],
+            "std_distance_m": r["std_distance_m"],
+            "success_rate": r["success_rate"],
+        }
+        for r in report["final"]
+    ]
     by_group = defaultdict(list)
     for row in regenerated:
         by_group[(row["task"], row["obs"], row["kind"])].append(row)
     for (task, obs, kind), rows in by_group.items():
         d = np.array([r["mean_distance_m"] for r in rows])
-        groups.append({"task": task, "obs": obs, "kind": kind, "seeds": len(rows),
-                       "hyperfit_seeds": sorted(r["hyperfit_seed"] for r in rows), "mean_distance_m": float(d.mean()),
-                       "std_distance_m": float(d.std()), "success_rate": float(np.mean([r["success_rate"] for r in rows]))})
+        groups.append(
+            {
+                "task": task,
+                "obs": obs,
+                "kind": kind,
+                "seeds": len(rows),
+                "hyperfit_seeds": sorted(r["hyperfit_seed"] for r in rows),
+                "mean_distance_m": float(d.mean()),
+                "std_distance_m": float(d.std()),
+                "success_rate": float(np.mean([r["success_rate"] for r in rows])),
+            }
+        )
     groups.sort(key=lambda g: (task_order(g["task"]), input_order(g["obs"]), KINDS.index(g["kind"])))
     ratios = {}
     for task in sorted({g["task"] for g in groups}, key=task_order):
         mine = [g for g in groups if g["task"] == task]
         d = np.array([g["mean_distance_m"] for g in mine])
-        ratios[task] = {"agents": [agent_label(g["obs"], g["kind"]) for g in mine], "seeds": [g["seeds"] for g in mine],
-                        "mean_distance_m": d.tolist(), "std_distance_m": [g["std_distance_m"] for g in mine],
-                        "matrix": (d[None, :] / d[:, None]).tolist()}
+        ratios[task] = {
+            "agents": [agent_label(g["obs"], g["kind"]) for g in mine],
+            "seeds": [g["seeds"] for g in mine],
+            "mean_distance_m": d.tolist(),
+            "std_distance_m": [g["std_distance_m"] for g in mine],
+            "matrix": (d[None, :] / d[:, None]).tolist(),
+        }
     return {"hypernetwork": regenerated, "comparison": groups, "ratios": ratios}
 
 
 def ratio_tables(report: dict) -> str:
     """Markdown ratio matrices per task, like thesis Tables 5.1 and 5.2."""
-    lines = ["# Final performance ratios (like thesis Tables 5.1 and 5.2)", "",
-             ("Cell (row, column) = mean distance of the column agent / mean distance of the row agent: above 100 % the "
-              "row agent is better. Distances are mean ± std over seeds (baselines: PPO seeds at their final snapshot; "
-              f"hypernetwork agents: hypernetwork seeds), {report['episodes']} episodes each.")]
+    lines = [
+        "# Final performance ratios (like thesis Tables 5.1 and 5.2)",
+        "",
+        (
+            "Cell (row, column) = mean distance of the column agent / mean distance of the row agent: above 100 % the "
+            "row agent is better. Distances are mean ± std over seeds (baselines: PPO seeds at their final snapshot; "
+            f"hypernetwork agents: hypernetwork seeds), {report['episodes']} episodes each."
+        ),
+    ]
     for task, table in report["ratios"].items():
         agents = table["agents"]
-        lines += ["", f"## {task}", "", "| agent | seeds | mean distance (m) | " + " | ".join(agents) + " |",
-                  "|---|---|---|" + "---|" * len(agents)]
+        lines += [
+            "",
+            f"## {task}",
+            "",
+            "| agent | seeds | mean distance (m) | " + " | ".join(agents) + " |",
+            "|---|---|---|" + "---|" * len(agents),
+        ]
         for i, agent in enumerate(agents):
             cells = " | ".join(f"{100 * v:.1f}%" for v in table["matrix"][i])
-            lines.append(f"| {agent} | {table['seeds'][i]} | {table['mean_distance_m'][i]:.3f} ± {table['std_distance_m'][i]:.3f} | {cells} |")
+            lines.append(
+                f"| {agent} | {table['seeds'][i]} | {table['mean_distance_m'][i]:.3f} ± "
+                f"{table['std_distance_m'][i]:.3f} | {cells} |"
+            )
     return "\n".join(lines)
 
 
-COMPARISON_COLUMNS = {"baseline": "baseline (PPO per task)", "hypernetwork": "hypernetwork (continual)",
-                      "hypernetwork-noreg": "hypernetwork, no regulariser"}
+COMPARISON_COLUMNS = {
+    "baseline": "baseline (PPO per task)",
+    "hypernetwork": "hypernetwork (continual)",
+    "hypernetwork-noreg": "hypernetwork, no regulariser",
+}
 
 
 def comparison_table(report: dict) -> str:
-    """Markdown table of thesis Figure 5.3 in numbers: per task and input, each kind's mean ± std (seeds), the random agent."""
+    """Markdown table of thesis Figure 5.3 in numbers: per task and input, each kind's mean ± std (seeds),
+    the random agent."""
     groups = {(g["task"], g["obs"], g["kind"]): g for g in report["comparison"]}
     kinds = [k for k in KINDS if any(kind == k for _, _, kind in groups)]
-    lines = ["# Baseline, hypernetwork and random agents (like thesis Figure 5.3)", "",
-             ("Mean distance over the episode in metres (lower is better), mean ± std over seeds with their number in "
-              "brackets: baselines over PPO seeds at their final snapshot, hypernetwork agents over hypernetwork seeds "
-              f"(each regenerates the same best agent per task); the random agent is one run. {report['episodes']} episodes each."),
-             "", "| task | input | " + " | ".join(COMPARISON_COLUMNS[k] for k in kinds) + " | random agent |",
-             "|---|---|" + "---|" * (len(kinds) + 1)]
+    lines = [
+        "# Baseline, hypernetwork and random agents (like thesis Figure 5.3)",
+        "",
+        (
+            "Mean distance over the episode in metres (lower is better), mean ± std over seeds with their number in "
+            "brackets: baselines over PPO seeds at their final snapshot, hypernetwork agents over hypernetwork seeds "
+            f"(each regenerates the same best agent per task); the random agent is one run. {report['episodes']} "
+            "episodes each."
+        ),
+        "",
+        "| task | input | " + " | ".join(COMPARISON_COLUMNS[k] for k in kinds) + " | random agent |",
+        "|---|---|" + "---|" * (len(kinds) + 1),
+    ]
     for task, obs in dict.fromkeys((t, o) for t, o, _ in groups):
-        cells = [f"{g['mean_distance_m']:.3f} ± {g['std_distance_m']:.3f} ({g['seeds']})" if g else "–"
-                 for g in (groups.get((task, obs, k)) for k in kinds)]
+        cells = [
+            f"{g['mean_distance_m']:.3f} ± {g['std_distance_m']:.3f} ({g['seeds']})" if g else "–"
+            for g in (groups.get((task, obs, k)) for k in kinds)
+        ]
         floor = report["random"].get(task, {}).get("mean_distance_m")
         lines.append(f"| {task} | {obs} | " + " | ".join(cells) + f" | {'–' if floor is None else f'{floor:.3f}'} |")
     return "\n".join(lines)
@@ -349,19 +474,38 @@ def _write_comparison(out_dir: Path, report: dict) -> None:
     if report["hypernetwork"]:
         write_csv(out_dir / "hyperfit_eval.csv", report["hypernetwork"])
     if report["comparison"]:
-        write_csv(out_dir / "comparison.csv", [g | {"hyperfit_seeds": " ".join(map(str, g["hyperfit_seeds"])),
-                                                    "random_mean_distance_m": report["random"].get(g["task"], {}).get("mean_distance_m")}
-                                               for g in report["comparison"]])
+        write_csv(
+            out_dir / "comparison.csv",
+            [
+                g
+                | {
+                    "hyperfit_seeds": " ".join(map(str, g["hyperfit_seeds"])),
+                    "random_mean_distance_m": report["random"].get(g["task"], {}).get("mean_distance_m"),
+                }
+                for g in report["comparison"]
+            ],
+        )
         with atomic_path(out_dir / "comparison.md") as tmp:
             tmp.write_text(comparison_table(report) + "\n")
     with atomic_path(out_dir / "ratios.md") as tmp:
         tmp.write_text(ratio_tables(report) + "\n")
     for task, table in report["ratios"].items():
-        write_csv(out_dir / f"ratios_{task}.csv", [
-            {"agent": agent, "seeds": table["seeds"][i], "mean_distance_m": table["mean_distance_m"][i],
-             "std_distance_m": table["std_distance_m"][i],
-             **{f"ratio_vs_{other.replace(' ', '_')}": table["matrix"][i][j] for j, other in enumerate(table["agents"])}}
-            for i, agent in enumerate(table["agents"])])
+        write_csv(
+            out_dir / f"ratios_{task}.csv",
+            [
+                {
+                    "agent": agent,
+                    "seeds": table["seeds"][i],
+                    "mean_distance_m": table["mean_distance_m"][i],
+                    "std_distance_m": table["std_distance_m"][i],
+                    **{
+                        f"ratio_vs_{other.replace(' ', '_')}": table["matrix"][i][j]
+                        for j, other in enumerate(table["agents"])
+                    },
+                }
+                for i, agent in enumerate(table["agents"])
+            ],
+        )
     from vcrl.plots import comparison_bars
 
     comparison_bars(report, out_dir / "comparison.png")

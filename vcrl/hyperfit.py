@@ -37,8 +37,8 @@ from vcrl.checkpoints import (
     agent_dirs,
     hyperfit_dir,
     load_module,
-    ppo_eval_path,
     package_versions,
+    ppo_eval_path,
     read_manifest,
     save_weights,
     snapshot_path,
@@ -85,7 +85,9 @@ class HyperfitConfig:
             raise RunError(f"--tasks must name each task once, got {','.join(self.tasks)}")
         check_tasks(self.tasks)
         if self.epochs < 1 or self.steps_per_epoch < 1:
-            raise RunError(f"--epochs and --steps-per-epoch must be positive, got {self.epochs} and {self.steps_per_epoch}")
+            raise RunError(
+                f"--epochs and --steps-per-epoch must be positive, got {self.epochs} and {self.steps_per_epoch}"
+            )
         if not self.hidden or min(self.hidden) < 1 or self.embedding_dim < 1:
             raise RunError(f"--hidden must be positive widths like 256,256, got {','.join(map(str, self.hidden))}")
 
@@ -122,8 +124,10 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
     for task in tasks:
         if not any(c["task"] == task and c["obs"] == obs for c in configs.values()):
             have = sorted({f"{c['task']}/{c['obs']}" for c in configs.values()}) or ["none"]
-            raise RunError(f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
-                           f"train one with `vcrl ppo --task {task} --obs {obs} --run {run}`")
+            raise RunError(
+                f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
+                f"train one with `vcrl ppo --task {task} --obs {obs} --run {run}`"
+            )
     eval_path = ppo_eval_path(run)
     if not eval_path.is_file():
         raise RunError(f"{run} has no evaluation ({eval_path} is missing): run `vcrl eval --run {run}` first")
@@ -140,12 +144,16 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
             scored = [r for r in rows if r["agent"] == directory.name]
             taken = snapshots(directory)
             if not scored or not taken or max(r["step"] for r in scored) != taken[-1][0]:
-                raise RunError(f"{eval_path} has no score for the last snapshot of {directory.name}: "
-                               f"run `vcrl eval --run {run}` first")
+                raise RunError(
+                    f"{eval_path} has no score for the last snapshot of {directory.name}: "
+                    f"run `vcrl eval --run {run}` first"
+                )
             finals.append(max(scored, key=lambda r: r["step"]))
         best = min(finals, key=lambda r: (r["mean_distance_m"], r["seed"]))
         path = snapshot_path(agent_dir(run, task, obs, best["seed"]), best["step"])
-        targets.append(Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"]))
+        targets.append(
+            Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"])
+        )
     return targets
 
 
@@ -162,17 +170,26 @@ def _check_shapes(run: Path, targets: list[Target], weights: list[dict[str, torc
     for target, w in zip(targets[1:], weights[1:]):
         mine = [(name, tuple(t.shape)) for name, t in w.items()]
         if mine != first:
-            raise RunError(f"{run / target.snapshot} has observation width {_observation_width(w)}, but the {obs} agent of "
-                           f"{targets[0].task} has width {_observation_width(weights[0])}: all tasks' agents of one input "
-                           "must share shapes (retrain it with the same observations)")
+            raise RunError(
+                f"{run / target.snapshot} has observation width {_observation_width(w)}, but the {obs} agent of "
+                f"{targets[0].task} has width {_observation_width(weights[0])}: all tasks' agents of one input "
+                "must share shapes (retrain it with the same observations)"
+            )
 
 
 def _observation_width(weights: dict[str, torch.Tensor]) -> int:
     return int(weights["mlp_extractor.shared.0.weight"].shape[1]) if "mlp_extractor.shared.0.weight" in weights else -1
 
 
-def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = False, progress: bool = True,
-                     devices: int = 1, strategy: str = "auto", accelerator: str | None = None) -> Path:
+def fit_hypernetwork(
+    run: str | Path,
+    config: HyperfitConfig,
+    force: bool = False,
+    progress: bool = True,
+    devices: int = 1,
+    strategy: str = "auto",
+    accelerator: str | None = None,
+) -> Path:
     """Fit (or resume) the hypernetwork over ``config.tasks`` for the best ``config.obs`` agents;
     returns its directory. Another fit with another configuration is never overwritten unless ``force``.
 
@@ -200,9 +217,11 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
             if is_rank_zero():  # here, before the other ranks start, so that every rank sees the fit anew
                 shutil.rmtree(directory)
         elif not same:
-            raise RunError(f"{directory} holds a fit with another configuration or other target agents "
-                           f"({manifest.get('config')}, targets {[t['agent'] for t in manifest.get('targets', [])]}): "
-                           "use --force to fit anew")
+            raise RunError(
+                f"{directory} holds a fit with another configuration or other target agents "
+                f"({manifest.get('config')}, targets {[t['agent'] for t in manifest.get('targets', [])]}): "
+                "use --force to fit anew"
+            )
         elif manifest.get("status") == "finished":
             return directory
     weights = [agent_weights(run / t.snapshot) for t in targets]
@@ -214,8 +233,14 @@ def fit_hypernetwork(run: str | Path, config: HyperfitConfig, force: bool = Fals
     return _fit(*args)
 
 
-def _fit(config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted: dict, directory: Path, progress: bool,
-         where: Devices) -> Path:
+def _fit(
+    config: HyperfitConfig,
+    weights: list[dict[str, torch.Tensor]],
+    wanted: dict,
+    directory: Path,
+    progress: bool,
+    where: Devices,
+) -> Path:
     """Fit every task of ``config`` not done yet, one after the other; global rank 0 alone writes."""
     module, rows, manifest = _start_or_resume(config, weights, wanted, directory)
     manifest["devices"] = where.count
@@ -229,8 +254,9 @@ def _fit(config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted:
     return directory
 
 
-def _start_or_resume(config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted: dict,
-                     directory: Path) -> tuple[AgentHyperNet, list[dict], dict]:
+def _start_or_resume(
+    config: HyperfitConfig, weights: list[dict[str, torch.Tensor]], wanted: dict, directory: Path
+) -> tuple[AgentHyperNet, list[dict], dict]:
     """(module, loss rows, manifest): a new fit's, or those of an interrupted one at the first task it had not
     finished (the rows and matches of later tasks dropped)."""
     ckpt = directory / CHECKPOINT
@@ -243,13 +269,33 @@ def _start_or_resume(config: HyperfitConfig, weights: list[dict[str, torch.Tenso
         return module, rows, manifest
     pl.seed_everything(config.seed, verbose=False)
     param_shapes = [(name, list(t.shape)) for name, t in weights[0].items()]
-    module = AgentHyperNet(param_shapes, config.tasks, config.hidden, config.embedding_dim, regulariser=config.regulariser,
-                           seed=config.seed)
-    manifest = {"stage": "hyperfit", **wanted, "status": "running", "tasks_done": 0, "match": [],
-                "hyperparameters": {"learning_rate": LEARNING_RATE, "step_decay_epochs": STEP_EPOCHS, "step_decay_gamma": STEP_GAMMA,
-                                    "gradient_clip": GRADIENT_CLIP, "huber_delta": HUBER_DELTA, "optimizer": "Adam (fused)"},
-                "num_parameters": sum(p.numel() for p in module.parameters()), "num_outputs": module.hnet.num_outputs,
-                "versions": package_versions(), "timings": {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "fit_seconds": {}}}
+    module = AgentHyperNet(
+        param_shapes,
+        config.tasks,
+        config.hidden,
+        config.embedding_dim,
+        regulariser=config.regulariser,
+        seed=config.seed,
+    )
+    manifest = {
+        "stage": "hyperfit",
+        **wanted,
+        "status": "running",
+        "tasks_done": 0,
+        "match": [],
+        "hyperparameters": {
+            "learning_rate": LEARNING_RATE,
+            "step_decay_epochs": STEP_EPOCHS,
+            "step_decay_gamma": STEP_GAMMA,
+            "gradient_clip": GRADIENT_CLIP,
+            "huber_delta": HUBER_DELTA,
+            "optimizer": "Adam (fused)",
+        },
+        "num_parameters": sum(p.numel() for p in module.parameters()),
+        "num_outputs": module.hnet.num_outputs,
+        "versions": package_versions(),
+        "timings": {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "fit_seconds": {}},
+    }
     if is_rank_zero():
         directory.mkdir(parents=True, exist_ok=True)
     _write(directory, manifest)
@@ -269,20 +315,42 @@ class LossRows(pl.Callback):
         self.step, self.lr = trainer.global_step, trainer.optimizers[0].param_groups[0]["lr"]
 
     def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
-        self.rows.append({"task": module.tasks[module.current], "task_index": module.current,
-                          "epoch": trainer.current_epoch, "step": self.step, "lr": self.lr,
-                          **{name: float(outputs[name].detach()) for name in ("task_loss", "regulariser", "loss")}})
+        self.rows.append(
+            {
+                "task": module.tasks[module.current],
+                "task_index": module.current,
+                "epoch": trainer.current_epoch,
+                "step": self.step,
+                "lr": self.lr,
+                **{name: float(outputs[name].detach()) for name in ("task_loss", "regulariser", "loss")},
+            }
+        )
 
 
-def _fit_task(module: AgentHyperNet, k: int, target: dict[str, torch.Tensor], config: HyperfitConfig, where: Devices,
-              progress: bool, directory: Path):
+def _fit_task(
+    module: AgentHyperNet,
+    k: int,
+    target: dict[str, torch.Tensor],
+    config: HyperfitConfig,
+    where: Devices,
+    progress: bool,
+    directory: Path,
+):
     """Fit task ``k`` toward its agent's weights ``target``; returns (its loss rows, seconds, the Trainer)."""
     module.start_task(k, target)
     losses = LossRows()
-    trainer = pl.Trainer(max_epochs=config.epochs, **where.trainer_options(), gradient_clip_val=GRADIENT_CLIP,
-                         gradient_clip_algorithm="norm", logger=False, enable_checkpointing=False,
-                         enable_model_summary=False, enable_progress_bar=progress, default_root_dir=directory,
-                         callbacks=[losses])
+    trainer = pl.Trainer(
+        max_epochs=config.epochs,
+        **where.trainer_options(),
+        gradient_clip_val=GRADIENT_CLIP,
+        gradient_clip_algorithm="norm",
+        logger=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        enable_progress_bar=progress,
+        default_root_dir=directory,
+        callbacks=[losses],
+    )
     started = time.perf_counter()
     fit(trainer, module, train_dataloaders=_Steps(config.steps_per_epoch))
     seconds = time.perf_counter() - started
@@ -291,14 +359,29 @@ def _fit_task(module: AgentHyperNet, k: int, target: dict[str, torch.Tensor], co
     return losses.rows, seconds, trainer
 
 
-def _record_task(module: AgentHyperNet, k: int, weights: list[dict[str, torch.Tensor]], config: HyperfitConfig,
-                 manifest: dict, rows: list[dict], seconds: float, trainer, directory: Path) -> None:
+def _record_task(
+    module: AgentHyperNet,
+    k: int,
+    weights: list[dict[str, torch.Tensor]],
+    config: HyperfitConfig,
+    manifest: dict,
+    rows: list[dict],
+    seconds: float,
+    trainer,
+    directory: Path,
+) -> None:
     """After task ``k``: how well every task so far is regenerated, the losses, the checkpoint, the manifest."""
     task = config.tasks[k]
     if trainer.is_global_zero:
         for t in range(k + 1):  # how well every task fitted so far is regenerated now
-            manifest["match"].append({"after_task_index": k, "after_task": task, "task": config.tasks[t],
-                                      **weight_match(module.generate(t), weights[t])})
+            manifest["match"].append(
+                {
+                    "after_task_index": k,
+                    "after_task": task,
+                    "task": config.tasks[t],
+                    **weight_match(module.generate(t), weights[t]),
+                }
+            )
         manifest["timings"]["fit_seconds"][task] = seconds
         manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
     # losses and match rows go first: a resume keeps those of the tasks the checkpoint has done, drops the rest
@@ -325,9 +408,12 @@ def fit_summary(directory: str | Path) -> str:
     manifest = read_manifest(directory)
     last = manifest["tasks_done"] - 1
     agents = {t["task"]: t["agent"] for t in manifest["targets"]}
-    return "\n".join(f"{m['task']}: regenerates {agents[m['task']]} within {m['relative_error']:.1e} relative error "
-                     f"(largest {m['max_abs_error']:.1e}, in {m['worst_tensor']})"
-                     for m in manifest["match"] if m["after_task_index"] == last)
+    return "\n".join(
+        f"{m['task']}: regenerates {agents[m['task']]} within {m['relative_error']:.1e} relative error "
+        f"(largest {m['max_abs_error']:.1e}, in {m['worst_tensor']})"
+        for m in manifest["match"]
+        if m["after_task_index"] == last
+    )
 
 
 class _Steps:
@@ -348,8 +434,13 @@ def _read_losses(path: Path) -> list[dict]:
     if not path.is_file():
         return []
     with open(path, newline="") as f:
-        return [{k: v if k == "task" else int(v) if k in ("task_index", "epoch", "step") else float(v) for k, v in row.items()}
-                for row in csv.DictReader(f)]
+        return [
+            {
+                k: v if k == "task" else int(v) if k in ("task_index", "epoch", "step") else float(v)
+                for k, v in row.items()
+            }
+            for row in csv.DictReader(f)
+        ]
 
 
 def load_hypernetwork(path: str | Path) -> AgentHyperNet:
@@ -365,12 +456,16 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
     directory = hyperfit_dir(run, obs, seed, regulariser)
     flag = "" if regulariser else " --no-regulariser"
     if not (directory / MANIFEST).is_file():
-        raise RunError(f"{run} has no hypernetwork fit for --obs {obs} --seed {seed}{flag} ({directory} is missing): "
-                       f"fit one with `vcrl hyperfit --run {run} --obs {obs} --seed {seed}{flag}` first")
+        raise RunError(
+            f"{run} has no hypernetwork fit for --obs {obs} --seed {seed}{flag} ({directory} is missing): "
+            f"fit one with `vcrl hyperfit --run {run} --obs {obs} --seed {seed}{flag}` first"
+        )
     manifest = read_manifest(directory)
     if manifest.get("status") != "finished":
-        raise RunError(f"{directory} is not finished ({manifest.get('tasks_done', 0)} of {len(manifest['targets'])} tasks): "
-                       f"rerun `vcrl hyperfit --run {run} --obs {obs} --seed {seed}{flag}` to resume it")
+        raise RunError(
+            f"{directory} is not finished ({manifest.get('tasks_done', 0)} of {len(manifest['targets'])} tasks): "
+            f"rerun `vcrl hyperfit --run {run} --obs {obs} --seed {seed}{flag}` to resume it"
+        )
     module = load_hypernetwork(directory / CHECKPOINT)
     out = []
     for k, target in enumerate(manifest["targets"]):
@@ -384,13 +479,27 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
         agent = directory / "agents" / target["task"]
         shutil.rmtree(agent / "snapshots", ignore_errors=True)
         source_manifest = read_manifest(agent_dir(run, target["task"], obs, target["seed"]))
-        write_json(agent / MANIFEST, {
-            "stage": "hyperfit-agent", "config": source_manifest["config"],
-            "regenerated": {"fit": directory.name, "obs": obs, "hyperfit_seed": seed, "regulariser": regulariser,
-                            "task": target["task"], "task_index": k, "source_agent": target["agent"],
-                            "source_snapshot": target["snapshot"], "step": target["step"],
-                            "weight_match": weight_match(generated, original)},
-            "versions": package_versions(), "written": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        write_json(
+            agent / MANIFEST,
+            {
+                "stage": "hyperfit-agent",
+                "config": source_manifest["config"],
+                "regenerated": {
+                    "fit": directory.name,
+                    "obs": obs,
+                    "hyperfit_seed": seed,
+                    "regulariser": regulariser,
+                    "task": target["task"],
+                    "task_index": k,
+                    "source_agent": target["agent"],
+                    "source_snapshot": target["snapshot"],
+                    "step": target["step"],
+                    "weight_match": weight_match(generated, original),
+                },
+                "versions": package_versions(),
+                "written": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            },
+        )
         save_snapshot(model, agent)
         out.append(agent)
     return out

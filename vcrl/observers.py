@@ -1,9 +1,9 @@
 """Image-based observations for PPO: backbone features and (C)SRL latents of the camera frames.
 
 This module sits above the environments (``vcrl/envs``, simulation only) and the models: an
-environment is handed an observer and calls it; it never builds one. Every step, ``IiwaBatch`` renders all instances and hands the frames, with each instance's
-previous action, to a ``VisionObserver``, which turns the whole batch into observations at
-once (thesis 5.1, SPEC section 5):
+environment is handed an observer and calls it; it never builds one. Every step, ``IiwaBatch``
+renders all instances and hands the frames, with each instance's previous action, to a
+``VisionObserver``, which turns the whole batch into observations at once (thesis 5.1, SPEC section 5):
 
 - ``features``: the frozen backbone's feature vector of the frame, (N, D);
 - ``srl``: the latent (N, 128) of the SRL oracle's encoder for the task, on ``[f_t, a_{t-1}]``;
@@ -59,8 +59,12 @@ class VisionObserver:
         if self.learner is None:
             return features
         with torch.no_grad():
-            latent = self.learner.encode(torch.from_numpy(features), torch.as_tensor(prev_action, dtype=torch.float32),
-                                         self.task_index, self.weights)
+            latent = self.learner.encode(
+                torch.from_numpy(features),
+                torch.as_tensor(prev_action, dtype=torch.float32),
+                self.task_index,
+                self.weights,
+            )
         return latent.numpy()
 
 
@@ -82,23 +86,33 @@ def make_observer(source: ObservationSource) -> VisionObserver:
         learner = load_learner(source.encoder)
         want = ENCODER_OF[source.obs]
         if learner.mode != want:
-            raise RunError(f"{source.encoder} is a {learner.mode} checkpoint, but --obs {source.obs} needs a {want} one")
+            raise RunError(
+                f"{source.encoder} is a {learner.mode} checkpoint, but --obs {source.obs} needs a {want} one"
+            )
         if source.task not in learner.tasks:
-            raise RunError(f"{source.encoder} was trained on {', '.join(learner.tasks)}, not {source.task}: "
-                           f"train an encoder over a sequence that includes {source.task}")
+            raise RunError(
+                f"{source.encoder} was trained on {', '.join(learner.tasks)}, not {source.task}: "
+                f"train an encoder over a sequence that includes {source.task}"
+            )
         if learner.task_index(source.task) > learner.current:
-            raise RunError(f"{source.encoder} has not learnt {source.task} yet (it stopped after "
-                           f"{learner.tasks[learner.current]}): finish it with `vcrl encode`")
+            raise RunError(
+                f"{source.encoder} has not learnt {source.task} yet (it stopped after "
+                f"{learner.tasks[learner.current]}): finish it with `vcrl encode`"
+            )
         trained_on = (learner.hparams.get("backbone") or {}).get("name")
         if source.backbone is None:
             backbone_name = trained_on or DEFAULT_BACKBONE
         elif trained_on is not None and trained_on != source.backbone:
-            raise RunError(f"{source.encoder} was trained on {trained_on} features, but the environment uses "
-                           f"{source.backbone}: pass --backbone {trained_on} or train an encoder on {source.backbone} features")
+            raise RunError(
+                f"{source.encoder} was trained on {trained_on} features, but the environment uses "
+                f"{source.backbone}: pass --backbone {trained_on} or train an encoder on {source.backbone} features"
+            )
     backbone = Backbone(backbone_name, source.backbone_weights, source.device, runtime=source.backbone_runtime)
     if learner is not None and learner.hparams.feature_dim != backbone.feature_dim:
-        raise RunError(f"{source.encoder} expects {learner.hparams.feature_dim}-d features, but {backbone_name} gives "
-                       f"{backbone.feature_dim}-d ones: use the backbone the encoder was trained with")
+        raise RunError(
+            f"{source.encoder} expects {learner.hparams.feature_dim}-d features, but {backbone_name} gives "
+            f"{backbone.feature_dim}-d ones: use the backbone the encoder was trained with"
+        )
     return VisionObserver(source.obs, source.task, backbone, learner)
 
 
@@ -108,8 +122,10 @@ def encoder_checkpoint(run: str | Path, obs: str, seed: int = 0) -> Path:
     mode = ENCODER_OF[obs]
     done = encoder_checkpoints(run, mode, seed)
     if not done:
-        raise RunError(f"no {mode} encoder in {Path(run) / 'encode'}: train one with `vcrl encode --run {run} --mode {mode}`"
-                       + (f" --seeds {seed + 1}" if seed else ""))
+        raise RunError(
+            f"no {mode} encoder in {Path(run) / 'encode'}: train one with `vcrl encode --run {run} --mode {mode}`"
+            + (f" --seeds {seed + 1}" if seed else "")
+        )
     return done[-1]
 
 
@@ -117,9 +133,18 @@ def agent_source(run: str | Path, config: dict, device: str = "cpu") -> Observat
     """The ``ObservationSource`` of an agent with manifest ``config`` (None for numeric)."""
     if config["obs"] == "numeric":
         return None
-    encoder = encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_OF else None
-    return ObservationSource(config["obs"], config["task"], config.get("backbone"), config.get("backbone_weights"),
-                             str(encoder) if encoder else None, device, config.get("backbone_runtime", "auto"))
+    encoder = (
+        encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_OF else None
+    )
+    return ObservationSource(
+        config["obs"],
+        config["task"],
+        config.get("backbone"),
+        config.get("backbone_weights"),
+        str(encoder) if encoder else None,
+        device,
+        config.get("backbone_runtime", "auto"),
+    )
 
 
 def agent_observer(run: str | Path, config: dict, device: str = "cpu") -> VisionObserver | None:

@@ -47,7 +47,11 @@ class Devices:
     def trainer_options(self) -> dict:
         """``pl.Trainer`` keyword arguments. Inside ranks started by ``spawn`` Lightning's ddp finds
         them already running (LOCAL_RANK is set) and starts nothing."""
-        return {"accelerator": self.accelerator, "devices": self.count, "strategy": "ddp" if self.distributed else "auto"}
+        return {
+            "accelerator": self.accelerator,
+            "devices": self.count,
+            "strategy": "ddp" if self.distributed else "auto",
+        }
 
 
 def _cpu_cores() -> int:
@@ -72,13 +76,19 @@ def resolve_devices(devices: int = 1, strategy: str = "auto", accelerator: str =
     if accelerator == "gpu":
         gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if gpus == 0:
-            raise RunError("--accelerator gpu needs a CUDA GPU, and torch sees none here: use --accelerator cpu "
-                           "(--devices N then runs N processes on the CPU)")
+            raise RunError(
+                "--accelerator gpu needs a CUDA GPU, and torch sees none here: use --accelerator cpu "
+                "(--devices N then runs N processes on the CPU)"
+            )
         if devices > gpus:
-            raise RunError(f"--devices {devices} asks for more GPUs than the {gpus} torch sees here: use --devices {gpus} or fewer")
+            raise RunError(
+                f"--devices {devices} asks for more GPUs than the {gpus} torch sees here: use --devices {gpus} or fewer"
+            )
     elif devices > _cpu_cores():
-        raise RunError(f"--devices {devices} asks for more CPU processes than the {_cpu_cores()} cores here: "
-                       f"use --devices {_cpu_cores()} or fewer, or --accelerator gpu on a machine with GPUs")
+        raise RunError(
+            f"--devices {devices} asks for more CPU processes than the {_cpu_cores()} cores here: "
+            f"use --devices {_cpu_cores()} or fewer, or --accelerator gpu on a machine with GPUs"
+        )
     if strategy == "auto":
         strategy = "ddp" if devices > 1 else "auto"
     return Devices(devices, strategy, accelerator)
@@ -104,8 +114,12 @@ def spawn(devices: Devices, function: Callable, *args) -> None:
     import torch.multiprocessing as mp
     from lightning.fabric.plugins.environments.lightning import find_free_network_port
 
-    env = {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(find_free_network_port()), "NODE_RANK": "0",
-           "WORLD_SIZE": str(devices.count)}
+    env = {
+        "MASTER_ADDR": "127.0.0.1",
+        "MASTER_PORT": str(find_free_network_port()),
+        "NODE_RANK": "0",
+        "WORLD_SIZE": str(devices.count),
+    }
     errors = mp.get_context("spawn").SimpleQueue()
     try:
         mp.start_processes(_rank_main, args=(env, errors, function, args), nprocs=devices.count, start_method="spawn")

@@ -20,9 +20,9 @@ of a scale is in ``SCALES`` below and printed into the report.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 from vcrl.checkpoints import (
     PIPELINE_MANIFEST,
@@ -37,7 +37,6 @@ from vcrl.checkpoints import (
 )
 from vcrl.envs.task import STUDY_TASKS
 from vcrl.rerun_io import RerunSink
-
 
 
 @dataclass(frozen=True)
@@ -71,31 +70,71 @@ class Scale:
 
 SCALES = {
     "smoke": Scale(
-        "smoke", "every stage on a few hundred points: a check that the pipeline runs (minutes on 2 cores)",
-        seeds=1, vision_seeds=1, numeric_steps=1_000, numeric_envs=4, numeric_snapshot_every=1_000,
-        record_points=1, record_envs=4, encode_epochs=1, encode_seeds=1,
-        vision_obs=("csrl",), vision_steps=500, vision_envs=2, vision_snapshot_every=500,
-        hyperfit_obs=("csrl",), hyperfit_epochs=2, hyperfit_seeds=1, eval_episodes=2, vision_eval_episodes=1),
+        "smoke",
+        "every stage on a few hundred points: a check that the pipeline runs (minutes on 2 cores)",
+        seeds=1,
+        vision_seeds=1,
+        numeric_steps=1_000,
+        numeric_envs=4,
+        numeric_snapshot_every=1_000,
+        record_points=1,
+        record_envs=4,
+        encode_epochs=1,
+        encode_seeds=1,
+        vision_obs=("csrl",),
+        vision_steps=500,
+        vision_envs=2,
+        vision_snapshot_every=500,
+        hyperfit_obs=("csrl",),
+        hyperfit_epochs=2,
+        hyperfit_seeds=1,
+        eval_episodes=2,
+        vision_eval_episodes=1,
+    ),
     "demo": Scale(
-        "demo", "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
+        "demo",
+        "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
         # numeric PPO: 10 instances give 140 PPO updates in 350k steps (100 instances, 14); hyperfit: 8 epochs fit the
         # reaching agents within 5 % (4 did not: +7-8 %), ~1 min more; image agents: 4 updates
         # of 4 instances, which shows the stage run but not agents better than random (README: what that costs)
-        seeds=1, vision_seeds=1, numeric_steps=350_000, numeric_envs=10, numeric_snapshot_every=50_000,
-        record_points=1_992, record_envs=8, encode_epochs=5, encode_seeds=1, probe_steps=30,
-        vision_obs=("features", "srl", "csrl"), vision_steps=4_000, vision_envs=4, vision_snapshot_every=4_000,
-        hyperfit_obs=("numeric", "csrl"), hyperfit_epochs=8, hyperfit_seeds=2, eval_episodes=50, vision_eval_episodes=4,
-        vision_eval_final_only=True),
+        seeds=1,
+        vision_seeds=1,
+        numeric_steps=350_000,
+        numeric_envs=10,
+        numeric_snapshot_every=50_000,
+        record_points=1_992,
+        record_envs=8,
+        encode_epochs=5,
+        encode_seeds=1,
+        probe_steps=30,
+        vision_obs=("features", "srl", "csrl"),
+        vision_steps=4_000,
+        vision_envs=4,
+        vision_snapshot_every=4_000,
+        hyperfit_obs=("numeric", "csrl"),
+        hyperfit_epochs=8,
+        hyperfit_seeds=2,
+        eval_episodes=50,
+        vision_eval_episodes=4,
+        vision_eval_final_only=True,
+    ),
     "paper": Scale(
-        "paper", "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
-        "meant for a GPU machine"),
+        "paper",
+        "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
+        "meant for a GPU machine",
+    ),
 }
 
 # measured on 2 CPU cores (benchmarks/): used only for the paper scale's cost estimate
 NUMERIC_STEPS_PER_S_CPU = 3_100
-IMAGE_FRAMES_PER_S_CPU = 130  # vision env at 100 instances: 128-148 steps/s (benchmarks/vision_env_throughput.py); record 110
+IMAGE_FRAMES_PER_S_CPU = (
+    130  # vision env at 100 instances: 128-148 steps/s (benchmarks/vision_env_throughput.py); record 110
+)
 IMAGE_FRAMES_PER_S_GPU = 1_500  # assumption for one modern GPU (rendering + fp16 backbone); not measured here
-CSRL_STEP_S = {"cpu": 1.0, "gpu": 0.05}  # full-size CSRL step with look-ahead (benchmarks/srl_throughput.py: 0.97-1.03 s; GPU assumed)
+CSRL_STEP_S = {
+    "cpu": 1.0,
+    "gpu": 0.05,
+}  # full-size CSRL step with look-ahead (benchmarks/srl_throughput.py: 0.97-1.03 s; GPU assumed)
 HYPERFIT_STEP_S = {"cpu": 0.45, "gpu": 0.02}  # features-size agent hypernetwork step (README; GPU assumed)
 
 
@@ -107,13 +146,28 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
     record = n_tasks * scale.record_points / frames
     vision = n_tasks * scale.vision_seeds * len(scale.vision_obs) * scale.vision_steps / frames
     snapshots = scale.vision_steps // scale.vision_snapshot_every + 1
-    evaluation = n_tasks * scale.vision_seeds * len(scale.vision_obs) * snapshots * scale.vision_eval_episodes * 250 / frames
+    evaluation = (
+        n_tasks * scale.vision_seeds * len(scale.vision_obs) * snapshots * scale.vision_eval_episodes * 250 / frames
+    )
     kind = "gpu" if gpu else "cpu"
     train_points = scale.record_points * 0.8
     encode = n_tasks * scale.encode_seeds * scale.encode_epochs * (train_points / 256) * CSRL_STEP_S[kind]
-    hyperfit = len(scale.hyperfit_obs) * scale.hyperfit_seeds * n_tasks * (scale.hyperfit_epochs or 20) * 25 * HYPERFIT_STEP_S[kind]
-    return {"ppo-numeric": numeric / 3600, "record": record / 3600, "encode": encode / 3600, "ppo-vision": vision / 3600,
-            "hyperfit": hyperfit / 3600, "eval": evaluation / 3600}
+    hyperfit = (
+        len(scale.hyperfit_obs)
+        * scale.hyperfit_seeds
+        * n_tasks
+        * (scale.hyperfit_epochs or 20)
+        * 25
+        * HYPERFIT_STEP_S[kind]
+    )
+    return {
+        "ppo-numeric": numeric / 3600,
+        "record": record / 3600,
+        "encode": encode / 3600,
+        "ppo-vision": vision / 3600,
+        "hyperfit": hyperfit / 3600,
+        "eval": evaluation / 3600,
+    }
 
 
 # --- the stages ---------------------------------------------------------------------------
@@ -186,13 +240,14 @@ def stage_record(run: Path, scale: Scale, ctx: StageContext) -> None:
 
 def stage_encode(run: Path, scale: Scale, ctx: StageContext) -> None:
     from vcrl.encode import config_for_scale, train_encoders
-
     from vcrl.report import forgetting_summary
 
     train_encoders(run, config_for_scale(scale, ctx.device), progress=ctx.fit_progress)
     for row in forgetting_summary(run):
-        ctx.echo(f"  {row['learner']}: {row['task']}'s probe error {row['after_own']:.3f} at the end of its phase, "
-                 f"{row['after_sequence']:.3f} after {row['last_task']}")
+        ctx.echo(
+            f"  {row['learner']}: {row['task']}'s probe error {row['after_own']:.3f} at the end of its phase, "
+            f"{row['after_sequence']:.3f} after {row['last_task']}"
+        )
 
 
 def stage_ppo_vision(run: Path, scale: Scale, ctx: StageContext) -> None:
@@ -245,9 +300,16 @@ def stage_report(run: Path, scale: Scale, ctx: StageContext) -> None:
     build_report(run)
 
 
-STAGE_FUNCTIONS = {"ppo-numeric": stage_ppo_numeric, "record": stage_record, "encode": stage_encode,
-                   "ppo-vision": stage_ppo_vision, "hyperfit": stage_hyperfit, "eval": stage_eval,
-                   "rerun": stage_rerun, "report": stage_report}
+STAGE_FUNCTIONS = {
+    "ppo-numeric": stage_ppo_numeric,
+    "record": stage_record,
+    "encode": stage_encode,
+    "ppo-vision": stage_ppo_vision,
+    "hyperfit": stage_hyperfit,
+    "eval": stage_eval,
+    "rerun": stage_rerun,
+    "report": stage_report,
+}
 
 
 def quiet_lightning() -> None:
@@ -262,8 +324,16 @@ def default_recording(run: Path) -> RerunSink:
     return RerunSink("save", str(Path(run) / RECORDING))
 
 
-def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: RerunSink | None = None,
-                 force: bool = False, progress: bool = True, echo=print, verbose: bool = False) -> dict:
+def run_pipeline(
+    run: str | Path,
+    scale_name: str,
+    device: str = "auto",
+    rerun: RerunSink | None = None,
+    force: bool = False,
+    progress: bool = True,
+    echo=print,
+    verbose: bool = False,
+) -> dict:
     """Run (or continue) every stage of ``scale_name`` in ``run``; returns the pipeline manifest. ``progress``:
     a bar per agent, dataset and evaluation; ``verbose``: also Lightning's banners and per-epoch bars."""
     import vcrl
@@ -275,17 +345,27 @@ def run_pipeline(run: str | Path, scale_name: str, device: str = "auto", rerun: 
     run = Path(run)
     device = resolve_device(device)
     path = run / PIPELINE_MANIFEST
-    manifest = claim_directory(run, PIPELINE_MANIFEST, lambda m: _mismatch(m, scale, vcrl.__version__), "vcrl run",
-                               "--run directory", force)
+    manifest = claim_directory(
+        run, PIPELINE_MANIFEST, lambda m: _mismatch(m, scale, vcrl.__version__), "vcrl run", "--run directory", force
+    )
     if manifest is None:
         run.mkdir(parents=True, exist_ok=True)
-        manifest = {"stage": "pipeline", "vcrl_version": vcrl.__version__, "scale": scale.name, "config": asdict(scale),
-                    "device": device, "versions": package_versions(), "stages": {}}
+        manifest = {
+            "stage": "pipeline",
+            "vcrl_version": vcrl.__version__,
+            "scale": scale.name,
+            "config": asdict(scale),
+            "device": device,
+            "versions": package_versions(),
+            "stages": {},
+        }
         write_json(path, manifest)
     if scale.name == "paper":
         cost = estimated_cost(scale, device == "cuda")
-        echo(f"paper scale: estimated {sum(cost.values()):.1f} h on this machine ({device}); "
-             + ", ".join(f"{k} {v:.1f} h" for k, v in cost.items()))
+        echo(
+            f"paper scale: estimated {sum(cost.values()):.1f} h on this machine ({device}); "
+            + ", ".join(f"{k} {v:.1f} h" for k, v in cost.items())
+        )
     if not verbose:
         quiet_lightning()
     ctx = StageContext(device, progress, verbose, rerun if rerun is not None else default_recording(run), echo)

@@ -1,4 +1,5 @@
-"""Pictures of a run: contact sheets of camera frames, learning curves, forgetting curves, the continual-RL comparison."""
+"""Pictures of a run: contact sheets of camera frames, learning curves, forgetting curves, the continual-RL
+comparison."""
 
 from __future__ import annotations
 
@@ -60,8 +61,9 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
     plt.close(fig)
 
 
-def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLike,
-                      reference: dict[str, dict] | None = None) -> None:
+def forgetting_curves(
+    rows: list[dict], tasks: list[str], path: str | os.PathLike, reference: dict[str, dict] | None = None
+) -> None:
     """Probe error on each task's validation data through the task sequence, per learner (like thesis Figure 5.2).
 
     One row of panels per evaluated task, one column per entry group of ``vcrl.state_layout.FIGURE_GROUPS``
@@ -79,9 +81,12 @@ def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLik
     from vcrl.names import LEARNERS
     from vcrl.state_layout import FIGURE_GROUPS, group_column
 
-    fig, axes = plt.subplots(len(tasks), len(FIGURE_GROUPS), figsize=(3.3 * len(FIGURE_GROUPS), 2.9 * len(tasks)),
-                             squeeze=False, sharex=True)  # every row over the whole sequence
-    learners = sorted({r["learner"] for r in rows}, key=lambda name: (LEARNERS.index(name) if name in LEARNERS else 99, name))
+    fig, axes = plt.subplots(
+        len(tasks), len(FIGURE_GROUPS), figsize=(3.3 * len(FIGURE_GROUPS), 2.9 * len(tasks)), squeeze=False, sharex=True
+    )  # every row over the whole sequence
+    learners = sorted(
+        {r["learner"] for r in rows}, key=lambda name: (LEARNERS.index(name) if name in LEARNERS else 99, name)
+    )
     starts = sorted({int(r["iteration"]) - int(r["phase_step"]) for r in rows if r["training_task"] != tasks[0]})
     for i, eval_task in enumerate(tasks):
         for j, (group, (_, unit, title)) in enumerate(FIGURE_GROUPS.items()):
@@ -96,26 +101,41 @@ def forgetting_curves(rows: list[dict], tasks: list[str], path: str | os.PathLik
                 x = np.array([float(r["iteration"]) for r in curves[0][:length]])
                 errors = np.array([[float(r[column]) for r in c[:length]] for c in curves])
                 mean = errors.mean(0)
-                line = ax.plot(x, mean, marker="o", ms=2.5, lw=1.2, label=f"{learner} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")[0]
+                line = ax.plot(
+                    x,
+                    mean,
+                    marker="o",
+                    ms=2.5,
+                    lw=1.2,
+                    label=f"{learner} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})",
+                )[0]
                 if len(seeds) > 1:
                     std = errors.std(0)
                     ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
             for start in starts:
                 ax.axvline(start, color="grey", ls=":", lw=1)
             if reference and eval_task in reference and column in reference[eval_task]:
-                ax.axhline(reference[eval_task][column], color="black", ls="--", lw=1, label="predicting the mean state")
+                ax.axhline(
+                    reference[eval_task][column], color="black", ls="--", lw=1, label="predicting the mean state"
+                )
             ax.set_ylim(bottom=0)
             ax.tick_params(labelsize=7)
             if i == 0:
                 ax.set_title(title, fontsize=9)
             if i == len(tasks) - 1:
                 ax.set_xlabel("training iterations (whole sequence)", fontsize=8)
-            ax.set_ylabel(f"{eval_task}: abs. error ({unit or 'unitless'})" if j == 0 else f"abs. error ({unit or 'unitless'})",
-                          fontsize=8)
+            ax.set_ylabel(
+                f"{eval_task}: abs. error ({unit or 'unitless'})" if j == 0 else f"abs. error ({unit or 'unitless'})",
+                fontsize=8,
+            )
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=len(labels) or 1, fontsize=8, frameon=False)
-    fig.suptitle("ground-truth probe error on each task's validation data (rows) through "
-                 + " → ".join(tasks) + "; dotted: the next task starts", fontsize=10)
+    fig.suptitle(
+        "ground-truth probe error on each task's validation data (rows) through "
+        + " → ".join(tasks)
+        + "; dotted: the next task starts",
+        fontsize=10,
+    )
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
@@ -137,9 +157,18 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
     groups = report["comparison"]
     tasks = list(dict.fromkeys(g["task"] for g in groups))
     kinds = list(dict.fromkeys(g["kind"] for g in groups)) + ["random"]
-    names = {"baseline": "baseline (PPO per task)", "hypernetwork": "hypernetwork (continual)",
-             "hypernetwork-noreg": "hypernetwork, no regulariser", "random": "random agent"}
-    colours = {"baseline": "tab:blue", "hypernetwork": "tab:orange", "hypernetwork-noreg": "tab:red", "random": "tab:grey"}
+    names = {
+        "baseline": "baseline (PPO per task)",
+        "hypernetwork": "hypernetwork (continual)",
+        "hypernetwork-noreg": "hypernetwork, no regulariser",
+        "random": "random agent",
+    }
+    colours = {
+        "baseline": "tab:blue",
+        "hypernetwork": "tab:orange",
+        "hypernetwork-noreg": "tab:red",
+        "random": "tab:grey",
+    }
     fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(5.5 * max(1, len(tasks)), 4), squeeze=False)
     width = 0.8 / len(kinds)
     drawn = []
@@ -156,10 +185,25 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
                     x.append(j + (i - (len(kinds) - 1) / 2) * width)
                     mean.append(found[0]["mean_distance_m"])
                     std.append(found[0]["std_distance_m"])
-                    drawn.append({"task": task, "obs": obs, "kind": kind, "mean_distance_m": mean[-1],
-                                  "std_distance_m": std[-1], "seeds": found[0]["seeds"]})
-            ax.bar(x, mean, width, yerr=None if kind == "random" else std, capsize=3, color=colours.get(kind),
-                   label=names.get(kind, kind) + _seed_counts([g["seeds"] for g in groups if g["kind"] == kind]))
+                    drawn.append(
+                        {
+                            "task": task,
+                            "obs": obs,
+                            "kind": kind,
+                            "mean_distance_m": mean[-1],
+                            "std_distance_m": std[-1],
+                            "seeds": found[0]["seeds"],
+                        }
+                    )
+            ax.bar(
+                x,
+                mean,
+                width,
+                yerr=None if kind == "random" else std,
+                capsize=3,
+                color=colours.get(kind),
+                label=names.get(kind, kind) + _seed_counts([g["seeds"] for g in groups if g["kind"] == kind]),
+            )
         ax.set_xticks(range(len(inputs)), inputs)
         ax.set(title=task, xlabel="input", ylabel="mean distance over the episode (m)", ylim=(0, None))
     handles, labels = axes[0, 0].get_legend_handles_labels()

@@ -43,8 +43,14 @@ N_EPOCHS = 10
 NUM_ENVS = 100
 TOTAL_STEPS = 1_000_000
 SNAPSHOT_EVERY = 100_000  # 11 snapshots with the initial one
-STUDY_HYPERPARAMETERS = {"learning_rate": LEARNING_RATE, "lr_decay_factor": LR_DECAY_FACTOR, "max_grad_norm": MAX_GRAD_NORM,
-                         "n_steps": N_STEPS, "batch_size": BATCH_SIZE, "n_epochs": N_EPOCHS}
+STUDY_HYPERPARAMETERS = {
+    "learning_rate": LEARNING_RATE,
+    "lr_decay_factor": LR_DECAY_FACTOR,
+    "max_grad_norm": MAX_GRAD_NORM,
+    "n_steps": N_STEPS,
+    "batch_size": BATCH_SIZE,
+    "n_epochs": N_EPOCHS,
+}
 
 
 class ExponentialDecay:
@@ -87,12 +93,14 @@ class PPOConfig:
             raise RunError(f"--num-envs must be positive, got {self.num_envs}")
         if self.steps < self.rollout_steps:
             raise RunError(
-                f"--steps {self.steps} is smaller than one rollout ({self.num_envs} instances x {self.hyperparameters['n_steps']} steps "
+                f"--steps {self.steps} is smaller than one rollout ({self.num_envs} instances x "
+                f"{self.hyperparameters['n_steps']} steps "
                 f"= {self.rollout_steps}); ask for at least that many"
             )
         if self.snapshot_every < 1 or self.snapshot_every % self.rollout_steps:
             raise RunError(
-                f"--snapshot-every {self.snapshot_every} must be a positive multiple of one rollout ({self.rollout_steps} steps)"
+                f"--snapshot-every {self.snapshot_every} must be a positive multiple of one rollout "
+                f"({self.rollout_steps} steps)"
             )
 
     def same_run_as(self, other: dict) -> bool:
@@ -106,10 +114,16 @@ class PPOConfig:
 def config_for_scale(scale, task: str, obs: str, seed: int, device: str = "cpu") -> PPOConfig:
     """The ``PPOConfig`` of a ``pipeline.Scale``'s agent for ``task``, ``obs`` and ``seed``."""
     vision = obs != "numeric"
-    return PPOConfig(task=task, obs=obs, steps=scale.vision_steps if vision else scale.numeric_steps,
-                     num_envs=scale.vision_envs if vision else scale.numeric_envs, seed=seed,
-                     snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
-                     device=device, encoder_seed=seed % scale.encode_seeds)
+    return PPOConfig(
+        task=task,
+        obs=obs,
+        steps=scale.vision_steps if vision else scale.numeric_steps,
+        num_envs=scale.vision_envs if vision else scale.numeric_envs,
+        seed=seed,
+        snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
+        device=device,
+        encoder_seed=seed % scale.encode_seeds,
+    )
 
 
 def env_workers(config: PPOConfig, device: str) -> int:
@@ -159,9 +173,18 @@ def new_model(env, seed: int | None = None, device: str = "cpu", hyperparameters
     from vcrl.models.policy import StudyActorCritic
 
     h = STUDY_HYPERPARAMETERS if hyperparameters is None else hyperparameters
-    return PPO(StudyActorCritic, env, learning_rate=ExponentialDecay(h["learning_rate"], h["lr_decay_factor"]),
-               n_steps=h["n_steps"], batch_size=h["batch_size"], n_epochs=h["n_epochs"], max_grad_norm=h["max_grad_norm"],
-               seed=seed, device=device, verbose=0)
+    return PPO(
+        StudyActorCritic,
+        env,
+        learning_rate=ExponentialDecay(h["learning_rate"], h["lr_decay_factor"]),
+        n_steps=h["n_steps"],
+        batch_size=h["batch_size"],
+        n_epochs=h["n_epochs"],
+        max_grad_norm=h["max_grad_norm"],
+        seed=seed,
+        device=device,
+        verbose=0,
+    )
 
 
 def read_snapshot(path: str | Path) -> tuple[dict, dict | None, dict]:
@@ -186,7 +209,10 @@ def read_snapshot(path: str | Path) -> tuple[dict, dict | None, dict]:
         with zipfile.ZipFile(path) as archive:
             names = set(archive.namelist())
             if "policy.pth" not in names:
-                raise RunError(f"{path} is not a PPO snapshot: it has no policy.pth (it holds {', '.join(sorted(names)) or 'nothing'})")
+                raise RunError(
+                    f"{path} is not a PPO snapshot: it has no policy.pth (it holds "
+                    f"{', '.join(sorted(names)) or 'nothing'})"
+                )
             policy = tensors(archive, "policy.pth")
             optimizer = tensors(archive, "policy.optimizer.pth") if "policy.optimizer.pth" in names else None
             data = json.loads(archive.read("data")) if "data" in names else {}
@@ -194,16 +220,20 @@ def read_snapshot(path: str | Path) -> tuple[dict, dict | None, dict]:
         raise
     except Exception as err:  # a truncated zip, a pickled object where tensors belong, bad JSON
         message = str(err).splitlines()[0] if str(err) else ""
-        raise RunError(f"{path} is not a readable PPO snapshot ({type(err).__name__}: {message}); "
-                       "delete it or rerun with --force") from None
+        raise RunError(
+            f"{path} is not a readable PPO snapshot ({type(err).__name__}: {message}); delete it or rerun with --force"
+        ) from None
     if not isinstance(policy, dict) or not all(isinstance(v, torch.Tensor) for v in policy.values()):
         raise RunError(f"{path} is not a readable PPO snapshot: its policy.pth is not a state_dict of tensors")
-    counters = {k: data[k] for k in ("num_timesteps", "_n_updates") if isinstance(data, dict) and type(data.get(k)) is int}
+    counters = {
+        k: data[k] for k in ("num_timesteps", "_n_updates") if isinstance(data, dict) and type(data.get(k)) is int
+    }
     return policy, optimizer if isinstance(optimizer, dict) else None, counters
 
 
-def load_snapshot(path: str | Path, env=None, device: str = "cpu", obs_dim: int | None = None,
-                  hyperparameters: dict | None = None):
+def load_snapshot(
+    path: str | Path, env=None, device: str = "cpu", obs_dim: int | None = None, hyperparameters: dict | None = None
+):
     """The study's PPO model with a snapshot's weights (and optimiser state and step count), read
     as data (``read_snapshot``): a crafted snapshot runs no code here.
 
@@ -215,20 +245,28 @@ def load_snapshot(path: str | Path, env=None, device: str = "cpu", obs_dim: int 
     policy_state, optimizer_state, counters = read_snapshot(path)
     first = policy_state.get("mlp_extractor.shared.0.weight")
     if first is None or first.ndim != 2:
-        raise RunError(f"{path} is not a vcrl actor-critic snapshot (its policy weights have no "
-                       "mlp_extractor.shared.0.weight): train the agent with `vcrl ppo`")
+        raise RunError(
+            f"{path} is not a vcrl actor-critic snapshot (its policy weights have no "
+            "mlp_extractor.shared.0.weight): train the agent with `vcrl ppo`"
+        )
     width = int(first.shape[1])
-    wanted = obs_dim if obs_dim is not None else (int(np.prod(env.observation_space.shape)) if env is not None else None)
+    wanted = (
+        obs_dim if obs_dim is not None else (int(np.prod(env.observation_space.shape)) if env is not None else None)
+    )
     if wanted is not None and width != wanted:
-        raise RunError(f"{path} holds an agent of {width}-entry observations, not {wanted}: it belongs to another "
-                       "task or input type")
+        raise RunError(
+            f"{path} holds an agent of {width}-entry observations, not {wanted}: it belongs to another "
+            "task or input type"
+        )
     model = new_model(env if env is not None else _stub_vec_env(width), device=device, hyperparameters=hyperparameters)
     try:
         model.policy.load_state_dict(policy_state)
         if optimizer_state is not None:
             model.policy.optimizer.load_state_dict(optimizer_state)
     except (RuntimeError, ValueError, KeyError) as err:
-        raise RunError(f"{path} does not fit vcrl's actor-critic ({str(err).splitlines()[0]}); train the agent with `vcrl ppo`") from None
+        raise RunError(
+            f"{path} does not fit vcrl's actor-critic ({str(err).splitlines()[0]}); train the agent with `vcrl ppo`"
+        ) from None
     model.num_timesteps = counters.get("num_timesteps", 0)
     model._n_updates = counters.get("_n_updates", 0)
     return model
@@ -270,9 +308,14 @@ def _callbacks(directory: Path, config: PPOConfig, progress: bool):
         """Snapshots every ``snapshot_every`` steps, a progress bar, and the rollout's mean distance."""
 
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=config.steps, initial=self.model.num_timesteps, unit="step",
-                            desc=f"ppo {config.task}/{config.obs} seed {config.seed}", disable=not progress,
-                            mininterval=2.0)
+            self.bar = tqdm(
+                total=config.steps,
+                initial=self.model.num_timesteps,
+                unit="step",
+                desc=f"ppo {config.task}/{config.obs} seed {config.seed}",
+                disable=not progress,
+                mininterval=2.0,
+            )
             self.distances: list[float] = []
 
         def _on_step(self) -> bool:
@@ -292,7 +335,9 @@ def _callbacks(directory: Path, config: PPOConfig, progress: bool):
     return SnapshotsAndProgress()
 
 
-def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: bool = False, progress: bool = True) -> Path:
+def train_ppo(
+    run: str | Path, config: PPOConfig, resume: bool = False, force: bool = False, progress: bool = True
+) -> Path:
     """Train (or resume) one PPO agent in ``run``; returns its directory.
 
     An existing agent is never overwritten unless ``force``; ``resume`` continues from its
@@ -320,7 +365,10 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
         if existing:
             manifest = read_manifest(directory)
             if not config.same_run_as(manifest["config"]):
-                raise RunError(f"{directory} was trained with another configuration ({manifest['config']}); use --force to start over")
+                raise RunError(
+                    f"{directory} was trained with another configuration ({manifest['config']}); use --force to "
+                    "start over"
+                )
             taken = snapshots(directory)
             if not taken:
                 raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
@@ -329,8 +377,13 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
         else:
             directory.mkdir(parents=True, exist_ok=True)
             model = new_model(env, seed=config.seed, device=device, hyperparameters=config.hyperparameters)
-            manifest = {"stage": "ppo", "config": asdict(config), "versions": package_versions(), "status": "running",
-                        "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            manifest = {
+                "stage": "ppo",
+                "config": asdict(config),
+                "versions": package_versions(),
+                "status": "running",
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            }
             write_json(directory / MANIFEST, manifest)
             save_snapshot(model, directory)  # the initial, untrained agent
         formats = ["csv"] + (["tensorboard"] if _has_tensorboard() else [])
@@ -341,9 +394,12 @@ def train_ppo(run: str | Path, config: PPOConfig, resume: bool = False, force: b
             model.learn(remaining, callback=_callbacks(directory, config, progress), reset_num_timesteps=False)
         if snapshots(directory)[-1][0] != model.num_timesteps:
             save_snapshot(model, directory)  # the final agent, where steps is not a multiple of snapshot_every
-        manifest.update(status="finished", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
-                        train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
-                        num_timesteps=model.num_timesteps)
+        manifest.update(
+            status="finished",
+            finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+            train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
+            num_timesteps=model.num_timesteps,
+        )
         write_json(directory / MANIFEST, manifest)
     finally:
         env.close()  # a sharded environment's workers too

@@ -98,7 +98,10 @@ class RecordConfig:
 
     def same_recording_as(self, other: dict) -> bool:
         mine = asdict(self)
-        return all(mine[k] == other.get(k) for k in ("task", "policy", "num_envs", "val_fraction", "seed", "backbone", "keep_images"))
+        return all(
+            mine[k] == other.get(k)
+            for k in ("task", "policy", "num_envs", "val_fraction", "seed", "backbone", "keep_images")
+        )
 
 
 def _policy(config: RecordConfig):
@@ -109,24 +112,36 @@ def _policy(config: RecordConfig):
 
     model = load_snapshot(config.policy, device="cpu")
     if tuple(model.observation_space.shape) != (STATE_DIM,):
-        raise RunError(f"{config.policy} is not a numeric agent (it observes {model.observation_space.shape}); "
-                       "record with a numeric PPO snapshot or --policy random")
+        raise RunError(
+            f"{config.policy} is not a numeric agent (it observes {model.observation_space.shape}); "
+            "record with a numeric PPO snapshot or --policy random"
+        )
     agent_manifest = Path(config.policy).parent.parent / MANIFEST
     if agent_manifest.is_file():
         trained_on = json.loads(agent_manifest.read_text())["config"]["task"]
         if trained_on != config.task:
-            raise RunError(f"{config.policy} was trained on {trained_on}, not {config.task}: pick a {config.task} agent")
+            raise RunError(
+                f"{config.policy} was trained on {trained_on}, not {config.task}: pick a {config.task} agent"
+            )
     return lambda states, rng: model.predict(states, deterministic=False)[0]
 
 
 def config_for_scale(scale, task: str, policy: str | Path, device: str = "cpu") -> RecordConfig:
     """The ``RecordConfig`` of a ``pipeline.Scale``'s dataset of ``task``, sampled from the snapshot ``policy``
     (``device`` already resolved to cpu or cuda)."""
-    return RecordConfig(task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs, device=device)
+    return RecordConfig(
+        task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs, device=device
+    )
 
 
-def record(run: str | Path, config: RecordConfig, resume: bool = False, force: bool = False,
-           rerun: RerunSink = RerunSink("none"), progress: bool = True) -> Path:
+def record(
+    run: str | Path,
+    config: RecordConfig,
+    resume: bool = False,
+    force: bool = False,
+    rerun: RerunSink = RerunSink("none"),
+    progress: bool = True,
+) -> Path:
     """Record ``config.points`` points (rounded up to whole batch-episodes) into RUN/data/TASK."""
     from tqdm import tqdm
 
@@ -142,28 +157,55 @@ def record(run: str | Path, config: RecordConfig, resume: bool = False, force: b
     if resume and not manifest_path.exists():
         raise RunError(f"nothing to resume: {directory} holds no dataset (drop --resume to start one)")
     act = _policy(config)
-    backbone = Backbone(config.backbone, config.backbone_weights, config.device, allow_untrained=config.untrained_backbone,
-                        runtime=config.backbone_runtime)
+    backbone = Backbone(
+        config.backbone,
+        config.backbone_weights,
+        config.device,
+        allow_untrained=config.untrained_backbone,
+        runtime=config.backbone_runtime,
+    )
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
         if not has_current_pairing(manifest):
-            raise RunError(f"{directory} was recorded with the old same-action pairing (copies drawn with replacement): "
-                           "record it again with --force")
+            raise RunError(
+                f"{directory} was recorded with the old same-action pairing (copies drawn with replacement): "
+                "record it again with --force"
+            )
         if manifest.get("task") != config.task:
             raise RunError(f"{directory} holds a {manifest.get('task')} dataset, not {config.task}")
         if not config.same_recording_as(manifest["config"]):
-            raise RunError(f"{directory} was recorded with another configuration ({manifest['config']}); use --force to record anew")
+            raise RunError(
+                f"{directory} was recorded with another configuration ({manifest['config']}); use --force to record "
+                "anew"
+            )
     else:
         directory.mkdir(parents=True, exist_ok=True)
-        manifest = {"stage": "record", "task": config.task, "config": asdict(config), "schema_version": SCHEMA_VERSION,
-                    "schema": SCHEMA, "pairing": PAIRING, "num_envs": config.num_envs, "frames_per_episode": EPISODE_STEPS + 1,
-                    "backbone": backbone.describe(), "feature_sets": {config.backbone: backbone.describe()},
-                    "versions": package_versions(), "shards": [], "status": "recording"}
+        manifest = {
+            "stage": "record",
+            "task": config.task,
+            "config": asdict(config),
+            "schema_version": SCHEMA_VERSION,
+            "schema": SCHEMA,
+            "pairing": PAIRING,
+            "num_envs": config.num_envs,
+            "frames_per_episode": EPISODE_STEPS + 1,
+            "backbone": backbone.describe(),
+            "feature_sets": {config.backbone: backbone.describe()},
+            "versions": package_versions(),
+            "shards": [],
+            "status": "recording",
+        }
         write_json(manifest_path, manifest)
     manifest["config"]["points"] = config.points  # more points may be asked for on resume
     todo = [k for k in range(config.num_shards) if k not in manifest["shards"]]
-    bar = tqdm(total=config.num_shards * config.points_per_shard, initial=(config.num_shards - len(todo)) * config.points_per_shard,
-               unit="point", desc=f"record {config.task}", disable=not progress, mininterval=2.0)
+    bar = tqdm(
+        total=config.num_shards * config.points_per_shard,
+        initial=(config.num_shards - len(todo)) * config.points_per_shard,
+        unit="point",
+        desc=f"record {config.task}",
+        disable=not progress,
+        mininterval=2.0,
+    )
     started = time.perf_counter()
     with open_recording(rerun, "vcrl-record") as rec:
         for shard in todo:
@@ -200,8 +242,9 @@ def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
 
     def encode_pending():
         if pending:
-            features[:, [t for t, _ in pending]] = backbone(np.concatenate([f for _, f in pending])).reshape(
-                len(pending), e, -1).transpose(1, 0, 2)
+            features[:, [t for t, _ in pending]] = (
+                backbone(np.concatenate([f for _, f in pending])).reshape(len(pending), e, -1).transpose(1, 0, 2)
+            )
             pending.clear()
 
     def keep(t, frames, info):
@@ -228,8 +271,14 @@ def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
     validation = np.zeros(e, bool)
     val_episodes = int(round(config.val_fraction * e)) or (1 if config.val_fraction > 0 else 0)
     validation[rng.permutation(e)[:val_episodes]] = True
-    steps = {"actions": actions, "action_source": source, "rewards": rewards, "states": states,
-             "distance_m": distance, "validation": validation}
+    steps = {
+        "actions": actions,
+        "action_source": source,
+        "rewards": rewards,
+        "states": states,
+        "distance_m": distance,
+        "validation": validation,
+    }
     return steps, images, features
 
 
@@ -242,8 +291,16 @@ def _log(rec, task, step, frame, action, reward):
     rec.log(f"record/{task}/reward", rr.Scalars(float(reward)))
 
 
-def recompute_features(run: str | Path, task: str, backbone_name: str, weights: str | None = None,
-                       untrained: bool = False, device: str = "cpu", progress: bool = True, runtime: str = "auto") -> Path:
+def recompute_features(
+    run: str | Path,
+    task: str,
+    backbone_name: str,
+    weights: str | None = None,
+    untrained: bool = False,
+    device: str = "cpu",
+    progress: bool = True,
+    runtime: str = "auto",
+) -> Path:
     """Compute another backbone's features from a dataset's kept images, beside the old ones."""
     import h5py
     from tqdm import tqdm

@@ -69,15 +69,25 @@ def forgetting_summary(run: Path) -> list[dict]:
             if not phase_rows:
                 return None
             top = max(int(r["order"]) for r in phase_rows)
-            values = [float(r[column]) for r in phase_rows if int(r["order"]) == top and r.get(column) not in (None, "")]
+            values = [
+                float(r[column]) for r in phase_rows if int(r["order"]) == top and r.get(column) not in (None, "")
+            ]
             return sum(values) / len(values) if values else None
 
         after_own, after_all = final_error(first), final_error(last)
         if after_own is not None and after_all is not None:
-            out.append({"learner": learner, "task": first, "after_own": after_own, "after_sequence": after_all,
-                        "increase": after_all - after_own, "last_task": last,
-                        "positions_own": {c: final_error(first, c) for c in POSITION_COLUMNS},
-                        "positions_after": {c: final_error(last, c) for c in POSITION_COLUMNS}})
+            out.append(
+                {
+                    "learner": learner,
+                    "task": first,
+                    "after_own": after_own,
+                    "after_sequence": after_all,
+                    "increase": after_all - after_own,
+                    "last_task": last,
+                    "positions_own": {c: final_error(first, c) for c in POSITION_COLUMNS},
+                    "positions_after": {c: final_error(last, c) for c in POSITION_COLUMNS},
+                }
+            )
     return out
 
 
@@ -94,24 +104,34 @@ def report_markdown(run: str | Path) -> str:
     run = Path(run)
     names = [n for n in (PIPELINE_MANIFEST, SWEEP_MANIFEST) if (run / n).is_file()]
     if not names:
-        raise RunError(f"{run} has neither {PIPELINE_MANIFEST} nor {SWEEP_MANIFEST}: it was not made by `vcrl run` or "
-                       f"`vcrl sweep` (run `vcrl run --run {run}` first)")
+        raise RunError(
+            f"{run} has neither {PIPELINE_MANIFEST} nor {SWEEP_MANIFEST}: it was not made by `vcrl run` or "
+            f"`vcrl sweep` (run `vcrl run --run {run}` first)"
+        )
     pipeline = read_manifest(run, names[0])
     scale = pipeline["config"]
-    parts = [f"# vcrl {'sweep' if pipeline['stage'] == 'sweep' else 'run'} report: {run.name}",
-             (f"Scale **{pipeline['scale']}**: {scale['description']}. Device: {pipeline.get('device', 'cpu')}; "
-              f"vcrl {pipeline['vcrl_version']}.")]
+    parts = [
+        f"# vcrl {'sweep' if pipeline['stage'] == 'sweep' else 'run'} report: {run.name}",
+        (
+            f"Scale **{pipeline['scale']}**: {scale['description']}. Device: {pipeline.get('device', 'cpu')}; "
+            f"vcrl {pipeline['vcrl_version']}."
+        ),
+    ]
     if pipeline["stage"] == "sweep":
         jobs = pipeline["jobs"]
-        parts.append(f"{len(jobs)} jobs on the {pipeline.get('executor', 'local')} executor "
-                     f"({sum(j['attempts'] > 1 for j in jobs.values())} of them retried); the timings below are summed "
-                     "over each stage's jobs, which ran side by side. Every job's status: `sweep.json`.")
+        parts.append(
+            f"{len(jobs)} jobs on the {pipeline.get('executor', 'local')} executor "
+            f"({sum(j['attempts'] > 1 for j in jobs.values())} of them retried); the timings below are summed "
+            "over each stage's jobs, which ran side by side. Every job's status: `sweep.json`."
+        )
 
     parts.append("## Results: PPO agents (thesis 5.1)")
     table = ppo_eval_dir(run) / "table.md"
     if table.is_file():
-        parts.append("Mean distance over the episode (lower is better), final snapshot, mean ± std over seeds; "
-                     "the random agent is the floor and the thesis column is the study's value at full scale.")
+        parts.append(
+            "Mean distance over the episode (lower is better), final snapshot, mean ± std over seeds; "
+            "the random agent is the floor and the thesis column is the study's value at full scale."
+        )
         parts.append(table.read_text().strip())
     parts.append(_image(run, "eval/ppo/learning_curves.png", "learning curves") or "")
 
@@ -126,11 +146,13 @@ def report_markdown(run: str | Path) -> str:
     if summary:
         parts.append("## Results: continual state representation learning (thesis 5.2)")
         last = summary[0]["last_task"]
-        parts.append("Ground-truth probe error on the first task's validation data, at the end of its own training and "
-                     f"after {last}: the mean absolute error over the 32 normalised state entries (each in [-1, 1]), then "
-                     "the mean absolute error of the end-effector, target and object positions in cm (its own phase → "
-                     f"after {last}). The oracle is frozen after its task; CSRL should stay close to it while the "
-                     "forgetting model drifts. Last row: always predicting the training data's mean state.")
+        parts.append(
+            "Ground-truth probe error on the first task's validation data, at the end of its own training and "
+            f"after {last}: the mean absolute error over the 32 normalised state entries (each in [-1, 1]), then "
+            "the mean absolute error of the end-effector, target and object positions in cm (its own phase → "
+            f"after {last}). The oracle is frozen after its task; CSRL should stay close to it while the "
+            "forgetting model drifts. Last row: always predicting the training data's mean state."
+        )
         reference = (read_manifest_if_any(encode_dir(run)) or {}).get("probe_reference", {})
         first_reference = reference.get(summary[0]["task"])
         if isinstance(first_reference, (int, float)):  # a manifest of vcrl before the errors in physical units
@@ -139,39 +161,83 @@ def report_markdown(run: str | Path) -> str:
         def cm(value):
             return "–" if value is None else f"{100 * value:.1f}"
 
-        table = [[s["learner"], s["task"], f"{s['after_own']:.4f}", f"{s['after_sequence']:.4f}", f"{s['increase']:+.4f}",
-                  *(f"{cm(s['positions_own'][c])} → {cm(s['positions_after'][c])}" for c in POSITION_COLUMNS)]
-                 for s in summary]
+        table = [
+            [
+                s["learner"],
+                s["task"],
+                f"{s['after_own']:.4f}",
+                f"{s['after_sequence']:.4f}",
+                f"{s['increase']:+.4f}",
+                *(f"{cm(s['positions_own'][c])} → {cm(s['positions_after'][c])}" for c in POSITION_COLUMNS),
+            ]
+            for s in summary
+        ]
         if first_reference:
-            table.append(["predicting the mean state", summary[0]["task"], f"{first_reference['mean_abs_error']:.4f}", "", "",
-                          *(cm(first_reference.get(c)) for c in POSITION_COLUMNS)])
-        parts.append(_table(["learner", "task", "normalised error after its own phase", f"after {last}", "increase",
-                             *(f"{name} position (cm)" for name in POSITION_COLUMNS.values())], table))
+            table.append(
+                [
+                    "predicting the mean state",
+                    summary[0]["task"],
+                    f"{first_reference['mean_abs_error']:.4f}",
+                    "",
+                    "",
+                    *(cm(first_reference.get(c)) for c in POSITION_COLUMNS),
+                ]
+            )
+        parts.append(
+            _table(
+                [
+                    "learner",
+                    "task",
+                    "normalised error after its own phase",
+                    f"after {last}",
+                    "increase",
+                    *(f"{name} position (cm)" for name in POSITION_COLUMNS.values()),
+                ],
+                table,
+            )
+        )
         if reference:
+
             def normalised(e):
                 return e if isinstance(e, (int, float)) else e["mean_abs_error"]
 
-            parts.append("For scale: always predicting the training data's mean state gives "
-                         + ", ".join(f"{normalised(e):.4f} on {t}" for t, e in reference.items())
-                         + " (normalised; per entry group in its unit: the dashed lines below).")
+            parts.append(
+                "For scale: always predicting the training data's mean state gives "
+                + ", ".join(f"{normalised(e):.4f} on {t}" for t, e in reference.items())
+                + " (normalised; per entry group in its unit: the dashed lines below)."
+            )
         parts.append(_image(run, "encode/forgetting.png", "probe errors through the task sequence") or "")
 
     parts.append("## Configuration")
+
     def shown(value):
         if isinstance(value, list):
             return ", ".join(map(str, value))
-        return f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else ("default" if value is None else value)
+        return (
+            f"{value:,}"
+            if isinstance(value, int) and not isinstance(value, bool)
+            else ("default" if value is None else value)
+        )
 
-    parts.append(_table(["setting", "value"], [[k, shown(v)] for k, v in scale.items() if k not in ("name", "description")]))
+    parts.append(
+        _table(["setting", "value"], [[k, shown(v)] for k, v in scale.items() if k not in ("name", "description")])
+    )
     parts.append("## Timings")
     # the report stage itself is still running while it writes this
     stages = {name: pipeline["stages"][name] for name in STAGES[:-1] if name in pipeline.get("stages", {})}
-    parts.append(_table(["stage", "status", "seconds"], [[k, v["status"], f"{v['seconds']:.0f}"] for k, v in stages.items()]
-                        + [["total", "", f"{sum(v['seconds'] for v in stages.values()):.0f}"]]))
+    parts.append(
+        _table(
+            ["stage", "status", "seconds"],
+            [[k, v["status"], f"{v['seconds']:.0f}"] for k, v in stages.items()]
+            + [["total", "", f"{sum(v['seconds'] for v in stages.values()):.0f}"]],
+        )
+    )
     if (run / RECORDING).is_file():
         parts.append("## Rerun recording")
-        parts.append(f"`{run / RECORDING}` — open it with `rerun {run / RECORDING}`: camera frames beside the latents of "
-                     "one episode per task, probe errors, SRL losses, PPO rewards and learning curves.")
+        parts.append(
+            f"`{run / RECORDING}` — open it with `rerun {run / RECORDING}`: camera frames beside the latents of "
+            "one episode per task, probe errors, SRL losses, PPO rewards and learning curves."
+        )
     parts.append("## Package versions")
     parts.append(_table(["package", "version"], sorted(pipeline.get("versions", {}).items())))
     return "\n\n".join(p for p in parts if p) + "\n"
@@ -193,8 +259,12 @@ class _EmbeddedImages(Treeprocessor):
                 kind = mimetypes.guess_type(path.name)[0] or "image/png"
                 image.set("src", f"data:{kind};base64,{base64.b64encode(path.read_bytes()).decode()}")
         for paragraph in root.iter("p"):
-            if len(paragraph) == 1 and paragraph[0].tag == "img" and not (paragraph.text or "").strip() \
-                    and not (paragraph[0].tail or "").strip():
+            if (
+                len(paragraph) == 1
+                and paragraph[0].tag == "img"
+                and not (paragraph.text or "").strip()
+                and not (paragraph[0].tail or "").strip()
+            ):
                 paragraph.tag = "figure"
                 caption = paragraph[0].get("alt", "")
                 if caption:
@@ -211,18 +281,24 @@ class _ReportExtension(Extension):
     def extendMarkdown(self, md: markdown.Markdown) -> None:  # noqa: N802 (Python-Markdown's name)
         md.preprocessors.deregister("html_block")
         md.inlinePatterns.deregister("html")
-        md.treeprocessors.register(_EmbeddedImages(md, self.run_directory), "vcrl_embedded_images", 15)  # after "inline"
+        md.treeprocessors.register(
+            _EmbeddedImages(md, self.run_directory), "vcrl_embedded_images", 15
+        )  # after "inline"
 
 
 def markdown_to_html(text: str, run: Path, title: str) -> str:
     """``text`` (markdown, images as paths relative to ``run``) as one self-contained HTML page, rendered by
     Python-Markdown with its tables extension."""
     body = markdown.markdown(text, extensions=["tables", _ReportExtension(Path(run))], output_format="html")
-    style = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
-             "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
-             "th{background:#f3f3f3}img{max-width:100%}figcaption{color:#666;font-size:90%}code{background:#f3f3f3}")
-    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{style}</style></head><body>\n{body}\n</body></html>\n")
+    style = (
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
+        "th{background:#f3f3f3}img{max-width:100%}figcaption{color:#666;font-size:90%}code{background:#f3f3f3}"
+    )
+    return (
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{style}</style></head><body>\n{body}\n</body></html>\n"
+    )
 
 
 def build_report(run: str | Path) -> tuple[Path, Path]:

@@ -129,7 +129,10 @@ def _rollout_task(task_name, policy_name, episodes, num_envs, seed, rec, progres
 
 def summary_table(summaries: list[RolloutSummary]) -> str:
     """A plain-text table of rollout summaries."""
-    header = f"{'task':<10} {'policy':<9} {'episodes':>8} {'return':>9} {'mean dist m':>11} {'final dist m':>12} {'success':>8}"
+    header = (
+        f"{'task':<10} {'policy':<9} {'episodes':>8} {'return':>9} {'mean dist m':>11} {'final dist m':>12} "
+        f"{'success':>8}"
+    )
     lines = [header, "-" * len(header)]
     for s in summaries:
         lines.append(

@@ -15,7 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import agent_dir, agent_dirs, encode_dir, ppo_eval_path, probe_errors_path, read_manifest, snapshots
+from vcrl.checkpoints import (
+    agent_dir,
+    agent_dirs,
+    encode_dir,
+    ppo_eval_path,
+    probe_errors_path,
+    read_manifest,
+    snapshots,
+)
 from vcrl.envs.task import task_order
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import FIGURE_GROUPS, group_column
@@ -53,11 +61,18 @@ def blueprint(tasks: list[str]):
     curves = [rrb.TimeSeriesView(origin=f"episode/{t}/metrics", name=f"{t}: distance and action") for t in tasks]
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Horizontal(rrb.Vertical(*cameras), rrb.Vertical(*latents), rrb.Vertical(*curves), column_shares=[1, 1, 1]),
+            rrb.Horizontal(
+                rrb.Vertical(*cameras), rrb.Vertical(*latents), rrb.Vertical(*curves), column_shares=[1, 1, 1]
+            ),
             rrb.Tabs(
-                rrb.TimeSeriesView(origin="encode", contents="$origin/*/probe_error/**", name="SRL probe errors (probe_eval)"),
-                rrb.TimeSeriesView(origin="encode", contents="$origin/*/probe_group_error/**",
-                                   name="SRL probe errors per entry group, m / rad / rad/s (srl_iteration)"),
+                rrb.TimeSeriesView(
+                    origin="encode", contents="$origin/*/probe_error/**", name="SRL probe errors (probe_eval)"
+                ),
+                rrb.TimeSeriesView(
+                    origin="encode",
+                    contents="$origin/*/probe_group_error/**",
+                    name="SRL probe errors per entry group, m / rad / rad/s (srl_iteration)",
+                ),
                 rrb.TimeSeriesView(origin="encode", contents="$origin/*/loss/**", name="SRL loss terms (srl_step)"),
                 rrb.TimeSeriesView(origin="ppo", name="PPO episode reward (env_step)"),
                 rrb.TimeSeriesView(origin="eval", name="evaluation: mean distance (env_step)"),
@@ -155,7 +170,10 @@ def _log_encode(rec, run: Path) -> None:
             if row.get("iteration"):  # the errors in physical units (vcrl.state_layout), against iterations
                 rec.set_time("srl_iteration", sequence=int(row["iteration"]))
                 for group in FIGURE_GROUPS:
-                    rec.log(f"{prefix}/probe_group_error/{row['eval_task']}/{group}", rr.Scalars(float(row[group_column(group)])))
+                    rec.log(
+                        f"{prefix}/probe_group_error/{row['eval_task']}/{group}",
+                        rr.Scalars(float(row[group_column(group)])),
+                    )
     for metrics in sorted(encode_dir(run).glob("*-seed*/logs/version_*/metrics.csv")):
         learner = metrics.parents[2].name
         for row in _rows(metrics):

@@ -27,14 +27,30 @@ STATE_LAYOUT = {  # entry slices of the numeric observation (thesis Table 4.1)
     "object_pos": slice(26, 29),
     "object_dir": slice(29, 32),
 }
-GROUP_UNITS = {"ee_pos": "m", "ee_dir": "", "joint_pos": "rad", "joint_vel": "rad/s",
-               "target_pos": "m", "target_dir": "", "object_pos": "m", "object_dir": ""}  # "": unitless
+GROUP_UNITS = {
+    "ee_pos": "m",
+    "ee_dir": "",
+    "joint_pos": "rad",
+    "joint_vel": "rad/s",
+    "target_pos": "m",
+    "target_dir": "",
+    "object_pos": "m",
+    "object_dir": "",
+}  # "": unitless
 
 # (32,) per entry, in STATE_LAYOUT's order: normalised = physical / STATE_RANGE (before the clip)
-STATE_RANGE = np.concatenate([
-    np.full(3, POSITION_RANGE_M), np.ones(3), JOINT_RANGES_RAD, np.full(7, JOINT_VELOCITY_RANGE_RAD_S),
-    np.full(3, POSITION_RANGE_M), np.ones(3), np.full(3, POSITION_RANGE_M), np.ones(3),
-])
+STATE_RANGE = np.concatenate(
+    [
+        np.full(3, POSITION_RANGE_M),
+        np.ones(3),
+        JOINT_RANGES_RAD,
+        np.full(7, JOINT_VELOCITY_RANGE_RAD_S),
+        np.full(3, POSITION_RANGE_M),
+        np.ones(3),
+        np.full(3, POSITION_RANGE_M),
+        np.ones(3),
+    ]
+)
 
 
 def _suffix(unit: str) -> str:
@@ -45,12 +61,15 @@ def _entry_names() -> tuple[str, ...]:
     names = []
     for group, part in STATE_LAYOUT.items():
         count = part.stop - part.start
-        labels = "xyz" if count == 3 else [str(i) for i in range(count)]  # positions and directions: x, y, z; joints: 0-6
+        labels = (
+            "xyz" if count == 3 else [str(i) for i in range(count)]
+        )  # positions and directions: x, y, z; joints: 0-6
         names += [f"{group}_{label}{_suffix(GROUP_UNITS[group])}" for label in labels]
     return tuple(names)
 
 
 ENTRY_NAMES = _entry_names()  # e.g. ee_pos_x_m, ee_dir_x, joint_pos_0_rad, joint_vel_0_rad_s
+
 
 # The entry groups of thesis Figure 5.2, in its order: group -> (entries, unit, title); the three
 # direction vectors (unitless) share one panel.
@@ -77,7 +96,9 @@ def group_errors(physical_error: np.ndarray) -> dict[str, float]:
     """Mean of a (32,) per-entry physical error over each group: STATE_LAYOUT's eight and the pooled
     directions, named with their unit (``ee_pos_mean_m``, ..., ``directions_mean``)."""
     error = np.asarray(physical_error, dtype=np.float64)
-    out = {f"{group}_mean{_suffix(GROUP_UNITS[group])}": float(error[part].mean()) for group, part in STATE_LAYOUT.items()}
+    out = {
+        f"{group}_mean{_suffix(GROUP_UNITS[group])}": float(error[part].mean()) for group, part in STATE_LAYOUT.items()
+    }
     out["directions_mean"] = float(error[FIGURE_GROUPS["directions"][0]].mean())
     return out
 

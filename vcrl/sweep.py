@@ -49,8 +49,20 @@ from vcrl.names import ENCODER_OF, INPUTS, LEARNERS
 from vcrl.pipeline import SCALES, Scale
 
 JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "rerun", "report")
-KEYS = ("directory", "scale", "overrides", "tasks", "inputs", "seeds", "learners", "encode_seeds", "hyperfit",
-        "resources", "retries", "recording")
+KEYS = (
+    "directory",
+    "scale",
+    "overrides",
+    "tasks",
+    "inputs",
+    "seeds",
+    "learners",
+    "encode_seeds",
+    "hyperfit",
+    "resources",
+    "retries",
+    "recording",
+)
 GRID_FIELDS = ("name", "description", "tasks", "seeds", "vision_seeds", "vision_obs", "hyperfit_obs", "encode_seeds")
 GROWABLE = GRID_FIELDS + ("hyperfit_seeds",)  # may change in a directory swept before: they add (or drop) jobs
 DEFAULT_RETRIES = 2
@@ -109,9 +121,15 @@ class Sweep:
                 add(f"record-{task}", "record", {"task": task}, [ppo_id(task, "numeric", 0)])
             for learner in self.learners:
                 for k in range(scale.encode_seeds):
-                    add(encode_id(learner, k), "encode", {"learner": learner, "seed": k}, [f"record-{t}" for t in tasks])
-            add("encode-summary", "encode", {"learner": "all"},
-                [encode_id(m, k) for m in self.learners for k in range(scale.encode_seeds)])
+                    add(
+                        encode_id(learner, k), "encode", {"learner": learner, "seed": k}, [f"record-{t}" for t in tasks]
+                    )
+            add(
+                "encode-summary",
+                "encode",
+                {"learner": "all"},
+                [encode_id(m, k) for m in self.learners for k in range(scale.encode_seeds)],
+            )
         for obs in self.inputs:
             if obs == "numeric":
                 continue
@@ -177,8 +195,10 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     numbers = {f.name: f for f in fields(Scale) if f.name not in GRID_FIELDS}
     for key, value in overrides.items():
         if key in GRID_FIELDS:
-            _fail(f"override {key!r} is part of the grid: set it with the sweep's own keys (tasks, inputs, seeds, "
-                  "learners, encode_seeds, hyperfit)")
+            _fail(
+                f"override {key!r} is part of the grid: set it with the sweep's own keys (tasks, inputs, seeds, "
+                "learners, encode_seeds, hyperfit)"
+            )
         if key not in numbers:
             _fail(f"unknown override {key!r}: the scale's numbers are {', '.join(numbers)}")
         default = getattr(SCALES[base], key)
@@ -201,10 +221,14 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     learners = _names(source["learners"], "learners", LEARNERS) if "learners" in source else needed
     for obs in inputs:
         if obs in ENCODER_OF and ENCODER_OF[obs] not in learners:
-            _fail(f"input {obs!r} observes through the {ENCODER_OF[obs]!r} learner, which 'learners' leaves out: add it")
+            _fail(
+                f"input {obs!r} observes through the {ENCODER_OF[obs]!r} learner, which 'learners' leaves out: add it"
+            )
     if learners and ("numeric" not in inputs or 0 not in seeds):
-        _fail("SRL learners train on recorded datasets, which are sampled from each task's numeric agent of seed 0: "
-              "add numeric to 'inputs' and seed 0 to 'seeds'")
+        _fail(
+            "SRL learners train on recorded datasets, which are sampled from each task's numeric agent of seed 0: "
+            "add numeric to 'inputs' and seed 0 to 'seeds'"
+        )
     encode_seeds = _count(source.get("encode_seeds", SCALES[base].encode_seeds), "encode_seeds", 1)
     fits = _names(source["hyperfit"], "hyperfit", INPUTS) if source.get("hyperfit") else []
     for obs in fits:
@@ -227,12 +251,19 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     if not isinstance(recording, bool):
         _fail(f"sweep key 'recording' must be true or false, got {recording!r}")
 
-    scale = replace(SCALES[base], **overrides, name=f"sweep ({base})",
-                    description=f"a sweep over {len(tasks)} task(s), {len(inputs)} input(s) and {len(seeds)} seed(s) "
-                                f"on the {base} scale's numbers",
-                    tasks=tuple(tasks), seeds=len(seeds), vision_seeds=len(seeds),
-                    vision_obs=tuple(i for i in inputs if i != "numeric"), hyperfit_obs=tuple(fits),
-                    encode_seeds=encode_seeds)
+    scale = replace(
+        SCALES[base],
+        **overrides,
+        name=f"sweep ({base})",
+        description=f"a sweep over {len(tasks)} task(s), {len(inputs)} input(s) and {len(seeds)} seed(s) "
+        f"on the {base} scale's numbers",
+        tasks=tuple(tasks),
+        seeds=len(seeds),
+        vision_seeds=len(seeds),
+        vision_obs=tuple(i for i in inputs if i != "numeric"),
+        hyperfit_obs=tuple(fits),
+        encode_seeds=encode_seeds,
+    )
     from vcrl.ppo import config_for_scale as ppo_config_for_scale
 
     for obs in inputs:  # numbers PPO refuses (a snapshot interval that is no whole rollout, ...) fail here, not later
@@ -240,7 +271,9 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             ppo_config_for_scale(scale, tasks[0], obs, seeds[0]).validate()
         except RunError as err:
             prefix = "numeric" if obs == "numeric" else "vision"
-            _fail(f"the sweep's {obs} agents cannot train ({prefix}_steps, {prefix}_envs, {prefix}_snapshot_every): {err}")
+            _fail(
+                f"the sweep's {obs} agents cannot train ({prefix}_steps, {prefix}_envs, {prefix}_snapshot_every): {err}"
+            )
     return Sweep(Path(directory), scale, seeds, inputs, learners, resources, retries, source, recording)
 
 
@@ -274,8 +307,17 @@ def run_job(directory: str, scale: dict, learners: list[str], job: dict, device:
     jobs_dir.mkdir(parents=True, exist_ok=True)
     logs_dir.mkdir(parents=True, exist_ok=True)
     marker = jobs_dir / f"{job.id}.json"
-    write_json(marker, {"job": job.id, "status": "running", "attempt": attempt, "pid": os.getpid(),
-                        "host": socket.gethostname(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    write_json(
+        marker,
+        {
+            "job": job.id,
+            "status": "running",
+            "attempt": attempt,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        },
+    )
     started = time.perf_counter()
     with open(logs_dir / f"{job.id}.log", "a") as log:
         log.write(f"--- attempt {attempt}, pid {os.getpid()}, {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
@@ -291,7 +333,9 @@ def run_job(directory: str, scale: dict, learners: list[str], job: dict, device:
             threads = max(1, int(job.cpus))  # jobs side by side must not oversubscribe the cores
             torch.set_num_threads(threads)
             os.environ.setdefault("LP_NUM_THREADS", str(threads))  # lavapipe's render threads, read at its start
-            job_device = device if device != "auto" else ("cuda" if job.gpus > 0 and torch.cuda.is_available() else "cpu")
+            job_device = (
+                device if device != "auto" else ("cuda" if job.gpus > 0 and torch.cuda.is_available() else "cpu")
+            )
             done = _run_kind(run, scale, learners, job, job_device)
         finally:
             sys.stdout.flush()
@@ -301,8 +345,17 @@ def run_job(directory: str, scale: dict, learners: list[str], job: dict, device:
             os.close(saved[0])
             os.close(saved[1])
     done = {"seconds": time.perf_counter() - started, **done}
-    write_json(marker, {"job": job.id, "status": "finished", "attempt": attempt, "pid": os.getpid(),
-                        "host": socket.gethostname(), **done})
+    write_json(
+        marker,
+        {
+            "job": job.id,
+            "status": "finished",
+            "attempt": attempt,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            **done,
+        },
+    )
     return done
 
 
@@ -318,8 +371,9 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
         from vcrl.encode import config_for_scale, train_encoders
 
         summary = a["learner"] == "all"  # the summary trains nothing: it loads every learner's finished tasks
-        config = config_for_scale(scale, device, modes=learners if summary else [a["learner"]],
-                                  seeds=None if summary else [a["seed"]])  # a job given gpus trains on one
+        config = config_for_scale(
+            scale, device, modes=learners if summary else [a["learner"]], seeds=None if summary else [a["seed"]]
+        )  # a job given gpus trains on one
         train_encoders(run, config, progress=False, summary=summary)
     elif job.kind == "eval":
         pipeline.evaluate_scale(run, scale, progress=False)
@@ -435,9 +489,15 @@ class RayExecutor:
         if address:
             _check_reachable(address)
         try:
-            ray.init(address=address or None, num_cpus=None if address else (cpus or os.cpu_count()),
-                     include_dashboard=False, log_to_driver=False, ignore_reinit_error=True,
-                     logging_level="WARNING", configure_logging=True)
+            ray.init(
+                address=address or None,
+                num_cpus=None if address else (cpus or os.cpu_count()),
+                include_dashboard=False,
+                log_to_driver=False,
+                ignore_reinit_error=True,
+                logging_level="WARNING",
+                configure_logging=True,
+            )
         except (ConnectionError, RuntimeError) as err:
             _fail(f"cannot connect to the Ray cluster at {address}: {str(err).splitlines()[0]}")
         self._remote = ray.remote(run_job)
@@ -447,8 +507,9 @@ class RayExecutor:
         return True  # Ray queues a task until its resources are free
 
     def submit(self, job: Job, args: tuple):
-        ref = self._remote.options(num_cpus=job.cpus, num_gpus=job.gpus, max_retries=0, retry_exceptions=False,
-                                   name=job.id).remote(*args)
+        ref = self._remote.options(
+            num_cpus=job.cpus, num_gpus=job.gpus, max_retries=0, retry_exceptions=False, name=job.id
+        ).remote(*args)
         self._pending.add(ref)
         return ref
 
@@ -486,8 +547,10 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=timeout).close()
     except OSError as err:
-        _fail(f"cannot reach the Ray cluster at {address} ({err.strerror or err}): start it with `ray start --head` "
-              "there, or check the address")
+        _fail(
+            f"cannot reach the Ray cluster at {address} ({err.strerror or err}): start it with `ray start --head` "
+            "there, or check the address"
+        )
 
 
 def make_executor(name: str, address: str | None = None, cpus: int | None = None):
@@ -507,8 +570,15 @@ def _stage_name(job: Job) -> str:
     return job.kind
 
 
-def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None, cpus: int | None = None,
-              device: str = "auto", force: bool = False, echo=print) -> dict:
+def run_sweep(
+    sweep: Sweep,
+    executor: str = "local",
+    address: str | None = None,
+    cpus: int | None = None,
+    device: str = "auto",
+    force: bool = False,
+    echo=print,
+) -> dict:
     """Run every job of ``sweep`` not finished before; returns the sweep manifest (RUN/sweep.json)."""
     import vcrl
 
@@ -516,20 +586,34 @@ def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None,
     jobs = sweep.jobs()
     path = run / SWEEP_MANIFEST
     config = jsonable(asdict(sweep.scale))
-    manifest = claim_directory(run, SWEEP_MANIFEST, lambda m: _mismatch(m, config, vcrl.__version__), "vcrl sweep",
-                               "directory", force)
+    manifest = claim_directory(
+        run, SWEEP_MANIFEST, lambda m: _mismatch(m, config, vcrl.__version__), "vcrl sweep", "directory", force
+    )
     pool = make_executor(executor, address, cpus)  # before anything is written: an unreachable cluster writes nothing
     if manifest is None:
         run.mkdir(parents=True, exist_ok=True)
-        manifest = {"stage": "sweep", "vcrl_version": vcrl.__version__, "scale": sweep.scale.name, "config": config,
-                    "device": device, "versions": package_versions(), "sweep": jsonable(sweep.source), "jobs": {},
-                    "stages": {}}
+        manifest = {
+            "stage": "sweep",
+            "vcrl_version": vcrl.__version__,
+            "scale": sweep.scale.name,
+            "config": config,
+            "device": device,
+            "versions": package_versions(),
+            "sweep": jsonable(sweep.source),
+            "jobs": {},
+            "stages": {},
+        }
     manifest.update(sweep=jsonable(sweep.source), executor=executor, config=config)  # a grown grid's numbers
     status = manifest["jobs"]
     for job_id, job in jobs.items():
         entry = status.get(job_id)
         if entry is None or entry.get("fingerprint") != jsonable(job.fingerprint()):
-            status[job_id] = {"status": "pending", "attempts": 0, "seconds": 0.0, "fingerprint": jsonable(job.fingerprint())}
+            status[job_id] = {
+                "status": "pending",
+                "attempts": 0,
+                "seconds": 0.0,
+                "fingerprint": jsonable(job.fingerprint()),
+            }
         elif entry["status"] != "finished":
             entry["status"] = "pending"
     for gone in [j for j in status if j not in jobs]:
@@ -549,12 +633,16 @@ def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None,
                     status[job_id]["status"] = "blocked"
                     todo.remove(job_id)
                     continue
-                if all(status[d]["status"] == "finished" for d in job.deps) and \
-                        pool.fits(job, [jobs[j] for j in running.values()]):
+                if all(status[d]["status"] == "finished" for d in job.deps) and pool.fits(
+                    job, [jobs[j] for j in running.values()]
+                ):
                     entry = status[job_id]
                     entry.update(status="running", attempts=entry["attempts"] + 1)
-                    running[pool.submit(job, (str(run), asdict(sweep.scale), sweep.learners, asdict(job), device,
-                                              entry["attempts"]))] = job_id
+                    running[
+                        pool.submit(
+                            job, (str(run), asdict(sweep.scale), sweep.learners, asdict(job), device, entry["attempts"])
+                        )
+                    ] = job_id
                     todo.remove(job_id)
                     echo(f"[{job_id}] {pool.submitted} (attempt {entry['attempts']})")
             write_json(path, manifest)
@@ -576,8 +664,11 @@ def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None,
                         failed.append(job_id)
                         echo(f"[{job_id}] failed ({err}) after {entry['attempts']} attempts")
                     continue
-                entry.update(status="finished", seconds=entry["seconds"] + done.get("seconds", 0.0),
-                             **{k: v for k, v in done.items() if k != "seconds"})
+                entry.update(
+                    status="finished",
+                    seconds=entry["seconds"] + done.get("seconds", 0.0),
+                    **{k: v for k, v in done.items() if k != "seconds"},
+                )
                 entry.pop("last_error", None)
                 finished = sum(s["status"] == "finished" for s in status.values())
                 echo(f"[{job_id}] finished in {done.get('seconds', 0.0):.0f} s ({finished}/{len(jobs)})")
@@ -595,9 +686,11 @@ def run_sweep(sweep: Sweep, executor: str = "local", address: str | None = None,
     write_json(path, manifest)
     if failed:
         blocked = [j for j, s in status.items() if s["status"] == "blocked"]
-        _fail(f"{len(failed)} job(s) failed after {sweep.retries + 1} attempts ({', '.join(failed)}: "
-              f"{status[failed[0]]['last_error']}); {len(blocked)} job(s) wait on them. Logs: {run / 'sweep' / 'logs'}; "
-              "run the sweep again to retry them")
+        _fail(
+            f"{len(failed)} job(s) failed after {sweep.retries + 1} attempts ({', '.join(failed)}: "
+            f"{status[failed[0]]['last_error']}); {len(blocked)} job(s) wait on them. Logs: {run / 'sweep' / 'logs'}; "
+            "run the sweep again to retry them"
+        )
     return manifest
 
 

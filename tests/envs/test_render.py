@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import vcrl.envs.robot as robot
-from vcrl.envs.task import task_names
 from vcrl.envs import shaders
+from vcrl.envs.task import task_names
 from vcrl.envs.vec import IiwaBatch
 
 

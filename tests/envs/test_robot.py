@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from vcrl.envs.task import task_names
 from vcrl.envs.robot import (
     EPISODE_STEPS,
     IMAGE_SIZE,
@@ -12,6 +11,7 @@ from vcrl.envs.robot import (
     normalise_state,
     project_to_pixel,
 )
+from vcrl.envs.task import task_names
 from vcrl.envs.vec import IiwaBatch
 
 
@@ -112,7 +112,11 @@ def test_camera_sees_the_pushing_box_and_square():
     batch = IiwaBatch("pushing", num_envs=1, obs_mode="image", seed=3)
     images, _ = batch.reset()
     raw = batch.raw_state()
-    (rt, ct), (ro, co) = project_to_pixel(np.stack([raw["target_pos"][0] * [1, 1, 0], raw["object_pos"][0] * [1, 1, 2]])).round().astype(int)
+    (rt, ct), (ro, co) = (
+        project_to_pixel(np.stack([raw["target_pos"][0] * [1, 1, 0], raw["object_pos"][0] * [1, 1, 2]]))
+        .round()
+        .astype(int)
+    )
     red, green = images[0][rt, ct].astype(int), images[0][ro, co].astype(int)
     assert red[0] > red[1] + 80 and red[0] > red[2] + 80
     assert green[1] > green[0] + 60 and green[1] > green[2] + 60

@@ -40,8 +40,10 @@ def test_a_numeric_sharded_env_steps_exactly_like_its_shards_through_an_episode_
         assert [i["distance_m"] for i in infos] == [i["distance_m"] for i in theirs]
         if step == EPISODE_STEPS - 1:
             assert dones.all() and all(i["TimeLimit.truncated"] for i in infos)
-            np.testing.assert_array_equal(np.stack([i["terminal_observation"] for i in infos]),
-                                          np.stack([i["terminal_observation"] for i in theirs]))
+            np.testing.assert_array_equal(
+                np.stack([i["terminal_observation"] for i in infos]),
+                np.stack([i["terminal_observation"] for i in theirs]),
+            )
     sharded.seed(11)
     for s, k in zip(shards, range(2)):
         s.seed(shard_seed(11, k))
@@ -54,7 +56,15 @@ def test_a_numeric_sharded_env_steps_exactly_like_its_shards_through_an_episode_
 def test_a_features_sharded_env_gives_its_shards_backbone_features(rng):
     source = ObservationSource("features", "reaching")
     observer = make_observer(source)
-    sharded = ShardedVecEnv("reaching", 3, "features", 2, functools.partial(make_observer, source), observation_space("features", observer), workers=2)
+    sharded = ShardedVecEnv(
+        "reaching",
+        3,
+        "features",
+        2,
+        functools.partial(make_observer, source),
+        observation_space("features", observer),
+        workers=2,
+    )
     shards = _shards("reaching", [2, 1], "features", 2, observer)
     assert sharded.observation_space.shape == (1280,)
     ours, theirs = sharded.reset(), np.concatenate([s.reset() for s in shards])
@@ -74,7 +84,9 @@ def test_a_features_sharded_env_gives_its_shards_backbone_features(rng):
 def test_a_worker_that_cannot_start_or_dies_is_a_one_line_error(rng):
     bad = ObservationSource("srl", "reaching", encoder="/nonexistent/oracle.ckpt")
     with pytest.raises(RunError, match=r"environment worker 0 failed during start: .*nonexistent"):
-        ShardedVecEnv("reaching", 2, "srl", 0, functools.partial(make_observer, bad), observation_space("numeric"), workers=2)
+        ShardedVecEnv(
+            "reaching", 2, "srl", 0, functools.partial(make_observer, bad), observation_space("numeric"), workers=2
+        )
 
     env = ShardedVecEnv("reaching", 4, "numeric", 0, None, observation_space("numeric"), workers=2)
     env.reset()

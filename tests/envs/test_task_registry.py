@@ -77,28 +77,81 @@ def _run(root, env, *args):
 
 def test_a_new_task_file_is_all_rollout_ppo_record_and_gymnasium_need(package_with_one_more_file, tmp_path):
     root, env = package_with_one_more_file
-    probe = _run(root, env, "-c", "import json, gymnasium as gym, vcrl, vcrl.envs; env = gym.make('vcrl/LowReaching-v0'); "
-                                  "obs, _ = env.reset(seed=1); print(json.dumps([vcrl.__file__, obs.shape, "
-                                  "float(env.unwrapped.batch.raw_state()['target_pos'][0, 2])]))")
+    probe = _run(
+        root,
+        env,
+        "-c",
+        "import json, gymnasium as gym, vcrl, vcrl.envs; env = gym.make('vcrl/LowReaching-v0'); "
+        "obs, _ = env.reset(seed=1); print(json.dumps([vcrl.__file__, obs.shape, "
+        "float(env.unwrapped.batch.raw_state()['target_pos'][0, 2])]))",
+    )
     where, shape, height = json.loads(probe.stdout)
     assert where.startswith(str(root)) and shape == [32] and height == pytest.approx(0.3, abs=1e-5)
 
     help_text = _run(root, env, "-m", "vcrl.cli", "rollout", "--help").stdout
     assert "reaching|pushing|low_reaching|all" in help_text.replace("\n", "").replace(" ", "")
     summary = tmp_path / "summary.json"
-    _run(root, env, "-m", "vcrl.cli", "rollout", "--task", "low_reaching", "--policy", "scripted", "--num-envs", "4",
-         "--rerun", "none", "--contact-sheet", str(tmp_path / "sheet.png"), "--summary", str(summary), "--quiet")
+    _run(
+        root,
+        env,
+        "-m",
+        "vcrl.cli",
+        "rollout",
+        "--task",
+        "low_reaching",
+        "--policy",
+        "scripted",
+        "--num-envs",
+        "4",
+        "--rerun",
+        "none",
+        "--contact-sheet",
+        str(tmp_path / "sheet.png"),
+        "--summary",
+        str(summary),
+        "--quiet",
+    )
     (rolled,) = json.loads(summary.read_text())["rollouts"]
     assert rolled["task"] == "low_reaching" and rolled["success_rate"] >= 0.75  # reaching's controller solves it
 
     run = tmp_path / "run"
-    _run(root, env, "-m", "vcrl.cli", "ppo", "--task", "low_reaching", "--steps", "500", "--num-envs", "2",
-         "--run", str(run), "--quiet")
+    _run(
+        root,
+        env,
+        "-m",
+        "vcrl.cli",
+        "ppo",
+        "--task",
+        "low_reaching",
+        "--steps",
+        "500",
+        "--num-envs",
+        "2",
+        "--run",
+        str(run),
+        "--quiet",
+    )
     agent = run / "ppo" / "low_reaching-numeric-seed0"
     assert json.loads((agent / "manifest.json").read_text())["config"]["task"] == "low_reaching"
     snapshot = sorted((agent / "snapshots").glob("*.zip"))[-1]
-    _run(root, env, "-m", "vcrl.cli", "record", "--task", "low_reaching", "--run", str(run), "--policy", str(snapshot),
-         "--points", "10", "--num-envs", "2", "--quiet")
+    _run(
+        root,
+        env,
+        "-m",
+        "vcrl.cli",
+        "record",
+        "--task",
+        "low_reaching",
+        "--run",
+        str(run),
+        "--policy",
+        str(snapshot),
+        "--points",
+        "10",
+        "--num-envs",
+        "2",
+        "--quiet",
+    )
     data = json.loads((run / "data" / "low_reaching" / "manifest.json").read_text())
     assert data["task"] == "low_reaching" and data["status"] == "finished"
     assert (run / "data" / "low_reaching" / "shard_00000.h5").is_file()

@@ -6,9 +6,9 @@ import pytest
 from stable_baselines3.common.env_checker import check_env
 
 import vcrl.envs  # noqa: F401  (registers the gymnasium ids)
-from vcrl.envs.task import task_names
 from vcrl.envs import IiwaBatch, make_vec_env
 from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
+from vcrl.envs.task import task_names
 
 
 def test_vecenv_episodes_are_exactly_250_steps_and_auto_reset():

@@ -18,21 +18,29 @@ def _batches(count: int, size: int = 16, scale: float = 1.0) -> list[dict]:
     for _ in range(count):
         half = size // 2
         a, b = torch.arange(half), torch.arange(half, size)
-        out.append({"prev_features": scale * torch.randn(size, FEATURES, generator=generator),
-                    "features": scale * torch.randn(size, FEATURES, generator=generator),
-                    "prev_prev_action": torch.rand(size, 3, generator=generator) * 2 - 1,
-                    "prev_action": torch.rand(size, 3, generator=generator) * 2 - 1,
-                    "reward": torch.rand(size, generator=generator),
-                    "state": torch.rand(size, 32, generator=generator) * 2 - 1,
-                    "pairs": {"random": (torch.arange(size), torch.randperm(size, generator=generator)),
-                              "same_action": (a, b), "same_action_other_reward": (a[:2], b[:2])}})
+        out.append(
+            {
+                "prev_features": scale * torch.randn(size, FEATURES, generator=generator),
+                "features": scale * torch.randn(size, FEATURES, generator=generator),
+                "prev_prev_action": torch.rand(size, 3, generator=generator) * 2 - 1,
+                "prev_action": torch.rand(size, 3, generator=generator) * 2 - 1,
+                "reward": torch.rand(size, generator=generator),
+                "state": torch.rand(size, 32, generator=generator) * 2 - 1,
+                "pairs": {
+                    "random": (torch.arange(size), torch.randperm(size, generator=generator)),
+                    "same_action": (a, b),
+                    "same_action_other_reward": (a[:2], b[:2]),
+                },
+            }
+        )
     return out
 
 
 def _learner(mode: str, task: int, train_probes: bool, state: dict | None = None, probe_steps: int = 1) -> SRLLearner:
     torch.manual_seed(0)
-    learner = SRLLearner(FEATURES, ["reaching", "pushing"], mode, seed=0, train_probes=train_probes,
-                         probe_steps=probe_steps)
+    learner = SRLLearner(
+        FEATURES, ["reaching", "pushing"], mode, seed=0, train_probes=train_probes, probe_steps=probe_steps
+    )
     if state is not None:
         learner.load_state_dict(state)
     learner.start_task(task)
@@ -53,8 +61,15 @@ class _Loader:
 
 
 def _fit(learner: SRLLearner, batches: list[dict]) -> None:
-    trainer = pl.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-                         enable_progress_bar=False, enable_model_summary=False)
+    trainer = pl.Trainer(
+        max_epochs=1,
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
     trainer.fit(learner, train_dataloaders=_Loader(batches))
 
 

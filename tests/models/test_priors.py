@@ -105,17 +105,23 @@ def test_priors_loss_compares_the_states_at_which_the_shared_action_was_taken():
     s_prev = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
     s = torch.tensor([[0.5, 0.0], [1.0, 1.0], [3.0, 2.0]])
     ds = s - s_prev  # [[0.5, 0], [0, 1], [3, 0]]
-    pairs = {"random": (torch.tensor([0, 1]), torch.tensor([2, 0])),
-             "same_action": (torch.tensor([0, 1]), torch.tensor([1, 2])),
-             "same_action_other_reward": (torch.tensor([1]), torch.tensor([2]))}
+    pairs = {
+        "random": (torch.tensor([0, 1]), torch.tensor([2, 0])),
+        "same_action": (torch.tensor([0, 1]), torch.tensor([1, 2])),
+        "same_action_other_reward": (torch.tensor([1]), torch.tensor([2])),
+    }
     total, terms = priors_loss(s_prev, s, pairs)
     sq = lambda x: float(torch.sum(torch.as_tensor(x) ** 2))  # noqa: E731
     expected = {
         "slowness": (0.25 + 1.0 + 9.0) / 3,
         # exp(-||s_a - s_b||) of the states reached: pairs (0, 2) and (1, 0)
         "variability": (math.exp(-math.sqrt(sq(s[0] - s[2]) + EPS)) + math.exp(-math.sqrt(sq(s[1] - s[0]) + EPS))) / 2,
-        "proportionality": ((math.sqrt(1.0 + EPS) - math.sqrt(0.25 + EPS)) ** 2 + (math.sqrt(9.0 + EPS) - math.sqrt(1.0 + EPS)) ** 2) / 2,
-        # similarity of the states where the action was taken: ||s_prev_0 - s_prev_1||^2 = 1, ||s_prev_1 - s_prev_2||^2 = 5
+        "proportionality": (
+            (math.sqrt(1.0 + EPS) - math.sqrt(0.25 + EPS)) ** 2 + (math.sqrt(9.0 + EPS) - math.sqrt(1.0 + EPS)) ** 2
+        )
+        / 2,
+        # similarity of the states where the action was taken:
+        # ||s_prev_0 - s_prev_1||^2 = 1, ||s_prev_1 - s_prev_2||^2 = 5
         "repeatability": (math.exp(-1.0) * sq(ds[0] - ds[1]) + math.exp(-5.0) * sq(ds[1] - ds[2])) / 2,
         "causality": math.exp(-5.0),
     }

@@ -35,9 +35,14 @@ def test_srl_loss_logs_every_term_and_flows_into_the_encoder():
     encoder, inverse, reward = Encoder(8), InverseModel(), RewardModel()
     f_prev, f = torch.randn(6, 8), torch.randn(6, 8)
     a_prev_prev, a_prev = torch.zeros(6, 3), torch.rand(6, 3)
-    pairs = {"random": (torch.arange(6), torch.arange(6).flip(0)), "same_action": (torch.tensor([0]), torch.tensor([1])),
-             "same_action_other_reward": (torch.tensor([0]), torch.tensor([1]))}
-    total, terms = srl_loss(encoder(f_prev, a_prev_prev), encoder(f, a_prev), a_prev, torch.rand(6), inverse, reward, pairs)
+    pairs = {
+        "random": (torch.arange(6), torch.arange(6).flip(0)),
+        "same_action": (torch.tensor([0]), torch.tensor([1])),
+        "same_action_other_reward": (torch.tensor([0]), torch.tensor([1])),
+    }
+    total, terms = srl_loss(
+        encoder(f_prev, a_prev_prev), encoder(f, a_prev), a_prev, torch.rand(6), inverse, reward, pairs
+    )
     assert {"prior/slowness", "prior/causality", "priors", "inverse", "reward", "total"} <= set(terms)
     total.backward()
     assert all(p.grad is not None and torch.any(p.grad != 0) for p in encoder.parameters())

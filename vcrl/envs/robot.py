@@ -75,12 +75,18 @@ _SENSED_QPOS, _SENSED_QVEL = slice(0, 7), slice(7, 14)
 _SENSED_TIP, _SENSED_TARGET, _SENSED_OBJECT = slice(14, 30), slice(30, 46), slice(46, 62)
 _SENSED_DIM = 62
 _TRANSLATION, _Z_AXIS, _X_AXIS = np.array([3, 7, 11]), np.array([2, 6, 10]), np.array([0, 4, 8])
-_STATE_FROM_SENSED = np.concatenate([  # per state entry (STATE_LAYOUT's order), its index in the sensed row
-    _SENSED_TIP.start + _TRANSLATION, _SENSED_TIP.start + _Z_AXIS,
-    np.arange(_SENSED_QPOS.start, _SENSED_QPOS.stop), np.arange(_SENSED_QVEL.start, _SENSED_QVEL.stop),
-    _SENSED_TARGET.start + _TRANSLATION, _SENSED_TARGET.start + _X_AXIS,
-    _SENSED_OBJECT.start + _TRANSLATION, _SENSED_OBJECT.start + _X_AXIS,
-])
+_STATE_FROM_SENSED = np.concatenate(
+    [  # per state entry (STATE_LAYOUT's order), its index in the sensed row
+        _SENSED_TIP.start + _TRANSLATION,
+        _SENSED_TIP.start + _Z_AXIS,
+        np.arange(_SENSED_QPOS.start, _SENSED_QPOS.stop),
+        np.arange(_SENSED_QVEL.start, _SENSED_QVEL.stop),
+        _SENSED_TARGET.start + _TRANSLATION,
+        _SENSED_TARGET.start + _X_AXIS,
+        _SENSED_OBJECT.start + _TRANSLATION,
+        _SENSED_OBJECT.start + _X_AXIS,
+    ]
+)
 
 # Instances sharing one physics scene stand this far apart (never touch, never in view).
 INSTANCE_SPACING_M = 10.0
@@ -205,10 +211,16 @@ class IiwaWorld:
         # microsecond of Python per control step counts beside PhysX's ~90 us.
         self._physx_steps = [physx.step for physx in self._physx]
         self._physx_contacts = [physx.get_contacts for physx in self._physx]
-        self._velocity_setters = [inst.joints[j].set_drive_velocity_target for inst in self.instances for j in self.controlled]
+        self._velocity_setters = [
+            inst.joints[j].set_drive_velocity_target for inst in self.instances for j in self.controlled
+        ]
         self._getters = [
-            (inst.robot.get_qpos, inst.robot.get_qvel, inst.tip_link.get_entity_pose,
-             None if inst.obj is None else inst.obj.get_pose)
+            (
+                inst.robot.get_qpos,
+                inst.robot.get_qvel,
+                inst.tip_link.get_entity_pose,
+                None if inst.obj is None else inst.obj.get_pose,
+            )
             for inst in self.instances
         ]
         self._target_getters = [inst.target.get_pose for inst in self.instances]

@@ -65,7 +65,10 @@ def colour_pack(sapien) -> str:
     except OSError:
         fragment = None
     if fragment is None:
-        warnings.warn(f"SAPIEN {sapien.__version__}'s minimal shader is not as vcrl expects; rendering with it untrimmed")
+        warnings.warn(
+            f"SAPIEN {sapien.__version__}'s minimal shader is not as vcrl expects; rendering with it untrimmed",
+            stacklevel=2,
+        )
         return FALLBACK_PACK
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -80,6 +83,8 @@ def colour_pack(sapien) -> str:
         except OSError:  # another process finished first: use its copy
             shutil.rmtree(staging, ignore_errors=True)
     except OSError as err:
-        warnings.warn(f"cannot write vcrl's camera shaders under {target.parent} ({err}); rendering with minimal")
+        warnings.warn(
+            f"cannot write vcrl's camera shaders under {target.parent} ({err}); rendering with minimal", stacklevel=2
+        )
         return FALLBACK_PACK
     return str(pack) if (pack / "gbuffer.frag").is_file() else FALLBACK_PACK

@@ -20,7 +20,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import traceback
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -85,8 +85,17 @@ class ShardedVecEnv(BatchVecEnv):
     bad encoder is an error before any worker starts).
     """
 
-    def __init__(self, task: str, num_envs: int, obs_mode: str, seed: int | None, observer_factory, observation_space,
-                 workers: int, threads: int = 1):
+    def __init__(
+        self,
+        task: str,
+        num_envs: int,
+        obs_mode: str,
+        seed: int | None,
+        observer_factory,
+        observation_space,
+        workers: int,
+        threads: int = 1,
+    ):
         from vcrl.envs.vec import ACTION_SPACE
 
         if workers < 1 or workers > num_envs:
@@ -100,8 +109,12 @@ class ShardedVecEnv(BatchVecEnv):
         self.pipes, self.processes = [], []
         for k, size in enumerate(self.sizes):
             parent, child = context.Pipe()
-            process = context.Process(target=_worker, args=(child, task, size, obs_mode, shard_seed(seed, k), observer_factory, threads),
-                                      daemon=True, name=f"vcrl-env-{k}")
+            process = context.Process(
+                target=_worker,
+                args=(child, task, size, obs_mode, shard_seed(seed, k), observer_factory, threads),
+                daemon=True,
+                name=f"vcrl-env-{k}",
+            )
             process.start()
             child.close()
             self.pipes.append(parent)
@@ -115,8 +128,10 @@ class ShardedVecEnv(BatchVecEnv):
 
     def _died(self, k: int, what: str) -> RunError:
         self.processes[k].join(timeout=5)
-        return RunError(f"environment worker {k} died during {what} (exit code {self.processes[k].exitcode}); "
-                        "see its output above, or use --env-workers 1")
+        return RunError(
+            f"environment worker {k} died during {what} (exit code {self.processes[k].exitcode}); "
+            "see its output above, or use --env-workers 1"
+        )
 
     def _gather(self, what: str) -> list:
         """Every worker's answer to the command just sent; RunError naming a failed or dead one."""
@@ -145,7 +160,7 @@ class ShardedVecEnv(BatchVecEnv):
     def step_async(self, actions: np.ndarray) -> None:
         actions = np.asarray(actions)
         for k in range(len(self.pipes)):
-            self._send(k, "step", actions[self.bounds[k]:self.bounds[k + 1]], "step")
+            self._send(k, "step", actions[self.bounds[k] : self.bounds[k + 1]], "step")
 
     def step_wait(self):
         parts = self._gather("step")

@@ -52,16 +52,21 @@ class Task(Protocol):
 def register_task(cls: type) -> type:
     """Class decorator: add a task to the registry (and so to gymnasium, the CLI and the pipeline)."""
     missing = [name for name in Task.__annotations__ if not hasattr(cls, name)]
-    missing += [name for name in ("build_props", "sample_spawn", "distance", "reward", "scripted_action")
-                if not callable(getattr(cls, name, None))]
+    missing += [
+        name
+        for name in ("build_props", "sample_spawn", "distance", "reward", "scripted_action")
+        if not callable(getattr(cls, name, None))
+    ]
     if missing:
         raise TypeError(f"task class {cls.__name__} lacks {', '.join(missing)} (see vcrl.envs.task.Task)")
     if len(cls.controlled_joints) != 3:
         raise TypeError(f"task {cls.name!r} must control 3 joints (the action is 3-d), not {cls.controlled_joints}")
     other = _TASKS.get(cls.name)
     if other is not None and other.__qualname__ != cls.__qualname__:
-        raise TypeError(f"two tasks are named {cls.name!r}: {other.__module__}.{other.__qualname__} and "
-                        f"{cls.__module__}.{cls.__qualname__}")
+        raise TypeError(
+            f"two tasks are named {cls.name!r}: {other.__module__}.{other.__qualname__} and "
+            f"{cls.__module__}.{cls.__qualname__}"
+        )
     _TASKS[cls.name] = cls
     return cls
 

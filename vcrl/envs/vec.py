@@ -8,7 +8,8 @@ instance ends its episode on the same step and is reset together.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -30,8 +31,10 @@ def observation_space(obs_mode: str, observer=None) -> gym.spaces.Box:
     if obs_mode == "image":
         return gym.spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
     if observer is None:
-        raise RunError(f"unknown obs_mode {obs_mode!r} without an observer: choose {' or '.join(OBS_MODES)}, or pass the "
-                       "observer of an image-based input (features, srl, csrl: vcrl.observers.make_observer)")
+        raise RunError(
+            f"unknown obs_mode {obs_mode!r} without an observer: choose {' or '.join(OBS_MODES)}, or pass the "
+            "observer of an image-based input (features, srl, csrl: vcrl.observers.make_observer)"
+        )
     return gym.spaces.Box(-np.inf, np.inf, (observer.dim,), np.float32)
 
 
@@ -191,8 +194,9 @@ class IiwaVecEnv(BatchVecEnv):
         return list(self.batch.world.render_images())
 
 
-def make_vec_env(task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None,
-                 observer=None) -> IiwaVecEnv:
+def make_vec_env(
+    task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None, observer=None
+) -> IiwaVecEnv:
     """``num_envs`` instances of ``task`` as one SB3 ``VecEnv`` (the study uses 100); image-based
     inputs (features, srl, csrl) need ``observer`` (``vcrl.observers.make_observer``)."""
     return IiwaVecEnv(task, num_envs, obs_mode, seed, observer)

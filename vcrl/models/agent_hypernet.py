@@ -43,8 +43,16 @@ def huber_norm(generated: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 class AgentHyperNet(pl.LightningModule):
     """Generates the actor-critic ``state_dict`` of each task in ``tasks``; ``start_task`` moves it on."""
 
-    def __init__(self, param_shapes: list[tuple[str, list[int]]], tasks: list[str], hidden: tuple[int, ...] = HIDDEN,
-                 embedding_dim: int = EMBEDDING_DIM, lr: float = LEARNING_RATE, regulariser: bool = True, seed: int = 0):
+    def __init__(
+        self,
+        param_shapes: list[tuple[str, list[int]]],
+        tasks: list[str],
+        hidden: tuple[int, ...] = HIDDEN,
+        embedding_dim: int = EMBEDDING_DIM,
+        lr: float = LEARNING_RATE,
+        regulariser: bool = True,
+        seed: int = 0,
+    ):
         """``param_shapes``: (name, shape) of every trainable tensor of the actor-critic, in state_dict order."""
         super().__init__()
         self.save_hyperparameters()
@@ -57,9 +65,13 @@ class AgentHyperNet(pl.LightningModule):
             # output bias at zero and small output weights: a default-initialised output layer sends
             # gradients of ~100k outputs into the 256-wide hidden layers and kills their ReLUs
             # (measured: stuck at 30 % relative error), a near-zero start converges to ~1e-7
-            self.hnet = HyperNetwork(shapes, embedding_dim, tuple(hidden),
-                                     target_init=torch.zeros(sum(torch.Size(s).numel() for s in shapes)),
-                                     output_scale=OUTPUT_SCALE)
+            self.hnet = HyperNetwork(
+                shapes,
+                embedding_dim,
+                tuple(hidden),
+                target_init=torch.zeros(sum(torch.Size(s).numel() for s in shapes)),
+                output_scale=OUTPUT_SCALE,
+            )
         for _ in self.tasks:
             self.hnet.add_task(generator)
         self.current = 0
@@ -109,9 +121,11 @@ class AgentHyperNet(pl.LightningModule):
     # --- training ----------------------------------------------------------------------
     def configure_optimizers(self):
         k = self.current
-        optimizer = torch.optim.Adam([{"params": list(self.hnet.net.parameters())},
-                                      {"params": [self.hnet.embeddings[k]]}],
-                                     lr=self.hparams.lr, fused=True)  # fused: ~6x faster on 30-95 M CPU parameters
+        optimizer = torch.optim.Adam(
+            [{"params": list(self.hnet.net.parameters())}, {"params": [self.hnet.embeddings[k]]}],
+            lr=self.hparams.lr,
+            fused=True,
+        )  # fused: ~6x faster on 30-95 M CPU parameters
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=STEP_EPOCHS, gamma=STEP_GAMMA)
         return [optimizer], [scheduler]
 
@@ -136,5 +150,8 @@ def weight_match(generated: dict[str, torch.Tensor], original: dict[str, torch.T
     flat_diff = torch.cat(list(diff.values()))
     flat_original = torch.cat([t.float().flatten() for t in original.values()])
     worst = max(diff, key=lambda name: float(diff[name].abs().max()))
-    return {"relative_error": float(flat_diff.norm() / flat_original.norm()), "max_abs_error": float(flat_diff.abs().max()),
-            "worst_tensor": worst}
+    return {
+        "relative_error": float(flat_diff.norm() / flat_original.norm()),
+        "max_abs_error": float(flat_diff.abs().max()),
+        "worst_tensor": worst,
+    }

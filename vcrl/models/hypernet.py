@@ -30,8 +30,14 @@ CANDIDATE_CHUNK = 1 << 16  # entries per chunk of the candidate step: 256 kB of 
 class HyperNetwork(nn.Module):
     """Task embedding -> the weights of a target network, as tensors of ``target_shapes``."""
 
-    def __init__(self, target_shapes: list[tuple[int, ...]], embedding_dim: int = EMBEDDING_DIM, hidden: tuple[int, ...] = HIDDEN,
-                 target_init: torch.Tensor | None = None, output_scale: float = 0.01):
+    def __init__(
+        self,
+        target_shapes: list[tuple[int, ...]],
+        embedding_dim: int = EMBEDDING_DIM,
+        hidden: tuple[int, ...] = HIDDEN,
+        target_init: torch.Tensor | None = None,
+        output_scale: float = 0.01,
+    ):
         """``target_init`` (num_outputs,): a usual initialisation of the target network. When given, the
         output layer's bias starts there and its weights are scaled by ``output_scale``, so the first
         generated weights have the scale of a normally initialised network instead of exploding
@@ -131,13 +137,20 @@ def adam_candidate_step(optimizer: torch.optim.Adam, params: dict[str, torch.Ten
     return delta
 
 
-def output_regulariser(hnet: HyperNetwork, targets: dict[int, torch.Tensor], delta: dict[str, torch.Tensor] | None = None,
-                       beta: float = BETA) -> torch.Tensor:
+def output_regulariser(
+    hnet: HyperNetwork,
+    targets: dict[int, torch.Tensor],
+    delta: dict[str, torch.Tensor] | None = None,
+    beta: float = BETA,
+) -> torch.Tensor:
     """beta / (T-1) * sum_t ||h*(e_t) - h(e_t; Theta + dTheta)||^2 over the earlier tasks in ``targets``."""
     if not targets:
         return hnet.net[0].weight.new_zeros(())
     # earlier embeddings stay as they were learnt: only Theta is pulled back toward h*
-    total = sum(torch.sum((_shifted_output(hnet, hnet.embeddings[t].detach(), delta) - target) ** 2) for t, target in targets.items())
+    total = sum(
+        torch.sum((_shifted_output(hnet, hnet.embeddings[t].detach(), delta) - target) ** 2)
+        for t, target in targets.items()
+    )
     return beta / len(targets) * total
 
 

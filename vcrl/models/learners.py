@@ -33,8 +33,8 @@ from torch.nn import functional as F
 from vcrl.checkpoints import RunError, load_module
 from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
 from vcrl.models.probe import Probe
-from vcrl.names import LEARNERS
 from vcrl.models.srl import INVERSE_WEIGHT_DECAY, LOSS_VERSION, Encoder, InverseModel, RewardModel, srl_loss
+from vcrl.names import LEARNERS
 
 LEARNING_RATE = 3e-3
 STEP_EPOCHS, STEP_GAMMA = 5, 0.25
@@ -46,9 +46,19 @@ PROBE_GRADIENT_CLIP = 1.0
 class SRLLearner(pl.LightningModule):
     """An SRL learner (``mode``) over ``tasks``; ``start_task(k)`` moves it to the k-th task."""
 
-    def __init__(self, feature_dim: int, tasks: list[str], mode: str, lr: float = LEARNING_RATE,
-                 beta: float = BETA, seed: int = 0, backbone: dict | None = None, train_probes: bool = True,
-                 loss_version: int = LOSS_VERSION, probe_steps: int = 1):
+    def __init__(
+        self,
+        feature_dim: int,
+        tasks: list[str],
+        mode: str,
+        lr: float = LEARNING_RATE,
+        beta: float = BETA,
+        seed: int = 0,
+        backbone: dict | None = None,
+        train_probes: bool = True,
+        loss_version: int = LOSS_VERSION,
+        probe_steps: int = 1,
+    ):
         """``backbone``: the description (name, weights, ...) of the backbone whose features the
         datasets hold, so an environment can check it renders through the same one.
         ``train_probes`` False leaves the probes untrained (a check that they do not touch the encoder).
@@ -106,13 +116,20 @@ class SRLLearner(pl.LightningModule):
     def normalise_action(self, k: int, action: torch.Tensor) -> torch.Tensor:
         return (action - getattr(self, f"action_mean_{k}")) / getattr(self, f"action_scale_{k}")
 
-    def encode(self, features: torch.Tensor, prev_action: torch.Tensor, task: str | int,
-               weights: list[torch.Tensor] | None = None) -> torch.Tensor:
+    def encode(
+        self,
+        features: torch.Tensor,
+        prev_action: torch.Tensor,
+        task: str | int,
+        weights: list[torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         """Latent states (batch, 128) of raw ``features`` (batch, D) and previous actions (batch, 3)."""
         k = self.task_index(task)
         if features.shape[-1] != self.hparams.feature_dim:
-            raise RunError(f"features have width {features.shape[-1]}, but this SRL checkpoint was trained on "
-                           f"{self.hparams.feature_dim}-d features: use the backbone it was trained with")
+            raise RunError(
+                f"features have width {features.shape[-1]}, but this SRL checkpoint was trained on "
+                f"{self.hparams.feature_dim}-d features: use the backbone it was trained with"
+            )
         f, a = self.normalise(k, features, prev_action)
         return self.shell(f, a, self.encoder_weights(k) if weights is None else weights)
 
@@ -184,8 +201,10 @@ class SRLLearner(pl.LightningModule):
         try:
             loss, probe_loss, terms, latent = self.task_loss(batch)
         except FloatingPointError as err:  # name where it happened: the term alone does not find the batch
-            raise FloatingPointError(f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
-                                     f"batch {batch_idx}): {err}") from None
+            raise FloatingPointError(
+                f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
+                f"batch {batch_idx}): {err}"
+            ) from None
         lookahead = self.mode == "csrl" and bool(self.targets)
         probe_optimizer.zero_grad()
         # one backward pass (one DDP reduction); the probe reads detached latents, so its loss reaches
@@ -205,8 +224,9 @@ class SRLLearner(pl.LightningModule):
                 if update:  # more updates on the same latents (the first has its gradient from the pass above)
                     probe_optimizer.zero_grad()
                     self.backward_averaged(self.probe_loss(latent, batch["state"]), probe_params)
-                self.clip_gradients(probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP,
-                                    gradient_clip_algorithm="norm")
+                self.clip_gradients(
+                    probe_optimizer, gradient_clip_val=PROBE_GRADIENT_CLIP, gradient_clip_algorithm="norm"
+                )
                 # the plain torch optimiser: Lightning counts every step of a LightningOptimizer in global_step,
                 # which is to count SRL steps alone (the probe errors' iteration axis, the resume offsets)
                 probe_optimizer.optimizer.step()
@@ -243,7 +263,10 @@ def checkpoint_header(path: Path) -> dict:
         checkpoint = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
     except RuntimeError:  # torch's legacy (non-zip) format cannot be memory-mapped: read it whole
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    return {"hyper_parameters": dict(checkpoint.get("hyper_parameters") or {}), "global_step": int(checkpoint.get("global_step", 0))}
+    return {
+        "hyper_parameters": dict(checkpoint.get("hyper_parameters") or {}),
+        "global_step": int(checkpoint.get("global_step", 0)),
+    }
 
 
 def check_loss_version(path: str | Path) -> None:
@@ -259,17 +282,15 @@ def check_loss_version(path: str | Path) -> None:
         return
     if version != LOSS_VERSION:
         directory = path.parent if path.parent.suffix != ".partial" else path.parent.parent
-        again = (f"vcrl encode --run {directory.parent.parent} --mode {directory.name.rsplit('-seed', 1)[0]} --force"
-                 if directory.parent.name == "encode" and "-seed" in directory.name else "vcrl encode ... --force")
-        raise RunError(f"{path} was trained with SRL loss version {version} (older priors and pairs), this vcrl computes "
-                       f"version {LOSS_VERSION}: train it again with `{again}`")
-
-
-def load_learner(path: str | Path) -> SRLLearner:
-    """An SRL learner from its checkpoint; RunError naming the file if it is not one, or if it was
-    trained with another SRL loss version than this vcrl's."""
-    check_loss_version(path)
-    return load_module(SRLLearner, path, "SRL", "train it with `vcrl encode`")
+        again = (
+            f"vcrl encode --run {directory.parent.parent} --mode {directory.name.rsplit('-seed', 1)[0]} --force"
+            if directory.parent.name == "encode" and "-seed" in directory.name
+            else "vcrl encode ... --force"
+        )
+        raise RunError(
+            f"{path} was trained with SRL loss version {version} (older priors and pairs), this vcrl computes "
+            f"version {LOSS_VERSION}: train it again with `{again}`"
+        )
 
 
 def load_learner(path: str | Path) -> SRLLearner:

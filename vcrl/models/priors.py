@@ -60,8 +60,12 @@ def causality(s: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
     return torch.mean(torch.exp(-torch.sum((s[a] - s[b]) ** 2, dim=-1)))
 
 
-def priors_loss(s_prev: torch.Tensor, s: torch.Tensor, pairs: dict[str, tuple[torch.Tensor, torch.Tensor]],
-                weights: dict[str, float] = PRIOR_WEIGHTS) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def priors_loss(
+    s_prev: torch.Tensor,
+    s: torch.Tensor,
+    pairs: dict[str, tuple[torch.Tensor, torch.Tensor]],
+    weights: dict[str, float] = PRIOR_WEIGHTS,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The weighted sum of the priors (thesis eq. 4.4) and each term under its own name.
 
     ``s_prev`` (batch, d): latent states at which each transition's action was taken; ``s``
@@ -115,5 +119,8 @@ class PairSampler:
         other_reward = np.abs(self.reward[a] - self.reward[b]) > self.reward_tolerance
         random_a = rng.integers(0, n, n)
         random_b = rng.integers(0, n, n)
-        return {"random": (random_a, random_b), "same_action": (a, b),
-                "same_action_other_reward": (a[other_reward], b[other_reward])}
+        return {
+            "random": (random_a, random_b),
+            "same_action": (a, b),
+            "same_action_other_reward": (a[other_reward], b[other_reward]),
+        }

@@ -17,8 +17,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from vcrl.state_layout import STATE_DIM
 from vcrl.models.srl import LATENT, LEAKY_SLOPE
+from vcrl.state_layout import STATE_DIM
 
 
 class Probe(nn.Module):

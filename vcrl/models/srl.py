@@ -53,7 +53,9 @@ class Encoder(nn.Module):
             bound = 1 / math.sqrt(weight.shape[1])
             nn.init.uniform_(bias, -bound, bound)
 
-    def forward(self, features: torch.Tensor, prev_action: torch.Tensor, weights: list[torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self, features: torch.Tensor, prev_action: torch.Tensor, weights: list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
         """Latent states (batch, 128); ``weights`` in the order of ``param_shapes`` (default: its own)."""
         w1, b1, w2, b2 = self.weights if weights is None else weights
         if features.shape[-1] != self.feature_dim:
@@ -113,8 +115,15 @@ class RewardModel(nn.Module):
         return self.net(s).squeeze(-1)
 
 
-def srl_loss(s_prev: torch.Tensor, s: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
-             inverse: InverseModel, reward_model: RewardModel, pairs: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def srl_loss(
+    s_prev: torch.Tensor,
+    s: torch.Tensor,
+    action: torch.Tensor,
+    reward: torch.Tensor,
+    inverse: InverseModel,
+    reward_model: RewardModel,
+    pairs: dict,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Thesis eq. 4.7: ``1 priors + 10 inverse + 5 reward``; returns (total, every term by name).
 
     ``action`` (batch, 3) caused ``s_prev -> s``; ``reward`` (batch,) is the reward of ``s``.
@@ -127,6 +136,8 @@ def srl_loss(s_prev: torch.Tensor, s: torch.Tensor, action: torch.Tensor, reward
     total = sum(LOSS_WEIGHTS[name] * terms[name] for name in LOSS_WEIGHTS)
     for name, value in terms.items():
         if not torch.isfinite(value):
-            raise FloatingPointError(f"the SRL loss term {name!r} is {value.item()}: check the batch for NaN features or rewards")
+            raise FloatingPointError(
+                f"the SRL loss term {name!r} is {value.item()}: check the batch for NaN features or rewards"
+            )
     terms["total"] = total
     return total, terms
