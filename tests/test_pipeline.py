@@ -179,3 +179,27 @@ def test_a_full_disk_keeps_the_last_good_file_and_names_the_problem(smoke_run, m
     assert len(err) == 1 and err[0].startswith("error: no room to write (No space left on device")
     assert "run the same command again" in err[0]
     assert (run / "report.md").read_text() == before and not partial.exists() and not partial.is_symlink()
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_lightning_banners_reach_the_terminal_only_when_asked(verbose):
+    """`vcrl run` quiets Lightning's INFO lines (GPU/TPU banners, tips) unless --verbose, and hides the
+    per-epoch bars of the inner fits with them; a fit's warnings still show."""
+    code = (
+        "import torch, lightning.pytorch as pl\n"
+        "from vcrl.pipeline import StageContext, quiet_lightning\n"
+        f"verbose = {verbose}\n"
+        "if not verbose: quiet_lightning()\n"
+        "class M(pl.LightningModule):\n"
+        "    def __init__(self): super().__init__(); self.w = torch.nn.Parameter(torch.zeros(1))\n"
+        "    def training_step(self, batch, i): return (self.w - 1).pow(2).sum()\n"
+        "    def configure_optimizers(self): return torch.optim.SGD(self.parameters(), 0.1)\n"
+        "ctx = StageContext('cpu', progress=True, verbose=verbose)\n"
+        "trainer = pl.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_model_summary=False,\n"
+        "                     enable_progress_bar=ctx.fit_progress)\n"
+        "trainer.fit(M(), train_dataloaders=[0, 1])\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    printed = done.stdout + done.stderr
+    assert ("GPU available" in printed) == verbose and ("Epoch 0" in printed) == verbose

@@ -316,6 +316,8 @@ def quiet_lightning() -> None:
     """Lightning's INFO lines (the GPU/TPU banners, its tips) stay out of the terminal; warnings still show."""
     import logging
 
+    import lightning.pytorch  # noqa: F401 - first: importing it sets its logger to INFO
+
     for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
         logging.getLogger(name).setLevel(logging.WARNING)
 
