@@ -1,0 +1,65 @@
+"""Continual World's metrics on hand-made matrices, worked out by hand."""
+
+import math
+
+import numpy as np
+import pytest
+
+from vcrl.checkpoints import RunError
+from vcrl.cl_metrics import DISTANCE, PROBE_ERROR, SUCCESS, cl_metrics
+
+# success rates: R[k, i] after training ended on task k, on task i (three tasks)
+SUCCESS_MATRIX = [
+    [0.9, 0.1, 0.0],
+    [0.6, 0.8, 0.2],
+    [0.3, 0.7, 1.0],
+]
+
+
+def test_average_performance_is_the_last_rows_mean_and_forgetting_the_drop_since_its_own_phase():
+    m = cl_metrics(SUCCESS_MATRIX, SUCCESS)
+    assert m["average_performance"] == pytest.approx((0.3 + 0.7 + 1.0) / 3)
+    assert m["forgetting"] == pytest.approx([0.9 - 0.3, 0.8 - 0.7, 0.0])  # the last task forgets nothing
+    assert m["mean_forgetting"] == pytest.approx((0.6 + 0.1 + 0.0) / 3)  # over all K tasks, as Continual World
+    assert "forward_transfer" not in m  # no reference, no transfer
+
+
+def test_forward_transfer_is_the_fraction_of_the_references_gap_to_the_best_score_closed():
+    reference = [0.9, 0.6, 0.5]  # each task trained alone
+    m = cl_metrics(SUCCESS_MATRIX, SUCCESS, reference)
+    # (R[i, i] - b_i) / (1 - b_i): 0 / 0.1, 0.2 / 0.4, 0.5 / 0.5
+    assert m["forward_transfer"] == pytest.approx([0.0, 0.5, 1.0])
+    assert m["mean_forward_transfer"] == pytest.approx(0.5)
+
+
+def test_forward_transfer_from_training_curves_uses_their_areas():
+    # task 0 rises linearly 0 -> 1 (area 0.5) where the reference stays at 0.2 (area 0.2): (0.5 - 0.2) / 0.8
+    curves = [[(0.0, 0.0), (1.0, 1.0)], [(0.0, 0.4), (0.5, 0.8), (1.0, 0.8)], [(0.0, 1.0)]]
+    reference_curves = [[(0.0, 0.2), (1.0, 0.2)], [(0.0, 0.0), (1.0, 0.8)], [(0.0, 1.0), (1.0, 1.0)]]
+    m = cl_metrics(SUCCESS_MATRIX, SUCCESS, [0.2, 0.8, 1.0], curves, reference_curves)
+    area_1 = (0.5 * (0.4 + 0.8) / 2 + 0.5 * 0.8) / 1.0  # 0.7, against the reference's 0.4
+    assert m["forward_transfer"][:2] == pytest.approx([0.3 / 0.8, (area_1 - 0.4) / 0.6])
+    assert math.isnan(m["forward_transfer"][2])  # a reference at the best score: undefined, and left out of the mean
+    assert m["mean_forward_transfer"] == pytest.approx((0.3 / 0.8 + (area_1 - 0.4) / 0.6) / 2)
+
+
+def test_for_distances_and_errors_lower_is_better_so_forgetting_is_a_rise():
+    errors = np.array([[0.2, 0.9], [0.5, 0.1]])  # probe errors: task 0 forgotten, task 1 learnt
+    m = cl_metrics(errors, PROBE_ERROR, reference=[0.2, 0.4])
+    assert m["average_performance"] == pytest.approx(0.3)
+    assert m["forgetting"] == pytest.approx([0.5 - 0.2, 0.0])
+    assert m["forward_transfer"] == pytest.approx([0.0, (0.4 - 0.1) / 0.4])  # (b - x) / b: best is 0
+    assert cl_metrics(errors, DISTANCE)["mean_forgetting"] == pytest.approx(0.15)
+
+
+def test_a_repeated_task_counts_at_each_of_its_positions():
+    # reaching, pushing, reaching (as CW20 repeats its ten tasks): the second reaching is its own column
+    m = cl_metrics([[0.8, 0.0, 0.8], [0.2, 0.9, 0.2], [0.9, 0.4, 0.9]], SUCCESS)
+    assert m["tasks"] == 3 and m["forgetting"] == pytest.approx([-0.1, 0.5, 0.0])  # relearnt: negative forgetting
+
+
+def test_a_matrix_that_is_not_square_or_a_reference_of_the_wrong_length_is_a_one_line_error():
+    with pytest.raises(RunError, match="K x K"):
+        cl_metrics([[0.1, 0.2]], SUCCESS)
+    with pytest.raises(RunError, match="one score per task"):
+        cl_metrics(SUCCESS_MATRIX, SUCCESS, reference=[0.1, 0.2])

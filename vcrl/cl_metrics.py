@@ -1,0 +1,85 @@
+"""The continual-learning metrics of a task sequence, as Continual World defines them (Wołczyk et al., 2021).
+
+A sequence of K tasks (a task may appear twice: each position counts) gives a K x K matrix ``R``:
+``R[k, i]`` is the score on the i-th task of the sequence after training ended on the k-th
+(success rate or mean distance of an agent, probe error of an SRL learner). From it:
+
+- average performance: the mean of the last row, ``mean_i R[K-1, i]``;
+- forgetting of task i: its score at the end of its own training minus at the end of the sequence,
+  ``R[i, i] - R[K-1, i]``, signed so that a positive value is a loss whatever the score's direction
+  (for distances and errors, ``R[K-1, i] - R[i, i]``); the last task's is 0 by definition, and the
+  mean is over all K tasks, as Continual World averages it;
+- forward transfer of task i against a reference trained on that task alone (the baseline agent,
+  the oracle encoder): the fraction of the reference's distance to the best possible score that
+  training after the earlier tasks removes, ``(x_i - b_i) / (best - b_i)``. Continual World takes
+  ``x`` and ``b`` as the areas under the two training curves of success (best = 1); where a phase's
+  curve is given (``curves``) so do we, and otherwise the scores at the end of the phase. For
+  distances and errors best = 0, so the transfer is ``(b_i - x_i) / b_i``. A reference already at
+  the best score leaves it undefined (NaN).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vcrl.checkpoints import RunError
+
+
+@dataclass(frozen=True)
+class Score:
+    """How a score reads: ``higher_is_better`` and its ``best`` possible value."""
+
+    name: str
+    higher_is_better: bool
+    best: float
+
+
+SUCCESS = Score("success rate", True, 1.0)
+DISTANCE = Score("mean distance (m)", False, 0.0)
+PROBE_ERROR = Score("probe error", False, 0.0)
+
+
+def _area(curve) -> float:
+    """The mean of a training curve given as (progress in [0, 1], score) points: the trapezoid area."""
+    points = np.asarray(sorted(curve), dtype=float)
+    if len(points) == 1:
+        return float(points[0, 1])
+    x, y = points[:, 0], points[:, 1]
+    return float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2) / (x[-1] - x[0]))
+
+
+def cl_metrics(matrix, score: Score, reference=None, curves=None, reference_curves=None) -> dict:
+    """The metrics of one learner's K x K ``matrix`` (rows: after the k-th task; columns: the i-th task).
+
+    ``reference``: (K,) the score of a learner trained on each task alone (forward transfer needs it);
+    ``curves`` / ``reference_curves``: per task, the (progress, score) points of its own training phase
+    and of the reference's, for Continual World's area-under-the-curve forward transfer.
+    """
+    r = np.asarray(matrix, dtype=float)
+    if r.ndim != 2 or r.shape[0] != r.shape[1] or r.shape[0] < 1:
+        raise RunError(f"a continual-learning matrix must be K x K, got shape {r.shape}")
+    k = r.shape[0]
+    sign = 1.0 if score.higher_is_better else -1.0
+    forgetting = sign * (np.diag(r) - r[-1])
+    out = {
+        "score": score.name,
+        "tasks": k,
+        "average_performance": float(r[-1].mean()),
+        "forgetting": [float(f) for f in forgetting],
+        "mean_forgetting": float(forgetting.mean()),
+    }
+    if reference is not None:
+        b = np.asarray(reference, dtype=float)
+        if b.shape != (k,):
+            raise RunError(f"the reference needs one score per task of the sequence ({k}), got shape {b.shape}")
+        x = np.diag(r).copy()
+        if curves is not None and reference_curves is not None:
+            x = np.array([_area(c) for c in curves])
+            b = np.array([_area(c) for c in reference_curves])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            transfer = np.where(b == score.best, np.nan, (x - b) / (score.best - b))
+        out["forward_transfer"] = [float(t) for t in transfer]
+        out["mean_forward_transfer"] = float(np.nanmean(transfer)) if np.isfinite(transfer).any() else float("nan")
+    return out
