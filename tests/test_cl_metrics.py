@@ -55,7 +55,7 @@ def test_for_distances_and_errors_lower_is_better_so_forgetting_is_a_rise():
 def test_a_repeated_task_counts_at_each_of_its_positions():
     # reaching, pushing, reaching (as CW20 repeats its ten tasks): the second reaching is its own column
     m = cl_metrics([[0.8, 0.0, 0.8], [0.2, 0.9, 0.2], [0.9, 0.4, 0.9]], SUCCESS)
-    assert m["tasks"] == 3 and m["forgetting"] == pytest.approx([-0.1, 0.5, 0.0])  # relearnt: negative forgetting
+    assert m["num_tasks"] == 3 and m["forgetting"] == pytest.approx([-0.1, 0.5, 0.0])  # relearnt: negative forgetting
 
 
 def test_a_matrix_that_is_not_square_or_a_reference_of_the_wrong_length_is_a_one_line_error():
@@ -63,3 +63,57 @@ def test_a_matrix_that_is_not_square_or_a_reference_of_the_wrong_length_is_a_one
         cl_metrics([[0.1, 0.2]], SUCCESS)
     with pytest.raises(RunError, match="one score per task"):
         cl_metrics(SUCCESS_MATRIX, SUCCESS, reference=[0.1, 0.2])
+
+
+def _probe_rows(learner, tasks, errors):
+    """probe_errors.csv rows of one learner: errors[k][i] at the last of two evaluations of phase k on task i."""
+    rows = []
+    for k, task in enumerate(tasks):
+        for step in (5, 10):
+            for i in range(k + 1):
+                value = errors[k][i] if step == 10 else 9.0  # the phase's earlier evaluation must not count
+                rows.append(
+                    {
+                        "learner": learner,
+                        "seed": 0,
+                        "training_task": task,
+                        "phase_step": step,
+                        "iteration": 10 * k + step,
+                        "order": k * 10**9 + step,
+                        "eval_task": tasks[i],
+                        "device": "cpu",
+                        "mean_abs_error": value,
+                    }
+                )
+    return rows
+
+
+def test_eval_writes_the_srl_learners_matrices_metrics_heat_maps_report_and_recording(tmp_path):
+    from tests.conftest import rerun_rows
+    from vcrl.checkpoints import write_csv
+    from vcrl.evaluate import write_cl_metrics
+    from vcrl.report import _cl_metrics_section
+    from vcrl.rerun_io import RerunSink, open_recording
+    from vcrl.run_recording import _log_cl_metrics
+
+    tasks = ["reaching", "pushing", "pressing"]
+    oracle = [[0.1], [0.1, 0.2], [0.1, 0.2, 0.3]]
+    forgetting = [[0.1], [0.4, 0.2], [0.5, 0.3, 0.15]]
+    write_csv(
+        tmp_path / "encode" / "probe_errors.csv",
+        _probe_rows("oracle", tasks, oracle) + _probe_rows("forgetting", tasks, forgetting),
+    )
+    metrics = write_cl_metrics(tmp_path)["srl"]
+    assert metrics["forgetting"]["matrix"] == [[0.1, None, None], [0.4, 0.2, None], [0.5, 0.3, 0.15]]
+    assert metrics["forgetting"]["forgetting"] == pytest.approx([0.4, 0.1, 0.0])
+    assert metrics["forgetting"]["forward_transfer"] == pytest.approx([0.0, 0.0, (0.3 - 0.15) / 0.3])
+    assert metrics["oracle"]["mean_forgetting"] == pytest.approx(0.0)
+    for name in ("cl_metrics.json", "cl_srl_oracle.csv", "cl_srl_forgetting.csv", "cl_srl.png"):
+        assert (tmp_path / "eval" / name).is_file(), name
+    assert "2: pressing" in (tmp_path / "eval" / "cl_srl_forgetting.csv").read_text().splitlines()[0]
+    section = "\n".join(_cl_metrics_section(tmp_path))
+    assert "| forgetting | 0.3167 | +0.4000, +0.1000, +0.0000 | +0.1667 | +0.1667 |" in section
+    with open_recording(RerunSink("save", str(tmp_path / "run.rrd")), "test") as rec:
+        _log_cl_metrics(rec, tmp_path)
+    rows = rerun_rows(tmp_path / "run.rrd")
+    assert rows["/cl/srl/forgetting/matrix"] == 1 and rows["/cl/srl/forgetting/probe_error/0-reaching"] == 3

@@ -99,6 +99,7 @@ STAGES = (
 )  # vcrl run's, in order
 RECORDING = "run.rrd"
 PPO_EVAL = "ppo_eval.json"
+CL_METRICS = "cl_metrics.json"  # RUN/eval/: every continual-learning matrix and its metrics (vcrl.cl_metrics)
 PROBE_ERRORS = "probe_errors.csv"
 REPORT_MD, REPORT_HTML = "report.md", "report.html"
 

@@ -62,10 +62,10 @@ def cl_metrics(matrix, score: Score, reference=None, curves=None, reference_curv
         raise RunError(f"a continual-learning matrix must be K x K, got shape {r.shape}")
     k = r.shape[0]
     sign = 1.0 if score.higher_is_better else -1.0
-    forgetting = sign * (np.diag(r) - r[-1])
+    forgetting = sign * (np.diag(r) - r[-1]) + 0.0  # + 0.0: no -0.0 for "nothing forgotten"
     out = {
         "score": score.name,
-        "tasks": k,
+        "num_tasks": k,
         "average_performance": float(r[-1].mean()),
         "forgetting": [float(f) for f in forgetting],
         "mean_forgetting": float(forgetting.mean()),
@@ -79,7 +79,67 @@ def cl_metrics(matrix, score: Score, reference=None, curves=None, reference_curv
             x = np.array([_area(c) for c in curves])
             b = np.array([_area(c) for c in reference_curves])
         with np.errstate(divide="ignore", invalid="ignore"):
-            transfer = np.where(b == score.best, np.nan, (x - b) / (score.best - b))
+            transfer = np.where(b == score.best, np.nan, (x - b) / (score.best - b)) + 0.0
         out["forward_transfer"] = [float(t) for t in transfer]
         out["mean_forward_transfer"] = float(np.nanmean(transfer)) if np.isfinite(transfer).any() else float("nan")
+    return out
+
+
+# --- the matrices of a run ---------------------------------------------------------------------------------------
+PHASE = 10**9  # probe_errors.csv's ``order`` is phase * PHASE + step (vcrl.encode)
+
+
+def srl_matrices(run) -> dict[str, dict]:
+    """Per SRL learner of ``run`` (RUN/encode/probe_errors.csv): its task sequence and the K x K matrix of
+    probe errors (mean absolute error of the normalised state, averaged over seeds) at the end of each phase
+    on each task's validation data; NaN where a task was not learnt yet (the probes of later tasks are untrained)."""
+    import csv
+
+    from vcrl.checkpoints import probe_errors_path
+
+    path = probe_errors_path(run)
+    if not path.is_file():
+        return {}
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = {}
+    for learner in dict.fromkeys(r["learner"] for r in rows):
+        mine = [r for r in rows if r["learner"] == learner]
+        last_of_phase = {}  # (seed, phase) -> the order of its last evaluation
+        for r in mine:
+            key = (r["seed"], int(r["order"]) // PHASE)
+            last_of_phase[key] = max(last_of_phase.get(key, -1), int(r["order"]))
+        phases = sorted({phase for _, phase in last_of_phase})
+        tasks = [next(r["training_task"] for r in mine if int(r["order"]) // PHASE == p) for p in phases]
+        seeds = sorted({seed for seed, _ in last_of_phase}, key=int)
+        matrix = np.full((len(tasks), len(tasks)), np.nan)
+        for k in phases:
+            for i, task in enumerate(tasks[: k + 1]):
+                values = [
+                    float(r["mean_abs_error"])
+                    for r in mine
+                    if int(r["order"]) == last_of_phase.get((r["seed"], k)) and r["eval_task"] == task
+                ]
+                if values:
+                    matrix[k, i] = float(np.mean(values))
+        out[learner] = {"tasks": tasks, "seeds": len(seeds), "matrix": matrix}
+    return out
+
+
+def run_cl_metrics(run) -> dict:
+    """Every continual-learning matrix of ``run`` and its metrics: the SRL learners on probe error, the
+    oracle (each task's encoder trained alone) as the forward-transfer reference."""
+    learners = srl_matrices(run)
+    oracle = learners.get("oracle")
+    out = {"srl": {}}
+    for learner, entry in learners.items():
+        reference = None
+        if oracle is not None and oracle["tasks"] == entry["tasks"]:
+            reference = np.diag(oracle["matrix"])
+        metrics = cl_metrics(entry["matrix"], PROBE_ERROR, reference)
+        out["srl"][learner] = {
+            "tasks": entry["tasks"],
+            "seeds": entry["seeds"],
+            "matrix": [[None if np.isnan(v) else float(v) for v in row] for row in entry["matrix"]],
+        } | metrics
     return out

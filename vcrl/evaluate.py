@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from vcrl.checkpoints import (
+    CL_METRICS,
     PPO_EVAL,
     RunError,
     agent_dirs,
@@ -201,7 +202,32 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
     report |= comparison(report, regenerated)
     _write_outputs(out_dir, rows, report)
     _write_comparison(eval_dir(run), report)
+    write_cl_metrics(run)
     return report
+
+
+def write_cl_metrics(run: Path) -> dict:
+    """The continual-learning matrices of ``run`` and their metrics (``vcrl.cl_metrics``): RUN/eval/cl_metrics.json,
+    a CSV and a heat map per kind of learner (cl_srl_LEARNER.csv, cl_srl.png); returns them ({} without any)."""
+    from vcrl.cl_metrics import run_cl_metrics
+    from vcrl.plots import cl_heatmaps
+
+    metrics = run_cl_metrics(run)
+    if not metrics["srl"]:
+        return {}
+    out = eval_dir(run)
+    write_json(out / CL_METRICS, metrics)
+    for learner, entry in metrics["srl"].items():
+        write_csv(
+            out / f"cl_srl_{learner}.csv",
+            [
+                {"after_task": f"{k}: {entry['tasks'][k]}"}
+                | {f"{i}: {t}": v for i, (t, v) in enumerate(zip(entry["tasks"], row))}
+                for k, row in enumerate(entry["matrix"])
+            ],
+        )
+    cl_heatmaps(metrics["srl"], out / "cl_srl.png", "SRL probe error (normalised state) after each task, on each task")
+    return metrics
 
 
 def _cached_score(

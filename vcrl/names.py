@@ -9,3 +9,8 @@ ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an i
 def input_order(obs: str) -> tuple:
     """Sort key that lists inputs in the thesis's order (unknown names last)."""
     return (INPUTS.index(obs) if obs in INPUTS else len(INPUTS), obs)
+
+
+def learner_order(learner: str) -> tuple:
+    """Sort key that lists the SRL learners in the thesis's order (unknown names last)."""
+    return (LEARNERS.index(learner) if learner in LEARNERS else len(LEARNERS), learner)

@@ -78,15 +78,13 @@ def forgetting_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vcrl.names import LEARNERS
+    from vcrl.names import learner_order
     from vcrl.state_layout import FIGURE_GROUPS, group_column
 
     fig, axes = plt.subplots(
         len(tasks), len(FIGURE_GROUPS), figsize=(3.3 * len(FIGURE_GROUPS), 2.9 * len(tasks)), squeeze=False, sharex=True
     )  # every row over the whole sequence
-    learners = sorted(
-        {r["learner"] for r in rows}, key=lambda name: (LEARNERS.index(name) if name in LEARNERS else 99, name)
-    )
+    learners = sorted({r["learner"] for r in rows}, key=learner_order)
     starts = sorted({int(r["iteration"]) - int(r["phase_step"]) for r in rows if r["training_task"] != tasks[0]})
     for i, eval_task in enumerate(tasks):
         for j, (group, (_, unit, title)) in enumerate(FIGURE_GROUPS.items()):
@@ -222,3 +220,52 @@ def _seed_counts(counts: list[int]) -> str:
         return ""
     low, high = min(counts), max(counts)
     return f", {low} seed{'s' if high > 1 else ''}" if low == high else f", {low}–{high} seeds"
+
+
+def cl_heatmaps(matrices: dict[str, dict], path: str | os.PathLike, title: str) -> None:
+    """One heat map per learner of its K x K continual-learning matrix (rows: after training on the k-th
+    task; columns: scored on the i-th), each cell written in; empty where a task was not learnt yet."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(matrices)
+    size = max(len(m["tasks"]) for m in matrices.values())
+    fig, axes = plt.subplots(
+        1,
+        len(names),
+        figsize=(2.0 + (1.0 + 0.9 * size) * len(names), 1.6 + 0.9 * size),
+        squeeze=False,
+        layout="constrained",
+    )
+    values = np.concatenate([np.asarray(m["matrix"], dtype=float).ravel() for m in matrices.values()])
+    finite = values[np.isfinite(values)]
+    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    for j, (ax, name) in enumerate(zip(axes[0], names)):
+        entry = matrices[name]
+        matrix = np.asarray(entry["matrix"], dtype=float)
+        image = ax.imshow(np.ma.masked_invalid(matrix), cmap="viridis_r", vmin=vmin, vmax=vmax)
+        for (k, i), value in np.ndenumerate(matrix):
+            if np.isfinite(value):
+                ax.text(
+                    i,
+                    k,
+                    f"{value:.2g}",
+                    ha="center",
+                    va="center",
+                    fontsize=8,
+                    color="white" if value > (vmin + vmax) / 2 else "black",
+                )
+        labels = [f"{j}: {t}" for j, t in enumerate(entry["tasks"])]
+        ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right", fontsize=8)
+        ax.set_yticks(range(len(labels)), labels if j == 0 else [], fontsize=8)
+        ax.set_xlabel("scored on")
+        if j == 0:
+            ax.set_ylabel("after training on")
+        ax.set_title(f"{name}: mean forgetting {entry['mean_forgetting']:+.3f}", fontsize=9)
+    fig.colorbar(image, ax=axes[0].tolist(), shrink=0.8)
+    fig.suptitle(title, fontsize=10)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)

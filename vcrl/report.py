@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import csv
 import html
+import json
 import mimetypes
 from pathlib import Path
 from xml.etree import ElementTree
@@ -19,6 +20,7 @@ from markdown.extensions import Extension
 from markdown.treeprocessors import Treeprocessor
 
 from vcrl.checkpoints import (
+    CL_METRICS,
     PIPELINE_MANIFEST,
     RECORDING,
     REPORT_HTML,
@@ -97,6 +99,45 @@ def _nested(text: str) -> str:
     if lines and lines[0].startswith("# "):
         lines = lines[1:]
     return "\n".join("#" + line if line.startswith("#") else line for line in lines).strip()
+
+
+def _cl_metrics_section(run: Path) -> list[str]:
+    """The continual-learning metrics of RUN/eval/cl_metrics.json (vcrl.cl_metrics), with their heat maps."""
+    from vcrl.names import learner_order
+
+    path = eval_dir(run) / CL_METRICS
+    if not path.is_file():
+        return []
+    metrics = json.loads(path.read_text())
+
+    def number(value):
+        return "–" if value is None or value != value else f"{value:+.4f}"
+
+    parts = ["## Continual-learning metrics (Continual World's definitions)"]
+    if metrics.get("srl"):
+        first = next(iter(metrics["srl"].values()))
+        parts.append(
+            f"SRL learners over {' → '.join(first['tasks'])}, on the probe error of the normalised state (lower is "
+            "better): the average over every task after the last, the forgetting (error at the end of the "
+            "sequence minus at the end of the task's own phase; positive: forgotten) and the forward transfer "
+            "against the oracle (each task's encoder trained alone; the fraction of its error removed). "
+            "Matrices: `eval/cl_srl_LEARNER.csv`, `eval/cl_metrics.json`."
+        )
+        rows = [
+            [
+                learner,
+                f"{m['average_performance']:.4f}",
+                ", ".join(number(f) for f in m["forgetting"]),
+                number(m["mean_forgetting"]),
+                number(m.get("mean_forward_transfer")),
+            ]
+            for learner, m in sorted(metrics["srl"].items(), key=lambda item: learner_order(item[0]))
+        ]
+        parts.append(
+            _table(["learner", "average error", "forgetting per task", "mean forgetting", "forward transfer"], rows)
+        )
+        parts.append(_image(run, "eval/cl_srl.png", "SRL probe error after each task, on each task") or "")
+    return parts
 
 
 def report_markdown(run: str | Path) -> str:
@@ -208,6 +249,7 @@ def report_markdown(run: str | Path) -> str:
             )
         parts.append(_image(run, "encode/forgetting.png", "probe errors through the task sequence") or "")
 
+    parts += _cl_metrics_section(run)
     parts.append("## Configuration")
 
     def shown(value):

@@ -16,9 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from vcrl.checkpoints import (
+    CL_METRICS,
     agent_dir,
     agent_dirs,
     encode_dir,
+    eval_dir,
     ppo_eval_path,
     probe_errors_path,
     read_manifest,
@@ -76,6 +78,7 @@ def blueprint(tasks: list[str]):
                 rrb.TimeSeriesView(origin="encode", contents="$origin/*/loss/**", name="SRL loss terms (srl_step)"),
                 rrb.TimeSeriesView(origin="ppo", name="PPO episode reward (env_step)"),
                 rrb.TimeSeriesView(origin="eval", name="evaluation: mean distance (env_step)"),
+                rrb.TimeSeriesView(origin="cl/srl", name="continual learning: probe error per task (after_task)"),
             ),
             row_shares=[3, 2],
         ),
@@ -97,6 +100,27 @@ def write_run_recording(run: str | Path, sink: RerunSink) -> None:
         _log_encode(rec, run)
         _log_ppo(rec, run)
         _log_eval(rec, run)
+        _log_cl_metrics(rec, run)
+
+
+def _log_cl_metrics(rec, run: Path) -> None:
+    """The continual-learning matrices (RUN/eval/cl_metrics.json): each matrix as a tensor, and per learner
+    and task its score after each task of the sequence (timeline ``after_task``), i.e. the matrix's columns."""
+    import json
+
+    import rerun as rr
+
+    path = eval_dir(run) / CL_METRICS
+    if not path.is_file():
+        return
+    for learner, entry in json.loads(path.read_text()).get("srl", {}).items():
+        matrix = np.array([[np.nan if v is None else v for v in row] for row in entry["matrix"]], dtype=np.float32)
+        rec.log(f"cl/srl/{learner}/matrix", rr.Tensor(matrix, dim_names=["after task", "scored on"]), static=True)
+        for k, row in enumerate(entry["matrix"]):
+            rec.set_time("after_task", sequence=k)
+            for i, value in enumerate(row):
+                if value is not None:
+                    rec.log(f"cl/srl/{learner}/probe_error/{i}-{entry['tasks'][i]}", rr.Scalars(value))
 
 
 def _tasks(run: Path) -> list[str]:

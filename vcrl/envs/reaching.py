@@ -72,15 +72,23 @@ class Reaching:
         No learning: it proves the initial pose, the controlled joints and the velocity
         multiplier make the task solvable.
         """
-        target = raw["target_pos"]
-        azimuth = np.arctan2(target[:, 0], target[:, 1])  # from +y toward +x
-        dx = np.linalg.norm(target[:, :2], axis=1)
-        dz = target[:, 2] - SHOULDER_HEIGHT_M
-        reach = np.minimum(np.hypot(dx, dz), UPPER_ARM_M + FOREARM_TO_TIP_M - 1e-3)
-        cos_a = (UPPER_ARM_M**2 + reach**2 - FOREARM_TO_TIP_M**2) / (2 * UPPER_ARM_M * reach)
-        tilt_upper = np.arctan2(dx, dz) - np.arccos(np.clip(cos_a, -1.0, 1.0))  # from vertical, elbow up
-        tilt_fore = np.arctan2(dx - UPPER_ARM_M * np.sin(tilt_upper), dz - UPPER_ARM_M * np.cos(tilt_upper))
-        desired = np.stack([-azimuth, -tilt_upper, tilt_fore - tilt_upper], axis=1)
-        current = raw["qpos"][:, list(CONTROLLED_JOINTS)]
-        error = np.angle(np.exp(1j * (desired - current)))
-        return np.clip(gain_per_s * error / VELOCITY_MULTIPLIER_RAD_S, -1.0, 1.0)
+        return track(raw, arm_pose(raw["target_pos"]), CONTROLLED_JOINTS, gain_per_s)
+
+
+def arm_pose(point: np.ndarray) -> np.ndarray:
+    """(N, 3) angles of joints 0, 1, 3 (base yaw, shoulder, elbow; elbow up, wrist straight) that put the
+    tool point at the (N, 3) ``point`` (base frame), or as close as the arm reaches toward it."""
+    azimuth = np.arctan2(point[:, 0], point[:, 1])  # from +y toward +x
+    dx = np.linalg.norm(point[:, :2], axis=1)
+    dz = point[:, 2] - SHOULDER_HEIGHT_M
+    reach = np.minimum(np.hypot(dx, dz), UPPER_ARM_M + FOREARM_TO_TIP_M - 1e-3)
+    cos_a = (UPPER_ARM_M**2 + reach**2 - FOREARM_TO_TIP_M**2) / (2 * UPPER_ARM_M * reach)
+    tilt_upper = np.arctan2(dx, dz) - np.arccos(np.clip(cos_a, -1.0, 1.0))  # from vertical, elbow up
+    tilt_fore = np.arctan2(dx - UPPER_ARM_M * np.sin(tilt_upper), dz - UPPER_ARM_M * np.cos(tilt_upper))
+    return np.stack([-azimuth, -tilt_upper, tilt_fore - tilt_upper], axis=1)
+
+
+def track(raw: dict[str, np.ndarray], desired: np.ndarray, joints, gain_per_s: float = 4.0) -> np.ndarray:
+    """(N, 3) velocity actions that turn ``joints`` toward the ``desired`` (N, 3) angles, proportionally."""
+    error = np.angle(np.exp(1j * (desired - raw["qpos"][:, list(joints)])))
+    return np.clip(gain_per_s * error / VELOCITY_MULTIPLIER_RAD_S, -1.0, 1.0)

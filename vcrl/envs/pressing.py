@@ -1,0 +1,63 @@
+"""Pressing: push the tool down onto a button on the floor and hold it there.
+
+Task sheet (ours; issue 17 asks for tasks beside the study's two)
+-----------------------------------------------------------------
+- Initial joint angles and controlled joints: reaching's (joint 4 = 90 deg, the others 0;
+  joints {0, 1, 3}: base yaw, shoulder, elbow), so the two tasks share an arm and a state.
+- Button: a blue disk, 8 cm across, flat on the floor (visual only) at ``(r sin a, r cos a)``
+  with ``a ~ U(-pi, pi)``, ``r ~ U(0.45, 0.85)`` m; the point to press is 2 cm above its centre.
+- Reward: ``1 - d + 1[d < 0.04]``, ``d = |p_tip - p_button|`` in metres; no floor-contact
+  penalty (the tool must come down to the floor).
+- Success: ``d < 0.04`` m at the episode's end (held, not touched in passing). Episodes last 250 steps.
+
+What it asks that reaching does not: reaching's targets hover at 0.5 m, where the arm reaches
+with the forearm level; a button needs the shoulder bent far forward and the tool pointing down,
+and a policy that reaches at 0.5 m misses it by half a metre.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vcrl.envs.reaching import Reaching, arm_pose, track
+from vcrl.envs.task import register_task
+
+BUTTON_DIAMETER_M = 0.08
+BUTTON_RADIUS_RANGE_M = (0.45, 0.85)
+PRESS_HEIGHT_M = 0.02  # the point the tool must hold, above the button's centre
+SUCCESS_DISTANCE_M = 0.04
+BUTTON_COLOR = [0.1, 0.2, 0.9, 1.0]
+
+
+@register_task
+class Pressing(Reaching):
+    """The pressing task: reaching's arm and joints, a button on the floor."""
+
+    name = "pressing"
+    penalises_floor_contact = False
+
+    def build_props(self, sapien, scene):
+        """The button (a thin visual disk; its actor's origin is the point to press); no object."""
+        builder = scene.create_actor_builder()
+        flat = sapien.Pose([0.0, 0.0, 0.0015 - PRESS_HEIGHT_M], [np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0])
+        builder.add_cylinder_visual(flat, radius=BUTTON_DIAMETER_M / 2, half_length=0.0015, material=BUTTON_COLOR)
+        return builder.build_kinematic(name="target"), None
+
+    def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, None]:
+        """(n, 3) points to press, relative to the base."""
+        alpha = rng.uniform(-np.pi, np.pi, n)
+        radius = rng.uniform(*BUTTON_RADIUS_RANGE_M, n)
+        return np.stack([radius * np.sin(alpha), radius * np.cos(alpha), np.full(n, PRESS_HEIGHT_M)], axis=1), None
+
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,): reaching's shape with the button's tolerance and no contact penalty."""
+        success = distance_m < SUCCESS_DISTANCE_M
+        return 1.0 - distance_m + success, success
+
+    def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
+        """(N, 3) actions: over the button at 15 cm first, then straight down onto it."""
+        button = raw["target_pos"]
+        above = button + [0.0, 0.0, 0.15]
+        lateral = np.linalg.norm(raw["tip_pos"][:, :2] - button[:, :2], axis=1)
+        goal = np.where((lateral < 0.03)[:, None], button, above)
+        return track(raw, arm_pose(goal), self.controlled_joints, gain_per_s)

@@ -1,0 +1,34 @@
+"""Pulling in: reach beyond the box and drag it toward the base.
+
+Task sheet (ours; issue 17 asks for tasks beside the study's two)
+-----------------------------------------------------------------
+- Initial joint angles and controlled joints: reaching's (joints {0, 1, 3}: base yaw,
+  shoulder, elbow), as in pushing out.
+- Spawn: azimuth ``a ~ U(-pi, pi)``; pushing's green box at ``r_box ~ U(0.65, 0.75)`` m,
+  pushing's red square at ``r_box - 0.3`` m on the same ray.
+- Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]``; ``d < 0.06`` m at the end).
+
+What it asks that the others do not: the same arm, box and ray as pushing out, the opposite
+motion: the tool must pass over the box and pull it back, so that what pushing out learnt
+(come down between base and box, extend) is exactly what this task must not do.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vcrl.envs.pushing_out import TARGET_OFFSET_M, PushingOut, radial_spawn
+from vcrl.envs.task import register_task
+
+BOX_RADIUS_RANGE_M = (0.65, 0.75)
+
+
+@register_task
+class PullingIn(PushingOut):
+    """The pulling-in task: pushing out's box, target, arm and reward, in the other direction."""
+
+    name = "pulling_in"
+
+    def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) target and box positions relative to the base (box centre height)."""
+        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, -TARGET_OFFSET_M)

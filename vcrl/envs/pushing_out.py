@@ -1,0 +1,87 @@
+"""Pushing out: push the box straight away from the base with the shoulder and the elbow.
+
+Task sheet (ours; issue 17 asks for tasks beside the study's two)
+-----------------------------------------------------------------
+- Initial joint angles: reaching's (joint 4 = 90 deg, the others 0: the arm stands upright).
+- Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow): reaching's, not pushing's wrist.
+- Spawn: azimuth ``a ~ U(-pi, pi)``; pushing's green box (10 cm, 0.5 kg) on the floor at
+  ``r_box ~ U(0.4, 0.5)`` m, pushing's red square at ``r_box + 0.3`` m on the same azimuth.
+- Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.06]``, ``d = |p_box - p_target|``; no
+  floor-contact penalty.
+- Success: ``d < 0.06`` m at the episode's end. Episodes last 250 steps.
+
+What it asks that the others do not: pushing turns the box about the base with the wrist;
+here the tool must come down behind the box and extend the arm outward, and reaching's and
+pressing's policies hold the tool still once it arrives.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vcrl.envs.pushing import BOX_HALF_SIZE_M, Pushing
+from vcrl.envs.reaching import CONTROLLED_JOINTS, INITIAL_ANGLES_DEG, arm_pose, track
+from vcrl.envs.task import register_task
+
+BOX_RADIUS_RANGE_M = (0.4, 0.5)
+TARGET_OFFSET_M = 0.3  # target radius minus box radius: out (here) or in (pulling_in.py)
+SUCCESS_DISTANCE_M = 0.06
+TOOL_HEIGHT_M = 0.04  # the tool point while it pushes: low on the box's face
+APPROACH_HEIGHT_M = 0.2  # ... and while it moves around the box
+STANDOFF_M = BOX_HALF_SIZE_M + 0.07  # tool point to box centre, along the push, before it pushes
+
+
+def radial_spawn(rng: np.random.Generator, n: int, box_range, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) target and box positions on one ray from the base, the target ``offset`` farther out."""
+    alpha = rng.uniform(-np.pi, np.pi, n)
+    radius = rng.uniform(*box_range, n)
+    ray = np.stack([np.sin(alpha), np.cos(alpha), np.zeros(n)], axis=1)
+    height = np.array([0.0, 0.0, BOX_HALF_SIZE_M])
+    return (radius + offset)[:, None] * ray + height, radius[:, None] * ray + height
+
+
+def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
+    """(N, 3) actions that push the box along its ray from the base toward the target (out or in).
+
+    The tool point goes to the box's far side from the target (the side it pushes from) at 20 cm,
+    comes down to 4 cm, then moves along the ray until the box's centre is on the target; it
+    lifts and comes round again whenever the box has slid off its line.
+    """
+    box, target, tip = raw["object_pos"], raw["target_pos"], raw["tip_pos"]
+    flat = np.array([1.0, 1.0, 0.0])
+    push = (target - box) * flat
+    push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-6)
+    behind = box * flat - STANDOFF_M * push  # where the tool point starts its push from
+    to_tool = (tip - box) * flat
+    along = np.sum(to_tool * push, axis=1)  # < 0: on the pushing side of the box
+    across = np.linalg.norm(to_tool - along[:, None] * push, axis=1)
+    remaining = np.sum((target - box) * push, axis=1)
+    in_place = (along < -BOX_HALF_SIZE_M) & (across < 0.04)
+    low = tip[:, 2] < TOOL_HEIGHT_M + 0.03
+    goal = behind + [0.0, 0.0, APPROACH_HEIGHT_M]
+    goal = np.where((in_place & ~low)[:, None], behind + [0.0, 0.0, TOOL_HEIGHT_M], goal)
+    stroke = box * flat + (np.minimum(remaining, 0.05) - STANDOFF_M + 0.02)[:, None] * push
+    goal = np.where((in_place & low)[:, None], stroke + [0.0, 0.0, TOOL_HEIGHT_M], goal)
+    return track(raw, arm_pose(goal), CONTROLLED_JOINTS, gain_per_s)
+
+
+@register_task
+class PushingOut(Pushing):
+    """The pushing-out task: pushing's box and target on one ray, reaching's arm and joints."""
+
+    name = "pushing_out"
+    initial_angles_deg = INITIAL_ANGLES_DEG
+    controlled_joints = CONTROLLED_JOINTS
+    penalises_floor_contact = False
+
+    def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) target and box positions relative to the base (box centre height)."""
+        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, TARGET_OFFSET_M)
+
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,): pushing's shape with this task's tolerance."""
+        success = distance_m < SUCCESS_DISTANCE_M
+        return np.maximum(1.0 - 2.0 * distance_m, -1.0) + success, success
+
+    def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
+        return push_along_ray(raw, gain_per_s)
