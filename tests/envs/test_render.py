@@ -41,3 +41,24 @@ def test_the_colour_pack_in_8_bits_draws_the_minimal_frames(task, monkeypatch, r
 
 def test_an_unexpected_shader_source_falls_back_to_minimal():
     assert shaders._trimmed_fragment_shader("void main() { outColorRaw = vec4(1); }") is None
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_the_top_down_camera_sees_each_tasks_target_and_object(task):
+    """What a task asks for is in the picture: moving its props out of sight changes the frame where they stood."""
+    batch = IiwaBatch(task, num_envs=2, obs_mode="image", seed=3)
+    frames, _ = batch.reset()
+    raw = batch.raw_state()
+    away = np.array([0.0, 0.0, -50.0])
+    has_object = batch.task.has_object
+    batch.world.reset(raw["target_pos"] + away, raw["object_pos"] + away if has_object else None)
+    without = batch.world.render_images()
+    batch.world.reset(raw["target_pos"] + away, raw["object_pos"] if has_object else None)
+    only_object = batch.world.render_images()
+    changed = (np.abs(frames.astype(int) - without.astype(int)).max(axis=3) > 20).sum(axis=(1, 2))
+    object_alone = (np.abs(only_object.astype(int) - without.astype(int)).max(axis=3) > 20).sum(axis=(1, 2))
+    print(f"{task}: {changed} pixels show the props, {object_alone} the object alone")
+    assert np.all(changed >= 20)  # a 10 cm disk at 3 m below the camera spans ~40 pixels of 224 x 224
+    if has_object:
+        assert np.all(object_alone >= 20) and np.all(changed - object_alone >= 10)  # the target shows beside it
+    batch.close()

@@ -7,7 +7,7 @@ import sapien
 from vcrl.envs.pushing import BOX_HALF_SIZE_M, SPAWN_ANGLE_RANGE_RAD, SPAWN_RADIUS_M, Pushing
 from vcrl.envs.reaching import Reaching
 from vcrl.envs.robot import EPISODE_STEPS
-from vcrl.envs.task import task_names
+from vcrl.envs.task import STUDY_TASKS, task_names
 from vcrl.envs.vec import IiwaBatch
 
 
@@ -91,6 +91,25 @@ def test_scripted_controller_solves_most_of_20_seeded_episodes(task):
     assert over
     print(f"{task}: {info['success'].sum()}/20 solved, final distances {np.round(info['distance_m'], 3)}")
     assert info["success"].sum() >= 16
+
+
+@pytest.mark.parametrize("task", [t for t in task_names() if t not in STUDY_TASKS])
+def test_each_added_tasks_scripted_controller_solves_95_of_100_seeded_episodes(task):
+    """Issue 17: every task beside the study's two is solvable as specified, and its random floor is low."""
+    solved = {}
+    for policy in ("scripted", "random"):
+        batch = IiwaBatch(task, num_envs=100, seed=2024)
+        batch.reset()
+        rng = np.random.default_rng(0)
+        for _ in range(EPISODE_STEPS):
+            raw = batch.raw_state()
+            actions = batch.task.scripted_action(raw) if policy == "scripted" else rng.uniform(-1, 1, (100, 3))
+            _, _, over, info = batch.step(actions)
+        assert over
+        solved[policy] = int(info["success"].sum())
+        batch.close()
+    print(f"{task}: scripted {solved['scripted']}/100, random {solved['random']}/100")
+    assert solved["scripted"] >= 95 and solved["random"] <= 10
 
 
 def test_random_actions_rarely_solve_pushing():

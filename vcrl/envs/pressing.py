@@ -4,8 +4,9 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
 -----------------------------------------------------------------
 - Initial joint angles and controlled joints: reaching's (joint 4 = 90 deg, the others 0;
   joints {0, 1, 3}: base yaw, shoulder, elbow), so the two tasks share an arm and a state.
-- Button: a blue disk, 8 cm across, flat on the floor (visual only) at ``(r sin a, r cos a)``
-  with ``a ~ U(-pi, pi)``, ``r ~ U(0.45, 0.85)`` m; the point to press is 2 cm above its centre.
+- Button: a magenta disk, 12 cm across, flat on the floor (visual only) at ``(r sin a, r cos a)``
+  with ``a ~ U(-0.8 pi, 0.8 pi)`` (joint 0 stops at +-170 deg), ``r ~ U(0.45, 0.85)`` m; the
+  point to press is 2 cm above its centre.
 - Reward: ``1 - d + 1[d < 0.04]``, ``d = |p_tip - p_button|`` in metres; no floor-contact
   penalty (the tool must come down to the floor).
 - Success: ``d < 0.04`` m at the episode's end (held, not touched in passing). Episodes last 250 steps.
@@ -22,11 +23,12 @@ import numpy as np
 from vcrl.envs.reaching import Reaching, arm_pose, track
 from vcrl.envs.task import register_task
 
-BUTTON_DIAMETER_M = 0.08
+BUTTON_DIAMETER_M = 0.12  # ~40 pixels of the 224 x 224 frame (8 cm: 17)
 BUTTON_RADIUS_RANGE_M = (0.45, 0.85)
 PRESS_HEIGHT_M = 0.02  # the point the tool must hold, above the button's centre
 SUCCESS_DISTANCE_M = 0.04
-BUTTON_COLOR = [0.1, 0.2, 0.9, 1.0]
+BUTTON_COLOR = [0.85, 0.1, 0.85, 1.0]  # magenta: apart from the blue and orange arm
+AZIMUTH_LIMIT_RAD = 0.8 * np.pi  # spawns stay clear of joint 0's +-170 deg stop, where the base cannot turn
 
 
 @register_task
@@ -45,7 +47,7 @@ class Pressing(Reaching):
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, None]:
         """(n, 3) points to press, relative to the base."""
-        alpha = rng.uniform(-np.pi, np.pi, n)
+        alpha = rng.uniform(-AZIMUTH_LIMIT_RAD, AZIMUTH_LIMIT_RAD, n)
         radius = rng.uniform(*BUTTON_RADIUS_RANGE_M, n)
         return np.stack([radius * np.sin(alpha), radius * np.cos(alpha), np.full(n, PRESS_HEIGHT_M)], axis=1), None
 
@@ -55,9 +57,9 @@ class Pressing(Reaching):
         return 1.0 - distance_m + success, success
 
     def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
-        """(N, 3) actions: over the button at 15 cm first, then straight down onto it."""
+        """(N, 3) actions: toward a point over the button that comes down as the tool closes in on it
+        sideways (twice the sideways distance, at most 15 cm), so the tool ends pressing straight down."""
         button = raw["target_pos"]
-        above = button + [0.0, 0.0, 0.15]
         lateral = np.linalg.norm(raw["tip_pos"][:, :2] - button[:, :2], axis=1)
-        goal = np.where((lateral < 0.03)[:, None], button, above)
+        goal = button + np.minimum(2.0 * lateral, 0.15)[:, None] * [0.0, 0.0, 1.0]
         return track(raw, arm_pose(goal), self.controlled_joints, gain_per_s)

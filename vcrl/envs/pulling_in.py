@@ -4,8 +4,8 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
 -----------------------------------------------------------------
 - Initial joint angles and controlled joints: reaching's (joints {0, 1, 3}: base yaw,
   shoulder, elbow), as in pushing out.
-- Spawn: azimuth ``a ~ U(-pi, pi)``; pushing's green box at ``r_box ~ U(0.65, 0.75)`` m,
-  pushing's red square at ``r_box - 0.3`` m on the same ray.
+- Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)``; pushing's green box at ``r_box ~ U(0.65, 0.72)`` m,
+  pushing's red square at ``r_box - 0.25`` m on the same ray.
 - Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]``; ``d < 0.06`` m at the end).
 
 What it asks that the others do not: the same arm, box and ray as pushing out, the opposite
@@ -20,7 +20,7 @@ import numpy as np
 from vcrl.envs.pushing_out import TARGET_OFFSET_M, PushingOut, radial_spawn
 from vcrl.envs.task import register_task
 
-BOX_RADIUS_RANGE_M = (0.65, 0.75)
+BOX_RADIUS_RANGE_M = (0.65, 0.72)  # farther, the tool cannot get beyond the box
 
 
 @register_task

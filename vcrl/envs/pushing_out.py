@@ -4,8 +4,9 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
 -----------------------------------------------------------------
 - Initial joint angles: reaching's (joint 4 = 90 deg, the others 0: the arm stands upright).
 - Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow): reaching's, not pushing's wrist.
-- Spawn: azimuth ``a ~ U(-pi, pi)``; pushing's green box (10 cm, 0.5 kg) on the floor at
-  ``r_box ~ U(0.4, 0.5)`` m, pushing's red square at ``r_box + 0.3`` m on the same azimuth.
+- Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)`` (clear of joint 0's +-170 deg stop); pushing's green
+  box (10 cm, 0.5 kg) on the floor at ``r_box ~ U(0.55, 0.6)`` m, pushing's red square at
+  ``r_box + 0.25`` m on the same azimuth.
 - Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.06]``, ``d = |p_box - p_target|``; no
   floor-contact penalty.
 - Success: ``d < 0.06`` m at the episode's end. Episodes last 250 steps.
@@ -19,21 +20,22 @@ from __future__ import annotations
 
 import numpy as np
 
+from vcrl.envs.pressing import AZIMUTH_LIMIT_RAD
 from vcrl.envs.pushing import BOX_HALF_SIZE_M, Pushing
 from vcrl.envs.reaching import CONTROLLED_JOINTS, INITIAL_ANGLES_DEG, arm_pose, track
 from vcrl.envs.task import register_task
 
-BOX_RADIUS_RANGE_M = (0.4, 0.5)
-TARGET_OFFSET_M = 0.3  # target radius minus box radius: out (here) or in (pulling_in.py)
+BOX_RADIUS_RANGE_M = (0.55, 0.6)  # nearer, the tool cannot get behind the box: the elbow stops at 120 deg
+TARGET_OFFSET_M = 0.25  # target radius minus box radius: out (here) or in (pulling_in.py)
 SUCCESS_DISTANCE_M = 0.06
 TOOL_HEIGHT_M = 0.04  # the tool point while it pushes: low on the box's face
-APPROACH_HEIGHT_M = 0.2  # ... and while it moves around the box
+APPROACH_HEIGHT_M = 0.15  # ... and while it moves around the box
 STANDOFF_M = BOX_HALF_SIZE_M + 0.07  # tool point to box centre, along the push, before it pushes
 
 
 def radial_spawn(rng: np.random.Generator, n: int, box_range, offset: float) -> tuple[np.ndarray, np.ndarray]:
     """(n, 3) target and box positions on one ray from the base, the target ``offset`` farther out."""
-    alpha = rng.uniform(-np.pi, np.pi, n)
+    alpha = rng.uniform(-AZIMUTH_LIMIT_RAD, AZIMUTH_LIMIT_RAD, n)
     radius = rng.uniform(*box_range, n)
     ray = np.stack([np.sin(alpha), np.cos(alpha), np.zeros(n)], axis=1)
     height = np.array([0.0, 0.0, BOX_HALF_SIZE_M])
@@ -43,9 +45,9 @@ def radial_spawn(rng: np.random.Generator, n: int, box_range, offset: float) -> 
 def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
     """(N, 3) actions that push the box along its ray from the base toward the target (out or in).
 
-    The tool point goes to the box's far side from the target (the side it pushes from) at 20 cm,
-    comes down to 4 cm, then moves along the ray until the box's centre is on the target; it
-    lifts and comes round again whenever the box has slid off its line.
+    The tool point goes to the box's far side from the target (the side it pushes from) at 15 cm,
+    comes down to 4 cm, then moves along the ray until the box's centre is within 2 cm of the target,
+    and holds still there; it lifts and comes round again whenever the box has slid off its line.
     """
     box, target, tip = raw["object_pos"], raw["target_pos"], raw["tip_pos"]
     flat = np.array([1.0, 1.0, 0.0])
@@ -56,13 +58,16 @@ def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.nd
     along = np.sum(to_tool * push, axis=1)  # < 0: on the pushing side of the box
     across = np.linalg.norm(to_tool - along[:, None] * push, axis=1)
     remaining = np.sum((target - box) * push, axis=1)
-    in_place = (along < -BOX_HALF_SIZE_M) & (across < 0.04)
     low = tip[:, 2] < TOOL_HEIGHT_M + 0.03
+    in_place = (along < -BOX_HALF_SIZE_M) & (across < np.where(low, 0.05, 0.03))  # once down, some slack
     goal = behind + [0.0, 0.0, APPROACH_HEIGHT_M]
     goal = np.where((in_place & ~low)[:, None], behind + [0.0, 0.0, TOOL_HEIGHT_M], goal)
-    stroke = box * flat + (np.minimum(remaining, 0.05) - STANDOFF_M + 0.02)[:, None] * push
+    stroke = box * flat + (np.clip(remaining - 0.01, 0.0, 0.06) - STANDOFF_M + 0.02)[:, None] * push
     goal = np.where((in_place & low)[:, None], stroke + [0.0, 0.0, TOOL_HEIGHT_M], goal)
-    return track(raw, arm_pose(goal), CONTROLLED_JOINTS, gain_per_s)
+    left = np.linalg.norm((target - box) * flat, axis=1)
+    slow = np.where(left < 0.12, 0.5, 1.0)[:, None]  # the box slides on after a fast push
+    actions = slow * track(raw, arm_pose(goal), CONTROLLED_JOINTS, gain_per_s)
+    return np.where((left < 0.02)[:, None], 0.0, actions)  # there: hold still, or the next push overshoots
 
 
 @register_task
