@@ -50,7 +50,10 @@ if [ ! -x .venv/bin/python ]; then
   "${PYTHON:-python3}" -m venv .venv
 fi
 echo "[setup] installing vcrl and its dependencies into .venv (first time: a few minutes)"
-pip_install() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v -e "is ignored: it is neither" -e "^ *$" || true; }
+# pip's own noise stays out: local wheel folders it skips, setuptools' note on editable installs
+pip_install() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v -e "is ignored: it is neither" -e "^ *$" \
+  -e "BuildBackendWarning" -e "^ *!!" -e "^ *\*\*\*" -e "Please be careful with folders" -e "name as your package" \
+  -e "with strategy, WheelFile" || true; }
 pip_install --upgrade pip
 pip_install -c requirements/constraints.txt -e ".[test]"
 .venv/bin/python -c "import vcrl, sapien, torch, stable_baselines3, lightning, rerun" \

@@ -274,7 +274,7 @@ def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path,
     "change, message",
     [
         ({"modes": []}, "--mode must name at least one learner"),
-        ({"tasks": []}, "--tasks must name each task once"),
+        ({"tasks": []}, "--tasks names no task"),
         ({"seeds": 0}, "--seeds must be a positive number of seeds, got 0"),
         ({"seeds": [1, 1]}, "seeds must be distinct non-negative integers"),
         ({"epochs": 0}, "--epochs must be a positive number of epochs per task, got 0"),

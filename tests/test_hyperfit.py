@@ -24,6 +24,7 @@ from tests.conftest import WideEnv
 from vcrl.checkpoints import RunError, agent_dir, hyperfit_dir, snapshots
 from vcrl.evaluate import EvalConfig, evaluate_run, evaluate_snapshot
 from vcrl.hyperfit import (
+    AFTER_TASK,
     CHECKPOINT,
     LOSSES,
     TIMING_KEYS,
@@ -222,7 +223,7 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
     assert {k: v for k, v in mine.items() if k != "timings"} == {k: v for k, v in theirs.items() if k != "timings"}
     a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert sorted(p.name for p in directory.iterdir()) == [CHECKPOINT, LOSSES, "manifest.json"]
+    assert sorted(p.name for p in directory.iterdir()) == sorted([AFTER_TASK, CHECKPOINT, LOSSES, "manifest.json"])
 
 
 def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
@@ -266,6 +267,33 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
         assert len(list(csv.DictReader(f))) == 4
 
 
+def test_eval_scores_every_fits_agents_after_each_task_into_continual_learning_matrices(fitted):
+    """Issue 17: the fit keeps what it generates after each task; eval scores those agents into K x K matrices."""
+    from vcrl.hyperfit import after_task_weights
+    from vcrl.report import _cl_metrics_section
+
+    run = fitted
+    rows = after_task_weights(hyperfit_dir(run, "numeric", 0))
+    assert [(k, tasks, len(w)) for k, tasks, w in rows] == [(0, ["reaching"], 1), (1, ["reaching", "pushing"], 2)]
+    final = fit_hypernetwork(run, HyperfitConfig(**SMALL), progress=False)  # finished: loaded, not refitted
+    generated = AgentHyperNet.load_from_checkpoint(final / CHECKPOINT, map_location="cpu").generate(1)
+    assert all(torch.equal(generated[name], rows[1][2][1][name]) for name in generated)  # the last row: the final fit
+
+    report = evaluate_run(run, EvalConfig(episodes=EPISODES), progress=False)
+    metrics = json.loads((run / "eval" / "cl_metrics.json").read_text())["hypernetwork"]
+    assert set(metrics) == {"success", "distance"} and set(metrics["distance"]) == {"numeric", "numeric-noreg"}
+    distance = metrics["distance"]["numeric"]
+    assert distance["matrix"][0][1] is None and distance["seeds"] == 1  # pushing's agent before pushing: not scored
+    regenerated = {r["task"]: r for r in report["hypernetwork"] if r["kind"] == "hypernetwork"}
+    assert distance["matrix"][1] == pytest.approx([regenerated[t]["mean_distance_m"] for t in ("reaching", "pushing")])
+    targets = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())["targets"]
+    assert distance["reference"] == pytest.approx([t["mean_distance_m"] for t in targets])  # the source agents
+    assert distance["forgetting"][0] == pytest.approx(distance["matrix"][1][0] - distance["matrix"][0][0])
+    for name in ("cl_hyperfit_success.png", "cl_hyperfit_distance.png", "cl_hyperfit_numeric-noreg_distance.csv"):
+        assert (run / "eval" / name).is_file(), name
+    assert "Agent hypernetworks over reaching → pushing" in "\n".join(_cl_metrics_section(run))
+
+
 def test_a_fit_on_two_processes_matches_the_single_device_fit(fitted, tmp_path):
     """Under DDP (ddp_spawn, started from this process) both ranks regress the same agents, so DDP
     averages identical gradients: the fit is the single-device one, up to round-off (measured: equal)."""
@@ -280,11 +308,8 @@ def test_a_fit_on_two_processes_matches_the_single_device_fit(fitted, tmp_path):
         tmp_path / "ddp", short, progress=False, devices=2, strategy="ddp_spawn", accelerator="cpu"
     )
     print(f"2 tasks x 20 steps on 2 CPU processes (ddp_spawn): {time.perf_counter() - started:.0f} s")
-    assert sorted(p.name for p in directory.iterdir()) == [
-        CHECKPOINT,
-        LOSSES,
-        "manifest.json",
-    ]  # one writer, no temporary files
+    assert sorted(p.name for p in directory.iterdir()) == sorted([AFTER_TASK, CHECKPOINT, LOSSES, "manifest.json"])
+    assert sorted(p.name for p in (directory / AFTER_TASK).iterdir()) == ["0.pt", "1.pt"]  # one writer, no temporaries
     mine, theirs = (json.loads((d / "manifest.json").read_text()) for d in (directory, reference))
     assert mine["status"] == "finished" and mine["devices"] == 2 and theirs["devices"] == 1
     a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
@@ -416,9 +441,9 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     assert set(scored) == {(t, s) for t in ("reaching", "pushing") for s in (0, 1)}
     assert {r["fit"] for r in report["hypernetwork"]} == {"numeric-seed0", "numeric-seed1"}
     cache = json.loads((run / "eval" / "ppo" / "cache.json").read_text())
-    assert (
-        sum(key.startswith(f"{run.resolve()}/hyperfit/numeric-seed") for key in cache) == 4
-    )  # one per regenerated agent
+    fitted_keys = [key for key in cache if key.startswith(f"{run.resolve()}/hyperfit/numeric-seed")]
+    assert sum("/agents/" in key for key in fitted_keys) == 4  # one per regenerated agent
+    assert sum("/after_task/" in key for key in fitted_keys) == 6  # per fit: reaching after 0; both after 1
     for task in ("reaching", "pushing"):
         group = next(g for g in report["comparison"] if g["task"] == task and g["kind"] == "hypernetwork")
         d = np.array([scored[(task, s)]["mean_distance_m"] for s in (0, 1)])

@@ -89,8 +89,10 @@ GOLDEN = Path(__file__).parent / "golden" / "smoke_artefacts.json"
 
 def test_the_smoke_run_writes_the_files_and_numbers_it_wrote_before_the_restructuring(smoke_run):
     """Issue 16: restructuring changes no artefact. tests/golden/smoke_artefacts.json holds an uninterrupted smoke
-    run of the code before it (``python -m tests.artefacts RUN``); this run was interrupted and continued, which
-    must not change a number either. Numbers are compared only on a machine like the one that wrote them (the
+    run (``python -m tests.artefacts RUN``): of the code before the restructuring, then rewritten only where a
+    change meant to add artefacts (issue 17's continual-learning matrices: eval/cl_*, hyperfit/*/after_task/,
+    the report's section; the commit says so); this run was interrupted and continued, which must not change
+    a number either. Numbers are compared only on a machine like the one that wrote them (the
     bf16 backbone's kernels depend on the processor); file names everywhere."""
     golden = json.loads(GOLDEN.read_text())
     ours = artefacts(smoke_run[0])

@@ -126,12 +126,43 @@ def srl_matrices(run) -> dict[str, dict]:
     return out
 
 
-def run_cl_metrics(run) -> dict:
-    """Every continual-learning matrix of ``run`` and its metrics: the SRL learners on probe error, the
-    oracle (each task's encoder trained alone) as the forward-transfer reference."""
+def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
+    """The agent hypernetworks' matrices from ``evaluate``'s scores of each fit's agents after each task:
+    per score (success, distance) and per input type (``-noreg``: fitted without the regulariser), the K x K
+    matrix averaged over the hypernetwork seeds, the source agents' scores as the reference, and the metrics."""
+    groups: dict[str, list[dict]] = {}
+    for fit in fits.values():
+        groups.setdefault(fit["obs"] + ("" if fit["regulariser"] else "-noreg"), []).append(fit)
+    out: dict[str, dict[str, dict]] = {"success": {}, "distance": {}}
+    for name, members in groups.items():
+        tasks = members[0]["tasks"]
+        members = [m for m in members if m["tasks"] == tasks]
+        for key, column, score in (("success", "success_rate", SUCCESS), ("distance", "mean_distance_m", DISTANCE)):
+            matrix = np.full((len(tasks), len(tasks)), np.nan)
+            for k, t in {kt for m in members for kt in m["scores"]}:
+                values = [m["scores"][(k, t)][column] for m in members if (k, t) in m["scores"]]
+                matrix[k, t] = float(np.mean(values))
+            reference = [float(np.mean([m["reference"][t][column] for m in members])) for t in range(len(tasks))]
+            out[key][name] = {
+                "tasks": tasks,
+                "seeds": len(members),
+                "reference": reference,
+                "matrix": _listed(matrix),
+            } | cl_metrics(matrix, score, reference)
+    return out
+
+
+def _listed(matrix: np.ndarray) -> list[list[float | None]]:
+    return [[None if np.isnan(v) else float(v) for v in row] for row in matrix]
+
+
+def run_cl_metrics(run, hypernetwork: dict | None = None) -> dict:
+    """Every continual-learning matrix of ``run`` and its metrics: the SRL learners on probe error (the oracle,
+    each task's encoder trained alone, as the forward-transfer reference) and, from ``hypernetwork`` (the scores
+    ``evaluate`` took of each fit's agents after each task), the agent hypernetworks on success and distance."""
     learners = srl_matrices(run)
     oracle = learners.get("oracle")
-    out = {"srl": {}}
+    out = {"srl": {}, "hypernetwork": hypernetwork_matrices(hypernetwork) if hypernetwork else {}}
     for learner, entry in learners.items():
         reference = None
         if oracle is not None and oracle["tasks"] == entry["tasks"]:
@@ -140,6 +171,6 @@ def run_cl_metrics(run) -> dict:
         out["srl"][learner] = {
             "tasks": entry["tasks"],
             "seeds": entry["seeds"],
-            "matrix": [[None if np.isnan(v) else float(v) for v in row] for row in entry["matrix"]],
+            "matrix": _listed(entry["matrix"]),
         } | metrics
     return out

@@ -131,10 +131,16 @@ def evaluate_snapshot(
     """Score one agent snapshot on ``config["task"]`` with the observations of ``config``
     (an agent manifest's config: its ``obs`` and, for image inputs, where they come from).
     ``observers``: a cache of loaded observers (backbone + encoder) shared between calls."""
-    from vcrl.observers import agent_observer
-    from vcrl.ppo import load_snapshot, resolve_device
+    from vcrl.ppo import load_snapshot
 
-    model = load_snapshot(path, device="cpu")
+    return evaluate_model(run, config, load_snapshot(path, device="cpu"), path, episodes, seed, observers)
+
+
+def evaluate_model(run, config: dict, model, path, episodes: int, seed: int, observers: dict | None = None) -> Score:
+    """Score an SB3 ``model`` as ``evaluate_snapshot`` scores a snapshot (``path`` names it in errors)."""
+    from vcrl.observers import agent_observer
+    from vcrl.ppo import resolve_device
+
     key = tuple(config.get(k) for k in ("obs", "task", "backbone", "backbone_weights", "encoder_seed"))
     observers = {} if observers is None else observers
     if key not in observers:
@@ -194,6 +200,9 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
         rows.append(
             {"agent": agent.name, "task": cfg["task"], "obs": cfg["obs"], "seed": cfg["seed"], "step": step} | score
         )
+    hypernetwork_matrices = _score_hypernetwork_matrices(
+        run, cache, cache_path, episodes, seed, tasks, obs, progress, vision_episodes, observers
+    )
     regenerated = _score_regenerated(
         run, cache, cache_path, episodes, seed, tasks, obs, progress, vision_episodes, observers
     )
@@ -202,32 +211,111 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
     report |= comparison(report, regenerated)
     _write_outputs(out_dir, rows, report)
     _write_comparison(eval_dir(run), report)
-    write_cl_metrics(run)
+    write_cl_metrics(run, hypernetwork_matrices)
     return report
 
 
-def write_cl_metrics(run: Path) -> dict:
+def write_cl_metrics(run: Path, hypernetwork: dict | None = None) -> dict:
     """The continual-learning matrices of ``run`` and their metrics (``vcrl.cl_metrics``): RUN/eval/cl_metrics.json,
-    a CSV and a heat map per kind of learner (cl_srl_LEARNER.csv, cl_srl.png); returns them ({} without any)."""
+    a CSV and a heat map per kind of learner (cl_srl_LEARNER.csv, cl_srl.png; for the agent hypernetworks'
+    ``hypernetwork`` matrices cl_hyperfit_INPUT[-noreg]_SCORE.csv and cl_hyperfit_SCORE.png); returns them
+    ({} without any)."""
     from vcrl.cl_metrics import run_cl_metrics
     from vcrl.plots import cl_heatmaps
 
-    metrics = run_cl_metrics(run)
-    if not metrics["srl"]:
+    metrics = run_cl_metrics(run, hypernetwork or {})
+    if not metrics["srl"] and not any(metrics["hypernetwork"].values()):
         return {}
     out = eval_dir(run)
     write_json(out / CL_METRICS, metrics)
     for learner, entry in metrics["srl"].items():
-        write_csv(
-            out / f"cl_srl_{learner}.csv",
-            [
-                {"after_task": f"{k}: {entry['tasks'][k]}"}
-                | {f"{i}: {t}": v for i, (t, v) in enumerate(zip(entry["tasks"], row))}
-                for k, row in enumerate(entry["matrix"])
-            ],
+        _write_matrix(out / f"cl_srl_{learner}.csv", entry)
+    if metrics["srl"]:
+        cl_heatmaps(
+            metrics["srl"], out / "cl_srl.png", "SRL probe error (normalised state) after each task, on each task"
         )
-    cl_heatmaps(metrics["srl"], out / "cl_srl.png", "SRL probe error (normalised state) after each task, on each task")
+    for score, fits in metrics["hypernetwork"].items():
+        if not fits:
+            continue
+        for fit, entry in fits.items():
+            _write_matrix(out / f"cl_hyperfit_{fit}_{score}.csv", entry)
+        name = next(iter(fits.values()))["score"]
+        cl_heatmaps(fits, out / f"cl_hyperfit_{score}.png", f"regenerated agents' {name} after each task, on each task")
     return metrics
+
+
+def _write_matrix(path: Path, entry: dict) -> None:
+    tasks = entry["tasks"]
+    rows = [
+        {"after_task": f"{k}: {tasks[k]}"} | {f"{i}: {t}": v for i, (t, v) in enumerate(zip(tasks, row))}
+        for k, row in enumerate(entry["matrix"])
+    ]
+    write_csv(path, rows)
+
+
+def _score_hypernetwork_matrices(
+    run: Path,
+    cache: dict,
+    cache_path: Path,
+    episodes: int,
+    seed: int,
+    tasks: list[str] | None,
+    obs: list[str] | None,
+    progress: bool,
+    vision_episodes: int | None = None,
+    observers: dict | None = None,
+) -> dict:
+    """Per finished hypernetwork fit (RUN/hyperfit/FIT): the agents it generated right after each task k of its
+    sequence (after_task/K.pt), each scored on its own task t <= k, in the source agent's model:
+    {fit: {"tasks", "obs", "regulariser", "seed", "scores": {(k, t): Score as a dict}}}."""
+    from tqdm import tqdm
+
+    from vcrl.checkpoints import MANIFEST, agent_dir
+    from vcrl.hyperfit import AFTER_TASK, after_task_weights
+    from vcrl.ppo import load_snapshot
+
+    fits = {}
+    for directory in sorted(p.parent for p in (run / "hyperfit").glob(f"*/{MANIFEST}")):
+        manifest = read_manifest(directory)
+        fit = manifest.get("config", {})
+        if manifest.get("status") != "finished" or (obs and fit.get("obs") not in obs):
+            continue
+        if tasks and not set(fit["tasks"]) <= set(tasks):
+            continue
+        fits[directory] = (manifest, {k: weights for k, _, weights in after_task_weights(directory)})
+    work = [(d, k, t) for d, (_, rows) in fits.items() for k, weights in rows.items() for t in range(len(weights))]
+    out = {}
+    for directory, k, t in tqdm(work, desc="eval hypernetwork after each task", disable=not progress, unit="agent"):
+        manifest, rows = fits[directory]
+        fit, target = manifest["config"], manifest["targets"][t]
+        config = read_manifest(agent_dir(run, target["task"], fit["obs"], target["seed"]))["config"]
+        n = episodes if config["obs"] == "numeric" or vision_episodes is None else vision_episodes
+        path = directory / AFTER_TASK / f"{k}.pt"
+        stat = path.stat()
+        key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{t}|{n}|{seed}"
+        if key not in cache:
+            model = load_snapshot(run / target["snapshot"], device="cpu")
+            state = model.policy.state_dict()
+            state.update(rows[k][t])
+            model.policy.load_state_dict(state)
+            cache[key] = asdict(evaluate_model(run, config, model, path, n, seed, observers))
+            write_json(cache_path, cache)
+        entry = out.setdefault(
+            directory.name,
+            {
+                "tasks": fit["tasks"],
+                "obs": fit["obs"],
+                "regulariser": fit["regulariser"],
+                "seed": fit["seed"],
+                "scores": {},
+            },
+        )
+        entry["scores"][(k, t)] = cache[key]
+        source = run / target["snapshot"]  # the baseline: the agent the fit regenerates, scored as it is (cached)
+        entry.setdefault("reference", {})[t] = _cached_score(
+            cache, cache_path, run, config, source, episodes, seed, vision_episodes, observers
+        )
+    return out
 
 
 def _cached_score(

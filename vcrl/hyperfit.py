@@ -10,6 +10,8 @@ the output regulariser keeps the earlier tasks' generated weights where they wer
         hypernet.ckpt              Lightning checkpoint, weights only, rewritten after each task
         manifest.json              config, target agent and snapshot per task, weight match, timings
         losses.csv                 every step's task loss, regulariser and learning rate
+        after_task/K.pt            the weights it generates for tasks 0..K right after learning task K
+                                   (tensors only, read weights-only): the rows of its continual-learning matrix
         agents/TASK/               after ``regenerate``: an agent-like directory per task
             manifest.json          the source agent's config, plus "regenerated"
             snapshots/step_N.zip   SB3-loadable, the generated weights in the source agent's model
@@ -35,6 +37,7 @@ from vcrl.checkpoints import (
     RunError,
     agent_dir,
     agent_dirs,
+    atomic_path,
     hyperfit_dir,
     load_module,
     package_versions,
@@ -62,6 +65,7 @@ from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
 from vcrl.parallel import Devices, fit, is_rank_zero, resolve_devices, spawn
 
 CHECKPOINT = "hypernet.ckpt"
+AFTER_TASK = "after_task"  # after_task/K.pt: {"tasks": [...], "weights": [state dict of task 0, ..., task K]}
 LOSSES = "losses.csv"
 TIMING_KEYS = ("started", "finished", "fit_seconds", "seconds_per_step")  # differ between identical fits
 
@@ -386,6 +390,11 @@ def _record_task(
         manifest["timings"]["seconds_per_step"] = seconds / (config.epochs * config.steps_per_epoch)
     # losses and match rows go first: a resume keeps those of the tasks the checkpoint has done, drops the rest
     _write(directory, manifest, rows)
+    if trainer.is_global_zero:  # what every task fitted so far is regenerated as now: a row of the CL matrix
+        with torch.no_grad():
+            generated = {"tasks": config.tasks[: k + 1], "weights": [module.generate(t) for t in range(k + 1)]}
+        with atomic_path(directory / AFTER_TASK / f"{k}.pt") as tmp:
+            torch.save(generated, tmp)
     save_weights(trainer, directory / CHECKPOINT)  # every rank takes part; rank 0 writes
     manifest["tasks_done"] = k + 1
     _write(directory, manifest)
@@ -401,6 +410,18 @@ def _write(directory: Path, manifest: dict, rows: list[dict] | None = None) -> N
     if rows is not None:
         write_csv(directory / LOSSES, rows)
     write_json(directory / MANIFEST, manifest)
+
+
+def after_task_weights(directory: str | Path) -> list[tuple[int, list[str], list[dict[str, torch.Tensor]]]]:
+    """(k, tasks 0..k, the weights generated for each right after task k) of a fit, by k; read weights-only."""
+    out = []
+    for path in sorted(Path(directory, AFTER_TASK).glob("*.pt"), key=lambda p: int(p.stem)):
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # a truncated or foreign file: name it
+            raise RunError(f"{path} is not readable ({type(err).__name__}): fit again with --force") from None
+        out.append((int(path.stem), list(data["tasks"]), list(data["weights"])))
+    return out
 
 
 def fit_summary(directory: str | Path) -> str:

@@ -137,6 +137,36 @@ def _cl_metrics_section(run: Path) -> list[str]:
             _table(["learner", "average error", "forgetting per task", "mean forgetting", "forward transfer"], rows)
         )
         parts.append(_image(run, "eval/cl_srl.png", "SRL probe error after each task, on each task") or "")
+    hypernetwork = metrics.get("hypernetwork") or {}
+    for key, what in (
+        ("success", "success rate (higher is better)"),
+        ("distance", "mean distance in m (lower is better)"),
+    ):
+        fits = hypernetwork.get(key) or {}
+        if not fits:
+            continue
+        first = next(iter(fits.values()))
+        parts.append(
+            f"Agent hypernetworks over {' → '.join(first['tasks'])}, on the regenerated agents' {what}: after each "
+            "task of the fit, every task's agent so far, averaged over the hypernetwork seeds; forward transfer "
+            "against the source agents (the PPO agents it regenerates). `-noreg`: fitted without the regulariser. "
+            f"Matrices: `eval/cl_hyperfit_INPUT_{key}.csv`."
+        )
+        rows = [
+            [
+                name,
+                str(m["seeds"]),
+                f"{m['average_performance']:.3f}",
+                ", ".join(number(f) for f in m["forgetting"]),
+                number(m["mean_forgetting"]),
+                number(m.get("mean_forward_transfer")),
+            ]
+            for name, m in fits.items()
+        ]
+        parts.append(
+            _table(["fit", "seeds", "average", "forgetting per task", "mean forgetting", "forward transfer"], rows)
+        )
+        parts.append(_image(run, f"eval/cl_hyperfit_{key}.png", f"regenerated agents' {key} after each task") or "")
     return parts
 
 

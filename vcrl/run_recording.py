@@ -79,6 +79,7 @@ def blueprint(tasks: list[str]):
                 rrb.TimeSeriesView(origin="ppo", name="PPO episode reward (env_step)"),
                 rrb.TimeSeriesView(origin="eval", name="evaluation: mean distance (env_step)"),
                 rrb.TimeSeriesView(origin="cl/srl", name="continual learning: probe error per task (after_task)"),
+                rrb.TimeSeriesView(origin="cl/hyperfit", name="continual learning: regenerated agents (after_task)"),
             ),
             row_shares=[3, 2],
         ),
@@ -113,7 +114,15 @@ def _log_cl_metrics(rec, run: Path) -> None:
     path = eval_dir(run) / CL_METRICS
     if not path.is_file():
         return
-    for learner, entry in json.loads(path.read_text()).get("srl", {}).items():
+    metrics = json.loads(path.read_text())
+    for key, fits in (metrics.get("hypernetwork") or {}).items():
+        for fit, entry in fits.items():
+            for k, row in enumerate(entry["matrix"]):
+                rec.set_time("after_task", sequence=k)
+                for i, value in enumerate(row):
+                    if value is not None:
+                        rec.log(f"cl/hyperfit/{fit}/{key}/{i}-{entry['tasks'][i]}", rr.Scalars(value))
+    for learner, entry in metrics.get("srl", {}).items():
         matrix = np.array([[np.nan if v is None else v for v in row] for row in entry["matrix"]], dtype=np.float32)
         rec.log(f"cl/srl/{learner}/matrix", rr.Tensor(matrix, dim_names=["after task", "scored on"]), static=True)
         for k, row in enumerate(entry["matrix"]):

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -88,8 +89,9 @@ def test_a_new_task_file_is_all_rollout_ppo_record_and_gymnasium_need(package_wi
     where, shape, height = json.loads(probe.stdout)
     assert where.startswith(str(root)) and shape == [32] and height == pytest.approx(0.3, abs=1e-5)
 
-    help_text = _run(root, env, "-m", "vcrl.cli", "rollout", "--help").stdout
-    assert "reaching|pushing|low_reaching|all" in help_text.replace("\n", "").replace(" ", "")
+    help_text = _run(root, env, "-m", "vcrl.cli", "rollout", "--help").stdout.replace("\n", "").replace(" ", "")
+    choices = re.search(r"--task\[([^\]]+)\]", help_text).group(1).split("|")
+    assert choices[:2] == ["reaching", "pushing"] and "low_reaching" in choices and choices[-1] == "all"
     summary = tmp_path / "summary.json"
     _run(
         root,
