@@ -51,7 +51,7 @@ class Pressing(Reaching):
         radius = rng.uniform(*BUTTON_RADIUS_RANGE_M, n)
         return np.stack([radius * np.sin(alpha), radius * np.cos(alpha), np.full(n, PRESS_HEIGHT_M)], axis=1), None
 
-    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,): reaching's shape with the button's tolerance and no contact penalty."""
         success = distance_m < SUCCESS_DISTANCE_M
         return 1.0 - distance_m + success, success

@@ -6,7 +6,8 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
   shoulder, elbow), as in pushing out.
 - Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)``; pushing's green box at ``r_box ~ U(0.65, 0.72)`` m,
   pushing's red square at ``r_box - 0.25`` m on the same ray.
-- Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]``; ``d < 0.06`` m at the end).
+- Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]`` less half the tool's distance
+  to where a push starts, here beyond the box; ``d < 0.06`` m at the end).
 
 What it asks that the others do not: the same arm, box and ray as pushing out, the opposite
 motion: the tool must pass over the box and pull it back, so that what pushing out learnt

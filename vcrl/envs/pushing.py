@@ -91,7 +91,7 @@ class Pushing:
         """(N,) box-to-target distance in metres."""
         return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
 
-    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,), from ``distance``; no contact penalty (thesis eq. 4.2)."""
         success = distance_m < SUCCESS_DISTANCE_M
         return np.maximum(1.0 - 2.0 * distance_m, -1.0) + success, success

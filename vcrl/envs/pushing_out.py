@@ -7,8 +7,10 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
 - Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)`` (clear of joint 0's +-170 deg stop); pushing's green
   box (10 cm, 0.5 kg) on the floor at ``r_box ~ U(0.55, 0.6)`` m, pushing's red square at
   ``r_box + 0.25`` m on the same azimuth.
-- Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.06]``, ``d = |p_box - p_target|``; no
-  floor-contact penalty.
+- Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.06]``, ``d = |p_box - p_target|``, less
+  ``0.5 min(|p_tip - p_start|, 2)`` where ``p_start`` is where a push starts (the box's far side from
+  the target, 12 cm from its centre, 4 cm up); no floor-contact penalty. (Without that term a 1M-step
+  PPO agent never touched the box: 0.250 m, the initial distance, like the random agent.)
 - Success: ``d < 0.06`` m at the episode's end. Episodes last 250 steps.
 
 What it asks that the others do not: pushing turns the box about the base with the wrist;
@@ -40,6 +42,14 @@ def radial_spawn(rng: np.random.Generator, n: int, box_range, offset: float) -> 
     ray = np.stack([np.sin(alpha), np.cos(alpha), np.zeros(n)], axis=1)
     height = np.array([0.0, 0.0, BOX_HALF_SIZE_M])
     return (radius + offset)[:, None] * ray + height, radius[:, None] * ray + height
+
+
+def push_start(raw: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, 3) where the tool point starts a push: on the box's far side from the target, at tool height."""
+    flat = np.array([1.0, 1.0, 0.0])
+    push = (raw["target_pos"] - raw["object_pos"]) * flat
+    push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-6)
+    return raw["object_pos"] * flat - STANDOFF_M * push + [0.0, 0.0, TOOL_HEIGHT_M]
 
 
 def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
@@ -83,10 +93,15 @@ class PushingOut(Pushing):
         """(n, 3) target and box positions relative to the base (box centre height)."""
         return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, TARGET_OFFSET_M)
 
-    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(reward, success), each (N,): pushing's shape with this task's tolerance."""
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,): pushing's shape with this task's tolerance, less half the tool's distance
+        to where a push starts (the box's far side from the target, at tool height): unlike pushing, whose tool
+        starts beside the box, here the tool starts 1.3 m above the base and the box moves only when touched."""
         success = distance_m < SUCCESS_DISTANCE_M
-        return np.maximum(1.0 - 2.0 * distance_m, -1.0) + success, success
+        reward = np.maximum(1.0 - 2.0 * distance_m, -1.0) + success
+        if raw is not None:
+            reward = reward - 0.5 * np.minimum(np.linalg.norm(raw["tip_pos"] - push_start(raw), axis=1), 2.0)
+        return reward, success
 
     def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
         return push_along_ray(raw, gain_per_s)

@@ -61,7 +61,7 @@ class Reaching:
         """(N,) tip-to-target distance in metres."""
         return np.sqrt(np.square(raw["tip_pos"] - raw["target_pos"]).sum(axis=1))
 
-    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,), from ``distance`` and floor contact (thesis eq. 4.1)."""
         success = distance_m < SUCCESS_DISTANCE_M
         return 1.0 - distance_m + success - floor_contact.astype(np.float64), success

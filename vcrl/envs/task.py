@@ -42,8 +42,8 @@ class Task(Protocol):
     def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N,) the task's distance in metres from ``IiwaWorld.read``'s raw state."""
 
-    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(reward, success), each (N,)."""
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,); ``raw`` (``IiwaWorld.read``'s state) for a task that shapes its reward."""
 
     def scripted_action(self, raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N, 3) actions of a hand-written controller that solves the task (no learning)."""

@@ -96,7 +96,7 @@ class IiwaBatch:
         raw = self.world.refresh()
         contact = self.world.floor_contact() if self.task.penalises_floor_contact else np.zeros(self.num_envs, bool)
         distance = self.task.distance(raw)
-        reward, success = self.task.reward(distance, contact)
+        reward, success = self.task.reward(distance, contact, raw)
         state = self.world.normalised_state()
         info = {"state": state, "distance_m": distance, "success": success, "floor_contact": contact}
         if self.obs_mode == "numeric":
