@@ -140,3 +140,25 @@ def test_shifted_output_equals_the_hypernetwork_on_shifted_weights():
     shifted = {name: p + delta[name] for name, p in hnet.theta().items()}
     expected = functional_call(hnet.net, shifted, (hnet.embeddings[task],))
     torch.testing.assert_close(_shifted_output(hnet, hnet.embeddings[task], delta), expected)
+
+
+def test_the_look_ahead_regulariser_over_k_earlier_tasks_is_the_sum_of_its_terms():
+    """Issue 17: the earlier tasks go through the hypernetwork in one batch; value and gradient stay
+    beta / (T - 1) * sum_t ||h*(e_t) - h(e_t; Theta + dTheta)||^2, written out term by term here."""
+    torch.manual_seed(0)
+    hnet = HyperNetwork([(5, 7), (5,)], embedding_dim=4, hidden=(8, 8))
+    for _ in range(5):
+        hnet.add_task()
+    targets = {t: torch.randn(hnet.num_outputs) for t in range(4)}  # four earlier tasks
+    delta = {name: 0.01 * torch.randn_like(p) for name, p in hnet.theta().items()}
+    batched = output_regulariser(hnet, targets, delta, beta=0.7)
+    (grad_batched,) = torch.autograd.grad(batched, [hnet.net[-1].weight])
+    by_hand = 0.0
+    for t, target in targets.items():
+        shifted = {name: p + delta[name] for name, p in hnet.theta().items()}
+        by_hand = by_hand + torch.sum((hnet.flat(t, shifted) - target) ** 2)
+    by_hand = 0.7 / 4 * by_hand
+    (grad_by_hand,) = torch.autograd.grad(by_hand, [hnet.net[-1].weight])
+    assert torch.allclose(batched, by_hand, rtol=1e-5) and torch.allclose(
+        grad_batched, grad_by_hand, rtol=1e-4, atol=1e-7
+    )

@@ -146,16 +146,18 @@ def output_regulariser(
     """beta / (T-1) * sum_t ||h*(e_t) - h(e_t; Theta + dTheta)||^2 over the earlier tasks in ``targets``."""
     if not targets:
         return hnet.net[0].weight.new_zeros(())
-    # earlier embeddings stay as they were learnt: only Theta is pulled back toward h*
-    total = sum(
-        torch.sum((_shifted_output(hnet, hnet.embeddings[t].detach(), delta) - target) ** 2)
-        for t, target in targets.items()
-    )
-    return beta / len(targets) * total
+    # earlier embeddings stay as they were learnt: only Theta is pulled back toward h*. All earlier tasks go
+    # through the network as one batch: the output layer's weights and their candidate step (most of the
+    # memory traffic) are read once per step, not once per earlier task
+    tasks = list(targets)
+    embeddings = torch.stack([hnet.embeddings[t].detach() for t in tasks])
+    stacked = torch.stack([targets[t] for t in tasks])
+    return beta / len(tasks) * torch.sum((_shifted_output(hnet, embeddings, delta) - stacked) ** 2)
 
 
 def _shifted_output(hnet: HyperNetwork, embedding: torch.Tensor, delta: dict[str, torch.Tensor] | None) -> torch.Tensor:
-    """h(e; Theta + dTheta) without materialising Theta + dTheta for the (huge) output layer."""
+    """h(e; Theta + dTheta) without materialising Theta + dTheta for the (huge) output layer; ``embedding``
+    (E,) or a batch (T, E) of them."""
     x, last = embedding, len(hnet.net) - 1
     for i, layer in enumerate(hnet.net):
         if not isinstance(layer, nn.Linear):
