@@ -205,3 +205,44 @@ def test_lightning_banners_reach_the_terminal_only_when_asked(verbose):
     assert done.returncode == 0, done.stderr[-2000:]
     printed = done.stdout + done.stderr
     assert ("GPU available" in printed) == verbose and ("Epoch 0" in printed) == verbose
+
+
+def test_a_task_sequence_naming_an_unknown_task_or_one_twice_is_a_one_line_error_before_anything_runs(tmp_path):
+    run = tmp_path / "run"
+    for tasks, message in (("reaching,lifting", "unknown task 'lifting' in --tasks"), ("reaching,reaching", "once")):
+        done = subprocess.run(
+            VCRL + ["run", "--scale", "smoke", "--tasks", tasks, "--run", str(run)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert done.returncode != 0 and message in done.stderr and done.stderr.strip().count("\n") == 0
+        assert not run.exists()  # nothing was written
+
+
+@pytest.mark.slow
+def test_a_three_task_smoke_sequence_runs_every_stage_and_scores_three_by_three_matrices(tmp_path):
+    """Issue 17: record, encode, hyperfit and eval over reaching -> pushing -> pressing."""
+    run = tmp_path / "run"
+    tasks = ["reaching", "pushing", "pressing"]
+    done = subprocess.run(
+        VCRL + ["run", "--scale", "smoke", "--tasks", ",".join(tasks), "--run", str(run), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=3000,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    for k, task in enumerate(tasks):
+        assert (run / "data" / task / "manifest.json").is_file()
+        for mode in ("oracle", "forgetting", "csrl"):
+            assert (run / "encode" / f"{mode}-seed0" / f"task-{k}-{task}.ckpt").is_file()
+        assert (run / "hyperfit" / "csrl-seed0" / "after_task" / f"{k}.pt").is_file()
+    metrics = json.loads((run / "eval" / "cl_metrics.json").read_text())
+    for learner in ("oracle", "forgetting", "csrl"):
+        entry = metrics["srl"][learner]
+        assert entry["tasks"] == tasks and len(entry["matrix"]) == 3 and len(entry["forgetting"]) == 3
+        assert all(entry["matrix"][k][i] is not None for k in range(3) for i in range(k + 1))
+    distance = metrics["hypernetwork"]["distance"]["csrl"]
+    assert distance["tasks"] == tasks and distance["matrix"][2][0] is not None
+    report = (run / "report.md").read_text()
+    assert "reaching → pushing → pressing" in report

@@ -736,7 +736,13 @@ def encode(
 @click.option(
     "--verbose", is_flag=True, help="Also Lightning's banners and the per-epoch bars of the SRL and hypernetwork fits."
 )
-def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose) -> None:
+@click.option(
+    "--tasks",
+    default=None,
+    help="Task sequence, comma-separated: any registered tasks, in order (default: the scale's, the study's "
+    "reaching,pushing).",
+)
+def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose, tasks) -> None:
     """Run the whole study: ppo (numeric) -> record -> encode -> ppo (vision) -> hyperfit -> eval -> report.
 
     Finished stages are skipped, so an interrupted run continues where it stopped.
@@ -744,7 +750,18 @@ def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose) -> No
     from vcrl.checkpoints import RECORDING, REPORT_HTML, REPORT_MD
     from vcrl.pipeline import run_pipeline
 
-    run_pipeline(run_dir, scale, device, rerun_sink, force=force, progress=not quiet, echo=click.echo, verbose=verbose)
+    sequence = None if tasks is None else [t.strip() for t in tasks.split(",") if t.strip()]
+    run_pipeline(
+        run_dir,
+        scale,
+        device,
+        rerun_sink,
+        force=force,
+        progress=not quiet,
+        echo=click.echo,
+        verbose=verbose,
+        tasks=sequence,
+    )
     click.echo(f"report:    {run_dir / REPORT_MD}  and  {run_dir / REPORT_HTML}")
     if (run_dir / RECORDING).is_file():
         click.echo(f"recording: {run_dir / RECORDING}  (open it with: rerun {run_dir / RECORDING})")

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from vcrl.checkpoints import (
@@ -35,7 +35,7 @@ from vcrl.checkpoints import (
     read_manifest_if_any,
     write_json,
 )
-from vcrl.envs.task import STUDY_TASKS
+from vcrl.envs.task import STUDY_TASKS, check_tasks
 from vcrl.rerun_io import RerunSink
 
 
@@ -335,15 +335,21 @@ def run_pipeline(
     progress: bool = True,
     echo=print,
     verbose: bool = False,
+    tasks: list[str] | None = None,
 ) -> dict:
     """Run (or continue) every stage of ``scale_name`` in ``run``; returns the pipeline manifest. ``progress``:
-    a bar per agent, dataset and evaluation; ``verbose``: also Lightning's banners and per-epoch bars."""
+    a bar per agent, dataset and evaluation; ``verbose``: also Lightning's banners and per-epoch bars;
+    ``tasks``: another task sequence than the scale's (any registered tasks, in order)."""
     import vcrl
+    from vcrl.encode import config_for_scale
     from vcrl.ppo import resolve_device
 
     if scale_name not in SCALES:
         raise RunError(f"unknown --scale {scale_name!r}: choose one of {', '.join(SCALES)}")
     scale = SCALES[scale_name]
+    if tasks is not None:
+        scale = replace(scale, tasks=tuple(check_tasks(tasks)))
+    config_for_scale(scale).validate()  # a sequence no stage can learn is refused before anything trains
     run = Path(run)
     device = resolve_device(device)
     path = run / PIPELINE_MANIFEST
