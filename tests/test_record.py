@@ -234,6 +234,7 @@ def test_policy_for_another_task_or_width_is_refused(tmp_path):
         record(tmp_path, RecordConfig(task="reaching", policy=str(snapshot), points=10, num_envs=2), progress=False)
 
 
+@pytest.mark.slow  # ~66 s: a second backbone (densenet121) over a whole dataset
 def test_features_recomputes_another_backbone_beside_the_old_one(recorded, tmp_path):
     import shutil
 
