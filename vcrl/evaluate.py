@@ -11,6 +11,7 @@ mean ± std over the hypernetwork seeds (one fit per seed, each regenerating the
 
 from __future__ import annotations
 
+import functools
 import json
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
@@ -164,8 +165,7 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
 
     config = EvalConfig() if config is None else config
     config.validate()
-    episodes, seed, vision_episodes = config.episodes, config.seed, config.vision_episodes
-    tasks, obs, vision_final_only = config.tasks, config.obs, config.vision_final_only
+    episodes, seed = config.episodes, config.seed
     run = Path(run)
     agents = agent_dirs(run)
     if not agents:
@@ -177,7 +177,7 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     rows, floors = [], {}
     configs = {a: read_manifest(a)["config"] for a in agents}
-    for wanted, key in ((tasks, "task"), (obs, "obs")):
+    for wanted, key in ((config.tasks, "task"), (config.obs, "obs")):
         if wanted:
             have = sorted({c[key] for c in configs.values()})
             missing = [w for w in wanted if w not in have]
@@ -187,25 +187,21 @@ def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bo
     work = [
         (a, cfg, step, path)
         for a, cfg in configs.items()
-        for step, path in (snapshots(a)[-1:] if vision_final_only and cfg["obs"] != "numeric" else snapshots(a))
+        for step, path in (snapshots(a)[-1:] if config.vision_final_only and cfg["obs"] != "numeric" else snapshots(a))
     ]
-    observers: dict = {}  # one backbone and encoder per input source, not one per snapshot
+    scorer = _Scorer(run, config, cache, cache_path)
     for task in sorted({cfg["task"] for _, cfg, _, _ in work}):
         key = f"random|{task}|{episodes}|{seed}"
         if key not in cache:
             cache[key] = asdict(evaluate_policy(task, "numeric", random_actor(seed), episodes, seed))
         floors[task] = cache[key]
     for agent, cfg, step, path in tqdm(work, desc="eval snapshots", disable=not progress, unit="snapshot"):
-        score = _cached_score(cache, cache_path, run, cfg, path, episodes, seed, vision_episodes, observers)
+        score = scorer.snapshot(cfg, path)
         rows.append(
             {"agent": agent.name, "task": cfg["task"], "obs": cfg["obs"], "seed": cfg["seed"], "step": step} | score
         )
-    hypernetwork_matrices = _score_hypernetwork_matrices(
-        run, cache, cache_path, episodes, seed, tasks, obs, progress, vision_episodes, observers
-    )
-    regenerated = _score_regenerated(
-        run, cache, cache_path, episodes, seed, tasks, obs, progress, vision_episodes, observers
-    )
+    hypernetwork_matrices = _score_hypernetwork_matrices(scorer, progress)
+    regenerated = _score_regenerated(scorer, progress)
     write_json(cache_path, cache)
     report = {"config": asdict(config)} | _aggregate(rows, floors, episodes, seed)
     report |= comparison(report, regenerated)
@@ -253,18 +249,18 @@ def _write_matrix(path: Path, entry: dict) -> None:
     write_csv(path, rows)
 
 
-def _score_hypernetwork_matrices(
-    run: Path,
-    cache: dict,
-    cache_path: Path,
-    episodes: int,
-    seed: int,
-    tasks: list[str] | None,
-    obs: list[str] | None,
-    progress: bool,
-    vision_episodes: int | None = None,
-    observers: dict | None = None,
-) -> dict:
+def _score_generated(scorer: _Scorer, config: dict, source: Path, generated: dict, path: Path, episodes: int) -> Score:
+    """The score of ``generated`` weights in the model of the agent snapshot ``source`` (``path`` holds them)."""
+    from vcrl.ppo import load_snapshot
+
+    model = load_snapshot(source, device="cpu")
+    state = model.policy.state_dict()
+    state.update(generated)
+    model.policy.load_state_dict(state)
+    return evaluate_model(scorer.run, config, model, path, episodes, scorer.config.seed, scorer.observers)
+
+
+def _score_hypernetwork_matrices(scorer: _Scorer, progress: bool) -> dict:
     """Per finished hypernetwork fit (RUN/hyperfit/FIT): the agents it generated right after each task k of its
     sequence (after_task/K.pt), each scored on its own task t <= k, in the source agent's model:
     {fit: {"tasks", "obs", "regulariser", "seed", "scores": {(k, t): Score as a dict}}}."""
@@ -272,8 +268,8 @@ def _score_hypernetwork_matrices(
 
     from vcrl.checkpoints import MANIFEST, agent_dir
     from vcrl.hyperfit import AFTER_TASK, after_task_weights
-    from vcrl.ppo import load_snapshot
 
+    run, tasks, obs = scorer.run, scorer.config.tasks, scorer.config.obs
     fits = {}
     for directory in sorted(p.parent for p in (run / "hyperfit").glob(f"*/{MANIFEST}")):
         manifest = read_manifest(directory)
@@ -289,17 +285,9 @@ def _score_hypernetwork_matrices(
         manifest, rows = fits[directory]
         fit, target = manifest["config"], manifest["targets"][t]
         config = read_manifest(agent_dir(run, target["task"], fit["obs"], target["seed"]))["config"]
-        n = episodes if config["obs"] == "numeric" or vision_episodes is None else vision_episodes
-        path = directory / AFTER_TASK / f"{k}.pt"
-        stat = path.stat()
-        key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{t}|{n}|{seed}"
-        if key not in cache:
-            model = load_snapshot(run / target["snapshot"], device="cpu")
-            state = model.policy.state_dict()
-            state.update(rows[k][t])
-            model.policy.load_state_dict(state)
-            cache[key] = asdict(evaluate_model(run, config, model, path, n, seed, observers))
-            write_json(cache_path, cache)
+        path, source = directory / AFTER_TASK / f"{k}.pt", run / target["snapshot"]
+
+        score = functools.partial(_score_generated, scorer, config, source, rows[k][t], path)
         entry = out.setdefault(
             directory.name,
             {
@@ -310,33 +298,42 @@ def _score_hypernetwork_matrices(
                 "scores": {},
             },
         )
-        entry["scores"][(k, t)] = cache[key]
-        source = run / target["snapshot"]  # the baseline: the agent the fit regenerates, scored as it is (cached)
-        entry.setdefault("reference", {})[t] = _cached_score(
-            cache, cache_path, run, config, source, episodes, seed, vision_episodes, observers
-        )
+        entry["scores"][(k, t)] = scorer.cached(path, config, score, t)
+        # the baseline: the agent the fit regenerates, scored as it is (cached with the snapshots)
+        entry.setdefault("reference", {})[t] = scorer.snapshot(config, source)
     return out
 
 
-def _cached_score(
-    cache: dict,
-    cache_path: Path,
-    run: Path,
-    cfg: dict,
-    path: Path,
-    episodes: int,
-    seed: int,
-    vision_episodes: int | None = None,
-    observers: dict | None = None,
-) -> dict:
-    """The score of one snapshot, from the cache when this file was scored before with these settings."""
-    stat = path.stat()
-    n = episodes if cfg["obs"] == "numeric" or vision_episodes is None else vision_episodes
-    key = f"{path.resolve()}|{stat.st_size}|{stat.st_mtime_ns}|{n}|{seed}"
-    if key not in cache:
-        cache[key] = asdict(evaluate_snapshot(run, cfg, path, n, seed, observers))
-        write_json(cache_path, cache)  # an interrupted evaluation keeps what it scored
-    return cache[key]
+@dataclass
+class _Scorer:
+    """What every score of one evaluation shares: its settings, the on-disk cache of scores (keyed by the scored
+    file, its size and time, the episode count and the seed) and the loaded observers."""
+
+    run: Path
+    config: EvalConfig
+    cache: dict
+    cache_path: Path
+    observers: dict = field(default_factory=dict)  # one backbone and encoder per input source, not one per snapshot
+
+    def episodes_for(self, cfg: dict) -> int:
+        vision = self.config.vision_episodes
+        return self.config.episodes if cfg["obs"] == "numeric" or vision is None else vision
+
+    def cached(self, path: Path, cfg: dict, score, *key_parts) -> dict:
+        """``score(episodes)`` of what ``path`` holds (``key_parts`` tell apart several scores of one file), from
+        the cache when it was scored before with these settings."""
+        n, stat = self.episodes_for(cfg), path.stat()
+        key = "|".join(map(str, [path.resolve(), stat.st_size, stat.st_mtime_ns, *key_parts, n, self.config.seed]))
+        if key not in self.cache:
+            self.cache[key] = asdict(score(n))
+            write_json(self.cache_path, self.cache)  # an interrupted evaluation keeps what it scored
+        return self.cache[key]
+
+    def snapshot(self, cfg: dict, path: Path) -> dict:
+        """The score of one snapshot of an agent with manifest config ``cfg``."""
+        return self.cached(
+            path, cfg, lambda n: evaluate_snapshot(self.run, cfg, path, n, self.config.seed, self.observers)
+        )
 
 
 def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int) -> dict:
@@ -414,21 +411,11 @@ def _write_outputs(out_dir: Path, rows: list[dict], report: dict) -> None:
 KINDS = ("baseline", "hypernetwork", "hypernetwork-noreg")  # noreg: fitted without the output regulariser
 
 
-def _score_regenerated(
-    run: Path,
-    cache: dict,
-    cache_path: Path,
-    episodes: int,
-    seed: int,
-    tasks: list[str] | None,
-    obs: list[str] | None,
-    progress: bool,
-    vision_episodes: int | None = None,
-    observers: dict | None = None,
-) -> list[dict]:
+def _score_regenerated(scorer: _Scorer, progress: bool) -> list[dict]:
     """Score every agent regenerated by ``vcrl hyperfit --regenerate`` on its task (RUN/hyperfit/*/agents/*)."""
     from tqdm import tqdm
 
+    run, tasks, obs = scorer.run, scorer.config.tasks, scorer.config.obs
     work = []
     for directory in regenerated_agent_dirs(run):
         manifest = read_manifest(directory)
@@ -444,7 +431,7 @@ def _score_regenerated(
         work.append((cfg, info, *taken[-1]))
     rows = []
     for cfg, info, step, path in tqdm(work, desc="eval regenerated agents", disable=not progress, unit="agent"):
-        score = _cached_score(cache, cache_path, run, cfg, path, episodes, seed, vision_episodes, observers)
+        score = scorer.snapshot(cfg, path)
         rows.append(
             {
                 "fit": info["fit"],
