@@ -125,6 +125,13 @@ def test_killed_run_resumes_from_its_last_snapshot(tmp_path):
     taken = [step for step, _ in snapshots(directory)]
     assert 1_000 in taken and 4_000 not in taken
     assert json.loads((directory / "manifest.json").read_text())["status"] == "running"
+    # what a kill in the middle of a snapshot can leave: a temporary file of the dead writer, and (before the
+    # weights were written first) a zip whose .pt never came
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    newest = snapshots(directory)[-1][1]
+    (newest.parent / f".step_000009000.pt.partial-{dead.pid}.pt").write_bytes(b"cut")
+    newest.with_suffix(".pt").unlink()
 
     assert subprocess.run(args, capture_output=True, text=True).returncode == 2  # refuses to overwrite
     done = subprocess.run(args + ["--resume"], capture_output=True, text=True)
@@ -133,6 +140,7 @@ def test_killed_run_resumes_from_its_last_snapshot(tmp_path):
     manifest = json.loads((directory / "manifest.json").read_text())
     assert manifest["status"] == "finished" and manifest["num_timesteps"] == 4_000
     assert not list(directory.rglob(".*partial*"))
+    assert all(path.with_suffix(".pt").is_file() for _, path in snapshots(directory))
 
 
 def test_bad_ppo_options_give_one_line_errors(tmp_path):

@@ -38,6 +38,30 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
+def clear_partials(directory: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files ``atomic_path`` left in ``directory`` for writers that are gone (a killed
+    process never reaches its cleanup); a live process's file stays. Returns what was removed."""
+    removed = []
+    for tmp in Path(directory).glob(".*.partial-*"):
+        pid = tmp.name.rpartition(".partial-")[2].split(".")[0]
+        if pid.isdigit() and int(pid) != os.getpid() and _alive(int(pid)):
+            continue
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+            removed.append(tmp)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
+
+
 def write_json(path: str | os.PathLike, data: dict | list) -> Path:
     """Write ``data`` as indented JSON, atomically."""
     with atomic_path(path) as tmp:

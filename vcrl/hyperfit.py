@@ -38,6 +38,7 @@ from vcrl.checkpoints import (
     agent_dir,
     agent_dirs,
     atomic_path,
+    clear_partials,
     hyperfit_dir,
     load_module,
     package_versions,
@@ -265,6 +266,8 @@ def _start_or_resume(
     finished (the rows and matches of later tasks dropped)."""
     ckpt = directory / CHECKPOINT
     if ckpt.is_file():
+        for folder in (directory, directory / AFTER_TASK):
+            clear_partials(folder)  # a killed fit's half-written files
         module = load_hypernetwork(ckpt)
         rows = [r for r in _read_losses(directory / LOSSES) if r["task_index"] < module.tasks_done]
         manifest = read_manifest(directory)

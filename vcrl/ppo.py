@@ -19,9 +19,11 @@ import torch
 
 from vcrl.checkpoints import (
     MANIFEST,
+    SNAPSHOT_DIR,
     RunError,
     agent_dir,
     atomic_path,
+    clear_partials,
     package_versions,
     read_manifest,
     snapshot_path,
@@ -291,12 +293,14 @@ def _stub_vec_env(obs_dim: int):
 
 
 def save_snapshot(model, directory: Path) -> Path:
-    """Save the SB3 zip and a plain ``state_dict`` (.pt) of the policy, both atomically."""
+    """Save a plain ``state_dict`` (.pt) of the policy and the SB3 zip, each atomically. The zip is what
+    marks a snapshot as taken (``snapshots`` lists zips), so it is written last: a process killed between
+    the two leaves no snapshot at that step, not a zip without its weights."""
     path = snapshot_path(directory, model.num_timesteps)
-    with atomic_path(path) as tmp:
-        model.save(tmp)
     with atomic_path(path.with_suffix(".pt")) as tmp:
         torch.save(model.policy.state_dict(), tmp)
+    with atomic_path(path) as tmp:
+        model.save(tmp)
     return path
 
 
@@ -369,10 +373,15 @@ def train_ppo(
                     f"{directory} was trained with another configuration ({manifest['config']}); use --force to "
                     "start over"
                 )
+            clear_partials(directory / SNAPSHOT_DIR)  # a killed run's half-written files
             taken = snapshots(directory)
             if not taken:
                 raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
             model = _newest_readable(taken, env, device, config)
+            weights = snapshot_path(directory, model.num_timesteps).with_suffix(".pt")
+            if not weights.exists():  # a snapshot taken before the .pt was written first
+                with atomic_path(weights) as tmp:
+                    torch.save(model.policy.state_dict(), tmp)
             env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
         else:
             directory.mkdir(parents=True, exist_ok=True)

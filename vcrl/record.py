@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import MANIFEST, RunError, data_dir, package_versions, write_json
+from vcrl.checkpoints import MANIFEST, RunError, clear_partials, data_dir, package_versions, write_json
 from vcrl.dataset import (
     PAIRING,
     SCHEMA,
@@ -165,6 +165,7 @@ def record(
         runtime=config.backbone_runtime,
     )
     if manifest_path.exists():
+        clear_partials(directory)  # a killed recording's half-written shard
         manifest = json.loads(manifest_path.read_text())
         if not has_current_pairing(manifest):
             raise RunError(
