@@ -329,3 +329,44 @@ def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, t
     train_encoders(tmp_path, config, progress=False, force=True)
     retrained = torch.load(old, map_location="cpu", mmap=True, weights_only=True)
     assert retrained["hyper_parameters"]["loss_version"] == LOSS_VERSION and load_learner(old).tasks == ["reaching"]
+
+
+def test_a_task_that_comes_back_gets_its_own_position_probe_and_matrix_column(encoded, tmp_path):
+    """Issue 17: reaching -> pushing -> reaching (as CW20 repeats its tasks). The second reaching is a position of
+    its own (label reaching@2): its own checkpoint, encoder and probe, scored on reaching's validation data, and a
+    column of the continual-learning matrix; the first reaching's oracle encoder stays as its phase left it."""
+    import shutil
+
+    from vcrl.cl_metrics import run_cl_metrics
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    tasks = ["reaching", "pushing", "reaching"]
+    out = train_encoders(tmp_path, EncodeConfig(modes=["oracle", "csrl"], tasks=tasks, epochs=1), progress=False)
+    for mode in ("oracle", "csrl"):
+        for k, task in enumerate(tasks):
+            assert encoder_checkpoint_path(tmp_path, mode, 0, k, task).is_file()
+    with open(out / "probe_errors.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    last = [r for r in rows if r["learner"] == "oracle" and r["training_task"] == "reaching@2"]
+    assert {r["eval_task"] for r in last} == {"reaching", "pushing", "reaching@2"}
+    assert set(json.loads((out / "manifest.json").read_text())["probe_reference"]) == {
+        "reaching",
+        "pushing",
+        "reaching@2",
+    }
+
+    first = load_learner(encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching"))
+    final = load_learner(encoder_checkpoint_path(tmp_path, "oracle", 0, 2, "reaching"))
+    for kept, now in zip(first.encoder_weights(0), final.encoder_weights(0)):
+        torch.testing.assert_close(kept, now, rtol=0, atol=0)  # the oracle froze position 0 after its phase
+    assert any(not torch.equal(a, b) for a, b in zip(final.encoder_weights(0), final.encoder_weights(2)))
+    csrl = load_learner(encoder_checkpoint_path(tmp_path, "csrl", 0, 2, "reaching"))
+    assert any(not torch.equal(a, b) for a, b in zip(csrl.encoder_weights(0), csrl.encoder_weights(2)))
+
+    metrics = run_cl_metrics(tmp_path)["srl"]
+    for learner in ("oracle", "csrl"):
+        entry = metrics[learner]
+        assert entry["tasks"] == ["reaching", "pushing", "reaching@2"]
+        assert all(entry["matrix"][k][i] is not None for k in range(3) for i in range(k + 1))
+        assert len(entry["forgetting"]) == 3

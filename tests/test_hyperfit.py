@@ -452,3 +452,35 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     with open(run / "eval" / "comparison.csv", newline="") as f:
         assert {r["hyperfit_seeds"] for r in csv.DictReader(f) if r["kind"] == "hypernetwork"} == {"0 1"}
     assert "(2) |" in (run / "eval" / "comparison.md").read_text()
+
+
+def test_a_task_that_comes_back_gets_its_own_embedding_agent_and_matrix_column(fitted, tmp_path):
+    """Issue 17: a fit over reaching -> pushing -> reaching. The second reaching is a position of its own: its
+    embedding regresses the same source agent, its regenerated agent is agents/reaching@2, and eval scores a
+    3 x 3 matrix and a comparison row for it against reaching's baselines."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(fitted / "ppo", run / "ppo")
+    evaluate_run(run, EvalConfig(episodes=2), progress=False)
+    tasks = ["reaching", "pushing", "reaching"]
+    fit_hypernetwork(run, HyperfitConfig(**SMALL, tasks=tasks, epochs=2, steps_per_epoch=25), progress=False)
+    directory = hyperfit_dir(run, "numeric", 0)
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert [t["task"] for t in manifest["targets"]] == tasks
+    assert manifest["targets"][2]["snapshot"] == manifest["targets"][0]["snapshot"]  # the same best reaching agent
+    assert [m["task"] for m in manifest["match"] if m["after_task_index"] == 2] == ["reaching", "pushing", "reaching@2"]
+    module = AgentHyperNet.load_from_checkpoint(directory / CHECKPOINT, map_location="cpu")
+    assert not torch.equal(module.hnet.embeddings[0], module.hnet.embeddings[2])  # two positions, two embeddings
+
+    agents = regenerate(run, "numeric", 0)
+    assert [a.name for a in agents] == ["reaching", "pushing", "reaching@2"]
+    info = json.loads((agents[2] / "manifest.json").read_text())["regenerated"]
+    assert info["task"] == "reaching" and info["label"] == "reaching@2" and info["task_index"] == 2
+
+    report = evaluate_run(run, EvalConfig(episodes=2), progress=False)
+    distance = json.loads((run / "eval" / "cl_metrics.json").read_text())["hypernetwork"]["distance"]["numeric"]
+    assert distance["tasks"] == tasks and len(distance["matrix"]) == 3 and distance["matrix"][2][2] is not None
+    kinds = {(g["task"], g["kind"]) for g in report["comparison"]}
+    assert {("reaching@2", "baseline"), ("reaching@2", "hypernetwork")} <= kinds
+    assert "## reaching@2" in (run / "eval" / "ratios.md").read_text()

@@ -212,9 +212,9 @@ def test_lightning_banners_reach_the_terminal_only_when_asked(verbose):
     assert ("GPU available" in printed) == verbose and ("Epoch 0" in printed) == verbose
 
 
-def test_a_task_sequence_naming_an_unknown_task_or_one_twice_is_a_one_line_error_before_anything_runs(tmp_path):
+def test_a_task_sequence_naming_an_unknown_task_or_none_is_a_one_line_error_before_anything_runs(tmp_path):
     run = tmp_path / "run"
-    for tasks, message in (("reaching,lifting", "unknown task 'lifting' in --tasks"), ("reaching,reaching", "once")):
+    for tasks, message in (("reaching,lifting", "unknown task 'lifting' in --tasks"), (",", "--tasks names no task")):
         done = subprocess.run(
             VCRL + ["run", "--scale", "smoke", "--tasks", tasks, "--run", str(run)],
             capture_output=True,

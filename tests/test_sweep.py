@@ -176,6 +176,28 @@ def test_jobs_wait_for_what_they_need():
     assert (jobs["ppo-reaching-srl-seed0"].cpus, jobs["ppo-reaching-srl-seed0"].gpus) == (1, 0)
 
 
+def test_a_task_that_comes_back_is_one_agent_and_dataset_and_a_position_of_every_fit():
+    """Issue 17 (CW20 repeats its tasks): reaching -> pushing -> reaching trains reaching's agents and records its
+    dataset once; the SRL learners and the hypernetwork learn the sequence of three."""
+    from vcrl.encode import config_for_scale as encode_config
+    from vcrl.hyperfit import config_for_scale as hyperfit_config
+
+    tasks = ["reaching", "pushing", "reaching"]
+    sweep = parse_sweep(
+        {"directory": "x", "tasks": tasks, "inputs": ["numeric"], "learners": ["csrl"], "hyperfit": ["numeric"]}
+    )
+    jobs = sweep.jobs()
+    assert sorted(j for j in jobs if jobs[j].kind in ("ppo", "record")) == [
+        "ppo-pushing-numeric-seed0",
+        "ppo-reaching-numeric-seed0",
+        "record-pushing",
+        "record-reaching",
+    ]
+    assert encode_config(sweep.scale).tasks == tasks and hyperfit_config(sweep.scale, "numeric", 0).tasks == tasks
+    with pytest.raises(RunError, match="names an entry twice"):  # other lists still name each entry once
+        parse_sweep({"directory": "x", "inputs": ["numeric", "numeric"]})
+
+
 def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
     import vcrl
     from vcrl.checkpoints import jsonable

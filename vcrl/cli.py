@@ -331,7 +331,11 @@ STRATEGY_HELP = (
     help="Input type whose agents are fitted (numeric, features, srl or csrl); the best agent per task is the target.",
 )
 @click.option(
-    "--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, fitted in this order."
+    "--tasks",
+    default=STUDY_SEQUENCE,
+    show_default=True,
+    help="Task sequence, comma-separated, fitted in this order; a task may come back (reaching,pushing,reaching: "
+    "each position gets its own embedding and agent, reaching@2).",
 )
 @click.option(
     "--seed",
@@ -621,7 +625,11 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     help="Which SRL learner(s) to train.",
 )
 @click.option(
-    "--tasks", default=STUDY_SEQUENCE, show_default=True, help="Task sequence, comma-separated, learnt in this order."
+    "--tasks",
+    default=STUDY_SEQUENCE,
+    show_default=True,
+    help="Task sequence, comma-separated, learnt in this order; a task may come back (its second position is "
+    "reaching@2, with its own encoder, probe and matrix column).",
 )
 @click.option(
     "--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5)."
@@ -739,8 +747,8 @@ def encode(
 @click.option(
     "--tasks",
     default=None,
-    help="Task sequence, comma-separated: any registered tasks, in order (default: the scale's, the study's "
-    "reaching,pushing).",
+    help="Task sequence, comma-separated: any registered tasks, in order, a task possibly more than once (default: "
+    "the scale's, the study's reaching,pushing).",
 )
 def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose, tasks) -> None:
     """Run the whole study: ppo (numeric) -> record -> encode -> ppo (vision) -> hyperfit -> eval -> report.

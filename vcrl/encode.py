@@ -36,7 +36,7 @@ from vcrl.models.learners import SRLLearner, check_loss_version, checkpoint_head
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
 from vcrl.models.srl import LOSS_VERSION
-from vcrl.names import LEARNERS
+from vcrl.names import LEARNERS, label_task, sequence_labels, unique_tasks
 from vcrl.parallel import ACCELERATORS, STRATEGIES, Devices, fit, global_rank, is_rank_zero, resolve_devices, spawn
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
@@ -73,9 +73,7 @@ class EncodeConfig:
                 raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(LEARNERS)} or all")
         if not self.modes:
             raise RunError(f"--mode must name at least one learner ({', '.join(LEARNERS)} or all)")
-        check_tasks(self.tasks)
-        if len(set(self.tasks)) != len(self.tasks):
-            raise RunError(f"--tasks must name each task once, got {self.tasks}")
+        check_tasks(self.tasks)  # a task may come back (its positions are told apart by sequence_labels)
         if isinstance(self.seeds, bool) or (isinstance(self.seeds, int) and self.seeds < 1):
             raise RunError(f"--seeds must be a positive number of seeds, got {self.seeds!r}")
         if not isinstance(self.seeds, int) and (
@@ -208,15 +206,16 @@ def _batch_rng(seed: int, devices: Devices) -> np.random.Generator:
 def probe_errors(
     learner: SRLLearner, datas: dict[str, TaskData], upto: int
 ) -> dict[str, tuple[np.ndarray, torch.Tensor]]:
-    """Per task started so far: ((32,) per-entry probe error on its validation sample, in the normalised
-    state's units, the latents on the CPU)."""
+    """Per position of the sequence started so far, by its label (``sequence_labels``: a task met again is scored
+    through that position's encoder and probe, on the task's validation sample): ((32,) per-entry probe error in
+    the normalised state's units, the latents on the CPU)."""
     out = {}
     learner.eval()
     with torch.no_grad():
-        for k, task in enumerate(learner.tasks[: upto + 1]):
-            val = {name: value.to(learner.device) for name, value in datas[task].val.items()}
+        for k, label in enumerate(sequence_labels(learner.tasks)[: upto + 1]):
+            val = {name: value.to(learner.device) for name, value in datas[label_task(label)].val.items()}
             latent = learner.encode(val["features"], val["prev_action"], k)
-            out[task] = per_entry_error(learner.probes[k], latent, val["state"]).cpu().numpy(), latent.cpu()
+            out[label] = per_entry_error(learner.probes[k], latent, val["state"]).cpu().numpy(), latent.cpu()
     learner.train()
     return out
 
@@ -266,7 +265,7 @@ def _probe_callback(datas, rows, label, seed, every, rec=None, offset=0):
                     {
                         "learner": label,
                         "seed": seed,
-                        "training_task": learner.tasks[learner.current],
+                        "training_task": sequence_labels(learner.tasks)[learner.current],
                         "phase_step": trainer.global_step,
                         "iteration": offset + trainer.global_step,
                         "order": step,
@@ -385,7 +384,7 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")  # Lightning's, not ours
 
     tasks, epochs = list(config.tasks), config.epochs
-    datas = {task: TaskData.load(run, task, config.backbone) for task in tasks}
+    datas = {task: TaskData.load(run, task, config.backbone) for task in unique_tasks(tasks)}
     feature_dim = next(iter(datas.values())).train["features"].shape[1]
     backbones = {task: d.backbone["name"] for task, d in datas.items()}
     if len(set(backbones.values())) > 1:
@@ -454,8 +453,9 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
                 offset += trainer.global_step
     if not summary or not is_rank_zero():
         return out
-    reference = {task: error_columns(mean_state_error(d)) for task, d in datas.items()}
-    _write_probe_outputs(out, rows, tasks, reference)
+    labels = sequence_labels(tasks)
+    reference = {label: error_columns(mean_state_error(datas[label_task(label)])) for label in labels}
+    _write_probe_outputs(out, rows, labels, reference)
     write_json(
         out / "manifest.json",
         {

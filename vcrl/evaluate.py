@@ -36,7 +36,7 @@ from vcrl.checkpoints import (
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.task import task_order
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
-from vcrl.names import input_order
+from vcrl.names import input_order, label_task
 
 EVAL_SEED = 1_000_003  # never a training seed
 EVAL_EPISODES = 100
@@ -435,7 +435,7 @@ def _score_regenerated(scorer: _Scorer, progress: bool) -> list[dict]:
         rows.append(
             {
                 "fit": info["fit"],
-                "task": cfg["task"],
+                "task": info.get("label", cfg["task"]),  # the position: a task met again is NAME@N
                 "obs": cfg["obs"],
                 "hyperfit_seed": info["hyperfit_seed"],
                 "kind": "hypernetwork" if info["regulariser"] else "hypernetwork-noreg",
@@ -478,6 +478,8 @@ def comparison(report: dict, regenerated: list[dict]) -> dict:
     by_group = defaultdict(list)
     for row in regenerated:
         by_group[(row["task"], row["obs"], row["kind"])].append(row)
+    for label in {task for task, _, _ in by_group} - {g["task"] for g in groups}:  # a task met again: NAME@N
+        groups += [g | {"task": label} for g in groups if g["task"] == label_task(label) and g["kind"] == "baseline"]
     for (task, obs, kind), rows in by_group.items():
         d = np.array([r["mean_distance_m"] for r in rows])
         groups.append(
@@ -566,7 +568,7 @@ def comparison_table(report: dict) -> str:
             f"{g['mean_distance_m']:.3f} ± {g['std_distance_m']:.3f} ({g['seeds']})" if g else "–"
             for g in (groups.get((task, obs, k)) for k in kinds)
         ]
-        floor = report["random"].get(task, {}).get("mean_distance_m")
+        floor = report["random"].get(label_task(task), {}).get("mean_distance_m")
         lines.append(f"| {task} | {obs} | " + " | ".join(cells) + f" | {'–' if floor is None else f'{floor:.3f}'} |")
     return "\n".join(lines)
 
@@ -581,7 +583,7 @@ def _write_comparison(out_dir: Path, report: dict) -> None:
                 g
                 | {
                     "hyperfit_seeds": " ".join(map(str, g["hyperfit_seeds"])),
-                    "random_mean_distance_m": report["random"].get(g["task"], {}).get("mean_distance_m"),
+                    "random_mean_distance_m": report["random"].get(label_task(g["task"]), {}).get("mean_distance_m"),
                 }
                 for g in report["comparison"]
             ],

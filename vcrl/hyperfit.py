@@ -63,6 +63,7 @@ from vcrl.models.agent_hypernet import (
     weight_match,
 )
 from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
+from vcrl.names import label_task, sequence_labels
 from vcrl.parallel import Devices, fit, is_rank_zero, resolve_devices, spawn
 
 CHECKPOINT = "hypernet.ckpt"
@@ -86,9 +87,7 @@ class HyperfitConfig:
     device: str = "cpu"
 
     def validate(self) -> None:
-        if not self.tasks or len(set(self.tasks)) != len(self.tasks):
-            raise RunError(f"--tasks must name each task once, got {','.join(self.tasks)}")
-        check_tasks(self.tasks)
+        check_tasks(self.tasks)  # a task may come back: each position gets its own embedding and agent
         if self.epochs < 1 or self.steps_per_epoch < 1:
             raise RunError(
                 f"--epochs and --steps-per-epoch must be positive, got {self.epochs} and {self.steps_per_epoch}"
@@ -324,7 +323,7 @@ class LossRows(pl.Callback):
     def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
         self.rows.append(
             {
-                "task": module.tasks[module.current],
+                "task": sequence_labels(module.tasks)[module.current],
                 "task_index": module.current,
                 "epoch": trainer.current_epoch,
                 "step": self.step,
@@ -378,14 +377,15 @@ def _record_task(
     directory: Path,
 ) -> None:
     """After task ``k``: how well every task so far is regenerated, the losses, the checkpoint, the manifest."""
-    task = config.tasks[k]
+    labels = sequence_labels(config.tasks)
+    task = labels[k]
     if trainer.is_global_zero:
         for t in range(k + 1):  # how well every task fitted so far is regenerated now
             manifest["match"].append(
                 {
                     "after_task_index": k,
                     "after_task": task,
-                    "task": config.tasks[t],
+                    "task": labels[t],
                     **weight_match(module.generate(t), weights[t]),
                 }
             )
@@ -433,7 +433,7 @@ def fit_summary(directory: str | Path) -> str:
     last = manifest["tasks_done"] - 1
     agents = {t["task"]: t["agent"] for t in manifest["targets"]}
     return "\n".join(
-        f"{m['task']}: regenerates {agents[m['task']]} within {m['relative_error']:.1e} relative error "
+        f"{m['task']}: regenerates {agents[label_task(m['task'])]} within {m['relative_error']:.1e} relative error "
         f"(largest {m['max_abs_error']:.1e}, in {m['worst_tensor']})"
         for m in manifest["match"]
         if m["after_task_index"] == last
@@ -473,7 +473,8 @@ def load_hypernetwork(path: str | Path) -> AgentHyperNet:
 
 
 def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = True) -> list[Path]:
-    """Write an SB3-loadable agent per task of a finished fit to RUN/hyperfit/FIT/agents/TASK; returns them."""
+    """Write an SB3-loadable agent per position of a finished fit's task sequence to RUN/hyperfit/FIT/agents/LABEL
+    (the task's name, ``NAME@N`` where it comes back: ``sequence_labels``); returns them."""
     from vcrl.ppo import load_snapshot, save_snapshot
 
     run = Path(run)
@@ -492,6 +493,7 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
         )
     module = load_hypernetwork(directory / CHECKPOINT)
     out = []
+    labels = sequence_labels(target["task"] for target in manifest["targets"])
     for k, target in enumerate(manifest["targets"]):
         source = run / target["snapshot"]
         model = load_snapshot(source, device="cpu")
@@ -500,7 +502,7 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
         state = model.policy.state_dict()
         state.update(generated)
         model.policy.load_state_dict(state)
-        agent = directory / "agents" / target["task"]
+        agent = directory / "agents" / labels[k]
         shutil.rmtree(agent / "snapshots", ignore_errors=True)
         source_manifest = read_manifest(agent_dir(run, target["task"], obs, target["seed"]))
         write_json(
@@ -514,6 +516,7 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
                     "hyperfit_seed": seed,
                     "regulariser": regulariser,
                     "task": target["task"],
+                    "label": labels[k],
                     "task_index": k,
                     "source_agent": target["agent"],
                     "source_snapshot": target["snapshot"],

@@ -1,4 +1,5 @@
-"""The names vcrl's stages share, each list defined once (the tasks have their registry: ``vcrl/envs/task.py``)."""
+"""The names vcrl's stages share, each list defined once (the tasks have their registry: ``vcrl/envs/task.py``;
+the positions of a task sequence their labels, ``sequence_labels``)."""
 
 INPUTS = ("numeric", "features", "srl", "csrl")  # what a PPO agent observes (thesis 5.1), in the thesis's order
 IMAGE_INPUTS = INPUTS[1:]  # rendered, then turned into vectors by a ``vcrl.observers.VisionObserver``
@@ -14,3 +15,29 @@ def input_order(obs: str) -> tuple:
 def learner_order(learner: str) -> tuple:
     """Sort key that lists the SRL learners in the thesis's order (unknown names last)."""
     return (LEARNERS.index(learner) if learner in LEARNERS else len(LEARNERS), learner)
+
+
+REPEAT_MARK = "@"  # a task's second time in a sequence is NAME@2, its third NAME@3 (sequence_labels)
+
+
+def sequence_labels(tasks) -> list[str]:
+    """A name per position of a task sequence, unique where a task comes back (as in Continual World's CW20): the
+    task's own name the first time, ``NAME@N`` its N-th time. Files, rows and columns that belong to a position (a
+    probe, a regenerated agent, a matrix column) carry the label; those that belong to a task (its dataset, its
+    PPO agents) its name (``label_task``)."""
+    seen: dict[str, int] = {}
+    labels = []
+    for task in tasks:
+        seen[task] = seen.get(task, 0) + 1
+        labels.append(task if seen[task] == 1 else f"{task}{REPEAT_MARK}{seen[task]}")
+    return labels
+
+
+def label_task(label: str) -> str:
+    """The task a position's label (``sequence_labels``) names: ``reaching@2`` -> ``reaching``."""
+    return label.split(REPEAT_MARK, 1)[0]
+
+
+def unique_tasks(tasks) -> list[str]:
+    """The tasks of a sequence, each once, in the order they first come (what needs a dataset and agents)."""
+    return list(dict.fromkeys(tasks))

@@ -36,6 +36,7 @@ from vcrl.checkpoints import (
     write_json,
 )
 from vcrl.envs.task import STUDY_TASKS, check_tasks
+from vcrl.names import unique_tasks
 from vcrl.rerun_io import RerunSink
 
 
@@ -141,7 +142,10 @@ HYPERFIT_STEP_S = {"cpu": 0.45, "gpu": 0.02}  # features-size agent hypernetwork
 def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
     """Rough hours per stage of ``scale`` (numeric PPO on the CPU either way)."""
     frames = IMAGE_FRAMES_PER_S_GPU if gpu else IMAGE_FRAMES_PER_S_CPU
-    n_tasks = len(scale.tasks)
+    n_tasks, positions = (
+        len(unique_tasks(scale.tasks)),
+        len(scale.tasks),
+    )  # agents and datasets per task, fits per position
     numeric = n_tasks * scale.seeds * scale.numeric_steps / NUMERIC_STEPS_PER_S_CPU
     record = n_tasks * scale.record_points / frames
     vision = n_tasks * scale.vision_seeds * len(scale.vision_obs) * scale.vision_steps / frames
@@ -151,11 +155,11 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
     )
     kind = "gpu" if gpu else "cpu"
     train_points = scale.record_points * 0.8
-    encode = n_tasks * scale.encode_seeds * scale.encode_epochs * (train_points / 256) * CSRL_STEP_S[kind]
+    encode = positions * scale.encode_seeds * scale.encode_epochs * (train_points / 256) * CSRL_STEP_S[kind]
     hyperfit = (
         len(scale.hyperfit_obs)
         * scale.hyperfit_seeds
-        * n_tasks
+        * positions
         * (scale.hyperfit_epochs or 20)
         * 25
         * HYPERFIT_STEP_S[kind]
@@ -194,7 +198,7 @@ def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device:
 
 def _ppo_agents(run: Path, scale: Scale, obs_list, device, progress, seeds: int) -> None:
     for obs in obs_list:
-        for task in scale.tasks:
+        for task in unique_tasks(scale.tasks):
             for seed in range(seeds):
                 train_agent(run, scale, task, obs, seed, device, progress)
 
@@ -234,7 +238,7 @@ def record_task(run: Path, scale: Scale, task: str, device: str, progress: bool)
 
 
 def stage_record(run: Path, scale: Scale, ctx: StageContext) -> None:
-    for task in scale.tasks:
+    for task in unique_tasks(scale.tasks):
         record_task(run, scale, task, ctx.device, ctx.progress)
 
 

@@ -152,6 +152,8 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from vcrl.names import label_task
+
     groups = report["comparison"]
     tasks = list(dict.fromkeys(g["task"] for g in groups))
     kinds = list(dict.fromkeys(g["kind"] for g in groups)) + ["random"]
@@ -172,7 +174,7 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
     drawn = []
     for ax, task in zip(axes[0], tasks):
         inputs = list(dict.fromkeys(g["obs"] for g in groups if g["task"] == task))
-        floor = report["random"].get(task, {}).get("mean_distance_m")
+        floor = report["random"].get(label_task(task), {}).get("mean_distance_m")  # reaching@2: reaching's
         for i, kind in enumerate(kinds):
             x, mean, std = [], [], []
             for j, obs in enumerate(inputs):

@@ -45,7 +45,7 @@ from pathlib import Path
 
 from vcrl.checkpoints import SWEEP_MANIFEST, RunError, claim_directory, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
-from vcrl.names import ENCODER_OF, INPUTS, LEARNERS
+from vcrl.names import ENCODER_OF, INPUTS, LEARNERS, unique_tasks
 from vcrl.pipeline import SCALES, Scale
 
 JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "rerun", "report")
@@ -100,7 +100,7 @@ class Sweep:
     def jobs(self) -> dict[str, Job]:
         """Every job of the sweep, each after the jobs it depends on."""
         jobs: dict[str, Job] = {}
-        tasks, scale = list(self.scale.tasks), self.scale
+        tasks, scale = unique_tasks(self.scale.tasks), self.scale  # a task met again needs no second agent or dataset
 
         def add(job_id, kind, args, deps=()):
             res = self.resources.get(kind, {})
@@ -157,14 +157,14 @@ def _fail(message: str) -> None:
     raise RunError(message)
 
 
-def _names(value, key: str, allowed: tuple[str, ...]) -> list[str]:
+def _names(value, key: str, allowed: tuple[str, ...], repeats: bool = False) -> list[str]:
     items = [value] if isinstance(value, str) else value
     if not isinstance(items, list) or not items or not all(isinstance(v, str) for v in items):
         _fail(f"sweep key {key!r} must be a non-empty list of names from {', '.join(allowed)}, got {value!r}")
     unknown = [v for v in items if v not in allowed]
     if unknown:
         _fail(f"sweep key {key!r}: unknown {', '.join(map(repr, unknown))}; choose from {', '.join(allowed)}")
-    if len(set(items)) != len(items):
+    if not repeats and len(set(items)) != len(items):
         _fail(f"sweep key {key!r} names an entry twice: {items}")
     return items
 
@@ -208,7 +208,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         elif isinstance(default, int) or default is None:
             _count(value, f"overrides.{key}", 1)
 
-    tasks = _names(source.get("tasks", list(SCALES[base].tasks)), "tasks", task_names())
+    tasks = _names(source.get("tasks", list(SCALES[base].tasks)), "tasks", task_names(), repeats=True)  # as in CW20
     inputs = _names(source.get("inputs", ["numeric"]), "inputs", INPUTS)
     seeds_value = source.get("seeds", 1)
     if isinstance(seeds_value, list):

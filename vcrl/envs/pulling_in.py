@@ -2,8 +2,8 @@
 
 Task sheet (ours; issue 17 asks for tasks beside the study's two)
 -----------------------------------------------------------------
-- Initial joint angles and controlled joints: reaching's (joints {0, 1, 3}: base yaw,
-  shoulder, elbow), as in pushing out.
+- Initial joint angles and controlled joints: pushing out's (the tool 0.2 m above the floor, 0.5 m
+  out along +y; joints {0, 1, 3}: base yaw, shoulder, elbow).
 - Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)``; pushing's green box at ``r_box ~ U(0.65, 0.72)`` m,
   pushing's red square at ``r_box - 0.25`` m on the same ray.
 - Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]`` less half the tool's distance

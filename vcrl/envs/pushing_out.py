@@ -2,7 +2,8 @@
 
 Task sheet (ours; issue 17 asks for tasks beside the study's two)
 -----------------------------------------------------------------
-- Initial joint angles: reaching's (joint 4 = 90 deg, the others 0: the arm stands upright).
+- Initial joint angles: joint 1 = -41 deg, joint 3 = 114 deg, joint 4 = 90 deg, the others 0: the
+  tool point hovers 0.2 m above the floor, 0.5 m out along +y (``arm_pose`` of that point).
 - Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow): reaching's, not pushing's wrist.
 - Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)`` (clear of joint 0's +-170 deg stop); pushing's green
   box (10 cm, 0.5 kg) on the floor at ``r_box ~ U(0.55, 0.6)`` m, pushing's red square at
@@ -10,7 +11,8 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
 - Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.06]``, ``d = |p_box - p_target|``, less
   ``0.5 min(|p_tip - p_start|, 2)`` where ``p_start`` is where a push starts (the box's far side from
   the target, 12 cm from its centre, 4 cm up); no floor-contact penalty. (Without that term a 1M-step
-  PPO agent never touched the box: 0.250 m, the initial distance, like the random agent.)
+  PPO agent never touched the box: 0.250 m, the initial distance, like the random agent; with it but
+  reaching's upright start, 1.3 m above the base, it nudged the box 6 mm.)
 - Success: ``d < 0.06`` m at the episode's end. Episodes last 250 steps.
 
 What it asks that the others do not: pushing turns the box about the base with the wrist;
@@ -24,9 +26,12 @@ import numpy as np
 
 from vcrl.envs.pressing import AZIMUTH_LIMIT_RAD
 from vcrl.envs.pushing import BOX_HALF_SIZE_M, Pushing
-from vcrl.envs.reaching import CONTROLLED_JOINTS, INITIAL_ANGLES_DEG, arm_pose, track
+from vcrl.envs.reaching import CONTROLLED_JOINTS, arm_pose, track
 from vcrl.envs.task import register_task
 
+# the tool low and in front, as pushing's starts beside its box: from reaching's upright start a 1M-step agent
+# spent its episodes coming down
+INITIAL_ANGLES_DEG = (0.0, -41.0, 0.0, 114.0, 90.0, 0.0, 0.0)
 BOX_RADIUS_RANGE_M = (0.55, 0.6)  # nearer, the tool cannot get behind the box: the elbow stops at 120 deg
 TARGET_OFFSET_M = 0.25  # target radius minus box radius: out (here) or in (pulling_in.py)
 SUCCESS_DISTANCE_M = 0.06
@@ -96,7 +101,7 @@ class PushingOut(Pushing):
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,): pushing's shape with this task's tolerance, less half the tool's distance
         to where a push starts (the box's far side from the target, at tool height): unlike pushing, whose tool
-        starts beside the box, here the tool starts 1.3 m above the base and the box moves only when touched."""
+        starts beside the box, here the tool starts on another azimuth and the box moves only when touched."""
         success = distance_m < SUCCESS_DISTANCE_M
         reward = np.maximum(1.0 - 2.0 * distance_m, -1.0) + success
         if raw is not None:

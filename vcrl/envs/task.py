@@ -17,6 +17,7 @@ from typing import Protocol
 import numpy as np
 
 from vcrl.checkpoints import RunError
+from vcrl.names import label_task
 
 STUDY_TASKS = ("reaching", "pushing")  # the thesis's sequence, in its order: the default of every --tasks
 
@@ -94,9 +95,10 @@ def task_names() -> list[str]:
 
 
 def task_order(name: str) -> tuple:
-    """Sort key that lists tasks as ``task_names`` does (unknown names last)."""
-    names = task_names()
-    return (names.index(name) if name in names else len(names), name)
+    """Sort key that lists tasks as ``task_names`` does (unknown names last; a position's label, ``reaching@2``,
+    after its task)."""
+    names, task = task_names(), label_task(name)
+    return (names.index(task) if task in names else len(names), task, name)
 
 
 def check_tasks(tasks, option: str = "--tasks") -> list[str]:

@@ -34,7 +34,7 @@ from vcrl.checkpoints import RunError, load_module
 from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
 from vcrl.models.probe import Probe
 from vcrl.models.srl import INVERSE_WEIGHT_DECAY, LOSS_VERSION, Encoder, InverseModel, RewardModel, srl_loss
-from vcrl.names import LEARNERS
+from vcrl.names import LEARNERS, sequence_labels
 
 LEARNING_RATE = 3e-3
 STEP_EPOCHS, STEP_GAMMA = 5, 0.25
@@ -230,7 +230,7 @@ class SRLLearner(pl.LightningModule):
                 # the plain torch optimiser: Lightning counts every step of a LightningOptimizer in global_step,
                 # which is to count SRL steps alone (the probe errors' iteration axis, the resume offsets)
                 probe_optimizer.optimizer.step()
-        task = self.tasks[self.current]
+        task = sequence_labels(self.tasks)[self.current]
         self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
 
     def backward_averaged(self, loss: torch.Tensor, params: list[torch.Tensor]) -> None:
