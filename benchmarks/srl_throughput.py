@@ -8,9 +8,13 @@ In one run:
      (goal <= 2.5x), as vcrl takes it (fused Adam, the candidate step in one chunked sweep)
      and as it was taken before (Adam's per-tensor loop, the candidate step in nine
      whole-tensor passes), side by side (goal: <= 1.0 s with the look-ahead on 2 cores);
-  3. peak memory (max RSS) of the process after the CSRL steps (goal < 4 GB).
+  3. peak memory (max RSS) of the process after the CSRL steps (goal < 4 GB);
+  4. the look-ahead step of the K-th task of a sequence, K = 2, 4, 8 (K - 1 earlier tasks under the
+     regulariser), as vcrl takes it (every earlier task through the hypernetwork in one batch) and
+     with the regulariser summed one earlier task at a time (the baseline), side by side (issue 17's
+     goal: K = 8 costs <= 1.5x K = 2).
 
-    .venv/bin/python benchmarks/srl_throughput.py [--feature-dim 1280] [--steps 3]
+    .venv/bin/python benchmarks/srl_throughput.py [--feature-dim 1280] [--steps 3] [--sequence-lengths 2,4,8]
 """
 
 from __future__ import annotations
@@ -71,6 +75,50 @@ def whole_tensor_candidate_step(optimizer, params):
     return delta
 
 
+def per_task_regulariser(hnet, targets, delta, beta):
+    """The output regulariser summed one earlier task at a time (the baseline of the batched one): the output
+    layer and its candidate step are read once per earlier task."""
+    from vcrl.models.hypernet import output_regulariser
+
+    return sum(output_regulariser(hnet, {t: target}, delta, beta) for t, target in targets.items()) / len(targets)
+
+
+def sequence_steps(feature_dim: int, lengths: list[int], steps: int, data: dict) -> dict:
+    """Seconds of one look-ahead step on the last task of sequences of each length, batched and per task."""
+    from vcrl.models.hypernet import BETA, adam_candidate_step, output_regulariser
+    from vcrl.models.learners import SRLLearner
+
+    out = {}
+    for k in lengths:
+        learner = SRLLearner(feature_dim, ["reaching"] * k, "csrl")
+        for t in range(k):
+            learner.start_task(t)  # the last: k - 1 earlier tasks under the regulariser
+        trainable = [p for p in learner.parameters() if p.requires_grad]
+        optimizer = torch.optim.Adam(trainable, lr=3e-3, fused=True)
+
+        def step(regulariser, learner=learner, optimizer=optimizer, trainable=trainable):
+            optimizer.zero_grad()
+            loss, probe, *_ = learner.task_loss(data)
+            (loss + probe).backward(retain_graph=True)
+            delta = adam_candidate_step(optimizer, learner.hnet.theta())
+            regulariser(learner.hnet, learner.targets, delta, BETA).backward()
+            torch.nn.utils.clip_grad_norm_(trainable, 5.0)
+            optimizer.step()
+
+        with torch.no_grad():  # the two regularisers are the same number
+            delta = {n: torch.randn_like(p) * 1e-3 for n, p in learner.hnet.theta().items()}
+            batched = output_regulariser(learner.hnet, learner.targets, delta, BETA)
+            np.testing.assert_allclose(
+                batched.item(), per_task_regulariser(learner.hnet, learner.targets, delta, BETA).item(), rtol=1e-4
+            )
+        out[k] = {
+            "earlier_tasks": len(learner.targets),
+            "step_s": time_it(lambda: step(output_regulariser), steps),
+            "per_task_step_s": time_it(lambda: step(per_task_regulariser), steps),
+        }
+    return out
+
+
 def time_it(fn, repeats):
     fn()
     started = time.perf_counter()
@@ -83,7 +131,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--feature-dim", type=int, default=1280)
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument(
+        "--sequence-lengths", default="2,4,8", help="task sequence lengths K of part 4, comma-separated"
+    )
     args = parser.parse_args()
+    lengths = [int(k) for k in args.sequence_lengths.split(",")]
     torch.manual_seed(0)
     batch = 512  # 256 anchors + 256 partners
     idx = torch.arange(256)
@@ -125,7 +177,7 @@ def main() -> None:
         optimizer = optimizers[kind]
         candidate = adam_candidate_step if kind == "vcrl" else whole_tensor_candidate_step
         optimizer.zero_grad()
-        loss, probe, _ = learner.task_loss(data)
+        loss, probe, *_ = learner.task_loss(data)
         if lookahead:
             (loss + probe).backward(retain_graph=True)
             delta = candidate(optimizer, learner.hnet.theta())
@@ -142,12 +194,16 @@ def main() -> None:
     del optimizers["vcrl"]
     before_plain_s = time_it(lambda: step(False, "before"), args.steps)
     before_look_s = time_it(lambda: step(True, "before"), args.steps)
+    parameters = sum(p.numel() for p in learner.hnet.parameters())
+    optimizers.clear()  # free the two-task learner's Adam moments before part 4 builds its own learners
+    sequences = sequence_steps(args.feature_dim, lengths, args.steps, data)
+    first, last = sequences[lengths[0]], sequences[lengths[-1]]
     report = {
         "priors_batch": batch,
         "vectorised_samples_per_s": batch / vec_s,
         "loop_samples_per_s": batch / loop_s,
         "priors_speedup": loop_s / vec_s,
-        "csrl_hypernetwork_parameters": sum(p.numel() for p in learner.hnet.parameters()),
+        "csrl_hypernetwork_parameters": parameters,
         "csrl_step_s_plain": plain_s,
         "csrl_step_s_lookahead": look_s,
         "lookahead_over_plain": look_s / plain_s,
@@ -156,11 +212,16 @@ def main() -> None:
         "lookahead_step_speedup_over_before": before_look_s / look_s,
         "peak_rss_gb": peak_rss_gb,
         "feature_dim": args.feature_dim,
+        "sequence_lookahead_steps": sequences,
+        f"K{lengths[-1]}_over_K{lengths[0]}": last["step_s"] / first["step_s"],
+        f"per_task_K{lengths[-1]}_over_K{lengths[0]}": last["per_task_step_s"] / first["per_task_step_s"],
+        f"K{lengths[-1]}_speedup_over_per_task": last["per_task_step_s"] / last["step_s"],
         "goals": {
             "priors_speedup_min": 20,
             "lookahead_over_plain_max": 2.5,
             "peak_rss_gb_max": 4,
             "csrl_step_s_lookahead_max": 1.0,
+            "K8_over_K2_max": 1.5,
         },
     }
     print(json.dumps(report, indent=2))
