@@ -354,7 +354,7 @@ def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int) -> dict
             }
         )
     final = []
-    for task, obs in sorted(curves):
+    for task, obs in sorted(curves, key=lambda k: (task_order(k[0]), input_order(k[1]))):  # as the registry lists
         last_step = max(r["step"] for r in rows if r["task"] == task and r["obs"] == obs)
         last = [r for r in rows if r["task"] == task and r["obs"] == obs and r["step"] == last_step]
         d = np.array([r["mean_distance_m"] for r in last])
