@@ -194,7 +194,7 @@ def test_lightning_banners_reach_the_terminal_only_when_asked(verbose):
     per-epoch bars of the inner fits with them; a fit's warnings still show."""
     code = (
         "import torch, lightning.pytorch as pl\n"
-        "from vcrl.pipeline import StageContext, quiet_lightning\n"
+        "from vcrl.parallel import quiet_lightning\nfrom vcrl.pipeline import StageContext\n"
         f"verbose = {verbose}\n"
         "if not verbose: quiet_lightning()\n"
         "class M(pl.LightningModule):\n"

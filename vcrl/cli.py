@@ -416,7 +416,6 @@ def hyperfit(
     quiet,
 ) -> None:
     """Fit a hypernetwork to the best PPO agent of every task (continual RL, thesis 4.3.3), or regenerate its agents."""
-    import logging
 
     from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork, fit_summary
     from vcrl.hyperfit import regenerate as run_regenerate
@@ -429,7 +428,9 @@ def hyperfit(
         click.echo(f"score them with `vcrl eval --run {run_dir}` (comparison.png, ratios.md in {run_dir / 'eval'})")
         return
     if quiet:
-        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
+        from vcrl.parallel import quiet_lightning
+
+        quiet_lightning()
     config = HyperfitConfig(
         obs=obs,
         tasks=[t.strip() for t in tasks.split(",") if t.strip()],

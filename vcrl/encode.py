@@ -37,7 +37,17 @@ from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
 from vcrl.models.srl import LOSS_VERSION
 from vcrl.names import LEARNERS, label_task, sequence_labels, unique_tasks
-from vcrl.parallel import ACCELERATORS, STRATEGIES, Devices, fit, global_rank, is_rank_zero, resolve_devices, spawn
+from vcrl.parallel import (
+    ACCELERATORS,
+    STRATEGIES,
+    Devices,
+    fit,
+    global_rank,
+    is_rank_zero,
+    quiet_lightning,
+    resolve_devices,
+    spawn,
+)
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
@@ -374,14 +384,10 @@ def _train_encoders(run, config: EncodeConfig, progress, force, rerun, where: De
 
 
 def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devices, summary) -> Path:
-    import logging
-    import warnings
-
     import lightning.pytorch as pl
 
-    if not progress:  # after the import: Lightning sets its own level when first imported
-        logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")  # Lightning's, not ours
+    if not progress:
+        quiet_lightning()
 
     tasks, epochs = list(config.tasks), config.epochs
     datas = {task: TaskData.load(run, task, config.backbone) for task in unique_tasks(tasks)}

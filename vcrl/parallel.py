@@ -54,6 +54,20 @@ class Devices:
         }
 
 
+def quiet_lightning() -> None:
+    """Lightning's INFO lines (the GPU/TPU banners, its tips) stay out of the terminal, and its own deprecation
+    warning about torch's pytree; other warnings still show. The one place vcrl quiets Lightning (``vcrl run``
+    unless --verbose, ``vcrl encode`` and ``vcrl hyperfit`` with --quiet)."""
+    import logging
+    import warnings
+
+    import lightning.pytorch  # noqa: F401 - first: importing it sets its logger to INFO
+
+    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")  # Lightning's, not ours
+
+
 def _cpu_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 

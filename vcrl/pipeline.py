@@ -37,6 +37,7 @@ from vcrl.checkpoints import (
 )
 from vcrl.envs.task import STUDY_TASKS, check_tasks
 from vcrl.names import unique_tasks
+from vcrl.parallel import quiet_lightning
 from vcrl.rerun_io import RerunSink
 
 
@@ -314,16 +315,6 @@ STAGE_FUNCTIONS = {
     "rerun": stage_rerun,
     "report": stage_report,
 }
-
-
-def quiet_lightning() -> None:
-    """Lightning's INFO lines (the GPU/TPU banners, its tips) stay out of the terminal; warnings still show."""
-    import logging
-
-    import lightning.pytorch  # noqa: F401 - first: importing it sets its logger to INFO
-
-    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
-        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 def default_recording(run: Path) -> RerunSink:
