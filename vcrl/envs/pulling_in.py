@@ -2,9 +2,10 @@
 
 Task sheet (ours; issue 17 asks for tasks beside the study's two)
 -----------------------------------------------------------------
-- Initial joint angles and controlled joints: pushing out's (the tool 0.2 m above the floor, 0.5 m
-  out along +y; joints {0, 1, 3}: base yaw, shoulder, elbow).
-- Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)``; pushing's green box at ``r_box ~ U(0.65, 0.72)`` m,
+- Initial joint angles: joint 1 = -69 deg, joint 3 = 56 deg, joint 4 = 90 deg, the others 0: the tool
+  point 0.2 m above the floor, 0.82 m out along +y, beyond the box (the side it pulls from). Controlled
+  joints: pushing out's {0, 1, 3} (base yaw, shoulder, elbow).
+- Spawn: pushing out's azimuth ``a ~ U(-0.25 pi, 0.25 pi)``; pushing's green box at ``r_box ~ U(0.65, 0.72)`` m,
   pushing's red square at ``r_box - 0.25`` m on the same ray.
 - Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]`` less half the tool's distance
   to where a push starts, here beyond the box; ``d < 0.06`` m at the end).
@@ -22,6 +23,9 @@ from vcrl.envs.pushing_out import TARGET_OFFSET_M, PushingOut, radial_spawn
 from vcrl.envs.task import register_task
 
 BOX_RADIUS_RANGE_M = (0.65, 0.72)  # farther, the tool cannot get beyond the box
+# beyond the box: started inside it (pushing out's pose), a 1M-step agent never moved the box (0.250 m): the way
+# to where a pull starts leads through the box, and a box pushed out is a lower reward
+INITIAL_ANGLES_DEG = (0.0, -69.0, 0.0, 56.0, 90.0, 0.0, 0.0)
 
 
 @register_task
@@ -29,6 +33,7 @@ class PullingIn(PushingOut):
     """The pulling-in task: pushing out's box, target, arm and reward, in the other direction."""
 
     name = "pulling_in"
+    initial_angles_deg = INITIAL_ANGLES_DEG
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) target and box positions relative to the base (box centre height)."""

@@ -5,14 +5,15 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
 - Initial joint angles: joint 1 = -41 deg, joint 3 = 114 deg, joint 4 = 90 deg, the others 0: the
   tool point hovers 0.2 m above the floor, 0.5 m out along +y (``arm_pose`` of that point).
 - Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow): reaching's, not pushing's wrist.
-- Spawn: azimuth ``a ~ U(-0.8 pi, 0.8 pi)`` (clear of joint 0's +-170 deg stop); pushing's green
-  box (10 cm, 0.5 kg) on the floor at ``r_box ~ U(0.55, 0.6)`` m, pushing's red square at
-  ``r_box + 0.25`` m on the same azimuth.
+- Spawn: azimuth ``a ~ U(-0.25 pi, 0.25 pi)`` from +y, within 45 deg of where the arm starts (as
+  pushing's box lies within 55 deg of its tool); pushing's green box (10 cm, 0.5 kg) on the floor
+  at ``r_box ~ U(0.55, 0.6)`` m, pushing's red square at ``r_box + 0.25`` m on the same azimuth.
 - Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.06]``, ``d = |p_box - p_target|``, less
   ``0.5 min(|p_tip - p_start|, 2)`` where ``p_start`` is where a push starts (the box's far side from
   the target, 12 cm from its centre, 4 cm up); no floor-contact penalty. (Without that term a 1M-step
   PPO agent never touched the box: 0.250 m, the initial distance, like the random agent; with it but
-  reaching's upright start, 1.3 m above the base, it nudged the box 6 mm.)
+  reaching's upright start, 1.3 m above the base, it nudged the box 6 mm.) The tool starts on the side
+  of the box it pushes from, as pushing's does.
 - Success: ``d < 0.06`` m at the episode's end. Episodes last 250 steps.
 
 What it asks that the others do not: pushing turns the box about the base with the wrist;
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from vcrl.envs.pressing import AZIMUTH_LIMIT_RAD
 from vcrl.envs.pushing import BOX_HALF_SIZE_M, Pushing
 from vcrl.envs.reaching import CONTROLLED_JOINTS, arm_pose, track
 from vcrl.envs.task import register_task
@@ -32,6 +32,9 @@ from vcrl.envs.task import register_task
 # the tool low and in front, as pushing's starts beside its box: from reaching's upright start a 1M-step agent
 # spent its episodes coming down
 INITIAL_ANGLES_DEG = (0.0, -41.0, 0.0, 114.0, 90.0, 0.0, 0.0)
+# the box within 45 deg of the arm's start: over pressing's +-144 deg a 1M-step agent spent its 40 updates on
+# turning toward the box and moved it 4 cm of 25 on average
+AZIMUTH_HALF_RANGE_RAD = 0.25 * np.pi
 BOX_RADIUS_RANGE_M = (0.55, 0.6)  # nearer, the tool cannot get behind the box: the elbow stops at 120 deg
 TARGET_OFFSET_M = 0.25  # target radius minus box radius: out (here) or in (pulling_in.py)
 SUCCESS_DISTANCE_M = 0.06
@@ -42,7 +45,7 @@ STANDOFF_M = BOX_HALF_SIZE_M + 0.07  # tool point to box centre, along the push,
 
 def radial_spawn(rng: np.random.Generator, n: int, box_range, offset: float) -> tuple[np.ndarray, np.ndarray]:
     """(n, 3) target and box positions on one ray from the base, the target ``offset`` farther out."""
-    alpha = rng.uniform(-AZIMUTH_LIMIT_RAD, AZIMUTH_LIMIT_RAD, n)
+    alpha = rng.uniform(-AZIMUTH_HALF_RANGE_RAD, AZIMUTH_HALF_RANGE_RAD, n)
     radius = rng.uniform(*box_range, n)
     ray = np.stack([np.sin(alpha), np.cos(alpha), np.zeros(n)], axis=1)
     height = np.array([0.0, 0.0, BOX_HALF_SIZE_M])
@@ -57,7 +60,7 @@ def push_start(raw: dict[str, np.ndarray]) -> np.ndarray:
     return raw["object_pos"] * flat - STANDOFF_M * push + [0.0, 0.0, TOOL_HEIGHT_M]
 
 
-def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
+def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
     """(N, 3) actions that push the box along its ray from the base toward the target (out or in).
 
     The tool point goes to the box's far side from the target (the side it pushes from) at 15 cm,
@@ -108,5 +111,7 @@ class PushingOut(Pushing):
             reward = reward - 0.5 * np.minimum(np.linalg.norm(raw["tip_pos"] - push_start(raw), axis=1), 2.0)
         return reward, success
 
-    def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
+    def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
+        """(N, 3) actions of ``push_along_ray``; at 4/s the box slid off its line in 4-5 % of the episodes (at 3/s
+        100/100 over two seeds of 100)."""
         return push_along_ray(raw, gain_per_s)
