@@ -28,8 +28,9 @@ def test_numeric_entries_stay_in_range_over_random_rollouts(task, rng):
         unclipped = normalise_state(batch.raw_state(), clip=False)
         worst = max(worst, float(np.abs(unclipped).max()))
         assert reward.shape == (8,) and np.all(np.isfinite(reward))
-    # the ranges of thesis Table 4.1 hold without clipping
-    assert worst <= 1.0, f"an entry left [-1, 1] before clipping: {worst}"
+    # the ranges of thesis Table 4.1 hold without clipping (up to float32 round-off: a joint at its velocity
+    # limit normalises to 1.0000002)
+    assert worst <= 1.0 + 1e-6, f"an entry left [-1, 1] before clipping: {worst}"
     assert np.abs(obs).max() <= 1.0
 
 
