@@ -143,10 +143,8 @@ HYPERFIT_STEP_S = {"cpu": 0.45, "gpu": 0.02}  # features-size agent hypernetwork
 def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
     """Rough hours per stage of ``scale`` (numeric PPO on the CPU either way)."""
     frames = IMAGE_FRAMES_PER_S_GPU if gpu else IMAGE_FRAMES_PER_S_CPU
-    n_tasks, positions = (
-        len(unique_tasks(scale.tasks)),
-        len(scale.tasks),
-    )  # agents and datasets per task, fits per position
+    n_tasks = len(unique_tasks(scale.tasks))  # agents and datasets: one per task
+    positions = len(scale.tasks)  # SRL and hypernetwork fits: one per position of the sequence
     numeric = n_tasks * scale.seeds * scale.numeric_steps / NUMERIC_STEPS_PER_S_CPU
     record = n_tasks * scale.record_points / frames
     vision = n_tasks * scale.vision_seeds * len(scale.vision_obs) * scale.vision_steps / frames

@@ -297,11 +297,15 @@ def save_snapshot(model, directory: Path) -> Path:
     marks a snapshot as taken (``snapshots`` lists zips), so it is written last: a process killed between
     the two leaves no snapshot at that step, not a zip without its weights."""
     path = snapshot_path(directory, model.num_timesteps)
-    with atomic_path(path.with_suffix(".pt")) as tmp:
-        torch.save(model.policy.state_dict(), tmp)
+    _save_policy_weights(model, path.with_suffix(".pt"))
     with atomic_path(path) as tmp:
         model.save(tmp)
     return path
+
+
+def _save_policy_weights(model, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(model.policy.state_dict(), tmp)
 
 
 def _callbacks(directory: Path, config: PPOConfig, progress: bool):
@@ -380,8 +384,7 @@ def train_ppo(
             model = _newest_readable(taken, env, device, config)
             weights = snapshot_path(directory, model.num_timesteps).with_suffix(".pt")
             if not weights.exists():  # a snapshot taken before the .pt was written first
-                with atomic_path(weights) as tmp:
-                    torch.save(model.policy.state_dict(), tmp)
+                _save_policy_weights(model, weights)
             env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
         else:
             directory.mkdir(parents=True, exist_ok=True)
