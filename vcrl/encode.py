@@ -222,7 +222,7 @@ def probe_errors(
     out = {}
     learner.eval()
     with torch.no_grad():
-        for k, label in enumerate(sequence_labels(learner.tasks)[: upto + 1]):
+        for k, label in enumerate(learner.labels[: upto + 1]):
             val = {name: value.to(learner.device) for name, value in datas[label_task(label)].val.items()}
             latent = learner.encode(val["features"], val["prev_action"], k)
             out[label] = per_entry_error(learner.probes[k], latent, val["state"]).cpu().numpy(), latent.cpu()
@@ -275,7 +275,7 @@ def _probe_callback(datas, rows, label, seed, every, rec=None, offset=0):
                     {
                         "learner": label,
                         "seed": seed,
-                        "training_task": sequence_labels(learner.tasks)[learner.current],
+                        "training_task": learner.labels[learner.current],
                         "phase_step": trainer.global_step,
                         "iteration": offset + trainer.global_step,
                         "order": step,

@@ -71,6 +71,7 @@ class SRLLearner(pl.LightningModule):
         self.save_hyperparameters()
         self.automatic_optimization = False
         self.tasks, self.mode = list(tasks), mode
+        self.labels = sequence_labels(self.tasks)  # a name per position (reaching@2 where a task comes back)
         n = len(self.tasks)
         self.shell = Encoder(feature_dim, own_weights=False)
         if mode == "oracle":
@@ -230,7 +231,7 @@ class SRLLearner(pl.LightningModule):
                 # the plain torch optimiser: Lightning counts every step of a LightningOptimizer in global_step,
                 # which is to count SRL steps alone (the probe errors' iteration axis, the resume offsets)
                 probe_optimizer.optimizer.step()
-        task = sequence_labels(self.tasks)[self.current]
+        task = self.labels[self.current]
         self.log_dict({f"{task}/{name}": value.detach() for name, value in terms.items()}, on_step=True, on_epoch=False)
 
     def backward_averaged(self, loss: torch.Tensor, params: list[torch.Tensor]) -> None:
