@@ -267,7 +267,9 @@ def cl_heatmaps(matrices: dict[str, dict], path: str | os.PathLike, title: str) 
             ax.set_ylabel("after training on")
         ax.set_title(f"{name}: mean forgetting {entry['mean_forgetting']:+.3f}", fontsize=9)
     fig.colorbar(image, ax=axes[0].tolist(), shrink=0.8)
-    fig.suptitle(title, fontsize=10)
+    # placed above the axes' titles by hand: constrained layout keeps the square heat maps centred in a taller
+    # figure, so an automatically placed title ran into the middle map's
+    fig.suptitle(title, fontsize=10, y=1.04)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
     plt.close(fig)
