@@ -117,3 +117,41 @@ def test_eval_writes_the_srl_learners_matrices_metrics_heat_maps_report_and_reco
         _log_cl_metrics(rec, tmp_path)
     rows = rerun_rows(tmp_path / "run.rrd")
     assert rows["/cl/srl/forgetting/matrix"] == 1 and rows["/cl/srl/forgetting/probe_error/0-reaching"] == 3
+
+
+def test_the_srl_matrix_takes_each_phases_last_evaluation_averaged_over_seeds(tmp_path):
+    """A hand-made probe_errors.csv: two seeds, two phases, an earlier evaluation in each phase that
+    must not count, and rows of another learner that must not leak in."""
+    import csv
+
+    from vcrl.checkpoints import probe_errors_path
+    from vcrl.cl_metrics import PHASE, srl_matrices
+
+    rows = []
+    for seed, errors in (("0", {0: (0.5, 0.3), 1: (0.4, 0.2)}), ("1", {0: (0.7, 0.5), 1: (0.6, 0.4)})):
+        for phase, task in ((0, "reaching"), (1, "pushing")):
+            early, last = errors[0 if phase == 0 else 1]
+            scored = ["reaching"] if phase == 0 else ["reaching", "pushing"]
+            for step, value in ((10, early + 1.0), (20, last)):  # the step-10 evaluation is not the phase's last
+                for i, eval_task in enumerate(scored):
+                    rows.append(
+                        {
+                            "learner": "csrl",
+                            "seed": seed,
+                            "order": phase * PHASE + step,
+                            "training_task": task,
+                            "eval_task": eval_task,
+                            "mean_abs_error": value + 0.01 * i,
+                        }
+                    )
+    rows.append(dict(rows[2], learner="oracle", mean_abs_error=9.0))
+    path = probe_errors_path(tmp_path)
+    path.parent.mkdir(parents=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    csrl = srl_matrices(tmp_path)["csrl"]
+    assert csrl["tasks"] == ["reaching", "pushing"] and csrl["seeds"] == 2
+    # phase 0, last evaluations 0.3 (seed 0) and 0.5 (seed 1); phase 1: 0.2 / 0.4 on reaching, +0.01 on pushing
+    np.testing.assert_allclose(csrl["matrix"], [[0.4, np.nan], [0.3, 0.31]])

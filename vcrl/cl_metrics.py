@@ -112,14 +112,15 @@ def srl_matrices(run) -> dict[str, dict]:
         phases = sorted({phase for _, phase in last_of_phase})
         tasks = [next(r["training_task"] for r in mine if int(r["order"]) // PHASE == p) for p in phases]
         seeds = sorted({seed for seed, _ in last_of_phase}, key=int)
+        at_phase_end: dict[tuple[int, str], list[float]] = {}  # (phase, scored task) -> one error per seed
+        for r in mine:
+            phase = int(r["order"]) // PHASE
+            if int(r["order"]) == last_of_phase[(r["seed"], phase)]:
+                at_phase_end.setdefault((phase, r["eval_task"]), []).append(float(r["mean_abs_error"]))
         matrix = np.full((len(tasks), len(tasks)), np.nan)
         for k in phases:
             for i, task in enumerate(tasks[: k + 1]):
-                values = [
-                    float(r["mean_abs_error"])
-                    for r in mine
-                    if int(r["order"]) == last_of_phase.get((r["seed"], k)) and r["eval_task"] == task
-                ]
+                values = at_phase_end.get((k, task))
                 if values:
                     matrix[k, i] = float(np.mean(values))
         out[learner] = {"tasks": tasks, "seeds": len(seeds), "matrix": matrix}
