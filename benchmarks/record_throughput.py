@@ -21,25 +21,21 @@ RESULTS = Path(__file__).parent / "results" / "record_throughput.json"
 
 
 def timed_record(task: str, num_envs: int, before: bool) -> dict:
-    from vcrl.envs import robot
+    from before_issue_14 import backbone_runtime, picture_format
+
     from vcrl.record import RecordConfig, record
 
     config = RecordConfig(
-        task=task, points=1, num_envs=num_envs, keep_images=True, backbone_runtime="torch" if before else "auto"
+        task=task, points=1, num_envs=num_envs, keep_images=True, backbone_runtime=backbone_runtime(before)
     )
-    shipped = robot.PICTURE_FORMAT
-    robot.PICTURE_FORMAT = robot.FLOAT_PICTURE_FORMAT if before else shipped
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            started = time.perf_counter()
-            directory = record(tmp, config, progress=False)
-            seconds = time.perf_counter() - started
-            sizes = {
-                kind: sum(p.stat().st_size for p in Path(directory).glob(pattern))
-                for kind, pattern in (("features", "*.features.*.h5"), ("steps_and_images", "shard_?????.h5"))
-            }
-    finally:
-        robot.PICTURE_FORMAT = shipped
+    with picture_format(before), tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        directory = record(tmp, config, progress=False)
+        seconds = time.perf_counter() - started
+        sizes = {
+            kind: sum(p.stat().st_size for p in Path(directory).glob(pattern))
+            for kind, pattern in (("features", "*.features.*.h5"), ("steps_and_images", "shard_?????.h5"))
+        }
     points = config.points_per_shard
     return {
         "points": points,

@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -79,35 +78,32 @@ def save_learner(learner, path: Path) -> Path:
 def vcrl_steps_per_s(
     obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None, before: bool = False
 ) -> float:
-    from vcrl.envs import robot
+    from before_issue_14 import backbone_runtime, picture_format
+
     from vcrl.envs.sharded import ShardedVecEnv
     from vcrl.envs.vec import make_vec_env, observation_space
     from vcrl.models.backbone import Backbone
     from vcrl.observers import ObservationSource, VisionObserver, make_observer
 
-    runtime = "torch" if before else "auto"
-    shipped = robot.PICTURE_FORMAT
-    if before:  # read by IiwaWorld here and, through the environment, in the spawned workers
-        robot.PICTURE_FORMAT = os.environ["VCRL_PICTURE_FORMAT"] = robot.FLOAT_PICTURE_FORMAT
-    observer = VisionObserver(obs, "reaching", Backbone(runtime=runtime), learner if obs == "csrl" else None)
-    if workers == 1:
-        env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
-    else:  # what `vcrl ppo` does on the CPU: one single-threaded worker per core
-        source = ObservationSource(
-            obs, "reaching", encoder=str(encoder) if obs == "csrl" else None, backbone_runtime=runtime
-        )
-        env = ShardedVecEnv(
-            "reaching",
-            n,
-            obs,
-            0,
-            functools.partial(make_observer, source),
-            observation_space(obs, observer),
-            workers,
-            max(1, torch.get_num_threads() // workers),
-        )
-    robot.PICTURE_FORMAT = shipped
-    os.environ.pop("VCRL_PICTURE_FORMAT", None)
+    runtime = backbone_runtime(before)
+    with picture_format(before):  # read when the worlds are built, here and in the spawned workers
+        observer = VisionObserver(obs, "reaching", Backbone(runtime=runtime), learner if obs == "csrl" else None)
+        if workers == 1:
+            env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
+        else:  # what `vcrl ppo` does on the CPU: one single-threaded worker per core
+            source = ObservationSource(
+                obs, "reaching", encoder=str(encoder) if obs == "csrl" else None, backbone_runtime=runtime
+            )
+            env = ShardedVecEnv(
+                "reaching",
+                n,
+                obs,
+                0,
+                functools.partial(make_observer, source),
+                observation_space(obs, observer),
+                workers,
+                max(1, torch.get_num_threads() // workers),
+            )
     env.reset()
     rng = np.random.default_rng(0)
     env.step(rng.uniform(-1, 1, (n, 3)))  # first frame compiles shaders: not timed
