@@ -24,11 +24,21 @@ import json
 import math
 import resource
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from vcrl.models.priors import PRIOR_WEIGHTS, priors_loss
+
+RESULTS = Path(__file__).parent / "results" / "srl_throughput.json"
+
+
+def processor() -> str:
+    """The CPU's model name (the memory-bound CSRL step differs by 2-3x between the machines it ran on)."""
+    with open("/proc/cpuinfo") as f:
+        names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+    return f"{names[0]} x {len(names)}" if names else "unknown"
 
 
 def loop_priors(s_prev, s, pairs):
@@ -212,6 +222,7 @@ def main() -> None:
         "lookahead_step_speedup_over_before": before_look_s / look_s,
         "peak_rss_gb": peak_rss_gb,
         "feature_dim": args.feature_dim,
+        "processor": processor(),
         "sequence_lookahead_steps": sequences,
         f"K{lengths[-1]}_over_K{lengths[0]}": last["step_s"] / first["step_s"],
         f"per_task_K{lengths[-1]}_over_K{lengths[0]}": last["per_task_step_s"] / first["per_task_step_s"],
@@ -226,6 +237,8 @@ def main() -> None:
     }
     print(json.dumps(report, indent=2))
     assert math.isfinite(report["lookahead_over_plain"])
+    RESULTS.parent.mkdir(exist_ok=True)
+    RESULTS.write_text(json.dumps(report, indent=2) + "\n")
 
 
 if __name__ == "__main__":
