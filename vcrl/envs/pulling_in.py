@@ -5,8 +5,9 @@ Task sheet (ours; issue 17 asks for tasks beside the study's two)
 - Initial joint angles: joint 1 = -69 deg, joint 3 = 56 deg, joint 4 = 90 deg, the others 0: the tool
   point 0.2 m above the floor, 0.82 m out along +y, beyond the box (the side it pulls from). Controlled
   joints: pushing out's {0, 1, 3} (base yaw, shoulder, elbow).
-- Spawn: pushing out's azimuth ``a ~ U(-0.25 pi, 0.25 pi)``; pushing's green box at ``r_box ~ U(0.65, 0.72)`` m,
-  pushing's red square at ``r_box - 0.25`` m on the same ray.
+- Spawn: azimuth ``a ~ U(-0.1 pi, 0.1 pi)`` (pushing out's 0.25 pi sweeps the forearm through the box:
+  see AZIMUTH_HALF_RANGE_RAD); pushing's green box at ``r_box ~ U(0.65, 0.72)`` m, pushing's red square
+  at ``r_box - 0.25`` m on the same ray.
 - Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]`` less half the tool's distance
   to where a push starts, here beyond the box; ``d < 0.06`` m at the end).
 
@@ -26,6 +27,11 @@ BOX_RADIUS_RANGE_M = (0.65, 0.72)  # farther, the tool cannot get beyond the box
 # beyond the box: started inside it (pushing out's pose), a 1M-step agent never moved the box (0.250 m): the way
 # to where a pull starts leads through the box, and a box pushed out is a lower reward
 INITIAL_ANGLES_DEG = (0.0, -69.0, 0.0, 56.0, 90.0, 0.0, 0.0)
+# the box within 18 deg of the arm's start: from beyond the box, a turn of the base low down sweeps the forearm
+# through the box (within pushing out's 45 deg, going straight to where a pull starts disturbed 98 % of the boxes
+# and pushed them out, 0.274 m on average; a 1M-step agent learnt to hover 9 cm above that point and never moved
+# the box, 0.250 m); within 18 deg the same straight move drags the box in (0.090 m)
+AZIMUTH_HALF_RANGE_RAD = 0.1 * np.pi
 
 
 @register_task
@@ -37,4 +43,4 @@ class PullingIn(PushingOut):
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) target and box positions relative to the base (box centre height)."""
-        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, -TARGET_OFFSET_M)
+        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, -TARGET_OFFSET_M, AZIMUTH_HALF_RANGE_RAD)

@@ -43,9 +43,12 @@ APPROACH_HEIGHT_M = 0.15  # ... and while it moves around the box
 STANDOFF_M = BOX_HALF_SIZE_M + 0.07  # tool point to box centre, along the push, before it pushes
 
 
-def radial_spawn(rng: np.random.Generator, n: int, box_range, offset: float) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 3) target and box positions on one ray from the base, the target ``offset`` farther out."""
-    alpha = rng.uniform(-AZIMUTH_HALF_RANGE_RAD, AZIMUTH_HALF_RANGE_RAD, n)
+def radial_spawn(
+    rng: np.random.Generator, n: int, box_range, offset: float, azimuth_half_range: float = AZIMUTH_HALF_RANGE_RAD
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) target and box positions on one ray from the base, the target ``offset`` farther out, the ray
+    within ``azimuth_half_range`` of +y (where the arm starts)."""
+    alpha = rng.uniform(-azimuth_half_range, azimuth_half_range, n)
     radius = rng.uniform(*box_range, n)
     ray = np.stack([np.sin(alpha), np.cos(alpha), np.zeros(n)], axis=1)
     height = np.array([0.0, 0.0, BOX_HALF_SIZE_M])
