@@ -76,10 +76,15 @@ def main() -> None:
     type=click.IntRange(min=1),
     default=1,
     show_default=True,
-    help="Episodes per task (250 steps of 20 ms each).",
+    help="Episodes per task (250 steps of 20 ms each), each run by all --num-envs instances: "
+    "episodes x num-envs in all, every frame rendered and, unless --rerun none, recorded.",
 )
 @click.option(
-    "--num-envs", type=click.IntRange(min=1), default=1, show_default=True, help="Instances simulated side by side."
+    "--num-envs",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Instances simulated side by side, each running every episode.",
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for spawns and random actions.")
 @click.option(
