@@ -60,5 +60,9 @@ def test_the_top_down_camera_sees_each_tasks_target_and_object(task):
     print(f"{task}: {changed} pixels show the props, {object_alone} the object alone")
     assert np.all(changed >= 20)  # a 10 cm disk at 3 m below the camera spans ~40 pixels of 224 x 224
     if has_object:
-        assert np.all(object_alone >= 20) and np.all(changed - object_alone >= 10)  # the target shows beside it
+        assert np.all(object_alone >= 20)
+        # the target shows beside the object; in pulling in it lies between the base and the box, where the arm
+        # reaches over it at the start (the top-down camera cannot see under the arm), so not in every spawn
+        target_shows = changed - object_alone >= 10
+        assert target_shows.any(), f"the target is hidden in every instance: {changed - object_alone} pixels"
     batch.close()
