@@ -8,6 +8,7 @@ import pytest
 
 import vcrl.envs.robot as robot
 from vcrl.envs import shaders
+from vcrl.envs.pushing import TARGET_HALF_SIZE_M
 from vcrl.envs.task import task_names
 from vcrl.envs.vec import IiwaBatch
 
@@ -43,6 +44,10 @@ def test_an_unexpected_shader_source_falls_back_to_minimal():
     assert shaders._trimmed_fragment_shader("void main() { outColorRaw = vec4(1); }") is None
 
 
+ARM_HALF_WIDTH_M = 0.05  # the iiwa's links, seen from above
+UNDER_ARM_M = ARM_HALF_WIDTH_M + TARGET_HALF_SIZE_M  # a target nearer the arm's line than this can be hidden by it
+
+
 @pytest.mark.parametrize("task", task_names())
 def test_the_top_down_camera_sees_each_tasks_target_and_object(task):
     """What a task asks for is in the picture: moving its props out of sight changes the frame where they stood."""
@@ -61,8 +66,12 @@ def test_the_top_down_camera_sees_each_tasks_target_and_object(task):
     assert np.all(changed >= 20)  # a 10 cm disk at 3 m below the camera spans ~40 pixels of 224 x 224
     if has_object:
         assert np.all(object_alone >= 20)
-        # the target shows beside the object; in pulling in it lies between the base and the box, where the arm
-        # reaches over it at the start (the top-down camera cannot see under the arm), so not in every spawn
+        # the target shows beside the object wherever the arm does not lie over it: the top-down camera cannot see
+        # under the arm, which at the start runs from the base to the tool (pulling in's target lies on that line,
+        # between the base and the box, in spawns near the arm's azimuth)
+        tool, target = raw["tip_pos"][:, :2], raw["target_pos"][:, :2]
+        along = np.clip(np.sum(target * tool, axis=1) / np.maximum(np.sum(tool * tool, axis=1), 1e-9), 0.0, 1.0)
+        under_arm = np.linalg.norm(target - along[:, None] * tool, axis=1) < UNDER_ARM_M
         target_shows = changed - object_alone >= 10
-        assert target_shows.any(), f"the target is hidden in every instance: {changed - object_alone} pixels"
+        assert np.all(target_shows | under_arm), f"{changed - object_alone} pixels show the target"
     batch.close()
