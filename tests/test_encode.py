@@ -98,6 +98,7 @@ def test_finished_tasks_are_not_trained_again(encoded):
     assert path.stat().st_mtime_ns == stamp
 
 
+@pytest.mark.slow  # ~100 s: CSRL killed and continued; the fast suite's Ctrl-C test (test_cli_errors) resumes encode
 def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
     import shutil
     import signal

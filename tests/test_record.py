@@ -144,6 +144,7 @@ def test_kept_images_give_back_the_recorded_features(recorded):
     np.testing.assert_allclose(Backbone()(frame[None])[0], point.features[0], rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow  # ~60 s: a recording killed and resumed; the smoke run's Ctrl-C test resumes record too
 def test_interrupted_recording_resumes_to_the_same_points(recorded, tmp_path):
     _, reference = recorded
     args = [

@@ -62,17 +62,30 @@ def _sweep_killing_one_worker(config: Path, directory: Path, executor: str) -> t
 
 
 @pytest.fixture(scope="module")
-def swept(tmp_path_factory):
-    """The same small sweep run by the local executor and by a local Ray instance (2 CPUs), each losing a worker."""
+def sweep_config(tmp_path_factory):
     root = tmp_path_factory.mktemp("sweep")
     config = root / "sweep.yaml"
     config.write_text(yaml.safe_dump({"directory": str(root / "unused"), **SMALL}))
-    results = {}
-    for executor in ("local", "ray"):
-        done, killed_at = _sweep_killing_one_worker(config, root / executor, executor)
-        assert done.returncode == 0, done.stdout[-3000:]
-        results[executor] = (root / executor, done.stdout, killed_at)
-    return config, results
+    return config
+
+
+def _swept(config: Path, executor: str) -> tuple[Path, str, int]:
+    directory = config.parent / executor
+    done, killed_at = _sweep_killing_one_worker(config, directory, executor)
+    assert done.returncode == 0, done.stdout[-3000:]
+    return directory, done.stdout, killed_at
+
+
+@pytest.fixture(scope="module")
+def local_sweep(sweep_config):
+    """The small sweep run by the local executor, losing a worker (the fast suite's sweep)."""
+    return _swept(sweep_config, "local")
+
+
+@pytest.fixture(scope="module")
+def ray_sweep(sweep_config):
+    """The same sweep on a local Ray instance (2 CPUs), losing a worker: only the slow tests start Ray."""
+    return _swept(sweep_config, "ray")
 
 
 def _files(directory: Path) -> set[str]:
@@ -89,9 +102,9 @@ def _scores(directory: Path) -> dict:
         return {(r["agent"], r["step"]): r["mean_distance_m"] for r in csv.DictReader(f)}
 
 
-def test_local_and_ray_executors_produce_the_same_artefacts(swept):
-    _, results = swept
-    local, ray = results["local"][0], results["ray"][0]
+@pytest.mark.slow  # ~110 s more: a Ray instance beside the local sweep
+def test_local_and_ray_executors_produce_the_same_artefacts(local_sweep, ray_sweep):
+    local, ray = local_sweep[0], ray_sweep[0]
     assert _files(local) == _files(ray)
     for agent in (
         "reaching-numeric-seed0",
@@ -109,24 +122,23 @@ def test_local_and_ray_executors_produce_the_same_artefacts(swept):
         assert (directory / "eval" / "comparison.png").is_file()
 
 
-def test_a_killed_worker_is_retried_from_its_last_snapshot(swept):
-    _, results = swept
-    for executor, (directory, out, killed_at) in results.items():
-        assert killed_at >= 1000, f"{executor}: the victim was never caught running"
-        manifest = json.loads((directory / "sweep.json").read_text())
-        victim = manifest["jobs"][VICTIM]
-        assert victim["status"] == "finished" and victim["attempts"] == 2, (executor, victim)
-        assert victim["resumed_from"] >= killed_at  # continued from a snapshot, not from scratch
-        assert f"[{VICTIM}] failed" in out and "retrying" in out
-        assert all(j["status"] == "finished" for j in manifest["jobs"].values())
-        assert [s for s, _ in snapshots(directory / "ppo" / "reaching-numeric-seed1")][-1] == 6000
-        others = [j for k, j in manifest["jobs"].items() if k != VICTIM]
-        assert all(j["attempts"] == 1 for j in others)  # one process per job: no other job was hit
+@pytest.mark.parametrize("executor", ["local", pytest.param("ray", marks=pytest.mark.slow)])
+def test_a_killed_worker_is_retried_from_its_last_snapshot(executor, request):
+    directory, out, killed_at = request.getfixturevalue(f"{executor}_sweep")
+    assert killed_at >= 1000, f"{executor}: the victim was never caught running"
+    manifest = json.loads((directory / "sweep.json").read_text())
+    victim = manifest["jobs"][VICTIM]
+    assert victim["status"] == "finished" and victim["attempts"] == 2, (executor, victim)
+    assert victim["resumed_from"] >= killed_at  # continued from a snapshot, not from scratch
+    assert f"[{VICTIM}] failed" in out and "retrying" in out
+    assert all(j["status"] == "finished" for j in manifest["jobs"].values())
+    assert [s for s, _ in snapshots(directory / "ppo" / "reaching-numeric-seed1")][-1] == 6000
+    others = [j for k, j in manifest["jobs"].items() if k != VICTIM]
+    assert all(j["attempts"] == 1 for j in others)  # one process per job: no other job was hit
 
 
-def test_the_sweep_directory_reads_as_a_whole_and_finished_jobs_never_run_again(swept):
-    config, results = swept
-    directory = results["local"][0]
+def test_the_sweep_directory_reads_as_a_whole_and_finished_jobs_never_run_again(sweep_config, local_sweep):
+    config, directory = sweep_config, local_sweep[0]
     report = (directory / "report.md").read_text()
     assert (
         "sweep report" in report and "| reaching | numeric | 2 |" in report and "| reaching | features | 2 |" in report

@@ -101,7 +101,7 @@ SCALES = {
         # of 4 instances, which shows the stage run but not agents better than random (README: what that costs)
         seeds=1,
         vision_seeds=1,
-        numeric_steps=350_000,
+        numeric_steps=450_000,
         numeric_envs=10,
         numeric_snapshot_every=50_000,
         record_points=1_992,
@@ -176,7 +176,9 @@ def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
 # --- the stages ---------------------------------------------------------------------------
 # Each stage module derives its own config from a scale (``config_for_scale``): vcrl run's stages here and
 # vcrl sweep's jobs (sweep._run_kind) both go through these functions, so the two cannot drift.
-def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device: str, progress: bool) -> dict:
+def train_agent(
+    run: Path, scale: Scale, task: str, obs: str, seed: int, device: str, progress: bool, bar_position: int = 0
+) -> dict:
     """One PPO agent of ``scale``, trained, resumed from its last snapshot, or skipped when finished.
 
     Returns what was done: ``{"resumed_from": steps or None, "skipped": bool}``.
@@ -191,15 +193,33 @@ def train_agent(run: Path, scale: Scale, task: str, obs: str, seed: int, device:
         return {"resumed_from": None, "skipped": True}
     taken = snapshots(directory) if manifest is not None else []
     # killed between its manifest and its first snapshot: nothing to resume, start over
-    train_ppo(run, config, resume=bool(taken), force=manifest is not None and not taken, progress=progress)
+    force = manifest is not None and not taken
+    train_ppo(run, config, resume=bool(taken), force=force, progress=progress, bar_position=bar_position)
     return {"resumed_from": taken[-1][0] if taken else None, "skipped": False}
 
 
 def _ppo_agents(run: Path, scale: Scale, obs_list, device, progress, seeds: int) -> None:
-    for obs in obs_list:
-        for task in unique_tasks(scale.tasks):
-            for seed in range(seeds):
-                train_agent(run, scale, task, obs, seed, device, progress)
+    agents = [(task, obs, seed) for obs in obs_list for task in unique_tasks(scale.tasks) for seed in range(seeds)]
+    for task, obs, seed in agents:
+        train_agent(run, scale, task, obs, seed, device, progress)
+
+
+def _numeric_agents_side_by_side(run: Path, scale: Scale, device: str, progress: bool) -> None:
+    """Numeric agents on the CPU step and update on one thread each: one spawned process per core trains
+    them side by side (the same agents as one after another, in a fraction of the time); elsewhere, in turn."""
+    import torch
+
+    from vcrl.processes import side_by_side
+
+    agents = [(task, seed) for task in unique_tasks(scale.tasks) for seed in range(scale.seeds)]
+    cores = torch.get_num_threads()
+    if device != "cpu" or cores < 2 or len(agents) < 2:
+        return _ppo_agents(run, scale, ["numeric"], device, progress, scale.seeds)
+    at_once = min(cores, len(agents))
+    calls = [
+        (run, scale, task, "numeric", seed, device, progress, i % at_once) for i, (task, seed) in enumerate(agents)
+    ]
+    side_by_side(train_agent, calls, at_once)
 
 
 @dataclass(frozen=True)
@@ -220,7 +240,7 @@ class StageContext:
 
 
 def stage_ppo_numeric(run: Path, scale: Scale, ctx: StageContext) -> None:
-    _ppo_agents(run, scale, ["numeric"], ctx.device, ctx.progress, scale.seeds)
+    _numeric_agents_side_by_side(run, scale, ctx.device, ctx.progress)
 
 
 def record_task(run: Path, scale: Scale, task: str, device: str, progress: bool) -> None:

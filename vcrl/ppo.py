@@ -308,7 +308,7 @@ def _save_policy_weights(model, path: Path) -> None:
         torch.save(model.policy.state_dict(), tmp)
 
 
-def _callbacks(directory: Path, config: PPOConfig, progress: bool):
+def _callbacks(directory: Path, config: PPOConfig, progress: bool, bar_position: int = 0):
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
@@ -323,6 +323,7 @@ def _callbacks(directory: Path, config: PPOConfig, progress: bool):
                 desc=f"ppo {config.task}/{config.obs} seed {config.seed}",
                 disable=not progress,
                 mininterval=2.0,
+                position=bar_position,
             )
             self.distances: list[float] = []
 
@@ -344,20 +345,35 @@ def _callbacks(directory: Path, config: PPOConfig, progress: bool):
 
 
 def train_ppo(
-    run: str | Path, config: PPOConfig, resume: bool = False, force: bool = False, progress: bool = True
+    run: str | Path,
+    config: PPOConfig,
+    resume: bool = False,
+    force: bool = False,
+    progress: bool = True,
+    bar_position: int = 0,
 ) -> Path:
     """Train (or resume) one PPO agent in ``run``; returns its directory.
 
     An existing agent is never overwritten unless ``force``; ``resume`` continues from its
-    last snapshot with the same configuration.
+    last snapshot with the same configuration. ``bar_position``: the progress bar's line, for agents trained
+    side by side.
     """
-    from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.vec_env import VecMonitor
+    from vcrl.processes import torch_threads
 
     config.validate()
     device = resolve_device(config.device)
-    if device == "cpu" and config.obs == "numeric":
-        torch.set_num_threads(1)  # measured: the small MLP updates as fast, and stepping the scenes gets the other core
+    # measured: the small MLP updates as fast on one thread; the caller's thread count comes back afterwards
+    threads = 1 if device == "cpu" and config.obs == "numeric" else torch.get_num_threads()
+    with torch_threads(threads):
+        return _train_ppo(run, config, device, resume, force, progress, bar_position)
+
+
+def _train_ppo(
+    run: str | Path, config: PPOConfig, device: str, resume: bool, force: bool, progress: bool, bar_position: int
+) -> Path:
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecMonitor
+
     directory = agent_dir(run, config.task, config.obs, config.seed)
     existing = (directory / MANIFEST).exists()
     if existing and force:
@@ -403,7 +419,8 @@ def train_ppo(
         remaining = config.steps - model.num_timesteps
         started = time.perf_counter()
         if remaining > 0:
-            model.learn(remaining, callback=_callbacks(directory, config, progress), reset_num_timesteps=False)
+            callback = _callbacks(directory, config, progress, bar_position)
+            model.learn(remaining, callback=callback, reset_num_timesteps=False)
         if snapshots(directory)[-1][0] != model.num_timesteps:
             save_snapshot(model, directory)  # the final agent, where steps is not a multiple of snapshot_every
         manifest.update(

@@ -397,20 +397,10 @@ class JobFailed(Exception):
     """A job's attempt ended without a result: its error, or how its worker died."""
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGTERM this process when the sweep driver dies, so no orphaned job writes on (PR_SET_PDEATHSIG)."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    import signal
-
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
-    if os.getppid() == 1:  # the driver died before prctl took effect
-        os._exit(1)
-
-
 def _local_worker(conn, *args) -> None:
-    _die_with_parent()
+    from vcrl.processes import die_with_parent
+
+    die_with_parent()
     try:
         conn.send(("ok", run_job(*args)))
     except BaseException as err:  # noqa: BLE001 - every failure goes back to the driver

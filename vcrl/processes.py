@@ -1,0 +1,121 @@
+"""Work in spawned child processes: one core each, side by side, never outliving the process that started them.
+
+``vcrl sweep``'s local executor runs its jobs this way; ``vcrl run`` runs its numeric PPO agents side by side
+with :func:`side_by_side` (each agent steps and updates on one thread, so two agents use two cores).
+SAPIEN and torch do not survive a fork: children are spawned, so what they run must be picklable (a
+module-level function and plain arguments).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+
+from vcrl.checkpoints import RunError
+
+
+def die_with_parent() -> None:
+    """Linux: SIGTERM this process when its parent dies, so no orphan writes on (PR_SET_PDEATHSIG)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+@contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``threads`` inside the block and given back after it."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _child(conn, threads: int, fn: Callable, args: tuple) -> None:
+    die_with_parent()
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+        conn.send(("ok", fn(*args)))
+    except BaseException as err:  # noqa: BLE001 - every failure goes back to the parent
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C and the parent's both reach us: once
+        if isinstance(err, KeyboardInterrupt):
+            conn.send(("interrupted",))
+        elif isinstance(err, RunError):
+            conn.send(("run-error", str(err)))
+        else:
+            conn.send(("error", f"{type(err).__name__}: {err}", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+def side_by_side(fn: Callable, calls: Sequence[tuple], at_once: int, threads: int = 1) -> list:
+    """``[fn(*args) for args in calls]``, with up to ``at_once`` calls running at a time, each in its own
+    spawned process with ``threads`` torch threads; results in the order of ``calls``.
+
+    The first failure stops the rest (each running child gets SIGINT, as Ctrl-C gives it, so it keeps what
+    it finished) and is raised here: a ``RunError`` as itself, a bug as a ``RuntimeError`` carrying the
+    child's traceback, an interrupted child as ``KeyboardInterrupt``. Ctrl-C here is passed on the same way.
+    """
+    import multiprocessing
+    from multiprocessing.connection import wait
+
+    ctx = multiprocessing.get_context("spawn")
+    results: dict[int, object] = {}
+    running: dict[int, tuple] = {}  # sentinel -> (index, process, connection)
+    pending = list(enumerate(calls))
+    try:
+        while pending or running:
+            while pending and len(running) < max(1, at_once):
+                index, args = pending.pop(0)
+                here, there = ctx.Pipe(duplex=False)
+                process = ctx.Process(target=_child, args=(there, threads, fn, tuple(args)), daemon=False)
+                process.start()
+                there.close()
+                running[process.sentinel] = (index, process, here)
+            for sentinel in wait(list(running)):
+                index, process, conn = running.pop(sentinel)
+                try:
+                    message = conn.recv() if conn.poll() else None
+                except EOFError:  # died before it could answer
+                    message = None
+                process.join()
+                conn.close()
+                if message is None:
+                    raise RuntimeError(f"a child process died (exit code {process.exitcode}) running {fn.__name__}")
+                if message[0] == "interrupted":
+                    raise KeyboardInterrupt
+                if message[0] == "run-error":
+                    raise RunError(message[1])
+                if message[0] == "error":
+                    raise RuntimeError(f"{message[1]} in a child process:\n{message[2]}")
+                results[index] = message[1]
+    finally:
+        _stop(running.values())
+    return [results[i] for i in range(len(calls))]
+
+
+def _stop(children, grace_s: float = 60.0) -> None:
+    """Ctrl-C each child that still runs, give it ``grace_s`` to keep what it has, then terminate it."""
+    children = list(children)
+    for _, process, _ in children:
+        if process.is_alive():
+            os.kill(process.pid, signal.SIGINT)
+    for _, process, conn in children:
+        process.join(grace_s)
+        if process.is_alive():
+            process.terminate()
+            process.join()
+        conn.close()
