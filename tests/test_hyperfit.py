@@ -398,14 +398,14 @@ def test_comparison_is_mean_and_std_over_the_hypernetwork_seeds(tmp_path):
 
 
 def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, monkeypatch):
-    """The scale's hyperfit_seeds = 2: two fits of one input with other initialisations, two sets of
+    """A scale with hyperfit_seeds = 2: two fits of one input with other initialisations, two sets of
     regenerated agents side by side on disk, each scored (its own cache entry), and the comparison over both."""
     import functools
 
     import vcrl.hyperfit
     from vcrl.pipeline import SCALES, Scale, StageContext, stage_hyperfit
 
-    assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 2, 5] and Scale(
+    assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 1, 5] and Scale(
         "x", "y"
     ).hyperfit_seeds == 5
     run = tmp_path / "run"

@@ -96,28 +96,29 @@ SCALES = {
     "demo": Scale(
         "demo",
         "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
-        # numeric PPO: 10 instances give 140 PPO updates in 350k steps (100 instances, 14); hyperfit: 8 epochs fit the
-        # reaching agents within 5 % (4 did not: +7-8 %), ~1 min more; image agents: 4 updates
-        # of 4 instances, which shows the stage run but not agents better than random (README: what that costs)
+        # numeric PPO: 10 instances give 180 PPO updates in 450k steps (100 instances, 18), the two agents side by
+        # side, one core each (350k: pushing's success 0.00; 300k: reaching's 0.74); hyperfit: 8 epochs fit the
+        # numeric agents within 5 % (4 did not: +7-8 %); image agents: one PPO update of 4 instances each, which
+        # shows the stage run but not agents better than random (docs/demo.md: what that would cost)
         seeds=1,
         vision_seeds=1,
         numeric_steps=450_000,
         numeric_envs=10,
-        numeric_snapshot_every=50_000,
+        numeric_snapshot_every=90_000,
         record_points=1_992,
         record_envs=8,
         encode_epochs=5,
         encode_seeds=1,
         probe_steps=30,
         vision_obs=("features", "srl", "csrl"),
-        vision_steps=4_000,
+        vision_steps=1_000,
         vision_envs=4,
-        vision_snapshot_every=4_000,
-        hyperfit_obs=("numeric", "csrl"),
+        vision_snapshot_every=1_000,
+        hyperfit_obs=("numeric",),
         hyperfit_epochs=8,
-        hyperfit_seeds=2,
+        hyperfit_seeds=1,
         eval_episodes=50,
-        vision_eval_episodes=4,
+        vision_eval_episodes=2,
         vision_eval_final_only=True,
     ),
     "paper": Scale(

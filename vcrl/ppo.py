@@ -128,15 +128,22 @@ def config_for_scale(scale, task: str, obs: str, seed: int, device: str = "cpu")
     )
 
 
+# measured (features, steps/s of 1 vs 2 workers): on 2 AMD EPYC cores 2 instances 40.0 vs 34.9, 4: 41.4 vs 34.6,
+# 8: 46.4 vs 36.7, 16: 46.1 vs 39.5, and 8 s vs 17-19 s to start; at 16 the Intel cores gave workers 1.11x
+# (docs/speed.md), where the bf16 backbone is cheaper than rendering
+SHARDED_FROM_INSTANCES = 16
+
+
 def env_workers(config: PPOConfig, device: str) -> int:
     """How many processes step the agent's instances (``config.env_workers``, 0 = automatic).
 
-    Automatic: image-based inputs on the CPU get one single-threaded worker per torch thread,
-    so that rendering in one overlaps the backbone in another; numeric inputs and GPUs, one.
+    Automatic: image-based inputs on the CPU with at least ``SHARDED_FROM_INSTANCES`` instances get one
+    single-threaded worker per torch thread, so that rendering in one overlaps the backbone in another;
+    fewer instances, numeric inputs and GPUs, one.
     """
     if config.env_workers > 0:
         return min(config.env_workers, config.num_envs)
-    if config.obs == "numeric" or device != "cpu":
+    if config.obs == "numeric" or device != "cpu" or config.num_envs < SHARDED_FROM_INSTANCES:
         return 1
     return max(1, min(config.num_envs, torch.get_num_threads()))
 

@@ -98,10 +98,11 @@ def test_a_worker_that_cannot_start_or_dies_is_a_one_line_error(rng):
     assert not any(p.is_alive() for p in env.processes)
 
 
-def test_image_agents_on_the_cpu_get_one_worker_per_torch_thread():
+def test_image_agents_on_the_cpu_get_one_worker_per_torch_thread_from_16_instances():
     threads = torch.get_num_threads()
-    config = PPOConfig(task="reaching", obs="features", num_envs=8)
-    assert env_workers(config, "cpu") == min(8, threads)
+    config = PPOConfig(task="reaching", obs="features", num_envs=16)
+    assert env_workers(config, "cpu") == min(16, threads)
+    assert env_workers(PPOConfig(task="reaching", obs="features", num_envs=8), "cpu") == 1
     assert env_workers(config, "cuda") == 1
     assert env_workers(PPOConfig(task="reaching", obs="numeric"), "cpu") == 1
     assert env_workers(PPOConfig(task="reaching", obs="features", num_envs=8, env_workers=3), "cpu") == 3
