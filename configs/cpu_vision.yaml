@@ -7,7 +7,8 @@
 directory: runs/cpu_vision
 scale: demo
 overrides:
-  numeric_steps: 350000   # the demo scale's before session 10 (it has 450,000 now): docs/cpu-vision.md's run
+  numeric_steps: 350000   # the demo scale's when docs/cpu-vision.md's run was made (it has 450,000 now)
+  numeric_snapshot_every: 50000
   record_points: 10000
   record_envs: 16
   encode_epochs: 3
