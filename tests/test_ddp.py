@@ -88,6 +88,7 @@ def test_each_rank_draws_its_own_share_of_the_batches(encoded, monkeypatch):
     assert not torch.equal(first[0], first[1])
 
 
+@pytest.mark.slow  # ~55 s: two ranks under the subprocess launcher; the fast suite keeps the ddp_spawn test below
 def test_encode_under_ddp_keeps_the_ranks_identical_and_writes_once(encoded, tmp_path):
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")

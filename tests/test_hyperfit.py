@@ -36,6 +36,7 @@ from vcrl.hyperfit import (
 from vcrl.models.agent_hypernet import AgentHyperNet, weight_match
 from vcrl.models.policy import StudyActorCritic
 from vcrl.ppo import PPOConfig, train_ppo
+from vcrl.processes import torch_threads
 
 SMALL = {"hidden": (16, 16)}
 EPISODES = 4
@@ -60,9 +61,10 @@ def fitted(tmp_path_factory):
     _train(run)
     evaluate_run(run, EvalConfig(episodes=EPISODES), progress=False)
     started = time.perf_counter()
-    fit_hypernetwork(run, HyperfitConfig(**SMALL), progress=False)
-    print(f"one small fit (2 tasks x 500 steps): {time.perf_counter() - started:.1f} s")
-    fit_hypernetwork(run, HyperfitConfig(**SMALL, regulariser=False), progress=False)
+    with torch_threads(1):  # the thread count decides the last bits: the resumed fit's test runs it on one too
+        fit_hypernetwork(run, HyperfitConfig(**SMALL), progress=False)
+        print(f"one small fit (2 tasks x 500 steps): {time.perf_counter() - started:.1f} s")
+        fit_hypernetwork(run, HyperfitConfig(**SMALL, regulariser=False), progress=False)
     regenerate(run, "numeric", 0)
     regenerate(run, "numeric", 0, regulariser=False)
     return run
@@ -194,7 +196,7 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
     shutil.copytree(run / "ppo", tmp_path / "ppo")
     shutil.copytree(run / "eval" / "ppo", tmp_path / "eval" / "ppo")
     args = [sys.executable, "-m", "vcrl.cli", "hyperfit", "--run", str(tmp_path), "--hidden", "16,16", "--quiet"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")  # the reference fit ran on one thread (train_ppo sets it)
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # the reference fit ran on one thread (the fixture sets it)
     directory = hyperfit_dir(tmp_path, "numeric", 0)
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     deadline = time.time() + 240

@@ -78,13 +78,13 @@ def _swept(config: Path, executor: str) -> tuple[Path, str, int]:
 
 @pytest.fixture(scope="module")
 def local_sweep(sweep_config):
-    """The small sweep run by the local executor, losing a worker (the fast suite's sweep)."""
+    """The small sweep run by the local executor, losing a worker."""
     return _swept(sweep_config, "local")
 
 
 @pytest.fixture(scope="module")
 def ray_sweep(sweep_config):
-    """The same sweep on a local Ray instance (2 CPUs), losing a worker: only the slow tests start Ray."""
+    """The same sweep on a local Ray instance (2 CPUs), losing a worker."""
     return _swept(sweep_config, "ray")
 
 
@@ -122,7 +122,8 @@ def test_local_and_ray_executors_produce_the_same_artefacts(local_sweep, ray_swe
         assert (directory / "eval" / "comparison.png").is_file()
 
 
-@pytest.mark.parametrize("executor", ["local", pytest.param("ray", marks=pytest.mark.slow)])
+@pytest.mark.slow  # ~100 s a sweep: the fast suite's real sweep is the killed-driver test below
+@pytest.mark.parametrize("executor", ["local", "ray"])
 def test_a_killed_worker_is_retried_from_its_last_snapshot(executor, request):
     directory, out, killed_at = request.getfixturevalue(f"{executor}_sweep")
     assert killed_at >= 1000, f"{executor}: the victim was never caught running"
@@ -137,6 +138,7 @@ def test_a_killed_worker_is_retried_from_its_last_snapshot(executor, request):
     assert all(j["attempts"] == 1 for j in others)  # one process per job: no other job was hit
 
 
+@pytest.mark.slow
 def test_the_sweep_directory_reads_as_a_whole_and_finished_jobs_never_run_again(sweep_config, local_sweep):
     config, directory = sweep_config, local_sweep[0]
     report = (directory / "report.md").read_text()
