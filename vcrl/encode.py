@@ -48,6 +48,7 @@ from vcrl.parallel import (
     resolve_devices,
     spawn,
 )
+from vcrl.processes import keep_freed_memory
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
@@ -356,6 +357,7 @@ def train_encoders(
     ``devices=1`` keeps. The probes are scored and every file is written by global rank 0 alone.
     """
     config.validate()
+    keep_freed_memory()  # the CSRL step allocates 372 MB gradients every step: reuse their pages (2.2x here)
     where = resolve_devices(config.devices, config.strategy, config.accelerator)
     if force and is_rank_zero():  # here, before the other ranks start, so that every rank sees no partial checkpoint
         for mode in config.modes:

@@ -29,6 +29,35 @@ def die_with_parent() -> None:
         os._exit(1)
 
 
+# glibc's mallopt parameters (malloc.h)
+M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
+GLIBC_MMAP_MAX, GLIBC_TRIM_THRESHOLD = 65536, 128 * 1024  # glibc's defaults
+
+
+def keep_freed_memory(keep: bool = True) -> bool:
+    """Linux/glibc: serve large allocations from the heap and keep what is freed for the next ones
+    (``keep=False``: glibc's defaults again, and the kept memory returned). Returns whether it applied.
+
+    By default glibc maps every allocation above 32 MB afresh and unmaps it when freed, so each new
+    tensor of that size pays a page fault per 4 kB page on first touch: the CSRL step's gradients of
+    its 93 M-entry output layer (372 MB each, several a step) spent ~0.2 s each there on the AMD cores of
+    docs/speed.md. Kept, the same pages are reused (the process's memory stays at its peak).
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mmap_max, trim = (0, 2**31 - 1) if keep else (GLIBC_MMAP_MAX, GLIBC_TRIM_THRESHOLD)
+        applied = bool(libc.mallopt(M_MMAP_MAX, mmap_max)) and bool(libc.mallopt(M_TRIM_THRESHOLD, trim))
+        if not keep:
+            libc.malloc_trim(0)
+        return applied
+    except (OSError, AttributeError):  # not glibc
+        return False
+
+
 @contextmanager
 def torch_threads(threads: int) -> Iterator[None]:
     """torch's intra-op threads set to ``threads`` inside the block and given back after it."""
