@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from vcrl.checkpoints import RunError, agent_dir, snapshots
-from vcrl.processes import keep_freed_memory, side_by_side, torch_threads
+from vcrl.processes import side_by_side, torch_threads
 
 
 def threads_and_pid(value: int) -> tuple[int, int, int]:
@@ -59,33 +59,3 @@ def test_numeric_agents_side_by_side_are_the_agents_trained_one_after_another(tm
         assert [s for s, _ in side] == [s for s, _ in turn] == [0, scale.numeric_steps]
         a, b = (torch.load(s[-1][1].with_suffix(".pt"), weights_only=True) for s in (side, turn))
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), task
-
-
-FAULTS = """
-import resource, torch
-from vcrl.processes import keep_freed_memory
-
-def faults():
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    torch.zeros(64 * 1024 * 1024)  # 256 MB (65,536 pages of 4 kB), allocated, written, freed
-    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-
-faults()
-default = faults()
-assert keep_freed_memory(True)
-faults()  # the first one still faults its pages in
-print(default, faults())
-"""
-
-
-@pytest.mark.skipif(not keep_freed_memory(False), reason="glibc's mallopt only")
-def test_kept_freed_memory_spares_a_large_tensor_its_page_faults():
-    """`vcrl encode` keeps freed memory: its 372 MB gradients then reuse pages instead of faulting in new ones
-    (in a fresh interpreter: what else a process holds moves glibc's arenas; benchmarks/csrl_allocator.py
-    measures the CSRL step itself)."""
-    import subprocess
-    import sys
-
-    done = subprocess.run([sys.executable, "-c", FAULTS], capture_output=True, text=True, check=True)
-    default, kept = map(int, done.stdout.split())
-    assert default > 30_000 and kept < default / 10, (default, kept)
