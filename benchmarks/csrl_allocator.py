@@ -14,12 +14,11 @@ import argparse
 import json
 import resource
 import statistics
-import time
 from pathlib import Path
 
 import torch
+from srl_throughput import csrl_batch, csrl_step, time_it
 
-from vcrl.models.hypernet import adam_candidate_step, output_regulariser
 from vcrl.models.learners import SRLLearner
 from vcrl.processes import keep_freed_memory
 
@@ -32,41 +31,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed steps per measurement (after one warm-up)")
     args = parser.parse_args()
     torch.manual_seed(0)
-    batch, idx = 512, torch.arange(256)
-    pairs = {
-        "random": (torch.arange(batch), torch.randperm(batch)),
-        "same_action": (idx, idx + 256),
-        "same_action_other_reward": (idx[:128], idx[:128] + 256),
-    }
     learner = SRLLearner(1280, ["reaching", "pushing"], "csrl")
     learner.start_task(1)  # the second task: the regulariser is active
     trainable = [p for p in learner.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(trainable, lr=3e-3, fused=True)
-    data = {
-        "prev_features": torch.randn(batch, 1280),
-        "features": torch.randn(batch, 1280),
-        "prev_prev_action": torch.rand(batch, 3),
-        "prev_action": torch.rand(batch, 3),
-        "reward": torch.rand(batch),
-        "state": torch.rand(batch, 32),
-        "pairs": pairs,
-    }
-
-    def step() -> None:
-        optimizer.zero_grad()
-        loss, probe, *_ = learner.task_loss(data)
-        (loss + probe).backward(retain_graph=True)
-        delta = adam_candidate_step(optimizer, learner.hnet.theta())
-        output_regulariser(learner.hnet, learner.targets, delta).backward()
-        torch.nn.utils.clip_grad_norm_(trainable, 5.0)
-        optimizer.step()
+    data = csrl_batch(1280)
 
     def seconds_per_step() -> float:
-        step()
-        started = time.perf_counter()
-        for _ in range(args.steps):
-            step()
-        return (time.perf_counter() - started) / args.steps
+        return time_it(lambda: csrl_step(learner, optimizer, trainable, data), args.steps)
 
     times: dict[str, list[float]] = {"default": [], "kept": []}
     for _ in range(args.rounds):

@@ -93,9 +93,44 @@ def per_task_regulariser(hnet, targets, delta, beta):
     return sum(output_regulariser(hnet, {t: target}, delta, beta) for t, target in targets.items()) / len(targets)
 
 
+def csrl_batch(feature_dim: int, batch: int = 512) -> dict:
+    """A random SRL batch of ``batch`` points (half anchors, half their same-action partners) and its pairs."""
+    half = torch.arange(batch // 2)
+    return {
+        "prev_features": torch.randn(batch, feature_dim),
+        "features": torch.randn(batch, feature_dim),
+        "prev_prev_action": torch.rand(batch, 3),
+        "prev_action": torch.rand(batch, 3),
+        "reward": torch.rand(batch),
+        "state": torch.rand(batch, 32),
+        "pairs": {
+            "random": (torch.arange(batch), torch.randperm(batch)),
+            "same_action": (half, half + batch // 2),
+            "same_action_other_reward": (half[: batch // 4], half[: batch // 4] + batch // 2),
+        },
+    }
+
+
+def csrl_step(learner, optimizer, trainable, data, lookahead=True, candidate=None, regulariser=None) -> None:
+    """One CSRL training step: the task loss, with the look-ahead output regulariser (``candidate``: how the
+    candidate step is computed, vcrl's by default; ``regulariser``: the batched one by default)."""
+    from vcrl.models.hypernet import BETA, adam_candidate_step, output_regulariser
+
+    optimizer.zero_grad()
+    loss, probe, *_ = learner.task_loss(data)
+    if lookahead:
+        (loss + probe).backward(retain_graph=True)
+        delta = (candidate or adam_candidate_step)(optimizer, learner.hnet.theta())
+        (regulariser or output_regulariser)(learner.hnet, learner.targets, delta, BETA).backward()
+    else:
+        (loss + probe).backward()
+    torch.nn.utils.clip_grad_norm_(trainable, 5.0)
+    optimizer.step()
+
+
 def sequence_steps(feature_dim: int, lengths: list[int], steps: int, data: dict) -> dict:
     """Seconds of one look-ahead step on the last task of sequences of each length, batched and per task."""
-    from vcrl.models.hypernet import BETA, adam_candidate_step, output_regulariser
+    from vcrl.models.hypernet import BETA, output_regulariser
     from vcrl.models.learners import SRLLearner
 
     out = {}
@@ -107,13 +142,7 @@ def sequence_steps(feature_dim: int, lengths: list[int], steps: int, data: dict)
         optimizer = torch.optim.Adam(trainable, lr=3e-3, fused=True)
 
         def step(regulariser, learner=learner, optimizer=optimizer, trainable=trainable):
-            optimizer.zero_grad()
-            loss, probe, *_ = learner.task_loss(data)
-            (loss + probe).backward(retain_graph=True)
-            delta = adam_candidate_step(optimizer, learner.hnet.theta())
-            regulariser(learner.hnet, learner.targets, delta, BETA).backward()
-            torch.nn.utils.clip_grad_norm_(trainable, 5.0)
-            optimizer.step()
+            csrl_step(learner, optimizer, trainable, data, regulariser=regulariser)
 
         with torch.no_grad():  # the two regularisers are the same number
             delta = {n: torch.randn_like(p) * 1e-3 for n, p in learner.hnet.theta().items()}
@@ -148,12 +177,8 @@ def main() -> None:
     lengths = [int(k) for k in args.sequence_lengths.split(",")]
     torch.manual_seed(0)
     batch = 512  # 256 anchors + 256 partners
-    idx = torch.arange(256)
-    pairs = {
-        "random": (torch.arange(batch), torch.randperm(batch)),
-        "same_action": (idx, idx + 256),
-        "same_action_other_reward": (idx[:128], idx[:128] + 256),
-    }
+    data = csrl_batch(args.feature_dim, batch)
+    pairs = data["pairs"]
     s_prev = torch.randn(batch, 128, requires_grad=True)
     s = torch.randn(batch, 128, requires_grad=True)
 
@@ -172,30 +197,11 @@ def main() -> None:
     learner.start_task(1)  # the second task: the regulariser is active
     trainable = [p for p in learner.parameters() if p.requires_grad]
     optimizers = {"vcrl": torch.optim.Adam(trainable, lr=3e-3, fused=True)}
-    data = {
-        "prev_features": torch.randn(batch, args.feature_dim),
-        "features": torch.randn(batch, args.feature_dim),
-        "prev_prev_action": torch.rand(batch, 3),
-        "prev_action": torch.rand(batch, 3),
-        "reward": torch.rand(batch),
-        "state": torch.rand(batch, 32),
-        "pairs": pairs,
-    }
-    from vcrl.models.hypernet import adam_candidate_step, output_regulariser
+    from vcrl.models.hypernet import adam_candidate_step
 
     def step(lookahead: bool, kind: str = "vcrl"):
-        optimizer = optimizers[kind]
         candidate = adam_candidate_step if kind == "vcrl" else whole_tensor_candidate_step
-        optimizer.zero_grad()
-        loss, probe, *_ = learner.task_loss(data)
-        if lookahead:
-            (loss + probe).backward(retain_graph=True)
-            delta = candidate(optimizer, learner.hnet.theta())
-            output_regulariser(learner.hnet, learner.targets, delta).backward()
-        else:
-            (loss + probe).backward()
-        torch.nn.utils.clip_grad_norm_(trainable, 5.0)
-        optimizer.step()
+        csrl_step(learner, optimizers[kind], trainable, data, lookahead, candidate)
 
     plain_s = time_it(lambda: step(False), args.steps)
     look_s = time_it(lambda: step(True), args.steps)
