@@ -200,9 +200,10 @@ def train_agent(
 
 
 def _ppo_agents(run: Path, scale: Scale, obs_list, device, progress, seeds: int) -> None:
-    agents = [(task, obs, seed) for obs in obs_list for task in unique_tasks(scale.tasks) for seed in range(seeds)]
-    for task, obs, seed in agents:
-        train_agent(run, scale, task, obs, seed, device, progress)
+    for obs in obs_list:
+        for task in unique_tasks(scale.tasks):
+            for seed in range(seeds):
+                train_agent(run, scale, task, obs, seed, device, progress)
 
 
 def _numeric_agents_side_by_side(run: Path, scale: Scale, device: str, progress: bool) -> None:

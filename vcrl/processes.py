@@ -90,6 +90,18 @@ def _child(conn, threads: int, fn: Callable, args: tuple) -> None:
         conn.close()
 
 
+def collect(process, conn):
+    """The message a finished child ``process`` sent through ``conn``, or None if it died before it could
+    answer; the process is joined and the connection closed."""
+    try:
+        message = conn.recv() if conn.poll() else None
+    except EOFError:  # died before it could answer
+        message = None
+    process.join()
+    conn.close()
+    return message
+
+
 def side_by_side(fn: Callable, calls: Sequence[tuple], at_once: int, threads: int = 1) -> list:
     """``[fn(*args) for args in calls]``, with up to ``at_once`` calls running at a time, each in its own
     spawned process with ``threads`` torch threads; results in the order of ``calls``.
@@ -116,12 +128,7 @@ def side_by_side(fn: Callable, calls: Sequence[tuple], at_once: int, threads: in
                 running[process.sentinel] = (index, process, here)
             for sentinel in wait(list(running)):
                 index, process, conn = running.pop(sentinel)
-                try:
-                    message = conn.recv() if conn.poll() else None
-                except EOFError:  # died before it could answer
-                    message = None
-                process.join()
-                conn.close()
+                message = collect(process, conn)
                 if message is None:
                     raise RuntimeError(f"a child process died (exit code {process.exitcode}) running {fn.__name__}")
                 if message[0] == "interrupted":

@@ -444,13 +444,10 @@ class LocalExecutor:
         return [sentinels[s] for s in ready]
 
     def result(self, handle) -> dict:
+        from vcrl.processes import collect
+
         process, conn = self._running.pop(handle)
-        try:
-            message = conn.recv() if conn.poll() else None
-        except EOFError:  # the worker died before it could answer
-            message = None
-        process.join()
-        conn.close()
+        message = collect(process, conn)
         if message is None:
             raise JobFailed(f"its worker process died (exit code {process.exitcode})")
         if message[0] == "error":
