@@ -104,10 +104,10 @@ def test_the_lookahead_step_comes_from_the_clipped_gradient(monkeypatch):
     seen = []
     original = learners_module.adam_candidate_step
 
-    def spy(optimizer, params):
+    def spy(optimizer, params, into=None):
         grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
         seen.append(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])).item())
-        return original(optimizer, params)
+        return original(optimizer, params, into)
 
     monkeypatch.setattr(learners_module, "adam_candidate_step", spy)
     learner = _learner("csrl", 1, train_probes=True)

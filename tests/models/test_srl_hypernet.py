@@ -162,3 +162,21 @@ def test_the_look_ahead_regulariser_over_k_earlier_tasks_is_the_sum_of_its_terms
     assert torch.allclose(batched, by_hand, rtol=1e-5) and torch.allclose(
         grad_batched, grad_by_hand, rtol=1e-4, atol=1e-7
     )
+
+
+def test_the_candidate_step_into_kept_tensors_is_the_same_step_in_the_same_memory():
+    torch.manual_seed(0)
+    net = torch.nn.Linear(5, 4)
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-2, fused=True)
+    params, kept, where = dict(net.named_parameters()), {}, None
+    for _ in range(3):
+        optimizer.zero_grad()
+        net(torch.randn(6, 5)).pow(2).sum().backward()
+        fresh = {k: v.clone() for k, v in adam_candidate_step(optimizer, params).items()}
+        delta = adam_candidate_step(optimizer, params, into=kept)
+        for name in params:
+            torch.testing.assert_close(delta[name], fresh[name], rtol=0, atol=0)
+        assert where is None or where == {k: v.data_ptr() for k, v in delta.items()}  # no new tensors
+        where = {k: v.data_ptr() for k, v in delta.items()}
+        optimizer.step()
+    assert set(kept) == set(params)

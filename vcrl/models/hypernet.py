@@ -105,10 +105,15 @@ def task_position(tasks, task: str | int, owner: str) -> int:
     return tasks.index(task)
 
 
-def adam_candidate_step(optimizer: torch.optim.Adam, params: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def adam_candidate_step(
+    optimizer: torch.optim.Adam, params: dict[str, torch.Tensor], into: dict[str, torch.Tensor] | None = None
+) -> dict[str, torch.Tensor]:
     """The update Adam *would* apply to ``params`` from their current gradients, without applying it.
 
-    Reads the optimizer's moments (zero before its first step) and returns ``dTheta`` detached.
+    Reads the optimizer's moments (zero before its first step) and returns ``dTheta`` detached. With
+    ``into`` (a dict the caller keeps) the steps are written into its tensors, allocated on the first call
+    and overwritten by the next: a fresh tensor the size of the output layer (372 MB for CSRL) would fault
+    its pages in anew every training step.
     """
     group = next(g for g in optimizer.param_groups if any(p is q for p in params.values() for q in g["params"]))
     lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
@@ -120,7 +125,11 @@ def adam_candidate_step(optimizer: torch.optim.Adam, params: dict[str, torch.Ten
         state = optimizer.state.get(p, {})
         step = float(state.get("step", 0)) + 1
         g = p.grad.detach().reshape(-1)
-        out = torch.empty_like(g)
+        out = into.get(name) if into is not None else None
+        if out is None or out.shape != g.shape or out.dtype != g.dtype or out.device != g.device:
+            out = torch.empty_like(g)
+            if into is not None:
+                into[name] = out
         m, v = state.get("exp_avg"), state.get("exp_avg_sq")
         m = m.reshape(-1) if m is not None else torch.zeros_like(g)
         v = v.reshape(-1) if v is not None else torch.zeros_like(g)

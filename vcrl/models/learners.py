@@ -96,6 +96,7 @@ class SRLLearner(pl.LightningModule):
             self.register_buffer(f"reward_scale_{k}", torch.ones(()))
         self.current = 0
         self.targets: dict[int, torch.Tensor] = {}  # h*(e_t) for t < current (csrl)
+        self._candidate: dict[str, torch.Tensor] = {}  # the look-ahead's candidate step, reused (not saved)
 
     # --- weights and encoding ----------------------------------------------------------
     def task_index(self, task: str | int) -> int:
@@ -182,6 +183,9 @@ class SRLLearner(pl.LightningModule):
     def task_loss(self, batch: dict[str, torch.Tensor], weights: list[torch.Tensor] | None = None):
         """(SRL loss, probe loss, terms, detached latents) of one batch of the current task."""
         k = self.current
+        # generated once for both encodings: CSRL's hypernetwork output layer (93 M entries) then takes one
+        # gradient product in the backward pass, not two and their sum
+        weights = self.encoder_weights(k) if weights is None else weights
         s_prev = self.encode(batch["prev_features"], batch["prev_prev_action"], k, weights)
         s = self.encode(batch["features"], batch["prev_action"], k, weights)
         action = self.normalise_action(k, batch["prev_action"])  # caused s_prev -> s
@@ -214,7 +218,8 @@ class SRLLearner(pl.LightningModule):
         self.clip_gradients(optimizer, gradient_clip_val=GRADIENT_CLIP, gradient_clip_algorithm="norm")
         if lookahead:
             theta = self.hnet.theta()
-            delta = adam_candidate_step(optimizer.optimizer, theta)  # from the clipped gradient the step applies
+            # from the clipped gradient the step applies, into the same memory every step
+            delta = adam_candidate_step(optimizer.optimizer, theta, into=self._candidate)
             regulariser = output_regulariser(self.hnet, self.targets, delta, self.hparams.beta)
             self.backward_averaged(regulariser, list(theta.values()))
             terms["regulariser"] = regulariser.detach()
