@@ -55,6 +55,8 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
         "reaching",
         "--epochs",
         "12",
+        "--checkpoint-minutes",
+        "0",
         "--quiet",
     ]
     # a shell's background jobs inherit SIGINT ignored: give the command the default, as in a terminal

@@ -119,6 +119,8 @@ def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
         "csrl",
         "--epochs",
         "4",
+        "--checkpoint-minutes",
+        "0",
         "--quiet",
     ]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -371,3 +373,32 @@ def test_a_task_that_comes_back_gets_its_own_position_probe_and_matrix_column(en
         assert entry["tasks"] == ["reaching", "pushing", "reaching@2"]
         assert all(entry["matrix"][k][i] is not None for k in range(3) for i in range(k + 1))
         assert len(entry["forgetting"]) == 3
+
+
+def test_a_task_checkpoints_at_an_epochs_end_once_its_minutes_have_passed(encoded, tmp_path, monkeypatch):
+    """Every epoch but the last with 0 s (the task's own checkpoint follows it); with a spacing, the first epoch end
+    after it, counted from the last (here a fake clock that advances 10 s a reading, one reading an epoch end and
+    one after a save); none within a task shorter than it."""
+    import shutil
+
+    import lightning.pytorch as pl
+
+    from vcrl import encode as encode_module
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    saved = []
+    monkeypatch.setattr(encode_module, "_clock", lambda: float(next(clock)))
+    original = pl.callbacks.ModelCheckpoint._save_checkpoint
+
+    def counting(self, trainer, filepath):
+        saved.append(trainer.current_epoch)
+        return original(self, trainer, filepath)
+
+    monkeypatch.setattr(pl.callbacks.ModelCheckpoint, "_save_checkpoint", counting)
+    config = EncodeConfig(modes=["oracle"], tasks=["reaching"], epochs=6)
+    for spacing, expected in ((0, [0, 1, 2, 3, 4]), (15, [1, 3]), (1e6, [])):
+        saved.clear()
+        clock = iter(range(0, 10_000, 10))
+        train_encoders(tmp_path, config, progress=False, force=True, summary=False, checkpoint_s=spacing)
+        assert saved == expected, spacing

@@ -15,6 +15,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 DEFAULT_RUNS_DIR = Path("runs")
+# minutes of training between the checkpoints an interrupted SRL task resumes from (`vcrl encode
+# --checkpoint-minutes`): CSRL's holds ~1.5 GB, and one every epoch took half of the demo's encode stage
+CHECKPOINT_MINUTES = 5.0
 
 
 def cache_root() -> Path:

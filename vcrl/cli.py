@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from vcrl.checkpoints import DEFAULT_RUNS_DIR, write_json
+from vcrl.checkpoints import CHECKPOINT_MINUTES, DEFAULT_RUNS_DIR, write_json
 from vcrl.names import INPUTS, LEARNERS
 from vcrl.rerun_io import SINK_HELP, parse_sink
 
@@ -657,6 +657,14 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     help="Feature set of the datasets to train on (default: the one they were recorded with).",
 )
 @click.option(
+    "--checkpoint-minutes",
+    type=click.FloatRange(min=0),
+    default=CHECKPOINT_MINUTES,
+    show_default=True,
+    help="Minutes of training between the checkpoints an interrupted task resumes from, taken at an epoch's end "
+    "(0: every epoch). CSRL's holds ~1.5 GB: at the demo scale, one every epoch took half of encode's time.",
+)
+@click.option(
     "--force",
     is_flag=True,
     help="Train again even where a task's checkpoint exists (needed where one was trained with an older SRL loss "
@@ -688,7 +696,20 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
 )
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def encode(
-    run_dir, mode, tasks, seeds, epochs, probe_steps, backbone, force, rerun_sink, devices, strategy, accelerator, quiet
+    run_dir,
+    mode,
+    tasks,
+    seeds,
+    epochs,
+    probe_steps,
+    backbone,
+    checkpoint_minutes,
+    force,
+    rerun_sink,
+    devices,
+    strategy,
+    accelerator,
+    quiet,
 ) -> None:
     """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
     from vcrl.encode import EncodeConfig, train_encoders
@@ -705,7 +726,9 @@ def encode(
         accelerator=accelerator,
         probe_steps=probe_steps,
     )
-    out = train_encoders(run_dir, config, progress=not quiet, force=force, rerun=rerun_sink)
+    out = train_encoders(
+        run_dir, config, progress=not quiet, force=force, rerun=rerun_sink, checkpoint_s=60 * checkpoint_minutes
+    )
     if is_rank_zero():  # under ddp every rank runs this command
         click.echo(f"encoders: {out}  (checkpoints per learner and task, probe_errors.csv, forgetting.png)")
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from vcrl.checkpoints import (
+    CHECKPOINT_MINUTES,
     PROBE_ERRORS,
     RunError,
     encode_dir,
@@ -48,7 +49,7 @@ from vcrl.parallel import (
     resolve_devices,
     spawn,
 )
-from vcrl.processes import keep_freed_memory
+from vcrl.processes import freed_memory_kept
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
@@ -208,6 +209,33 @@ class _EpochLoader:
         return self.length
 
 
+_clock = time.monotonic  # the spaced checkpoints' clock
+
+
+def _spaced_checkpoint(dirpath: Path, every_s: float):
+    """Lightning's last.ckpt in ``dirpath`` at the end of an epoch, once ``every_s`` seconds of training have passed
+    since the start or the last one (0: every epoch), never at the last epoch (the task's weights are saved next).
+    Rank 0's clock decides for every DDP rank (saving is a collective step)."""
+    import lightning.pytorch as pl
+
+    class SpacedCheckpoint(pl.callbacks.ModelCheckpoint):
+        def on_train_start(self, trainer, pl_module) -> None:
+            super().on_train_start(trainer, pl_module)
+            self.since = _clock()
+
+        def on_train_epoch_end(self, trainer, pl_module) -> None:
+            if trainer.current_epoch + 1 >= trainer.max_epochs:
+                return
+            if trainer.strategy.broadcast(_clock() - self.since >= every_s, src=0):
+                super().on_train_epoch_end(trainer, pl_module)
+                self.since = _clock()
+
+        def on_train_end(self, trainer, pl_module) -> None:
+            pass  # Lightning would save last.ckpt here where none was: the task's own checkpoint follows
+
+    return SpacedCheckpoint(dirpath=dirpath, save_last="link", save_top_k=1, every_n_epochs=1)
+
+
 def _batch_rng(seed: int, devices: Devices) -> np.random.Generator:
     """The generator of a learner's batches: from its seed, and under DDP also from the global rank,
     so that the ranks draw different batches."""
@@ -337,8 +365,12 @@ def train_encoders(
     force: bool = False,
     rerun: RerunSink = RerunSink("none"),
     summary: bool = True,
+    checkpoint_s: float = 60 * CHECKPOINT_MINUTES,
 ) -> Path:
     """Train every learner of ``config.modes`` over ``config.tasks`` for its seeds; returns RUN/encode.
+
+    An interrupted task resumes from its last checkpoint, taken at the end of an epoch once ``checkpoint_s``
+    seconds of training have passed since the task's start or the one before (0: every epoch).
 
     Probe errors, latents and loss terms stream to ``rerun`` at every probe evaluation. With
     ``summary`` the probe curves of the trained learners (probe_errors.csv, forgetting.png) and
@@ -357,7 +389,6 @@ def train_encoders(
     ``devices=1`` keeps. The probes are scored and every file is written by global rank 0 alone.
     """
     config.validate()
-    keep_freed_memory()  # the CSRL step allocates 372 MB gradients every step: reuse their pages (2.2x here)
     where = resolve_devices(config.devices, config.strategy, config.accelerator)
     if force and is_rank_zero():  # here, before the other ranks start, so that every rank sees no partial checkpoint
         for mode in config.modes:
@@ -373,19 +404,24 @@ def train_encoders(
                     path = encoder_checkpoint_path(run, mode, seed, k, task)
                     for found in (path, path.with_suffix(".partial") / "last.ckpt"):
                         check_loss_version(found)
-    args = (run, config, progress, force, rerun, where, summary)
+    args = (run, config, progress, force, rerun, where, summary, checkpoint_s)
     if where.strategy == "ddp_spawn":
         spawn(where, _train_encoders, *args)
         return encode_dir(run)
     return _train_encoders(*args)
 
 
-def _train_encoders(run, config: EncodeConfig, progress, force, rerun, where: Devices, summary) -> Path:
-    with open_recording(rerun if is_rank_zero() else RerunSink("none"), "vcrl-encode") as rec:
-        return _train_learners(run, config, progress, force, rec, where, summary)
+def _train_encoders(run, config: EncodeConfig, progress, force, rerun, where: Devices, summary, checkpoint_s) -> Path:
+    # every rank: the CSRL step allocates 372 MB gradients every step; kept, they reuse their pages
+    # (benchmarks/csrl_allocator.py); the memory goes back when encoding ends
+    with (
+        freed_memory_kept(),
+        open_recording(rerun if is_rank_zero() else RerunSink("none"), "vcrl-encode") as rec,
+    ):
+        return _train_learners(run, config, progress, force, rec, where, summary, checkpoint_s)
 
 
-def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devices, summary) -> Path:
+def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devices, summary, checkpoint_s) -> Path:
     import lightning.pytorch as pl
 
     if not progress:
@@ -443,7 +479,7 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
                     enable_model_summary=False,
                     callbacks=[
                         _probe_callback(datas, phase_rows, mode, seed, every, rec, offset),
-                        pl.callbacks.ModelCheckpoint(dirpath=partial, save_last="link", save_top_k=1, every_n_epochs=1),
+                        _spaced_checkpoint(partial, checkpoint_s),
                     ],
                 )
                 fit(
