@@ -1,6 +1,8 @@
 """Work side by side in spawned processes: results, errors, and `vcrl run`'s numeric agents trained that way."""
 
 import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -59,3 +61,36 @@ def test_numeric_agents_side_by_side_are_the_agents_trained_one_after_another(tm
         assert [s for s, _ in side] == [s for s, _ in turn] == [0, scale.numeric_steps]
         a, b = (torch.load(s[-1][1].with_suffix(".pt"), weights_only=True) for s in (side, turn))
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), task
+
+
+# Page faults of the second of two 256 MB blocks malloc'd, written and freed, before, inside and after the block
+FAULTS = """
+import ctypes, resource
+from vcrl.processes import freed_memory_kept
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_void_p]
+libc.memset.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]
+def second_faults(n=256 * 2**20):
+    for _ in range(2):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        block = libc.malloc(n)
+        libc.memset(block, 1, n)
+        libc.free(block)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+counts = [second_faults()]
+with freed_memory_kept() as applied:
+    counts.append(second_faults())
+counts.append(second_faults())
+print(applied, *counts)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_memory_is_kept_inside_the_block_and_returned_after_it():
+    out = subprocess.run([sys.executable, "-c", FAULTS], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    applied, before, inside, after = out.stdout.split()
+    pages = 256 * 2**20 // os.sysconf("SC_PAGE_SIZE")
+    assert applied == "True"
+    assert int(before) >= pages and int(after) >= pages  # glibc's default: mapped afresh, every page faulted in
+    assert int(inside) < pages // 100  # kept: the freed block's pages are reused

@@ -34,15 +34,7 @@ M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
 GLIBC_MMAP_MAX, GLIBC_TRIM_THRESHOLD = 65536, 128 * 1024  # glibc's defaults
 
 
-def keep_freed_memory(keep: bool = True) -> bool:
-    """Linux/glibc: serve large allocations from the heap and keep what is freed for the next ones
-    (``keep=False``: glibc's defaults again, and the kept memory returned). Returns whether it applied.
-
-    By default glibc maps every allocation above 32 MB afresh and unmaps it when freed, so each new
-    tensor of that size pays a page fault per 4 kB page on first touch: the CSRL step's gradients of
-    its 93 M-entry output layer (372 MB each, several a step) spent ~0.2 s each there on the AMD cores of
-    docs/speed.md. Kept, the same pages are reused (the process's memory stays at its peak).
-    """
+def _mallopt(keep: bool) -> bool:
     if not sys.platform.startswith("linux"):
         return False
     import ctypes
@@ -56,6 +48,25 @@ def keep_freed_memory(keep: bool = True) -> bool:
         return applied
     except (OSError, AttributeError):  # not glibc
         return False
+
+
+@contextmanager
+def freed_memory_kept() -> Iterator[bool]:
+    """Linux/glibc, inside the block: large allocations come from the heap and what is freed stays there for
+    the next ones (yields whether that applied); after it, glibc's defaults again and the kept memory returned.
+
+    By default glibc maps every allocation above 32 MB afresh and unmaps it when freed, so each new
+    tensor of that size pays a page fault per page on first touch: the CSRL step's gradients of its 93 M-entry
+    output layer (372 MB each, several a step) spent ~0.2 s each there on the AMD cores of docs/speed.md.
+    Kept, freed pages are reused (the process's memory stays at its peak until the block ends). Only the
+    main thread's allocations are served so (glibc's other arenas map large blocks whatever the setting).
+    """
+    applied = _mallopt(True)
+    try:
+        yield applied
+    finally:
+        if applied:
+            _mallopt(False)
 
 
 @contextmanager
