@@ -54,15 +54,10 @@ def child(way: str, steps: int) -> None:
 
 def step_in_this_process(steps: int) -> None:
     import torch
-    from srl_throughput import csrl_batch, csrl_step, time_it
-
-    from vcrl.models.learners import SRLLearner
+    from srl_throughput import csrl_batch, csrl_on_last_task, csrl_step, time_it
 
     torch.manual_seed(0)
-    learner = SRLLearner(1280, ["reaching", "pushing"], "csrl")
-    learner.start_task(1)  # the second task: the regulariser is active
-    trainable = [p for p in learner.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(trainable, lr=3e-3, fused=True)
+    learner, trainable, optimizer = csrl_on_last_task(1280, ["reaching", "pushing"])
     data = csrl_batch(1280)
     csrl_step(learner, optimizer, trainable, data)  # Adam's moments allocated; time_it warms up once more
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -116,51 +111,38 @@ def record_demo_data(run: Path) -> None:
             )
 
 
-def step_part(rounds: int, steps: int) -> dict:
+def compare(flag: str, rounds: int, *args: str) -> dict:
+    """Every way in a fresh process (``flag``: which measurement), ``rounds`` times alternating; prints and returns
+    the medians beside glibc's default, the page faults and the peak memory per way."""
     runs: dict[str, list[dict]] = {way: [] for way in WAYS}
     for _ in range(rounds):
         for way, (thp, _) in WAYS.items():
-            runs[way].append(in_child("--child", way, thp, "--steps", str(steps)))
+            runs[way].append(in_child(flag, way, thp, *args))
     medians = {way: statistics.median(r["s"] for r in rs) for way, rs in runs.items()}
-    print(
-        f"CSRL look-ahead step, {runs['default'][0]['threads']} threads, median of {rounds} processes x {steps} steps:"
-    )
+    peaks = {way: max(r["rss_gb"] for r in rs) for way, rs in runs.items()}
     for way, s in medians.items():
         faults = statistics.median(r["faults"] for r in runs[way])
-        peak = max(r["rss_gb"] for r in runs[way])
-        print(
-            f"  {way:18s} {s:.2f} s  ({medians['default'] / s:.2f}x)  {faults:8.0f} faults a step, peak {peak:.2f} GB"
-        )
-    peak = max(r["rss_gb"] for rs in runs.values() for r in rs)
-    print(f"  peak memory {peak:.2f} GB; goal <= 1.0 s, < 4 GB")
+        ratio = medians["default"] / s
+        print(f"  {way:18s} {s:6.2f} s  ({ratio:.2f}x)  {faults:9.0f} faults, peak {peaks[way]:.2f} GB")
     return {
-        "threads": runs["default"][0]["threads"],
         "runs": runs,
         "median_s": medians,
         "speedup_over_default": {way: medians["default"] / s for way, s in medians.items()},
-        "peak_rss_gb": peak,
-        "goal_s": 1.0,
+        "peak_rss_gb": peaks,
     }
+
+
+def step_part(rounds: int, steps: int) -> dict:
+    print(f"CSRL look-ahead step, median of {rounds} processes x {steps} steps (faults: a step's):")
+    result = compare("--child", rounds, "--steps", str(steps))
+    print(f"  peak memory {max(result['peak_rss_gb'].values()):.2f} GB; goal <= 1.0 s, < 4 GB")
+    return result | {"threads": result["runs"]["default"][0]["threads"], "goal_s": 1.0}
 
 
 def encode_part(rounds: int, run: Path) -> dict:
     record_demo_data(run)
-    runs: dict[str, list[dict]] = {way: [] for way in WAYS}
-    for _ in range(rounds):
-        for way, (thp, _) in WAYS.items():
-            runs[way].append(in_child("--encode-child", way, thp, "--run", str(run)))
-    medians = {way: statistics.median(r["s"] for r in rs) for way, rs in runs.items()}
-    print(f"vcrl encode --mode csrl, demo scale, median of {rounds}:")
-    for way, s in medians.items():
-        faults = statistics.median(r["faults"] for r in runs[way])
-        peak = max(r["rss_gb"] for r in runs[way])
-        print(f"  {way:18s} {s:6.1f} s  ({medians['default'] / s:.2f}x)  {faults:9.0f} faults, peak {peak:.2f} GB")
-    return {
-        "runs": runs,
-        "median_s": medians,
-        "speedup_over_default": {way: medians["default"] / s for way, s in medians.items()},
-        "peak_rss_gb": {way: max(r["rss_gb"] for r in rs) for way, rs in runs.items()},
-    }
+    print(f"vcrl encode --mode csrl, demo scale, median of {rounds} (faults: the whole process's):")
+    return compare("--encode-child", rounds, "--run", str(run))
 
 
 def main() -> None:

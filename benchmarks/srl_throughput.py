@@ -111,6 +111,17 @@ def csrl_batch(feature_dim: int, batch: int = 512) -> dict:
     }
 
 
+def csrl_on_last_task(feature_dim: int, tasks: list[str]):
+    """(learner, trainable parameters, fused Adam) of a full-size CSRL learner on the last of ``tasks``, the
+    earlier ones under the regulariser."""
+    from vcrl.models.learners import SRLLearner
+
+    learner = SRLLearner(feature_dim, tasks, "csrl")
+    learner.start_task(len(tasks) - 1)
+    trainable = [p for p in learner.parameters() if p.requires_grad]
+    return learner, trainable, torch.optim.Adam(trainable, lr=3e-3, fused=True)
+
+
 def csrl_step(learner, optimizer, trainable, data, lookahead=True, candidate=None, regulariser=None) -> None:
     """One CSRL training step: the task loss, with the look-ahead output regulariser (``candidate``: how the
     candidate step is computed, vcrl's by default; ``regulariser``: the batched one by default)."""
@@ -131,15 +142,10 @@ def csrl_step(learner, optimizer, trainable, data, lookahead=True, candidate=Non
 def sequence_steps(feature_dim: int, lengths: list[int], steps: int, data: dict) -> dict:
     """Seconds of one look-ahead step on the last task of sequences of each length, batched and per task."""
     from vcrl.models.hypernet import BETA, output_regulariser
-    from vcrl.models.learners import SRLLearner
 
     out = {}
     for k in lengths:
-        learner = SRLLearner(feature_dim, ["reaching"] * k, "csrl")
-        for t in range(k):
-            learner.start_task(t)  # the last: k - 1 earlier tasks under the regulariser
-        trainable = [p for p in learner.parameters() if p.requires_grad]
-        optimizer = torch.optim.Adam(trainable, lr=3e-3, fused=True)
+        learner, trainable, optimizer = csrl_on_last_task(feature_dim, ["reaching"] * k)
 
         def step(regulariser, learner=learner, optimizer=optimizer, trainable=trainable):
             csrl_step(learner, optimizer, trainable, data, regulariser=regulariser)
@@ -191,12 +197,9 @@ def main() -> None:
     vec_s, loop_s = time_it(vectorised, 20), time_it(looped, 2)
     np.testing.assert_allclose(priors_loss(s_prev, s, pairs)[0].item(), loop_priors(s_prev, s, pairs).item(), rtol=1e-4)
 
-    from vcrl.models.learners import SRLLearner
-
-    learner = SRLLearner(args.feature_dim, ["reaching", "pushing"], "csrl")
-    learner.start_task(1)  # the second task: the regulariser is active
-    trainable = [p for p in learner.parameters() if p.requires_grad]
-    optimizers = {"vcrl": torch.optim.Adam(trainable, lr=3e-3, fused=True)}
+    learner, trainable, optimizer = csrl_on_last_task(args.feature_dim, ["reaching", "pushing"])
+    optimizers = {"vcrl": optimizer}
+    del optimizer  # optimizers holds the only reference: part 4 frees its moments
     from vcrl.models.hypernet import adam_candidate_step
 
     def step(lookahead: bool, kind: str = "vcrl"):
