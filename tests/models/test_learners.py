@@ -6,6 +6,7 @@ import torch
 
 from vcrl.models import learners as learners_module
 from vcrl.models.learners import GRADIENT_CLIP, SRLLearner
+from vcrl.models.srl import srl_loss
 
 FEATURES = 12
 
@@ -152,3 +153,26 @@ def test_more_probe_steps_fit_the_probe_better_and_leave_the_encoder_bitwise_unc
             return F.l1_loss(learner.probes[task](latent), batches[-1]["state"]).item()
 
     assert probe_error(many) < 0.95 * probe_error(reference)
+
+
+def test_csrl_generates_its_encoder_once_a_batch_and_learns_as_from_two_generations(monkeypatch):
+    """Both encodings of a batch (s and s') use one generation of the encoder's weights; the loss and the
+    hypernetwork's gradient equal those of generating the weights for each encoding."""
+    learner = _learner("csrl", 1, train_probes=False)
+    batch = _batches(1)[0]
+    calls = []
+    original = learner.hnet.forward
+    monkeypatch.setattr(learner.hnet, "forward", lambda *a, **k: calls.append(a) or original(*a, **k))
+    once, *_ = learner.task_loss(batch)
+    assert len(calls) == 1
+    grads_once = torch.autograd.grad(once, list(learner.hnet.net.parameters()))
+    k = learner.current
+    s_prev = learner.encode(batch["prev_features"], batch["prev_prev_action"], k)  # generated here ...
+    s = learner.encode(batch["features"], batch["prev_action"], k)  # ... and again here
+    action = learner.normalise_action(k, batch["prev_action"])
+    reward = (batch["reward"] - getattr(learner, f"reward_mean_{k}")) / getattr(learner, f"reward_scale_{k}")
+    twice, _ = srl_loss(s_prev, s, action, reward, learner.inverse[k], learner.reward_models[k], batch["pairs"])
+    assert len(calls) == 3
+    torch.testing.assert_close(once, twice, rtol=0, atol=0)
+    for a, b in zip(grads_once, torch.autograd.grad(twice, list(learner.hnet.net.parameters()))):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
