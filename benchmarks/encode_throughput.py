@@ -4,13 +4,13 @@ In one run, for each backbone, on real camera frames of both tasks (batch 64 at 
   - shipped: vcrl.models.backbone.Backbone as the commands run it (OpenVINO on the CPU, bf16
     where the processor has it);
   - torch:   the torch runtime (``--backbone-runtime torch``: channels-last, bf16 autocast), the
-    path before OpenVINO;
+    reference path (and what CUDA uses);
   - naive:   torchvision's transforms per image, then the fp32 network on the NCHW batch.
 The relative error is ||f - f_naive|| / ||f_naive|| over the batch.
 
     .venv/bin/python benchmarks/encode_throughput.py [--batch 64] [--repeats 2]
 
-Goal (issue 4, 2 cores): >= 4x for DenseNet121 at <= 1 % relative error. Without an
+Goal (2 cores): >= 4x for DenseNet121 at <= 1 % relative error. Without an
 ImageNet file for DenseNet121 (--densenet-weights FILE) the benchmark uses random weights
 whose batch-norm statistics are re-estimated on the camera frames: speed does not depend
 on the weights' values, and calibrated statistics keep the activations at the scale of a

@@ -9,7 +9,7 @@ its own subprocess so its peak memory (max RSS) is its own.
     .venv/bin/python benchmarks/env_throughput.py            # prints JSON, then the ratios
     .venv/bin/python benchmarks/env_throughput.py --quick    # fewer steps
 
-Goals (issue 2, 2 cores): numeric >= 1.0x pybullet, image >= 1.5x pybullet's image loop at
+Goals (2 cores): numeric >= 1.0x pybullet, image >= 1.5x pybullet's image loop at
 equal instance counts; peak memory of 100 numeric instances under 2 GB.
 """
 

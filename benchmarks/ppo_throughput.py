@@ -8,7 +8,7 @@ In one run, on the numeric reaching task with the study's hyperparameters:
 
     .venv/bin/python benchmarks/ppo_throughput.py [--num-envs 100] [--iterations 2]
 
-Goals (issue 3, 2 cores): vcrl collection <= 1.25x the cost of bare stepping; vcrl faster
+Goals (2 cores): vcrl collection <= 1.25x the cost of bare stepping; vcrl faster
 than plain SB3 (ratio printed); a whole 1M-step numeric run under 20 minutes (estimated
 from the measured iteration time: 40 iterations of 25,000 steps).
 """

@@ -1,9 +1,10 @@
-"""Points/s of `vcrl record` beside the way it recorded before issue 14, and bytes per point on disk.
+"""Points/s of `vcrl record` beside the legacy image path, and bytes per point on disk.
 
 Records one batch-episode (NUM_ENVS x 249 points) of a task with the default backbone into a
 temporary run, twice in one process: as shipped (OpenVINO backbone on the CPU, 8-bit camera
-pictures) and as before (the torch backbone runtime, bf16 channels-last, and the renderer's
-float picture converted to 8 bits in numpy). Prints both rates, their ratio and the bytes per
+pictures) and on the legacy image path of ``legacy_image_path.py`` (the torch backbone runtime,
+bf16 channels-last, and the renderer's float picture converted to 8 bits in numpy; "before" in the
+results). Prints both rates, their ratio and the bytes per
 point of each file kind.
 
     .venv/bin/python benchmarks/record_throughput.py [--num-envs 16] [--task pushing]
@@ -21,7 +22,7 @@ RESULTS = Path(__file__).parent / "results" / "record_throughput.json"
 
 
 def timed_record(task: str, num_envs: int, before: bool) -> dict:
-    from before_issue_14 import backbone_runtime, picture_format
+    from legacy_image_path import backbone_runtime, picture_format
 
     from vcrl.record import RecordConfig, record
 

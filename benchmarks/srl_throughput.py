@@ -6,13 +6,13 @@ In one run:
   2. one CSRL training step at full size (1280-d EfficientNet features or --feature-dim,
      batch 256 anchors + partners) with the look-ahead regulariser vs a plain step
      (goal <= 2.5x), as vcrl takes it (fused Adam, the candidate step in one chunked sweep)
-     and as it was taken before (Adam's per-tensor loop, the candidate step in nine
-     whole-tensor passes), side by side (goal: <= 1.0 s with the look-ahead on 2 cores);
+     and on the unfused baseline ("before" in the results: Adam's per-tensor loop, the candidate
+     step in nine whole-tensor passes), side by side (goal: <= 1.0 s with the look-ahead on 2 cores);
   3. peak memory (max RSS) of the process after the CSRL steps (goal < 4 GB);
   4. the look-ahead step of the K-th task of a sequence, K = 2, 4, 8 (K - 1 earlier tasks under the
      regulariser), as vcrl takes it (every earlier task through the hypernetwork in one batch) and
-     with the regulariser summed one earlier task at a time (the baseline), side by side (issue 17's
-     goal: K = 8 costs <= 1.5x K = 2).
+     with the regulariser summed one earlier task at a time (the baseline), side by side (goal:
+     K = 8 costs <= 1.5x K = 2).
 
     .venv/bin/python benchmarks/srl_throughput.py [--feature-dim 1280] [--steps 3] [--sequence-lengths 2,4,8]
 """
@@ -70,7 +70,7 @@ def loop_priors(s_prev, s, pairs):
 
 
 def whole_tensor_candidate_step(optimizer, params):
-    """The candidate step as vcrl computed it before: nine passes over each whole tensor (the baseline)."""
+    """The candidate step in nine passes over each whole tensor (the baseline of vcrl's chunked sweep)."""
     group = next(g for g in optimizer.param_groups if any(p is q for p in params.values() for q in g["params"]))
     lr, (beta1, beta2), eps = group["lr"], group["betas"], group["eps"]
     delta = {}

@@ -2,13 +2,13 @@
 
 For 1, 16 and 100 instances, in one run:
 - ``vcrl``, 1 worker: ``make_vec_env(..., obs_mode, observer=...)``: all instances rendered,
-  the batch through the backbone (bf16 channels-last on CPU), then the CSRL encoder for ``csrl``;
+  the batch through the backbone as shipped (OpenVINO on the CPU), then the CSRL encoder for ``csrl``;
 - ``vcrl``, one worker per core: the same split over single-threaded processes
   (``envs/sharded.py``, what ``vcrl ppo`` uses on the CPU), so one renders while another
   runs its backbone;
-- ``before``: the same workers the way they ran before issue 14: the torch backbone runtime
-  (bf16 channels-last) and the renderer's float picture converted to 8 bits in numpy
-  (``VCRL_PICTURE_FORMAT``, which the spawned workers inherit);
+- ``before``: the same workers on the legacy image path (``legacy_image_path.py``): the torch
+  backbone runtime (bf16 channels-last) and the renderer's float picture converted to 8 bits in
+  numpy (``VCRL_PICTURE_FORMAT``, which the spawned workers inherit);
 - ``naive``: the same instances stepped one at a time, each frame through an fp32 backbone
   (and the encoder, regenerated from the hypernetwork every step for ``csrl``), the way a
   per-environment gym wrapper would do it;
@@ -28,7 +28,8 @@ uses every core); ``all cores/s`` is the rate at which the CPU time of the two t
 every core busy, the physical limit of a machine that must do both.
 
 The CSRL encoder is a freshly initialised full-size hypernetwork (speed does not depend on
-its training). Goals (issue 6, 2 cores): vcrl >= 8x naive, and >= 80 % of the backbone alone.
+its training). Goals (2 cores, the ``goals`` of the results): vcrl >= 8x naive, >= 80 % of the backbone
+alone, >= 2x the legacy path, >= 90 % of the slower of backbone alone and env alone.
 
     .venv/bin/python benchmarks/vision_env_throughput.py [--quick]
 """
@@ -78,7 +79,7 @@ def save_learner(learner, path: Path) -> Path:
 def vcrl_steps_per_s(
     obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None, before: bool = False
 ) -> float:
-    from before_issue_14 import backbone_runtime, picture_format
+    from legacy_image_path import backbone_runtime, picture_format
 
     from vcrl.envs.sharded import ShardedVecEnv
     from vcrl.envs.vec import make_vec_env, observation_space

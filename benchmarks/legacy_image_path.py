@@ -1,8 +1,10 @@
-"""The image path as it ran before issue 14, for the benchmarks that measure it beside today's.
+"""The legacy image path, the baseline of the record and image-environment benchmarks.
 
-Before issue 14 the backbones ran on torch (bf16 channels-last) and the renderer read back a float
-picture that numpy converted to 8 bits. ``backbone_runtime(before)`` and ``picture_format(before)``
-give a benchmark either path; the picture format is restored however the block ends.
+On the legacy path the backbone runs on the torch runtime (bf16 channels-last, ``--backbone-runtime
+torch``) and the renderer reads back a float picture that numpy converts to 8 bits; vcrl's default
+path runs the backbone through OpenVINO on the CPU and reads back 8-bit pictures. ``backbone_runtime(before)``
+and ``picture_format(before)`` give a benchmark either path (``before`` True: the legacy one); the picture
+format is restored however the block ends.
 """
 
 from __future__ import annotations
