@@ -780,7 +780,7 @@ def encode(
     "the scale's, the study's reaching,pushing).",
 )
 def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose, tasks) -> None:
-    """Run the whole study: ppo (numeric) -> record -> encode -> ppo (vision) -> hyperfit -> eval -> report.
+    """Run the whole study: ppo-numeric -> record -> encode -> ppo-vision -> hyperfit -> eval -> rerun -> report.
 
     Finished stages are skipped, so an interrupted run continues where it stopped.
     """

@@ -3,7 +3,7 @@
 This module sits above the environments (``vcrl/envs``, simulation only) and the models: an
 environment is handed an observer and calls it; it never builds one. Every step, ``IiwaBatch``
 renders all instances and hands the frames, with each instance's previous action, to a
-``VisionObserver``, which turns the whole batch into observations at once (thesis 5.1, SPEC section 5):
+``VisionObserver``, which turns the whole batch into observations at once (thesis 5.1):
 
 - ``features``: the frozen backbone's feature vector of the frame, (N, D);
 - ``srl``: the latent (N, 128) of the SRL oracle's encoder for the task, on ``[f_t, a_{t-1}]``;

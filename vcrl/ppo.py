@@ -128,9 +128,9 @@ def config_for_scale(scale, task: str, obs: str, seed: int, device: str = "cpu")
     )
 
 
-# measured (features, steps/s of 1 vs 2 workers): on 2 AMD EPYC cores 2 instances 40.0 vs 34.9, 4: 41.4 vs 34.6,
-# 8: 46.4 vs 36.7, 16: 46.1 vs 39.5, and 8 s vs 17-19 s to start; at 16 the Intel cores gave workers 1.11x
-# (docs/speed.md), where the bf16 backbone is cheaper than rendering
+# measured 2026-12 (features, steps/s of 1 vs 2 workers): on 2 AMD EPYC cores 2 instances 40.0 vs 34.9, 4: 41.4 vs
+# 34.6, 8: 46.4 vs 36.7, 16: 46.1 vs 39.5, and 8 s vs 17-19 s to start; at 16 the 2 cores of the Intel Xeon
+# development machine gave workers 1.11x (docs/speed.md), where the bf16 backbone is cheaper than rendering
 SHARDED_FROM_INSTANCES = 16
 
 
@@ -406,7 +406,7 @@ def _train_ppo(
                 raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
             model = _newest_readable(taken, env, device, config)
             weights = snapshot_path(directory, model.num_timesteps).with_suffix(".pt")
-            if not weights.exists():  # a snapshot taken before the .pt was written first
+            if not weights.exists():  # a zip without its .pt (left by a writer that saved the zip first)
                 _save_policy_weights(model, weights)
             env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
         else:

@@ -57,7 +57,7 @@ def freed_memory_kept() -> Iterator[bool]:
 
     By default glibc maps every allocation above 32 MB afresh and unmaps it when freed, so each new
     tensor of that size pays a page fault per page on first touch: the CSRL step's gradients of its 93 M-entry
-    output layer (372 MB each, several a step) spent ~0.2 s each there on the AMD cores of docs/speed.md.
+    output layer (372 MB each, several a step) spent ~0.2 s each there on 2 AMD EPYC cores (docs/speed.md, 2026-12).
     Kept, freed pages are reused (the process's memory stays at its peak until the block ends). Only the
     main thread's allocations are served so (glibc's other arenas map large blocks whatever the setting).
     """

@@ -95,7 +95,7 @@ def test_scripted_controller_solves_most_of_20_seeded_episodes(task):
 
 @pytest.mark.parametrize("task", [t for t in task_names() if t not in STUDY_TASKS])
 def test_each_added_tasks_scripted_controller_solves_95_of_100_seeded_episodes(task):
-    """Issue 17: every task beside the study's two is solvable as specified, and its random floor is low."""
+    """Every task beside the study's two is solvable as specified, and its random floor is low."""
     solved = {}
     for policy in ("scripted", "random"):
         batch = IiwaBatch(task, num_envs=100, seed=2024)

@@ -96,7 +96,8 @@ def test_pair_sampler_finds_same_action_partners_and_never_pairs_a_point_with_it
 
 
 def test_priors_loss_compares_the_states_at_which_the_shared_action_was_taken():
-    """Every prior of ``priors_loss`` against its formula (SPEC section 4) on three hand-made transitions.
+    """Every prior of ``priors_loss`` against its formula (Jonschkowski & Brock 2015,
+    thesis 4.2.3) on three hand-made transitions.
 
     The states before (s_prev, where the shared action was taken) and after (s) differ, so a prior
     that compared the wrong states would give another number: repeatability's and causality's

@@ -1,7 +1,7 @@
 """Pressing: push the tool down onto a button on the floor and hold it there.
 
-Task sheet (ours; issue 17 asks for tasks beside the study's two)
------------------------------------------------------------------
+Task sheet (ours: a task beside the study's two, for longer continual-learning sequences)
+-----------------------------------------------------------------------------------------
 - Initial joint angles and controlled joints: reaching's (joint 4 = 90 deg, the others 0;
   joints {0, 1, 3}: base yaw, shoulder, elbow), so the two tasks share an arm and a state.
 - Button: a magenta disk, 12 cm across, flat on the floor (visual only) at ``(r sin a, r cos a)``

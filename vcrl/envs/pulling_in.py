@@ -1,7 +1,7 @@
 """Pulling in: reach beyond the box and drag it toward the base.
 
-Task sheet (ours; issue 17 asks for tasks beside the study's two)
------------------------------------------------------------------
+Task sheet (ours: a task beside the study's two, for longer continual-learning sequences)
+-----------------------------------------------------------------------------------------
 - Initial joint angles: joint 1 = -69 deg, joint 3 = 56 deg, joint 4 = 90 deg, the others 0: the tool
   point 0.2 m above the floor, 0.82 m out along +y, beyond the box (the side it pulls from). Controlled
   joints: pushing out's {0, 1, 3} (base yaw, shoulder, elbow).

@@ -1,19 +1,19 @@
 """Pushing: sweep a green box onto a red square by turning the arm about its base.
 
-Task sheet (thesis 4.1.4, SPEC section 1)
------------------------------------------
+Task sheet (thesis 4.1.4)
+-------------------------
 - Initial joint angles: joint 1 = -118.8 deg, joint 3 = -18 deg, joint 4 = 90 deg, others 0:
   the upper arm lies nearly parallel to the floor and the tool sweeps ~1.6 cm above it,
   reaching 0.885 m from the base.
 - Controlled joints: {0, 5, 6} (base yaw and the two wrist joints); the others are held.
 - Spawn: side ``s ~ {-1, 1}``, ``a ~ U(0.25 pi + 0.2, 0.5 pi + 0.2)``, radius 0.8 m
-  (SPEC: 0.9 m; see ``SPAWN_RADIUS_M`` for why ours is smaller).
+  (thesis: 0.9 m; see ``SPAWN_RADIUS_M`` for why ours is smaller).
   Angles are measured from the arm's initial horizontal direction (+y) and mirrored by
   ``s``: the red square (visual only) at angle ``s a``, the green box (10 cm, 0.5 kg,
   resting on the floor) at ``s (a - 0.25 pi)``. The box always lies between the arm and
   the target; turning the base the way ``s`` says pushes it there. (The thesis writes
-  ``s`` as a point reflection, which for ``s = -1`` puts both behind the arm; SPEC keeps
-  the intent, so we mirror.)
+  ``s`` as a point reflection, which for ``s = -1`` puts both behind the arm; we mirror,
+  which keeps the box between the arm and the target on either side.)
 - Reward: ``max(1 - 2 d, -1) + 1[d < 0.1]``, ``d = |p_box - p_target|`` in metres
   (thesis eq. 4.2); the target point is at the box centre's height, so ``d`` is planar
   while the box stands upright. No floor-contact penalty.
@@ -30,10 +30,10 @@ from vcrl.envs.task import register_task
 NAME = "pushing"
 INITIAL_ANGLES_DEG = (0.0, -118.8, 0.0, -18.0, 90.0, 0.0, 0.0)
 CONTROLLED_JOINTS = (0, 5, 6)
-# SPEC says 0.9 m (the thesis's Unity arm). Our URDF's tool reaches only 0.885 m at floor
+# Thesis 4.1.4 says 0.9 m (its Unity arm). Our URDF's tool reaches only 0.885 m at floor
 # height, so a box centred at 0.9 m meets the rounded tool end and is shoved outward out of
 # reach (measured: 0/20 scripted successes at 0.9 and 0.85 m, 20/20 at 0.8 m). At 0.8 m the
-# flat side of the tool meets the box face: SPEC's intent, kept with our link lengths.
+# flat side of the tool meets the box face: the thesis's sweep about the base, kept with our link lengths.
 SPAWN_RADIUS_M = 0.8
 SPAWN_ANGLE_RANGE_RAD = (0.25 * np.pi + 0.2, 0.5 * np.pi + 0.2)
 BOX_TO_TARGET_ANGLE_RAD = 0.25 * np.pi

@@ -1,7 +1,7 @@
 """Pushing out: push the box straight away from the base with the shoulder and the elbow.
 
-Task sheet (ours; issue 17 asks for tasks beside the study's two)
------------------------------------------------------------------
+Task sheet (ours: a task beside the study's two, for longer continual-learning sequences)
+-----------------------------------------------------------------------------------------
 - Initial joint angles: joint 1 = -41 deg, joint 3 = 114 deg, joint 4 = 90 deg, the others 0: the
   tool point hovers 0.2 m above the floor, 0.5 m out along +y (``arm_pose`` of that point).
 - Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow): reaching's, not pushing's wrist.

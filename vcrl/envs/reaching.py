@@ -1,7 +1,7 @@
 """Reaching: touch a hovering black disk with the end effector.
 
-Task sheet (thesis 4.1.4, SPEC section 1)
------------------------------------------
+Task sheet (thesis 4.1.4)
+-------------------------
 - Initial joint angles: joint 4 = 90 deg, all others 0 (the arm stands upright).
 - Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow); the others are held.
 - Target: a black disk, 10 cm diameter, parallel to the floor, no gravity, visual only,

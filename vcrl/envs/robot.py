@@ -7,7 +7,7 @@ batch of instances at once.
 
 Coordinates are SAPIEN's: z is up, the robot base stands at each instance's origin.
 The base is turned by -90 deg about z so that the arm's initial horizontal direction in
-the pushing pose is +y, the thesis's ``alpha = 0`` axis (SPEC section 1).
+the pushing pose is +y, the thesis's ``alpha = 0`` axis (the spawn formulas of thesis 4.1.4).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 from vcrl.envs.shaders import colour_pack
 from vcrl.state_layout import STATE_DIM, STATE_LAYOUT, STATE_RANGE
 
-# --- simulation constants (SPEC section 1, thesis section 4.1) -----------------------------
+# --- simulation constants (thesis section 4.1) ---------------------------------------------
 CONTROL_DT_S = 0.02  # thesis 4.1.1: one control step is 20 ms
 PHYSICS_SUBSTEPS = 5  # ours: 4 ms physics steps keep the box contacts in pushing stable
 EPISODE_STEPS = 250  # thesis 4.1.1: 250 steps, no reset on collision or success
@@ -39,13 +39,13 @@ VELOCITY_DRIVE_DAMPING = 2_000.0
 HOLD_DRIVE_STIFFNESS = 20_000.0
 HOLD_DRIVE_DAMPING = 2_000.0
 DRIVE_FORCE_LIMIT_NM = 300.0  # the URDF's effort limit
-# PhysX TGS solver iterations for the robot and the box (SAPIEN's default: 10). Measured:
-# 4 doubles the steps/s of a 16-instance batch, and both scripted controllers still solve
-# their tasks (tests/envs/test_tasks.py).
+# PhysX TGS solver iterations for the robot and the box (SAPIEN's default: 10). Measured on the
+# Intel Xeon development machine (2026-12): 4 doubles the steps/s of a 16-instance batch against 10,
+# and both scripted controllers still solve their tasks (tests/envs/test_tasks.py).
 SOLVER_POSITION_ITERATIONS = 4
 
-# The camera's Color target: 8-bit (SAPIEN's default is FLOAT_PICTURE_FORMAT, which
-# benchmarks/vision_env_throughput.py sets through VCRL_PICTURE_FORMAT to measure the old readback)
+# The camera's Color target: 8-bit (SAPIEN's default is FLOAT_PICTURE_FORMAT, which the benchmarks'
+# legacy image path, benchmarks/legacy_image_path.py, sets through VCRL_PICTURE_FORMAT)
 FLOAT_PICTURE_FORMAT = "r32g32b32a32sfloat"
 PICTURE_FORMAT = os.environ.get("VCRL_PICTURE_FORMAT", "r8g8b8a8unorm")
 
@@ -359,7 +359,7 @@ class IiwaWorld:
         for k, inst in enumerate(self.instances):
             inst.camera.take_picture()
             rgba = inst.camera.get_picture("Color")
-            # a float picture (FLOAT_PICTURE_FORMAT, the benchmarks' old path): the shader clamps colours
+            # a float picture (FLOAT_PICTURE_FORMAT, the benchmarks' legacy image path): the shader clamps colours
             # to [0, 1], so x * 255 + 0.5, in float32, truncates to round(x * 255)
             frames[k] = rgba[..., :3] if rgba.dtype == np.uint8 else rgba[..., :3] * np.float32(255) + np.float32(0.5)
         return frames

@@ -2,7 +2,7 @@
 
 One interface for every backbone: ``name``, ``feature_dim`` and
 ``__call__(uint8 images (B, H, W, 3)) -> (B, feature_dim) float32``. Preprocessing is the
-thesis's: divide by 255, then ImageNet mean/std (SPEC section 1). An untrained backbone is
+thesis's: divide by 255, then ImageNet mean/std (thesis 4.1.3). An untrained backbone is
 never used silently: only with ``allow_untrained=True``, and ``pretrained`` says so.
 
 Runtimes (``runtime``, the commands' ``--backbone-runtime``):
@@ -10,7 +10,8 @@ Runtimes (``runtime``, the commands' ``--backbone-runtime``):
   ``openvino.convert_model`` (the IR is cached under ``~/.cache/vcrl/openvino``, keyed by the
   weights, so a later process skips the ~20 s conversion; OpenVINO caches the compiled blob
   there too), run in bf16 where the processor has it (AMX / AVX-512 bf16), else fp32.
-  Measured here, EfficientNet-Lite0 at 224², batches of 16: ~2x-4x torch's frames/s.
+  Measured on the Intel Xeon development machine (2026-12), EfficientNet-Lite0 at 224², batches of 16:
+  ~2x-4x the frames/s of the torch runtime.
 - ``torch``: the reference; on the CPU channels-last under bf16 autocast where the processor
   has bf16, on CUDA in half precision (``auto`` picks it on CUDA and for untrained backbones,
   test stand-ins whose random weights would each cost a conversion).
@@ -37,8 +38,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 FEATURE_DIMS = {"efficientnet-lite0": 1280, "densenet121": 1024}
 DEFAULT_BACKBONE = "efficientnet-lite0"
 # Frames per forward pass. On the CPU small batches are ~2x faster per frame than 64
-# (measured here, bf16 channels-last: EfficientNet-Lite0 170 vs 76 frames/s, DenseNet121
-# 63 vs 42): a batch of 16 keeps the activations in cache. GPUs want larger batches.
+# (measured on the Intel Xeon development machine, 2026-12, bf16 channels-last: EfficientNet-Lite0
+# 170 vs 76 frames/s, DenseNet121 63 vs 42): a batch of 16 keeps the activations in cache. GPUs want larger batches.
 CPU_BATCH_SIZE = 16
 CUDA_BATCH_SIZE = 128
 RUNTIMES = ("auto", "torch", "openvino")

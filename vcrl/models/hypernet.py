@@ -23,7 +23,7 @@ from vcrl.checkpoints import RunError
 
 EMBEDDING_DIM = 32  # thesis Table 4.4
 HIDDEN = (256, 256)
-BETA = 1.0  # SPEC section 4
+BETA = 1.0  # thesis 4.2.6: beta_output of eq. 4.10
 CANDIDATE_CHUNK = 1 << 16  # entries per chunk of the candidate step: 256 kB of float32, within a core's L2
 
 

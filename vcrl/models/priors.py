@@ -1,6 +1,6 @@
 """The five robotic priors (Jonschkowski & Brock 2015; thesis 2.2.3 and 4.2.3) and their pairs.
 
-Each prior is a small vectorised function of latent states; SPEC section 4 gives the
+Each prior is a small vectorised function of latent states; thesis 4.2.3 (eq. 4.4) gives the
 weights. A *transition* is ``s_prev -> s`` under one action, with ``ds = s - s_prev``:
 ``s_prev`` is the state at which the action was taken (Jonschkowski & Brock's ``s_t``),
 ``s`` the state it led to (``s_{t+1}``). Pairs ``(a, b)`` are index tensors into a batch of
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 EPS = 1e-6
-PRIOR_WEIGHTS = {  # thesis 4.2.3 (SPEC section 4)
+PRIOR_WEIGHTS = {  # thesis 4.2.3, eq. 4.4
     "slowness": 0.05,
     "variability": 3.0,
     "proportionality": 0.05,

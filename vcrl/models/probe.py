@@ -26,7 +26,7 @@ class Probe(nn.Module):
 
     def __init__(self, hidden: int = 256):
         super().__init__()
-        self.norm = nn.LayerNorm(LATENT, elementwise_affine=False)  # no parameters: older checkpoints load as before
+        self.norm = nn.LayerNorm(LATENT, elementwise_affine=False)  # no parameters: the state dict is the MLP's
         self.net = nn.Sequential(nn.Linear(LATENT, hidden), nn.LeakyReLU(LEAKY_SLOPE), nn.Linear(hidden, STATE_DIM))
 
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
