@@ -1,9 +1,10 @@
-# A continual-learning benchmark at CPU scale (issue 17): one sequence of four tasks whose skills
+# A continual-learning benchmark at CPU scale: one sequence of four tasks whose skills
 # conflict two by two (reaching / pressing: the tool at 0.5 m or on the floor; pushing out /
 # pulling in: the box along the same ray, in opposite directions), every stage over it.
 # Numeric PPO at the study's setting (1M steps x 100 instances), the three SRL learners on an
 # 8,000-point dataset per task, a hypernetwork over the four numeric agents; vcrl eval writes the
-# continual-learning matrices and metrics (eval/cl_metrics.json, cl_*.csv, cl_*.png).
+# continual-learning matrices and metrics (eval/cl_metrics.json, cl_*.csv, cl_*.png). Its results and
+# timing: docs/cl-benchmark.md.
 #
 #     vcrl sweep --config configs/cl_four_tasks.yaml
 directory: runs/cl_four_tasks
