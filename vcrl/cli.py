@@ -200,7 +200,8 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     default=0,
     show_default=True,
     help="Processes the instances are split over, each rendering and encoding its share while the others do theirs; "
-    "0: one single-threaded worker per torch thread for image-based inputs on the CPU, else 1.",
+    "0: one single-threaded worker per torch thread for image-based inputs of at least 16 instances on the CPU, "
+    "else 1.",
 )
 @click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
 @click.option("--force", is_flag=True, help="Delete an existing agent of the same task, obs and seed and start over.")
@@ -811,7 +812,7 @@ def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose, tasks
     type=click.Path(dir_okay=False, path_type=Path),
     required=True,
     help="The sweep file (YAML): directory, scale, overrides, tasks, inputs, seeds, learners, encode_seeds, "
-    "hyperfit, resources, retries; see docs/sweep.md.",
+    "hyperfit, resources, retries, recording; see docs/sweep.md.",
 )
 @click.option(
     "--executor",
