@@ -599,7 +599,7 @@ def record(
 )
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def features(task, run_dir, backbone, backbone_weights, untrained_backbone, backbone_runtime, device, quiet) -> None:
-    """Recompute features from a dataset's kept images, into a new feature set beside the old one."""
+    """Recompute features from a dataset's kept images, into a new feature set beside the existing ones."""
     from vcrl.record import recompute_features
 
     directory = recompute_features(

@@ -1,11 +1,12 @@
 """One Rerun recording of a whole run, rebuilt from the run directory's artefacts.
 
 It opens on something useful (its blueprint): per task, the camera frames of one episode of
-the run's best image-based agent beside the latent it acts on, the episode's distance and
-actions, and in tabs the probe errors and loss terms of the SRL learners, PPO's reward and
-the evaluation's learning curves. Each family has its own timeline: ``episode_step``,
-``probe_eval`` and ``srl_iteration`` (the probe errors; ``srl_iteration`` counts training steps
-from the start of the task sequence), ``srl_step`` and ``env_step`` (pick one in the time panel).
+the run's image-based agent of seed 0 (csrl, else srl, else features: ``SHOWCASE_ORDER``) beside
+the observation it acts on, the episode's distance and actions, and in tabs the probe errors and
+loss terms of the SRL learners, PPO's reward and the evaluation's learning curves. Each family has
+its own timeline: ``episode_step``, ``probe_eval`` and ``srl_iteration`` (the probe errors;
+``srl_iteration`` counts training steps from the start of the task sequence), ``srl_step`` and
+``env_step`` (pick one in the time panel).
 """
 
 from __future__ import annotations
