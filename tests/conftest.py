@@ -28,16 +28,17 @@ TASKS = ["reaching", "pushing"]
 
 @pytest.fixture(scope="session")
 def encoded(tmp_path_factory):
-    """A run with both tasks recorded (one batch-episode of 4 instances each) and all three SRL
-    learners trained over reaching -> pushing for 3 epochs, streamed to RUN/encode.rrd. Shared
-    by the encode and vision tests; tests must not change it (copy what they modify)."""
+    """A run with both tasks recorded (one batch-episode of 6 instances each: 4 for training, 2 for validation,
+    so that an epoch is 3 batches) and all three SRL learners trained over reaching -> pushing for 3 epochs,
+    streamed to RUN/encode.rrd. Shared by the encode and vision tests; tests must not change it (copy what they
+    modify)."""
     from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.record import RecordConfig, record
     from vcrl.rerun_io import RerunSink
 
     run = tmp_path_factory.mktemp("encoded-run")
     for task in TASKS:
-        record(run, RecordConfig(task=task, points=1, num_envs=4, seed=1), progress=False)
+        record(run, RecordConfig(task=task, points=1, num_envs=6, seed=1), progress=False)
     out = train_encoders(
         run,
         EncodeConfig(tasks=TASKS, seeds=1, epochs=3),

@@ -179,7 +179,7 @@ def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encode
     shutil.copytree(run / "data", tmp_path / "data")
     with h5py.File(tmp_path / "data" / "reaching" / "shard_00000.h5", "r+") as f:
         rewards = f["rewards"][...]
-        rewards[1, 7] = np.nan
+        rewards[np.flatnonzero(~f["validation"][...])[0], 7] = np.nan  # in the training split
         f["rewards"][...] = rewards
     with pytest.raises(
         FloatingPointError, match=r"reaching step 0 \(epoch 0, batch 0\): the SRL loss term '\w+' is nan"
@@ -335,9 +335,10 @@ def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, t
 
 
 def test_a_task_that_comes_back_gets_its_own_position_probe_and_matrix_column(encoded, tmp_path):
-    """Issue 17: reaching -> pushing -> reaching (as CW20 repeats its tasks). The second reaching is a position of
-    its own (label reaching@2): its own checkpoint, encoder and probe, scored on reaching's validation data, and a
-    column of the continual-learning matrix; the first reaching's oracle encoder stays as its phase left it."""
+    """Reaching -> pushing -> reaching (as Continual World's CW20 repeats its tasks). The second reaching is a
+    position of its own (label reaching@2): its own checkpoint, encoder and probe, scored on reaching's validation
+    data, and a column of the continual-learning matrix; the first reaching's oracle encoder stays as its phase
+    left it."""
     import shutil
 
     from vcrl.cl_metrics import run_cl_metrics

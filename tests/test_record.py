@@ -16,10 +16,17 @@ from vcrl.checkpoints import RunError
 from vcrl.cli import main
 from vcrl.dataset import Dataset, DatasetError, feature_path, shard_path
 from vcrl.envs.robot import EPISODE_STEPS, STATE_LAYOUT
-from vcrl.record import PAIRING, RERUN_EVERY_STEPS, RecordConfig, record, same_action_sources
+from vcrl.record import (
+    PAIRING,
+    RERUN_EVERY_STEPS,
+    RecordConfig,
+    record,
+    same_action_sources,
+    validation_instances,
+)
 from vcrl.rerun_io import RerunSink
 
-E = 4  # instances: two act, two copy
+E = 4  # instances: two for training and two for validation, in each one acts and one copies
 SMALL = dict(task="reaching", points=2 * E * (EPISODE_STEPS - 1), num_envs=E, seed=5, keep_images=True)
 
 
@@ -52,62 +59,95 @@ def test_recording_streams_frames_actions_and_rewards_to_rerun(recorded):
         assert rows[f"/record/reaching/{name}"] == 2 * EPISODE_STEPS // RERUN_EVERY_STEPS
 
 
-def test_every_point_of_the_shared_half_has_a_same_action_partner(recorded):
+def test_every_point_has_a_same_action_partner_on_its_own_side_of_the_split(recorded):
+    """Thesis 4.2.2: a partner that shares the action at another state "always exists"."""
     _, data = recorded
     sources = data.action_sources()  # (shards, E, T)
-    assert np.all(sources[:, : E // 2] == np.arange(E // 2)[None, :, None])  # the first half acts itself
-    # the second half applies a permutation of the first half's actions at every step
-    np.testing.assert_array_equal(
-        np.sort(sources[:, E // 2 :], axis=1),
-        np.broadcast_to(np.arange(E // 2)[None, :, None], sources[:, E // 2 :].shape),
-    )
-    assert (
-        len({tuple(sources[0, E // 2 :, t]) for t in range(EPISODE_STEPS)}) == 2
-    )  # both orders occur: it is drawn anew
     points = data.points(np.arange(len(data)))
-    per_episode = points.action.reshape(2, E, 249, 3)
-    states = points.state.reshape(2, E, 249, 32)
-    src = sources[:, :, 1:250]
+    flags = points.validation.reshape(2, E, 249)[:, :, 0]  # per shard and instance
+    actions, states = points.action.reshape(2, E, 249, 3), points.state.reshape(2, E, 249, 32)
     for shard in range(2):
-        for env in range(E // 2, E):
-            partner = src[shard, env]
-            same = per_episode[shard, partner, np.arange(249)]
-            np.testing.assert_array_equal(per_episode[shard, env], same)
+        for t in range(EPISODE_STEPS):
+            src = sources[shard, :, t]
+            assert np.all(flags[shard, src] == flags[shard])  # the action comes from the same side of the split
+            acting = np.flatnonzero(src == np.arange(E))
+            assert len(acting) == E // 2  # E = 4: one acts and one copies on each side
+            np.testing.assert_array_equal(np.sort(src[src != np.arange(E)]), acting)  # each copied exactly once
+        for env in range(E):
+            partner = sources[shard, env, 1:250]
+            np.testing.assert_array_equal(actions[shard, env], actions[shard, partner, np.arange(249)])
+            copied = partner != env
             # ... at another state: the copying instance has its own spawn
-            assert np.abs(states[shard, env] - states[shard, partner, np.arange(249)]).max() > 0.01
+            assert np.abs(states[shard, env][copied] - states[shard, partner[copied], np.arange(249)[copied]]).max() > 0
+    acted = sources == np.arange(E)[None, :, None]
+    assert np.all(acted.any(axis=2)) and np.all((~acted).any(axis=2))  # the acting half is drawn anew, not fixed
+    for validation in (False, True):  # within each split every transition's label is shared by another point
+        _, counts = np.unique(data.transition_groups(data.split_indices(validation)), return_counts=True)
+        assert counts.min() >= 2
 
 
-def test_the_second_half_applies_each_first_half_action_exactly_once():
-    """Thesis 4.2.2: the other half gets the same set of actions, randomly assigned."""
+def test_a_random_half_of_each_group_acts_and_the_rest_apply_a_permutation_of_their_actions():
+    """Thesis 4.2.2: actions for "a randomly selected half of the simulations"; the other half gets "the same set
+    of actions randomly assigned"."""
     rng = np.random.default_rng(0)
-    for num_envs in (2, 8, 100):
-        half = num_envs // 2
-        draws = np.stack([same_action_sources(num_envs, rng) for _ in range(200)])
-        np.testing.assert_array_equal(draws[:, :half], np.broadcast_to(np.arange(half), (200, half)))
-        np.testing.assert_array_equal(np.sort(draws[:, half:], axis=1), np.broadcast_to(np.arange(half), (200, half)))
-        # every first-half action has a partner; with-replacement copies would leave ~1/e of them without one
-        assert all(len(set(row[half:])) == half for row in draws)
-        if half > 1:
-            assert len({tuple(row[half:]) for row in draws}) > 1  # a random assignment, not a fixed one
-    odd = np.stack([same_action_sources(7, rng) for _ in range(300)])  # 3 act, 3 permuted, 1 extra
-    np.testing.assert_array_equal(np.sort(odd[:, 3:6], axis=1), np.broadcast_to(np.arange(3), (300, 3)))
-    assert set(odd[:, 6]) == {0, 1, 2}  # the extra instance applies a random first-half action
+    for sizes in ((2,), (8,), (100,), (80, 20), (5, 2), (7,)):
+        bounds = np.cumsum((0,) + sizes)
+        groups = [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        draws = np.stack([same_action_sources(groups, rng) for _ in range(300)])
+        for group in groups:
+            half = len(group) // 2
+            for row in draws:
+                src = row[group]
+                assert set(src) <= set(group)  # never from another group
+                acting = group[src == group]
+                assert len(acting) == half
+                copies = src[src != group]
+                if len(group) % 2 == 0:
+                    np.testing.assert_array_equal(np.sort(copies), acting)  # each acting action applied once more
+                else:  # the one left over applies a random acting instance's action: one action has three users
+                    assert set(copies) <= set(acting) and len(set(copies)) == half
+            acted = draws[:, group] == group
+            assert np.all(acted.any(axis=0)) and np.all((~acted).any(axis=0))  # every instance acts and copies
+            if half > 1:
+                assert len({tuple(row[group]) for row in draws}) > 1  # a random assignment, not a fixed one
 
 
-def test_a_dataset_of_the_old_pairing_is_refused_with_what_to_do(recorded, tmp_path):
+def test_the_validation_split_takes_its_fraction_of_instances_and_never_fewer_than_two():
+    rng = np.random.default_rng(0)
+    for num_envs, fraction, expected in ((100, 0.2, 20), (8, 0.2, 2), (4, 0.2, 2), (10, 0.0, 0), (10, 0.9, 8)):
+        assert validation_instances(num_envs, fraction, rng).sum() == expected
+    picked = np.stack([validation_instances(8, 0.2, rng) for _ in range(100)])
+    assert picked.any(axis=0).all()  # drawn at random per batch-episode
+
+
+def test_too_few_instances_for_two_splits_are_refused_with_what_to_pass():
+    with pytest.raises(RunError, match="--num-envs must be at least 4.*--val-fraction 0"):
+        RecordConfig(task="reaching", num_envs=3).validate()
+    with pytest.raises(RunError, match="--num-envs must be at least 2"):
+        RecordConfig(task="reaching", num_envs=1, val_fraction=0.0).validate()
+    RecordConfig(task="reaching", num_envs=2, val_fraction=0.0).validate()
+
+
+def test_a_dataset_of_an_older_pairing_is_refused_with_what_to_do(recorded, tmp_path):
     import shutil
 
     run, _ = recorded
     shutil.copytree(run / "data", tmp_path / "data")
     path = tmp_path / "data" / "reaching" / "manifest.json"
     manifest = json.loads(path.read_text())
-    del manifest["pairing"]
-    path.write_text(json.dumps(manifest))
-    with pytest.raises(DatasetError, match=r"old same-action pairing.*vcrl record --task reaching --force"):
-        Dataset(tmp_path, "reaching").transition_groups(np.arange(10))
-    with pytest.raises(RunError, match="old same-action pairing.*record it again with --force"):
-        record(tmp_path, RecordConfig(**SMALL), resume=True, progress=False)
-    assert path.is_file() and json.loads(path.read_text())["shards"] == [0, 1]  # nothing deleted
+    for pairing, named in ((None, "copies drawn with replacement"), ({"scheme": "permutation"}, "'permutation'")):
+        if pairing is None:
+            del manifest["pairing"]
+        else:
+            manifest["pairing"] = pairing
+        path.write_text(json.dumps(manifest))
+        with pytest.raises(
+            DatasetError, match=rf"older same-action pairing.*{named}.*vcrl record --task reaching --force"
+        ):
+            Dataset(tmp_path, "reaching").transition_groups(np.arange(10))
+        with pytest.raises(RunError, match="older same-action pairing.*record it again with --force"):
+            record(tmp_path, RecordConfig(**SMALL), resume=True, progress=False)
+        assert path.is_file() and json.loads(path.read_text())["shards"] == [0, 1]  # nothing deleted
 
 
 def test_previous_fields_line_up_within_each_episode(recorded):
@@ -131,7 +171,7 @@ def test_split_fraction_is_by_episode(recorded):
     _, data = recorded
     val, train = data.split_indices(True), data.split_indices(False)
     assert len(val) + len(train) == len(data) and not set(val) & set(train)
-    assert abs(len(val) / len(data) - 0.2) <= 1 / E
+    assert len(val) == len(data) // 2  # 4 instances: 0.2 of them rounds to 1, raised to the 2 a split needs
     assert np.all(data.points(val).validation) and not np.any(data.points(train).validation)
 
 
@@ -232,7 +272,7 @@ def test_policy_for_another_task_or_width_is_refused(tmp_path):
     )
     snapshot = agent / "snapshots" / "step_000000000.zip"
     with pytest.raises(RunError, match="was trained on pushing, not reaching"):
-        record(tmp_path, RecordConfig(task="reaching", policy=str(snapshot), points=10, num_envs=2), progress=False)
+        record(tmp_path, RecordConfig(task="reaching", policy=str(snapshot), points=10, num_envs=4), progress=False)
 
 
 @pytest.mark.slow  # ~66 s: a second backbone (densenet121) over a whole dataset

@@ -487,11 +487,15 @@ def hyperfit(
     type=click.IntRange(min=2),
     default=100,
     show_default=True,
-    help="Instances in lockstep (half act on their own samples, half apply a permutation of those actions; an odd "
-    "last instance applies a random first-half one).",
+    help="Instances in lockstep, split into training and validation ones; in each, a random half act on their own "
+    "samples at every step and the others apply a permutation of those actions (at least 4; 2 with --val-fraction 0).",
 )
 @click.option(
-    "--val-fraction", type=float, default=0.2, show_default=True, help="Fraction of episodes in the validation split."
+    "--val-fraction",
+    type=float,
+    default=0.2,
+    show_default=True,
+    help="Fraction of each batch-episode's instances (episodes) in the validation split, at least 2 of them.",
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of spawns, action sampling and the split.")
 @click.option(

@@ -34,7 +34,7 @@ from vcrl.checkpoints import MANIFEST, RunError, atomic_path, data_dir
 SCHEMA_VERSION = 1
 SCHEMA = {  # per shard: name -> (shape with E = instances, T = 250 steps, dtype, meaning)
     "actions": ("(E, T, 3)", "float32", "a_t, the action taken at frame t"),
-    "action_source": ("(E, T)", "int16", "instance whose sampled action was applied (itself in the first half)"),
+    "action_source": ("(E, T)", "int16", "instance whose sampled action was applied (itself if it acted)"),
     "rewards": ("(E, T+1)", "float32", "reward of arriving at frame t (0 at t = 0)"),
     "states": ("(E, T+1, 32)", "float32", "normalised numeric state at frame t (evaluation only)"),
     "distance_m": ("(E, T+1)", "float32", "task distance at frame t"),
@@ -44,13 +44,23 @@ SCHEMA = {  # per shard: name -> (shape with E = instances, T = 250 steps, dtype
 }
 
 
-# How a recording assigns the second half's actions (record.same_action_sources), kept in the manifest:
-# datasets recorded before it (copies drawn with replacement, about a third of the first-half actions
-# without a partner) are refused.
+# How a recording assigns the applied actions (record.same_action_sources), kept in the manifest. Datasets of
+# an older scheme are refused with what to do: "permutation" (the first half of the instances always acted
+# and the split cut about a fifth of the training points off their partners) and none at all (copies drawn
+# with replacement, about a third of the sampled actions without a partner).
 PAIRING = {
-    "scheme": "permutation",
-    "odd_instance": "with an odd instance count the last instance applies the action of a random first-half instance",
+    "scheme": "random-half-within-split",
+    "acting_half": "drawn at random in each split's instances at every step",
+    "copies": "a random permutation of the acting half's actions",
+    "split": "per instance; pairs form only inside the training or the validation instances",
+    "odd_instance": "with an odd split size the instance left over applies a random acting instance's action",
 }
+
+
+def pairing_of(manifest: dict) -> str:
+    """The pairing scheme a dataset manifest names, in words for an error message."""
+    scheme = manifest.get("pairing", {}).get("scheme")
+    return f"scheme {scheme!r}" if scheme else "copies drawn with replacement"
 
 
 def has_current_pairing(manifest: dict) -> bool:
@@ -240,12 +250,13 @@ class Dataset:
         """(B,) a label per point: equal labels <=> the same action a_{t-1} caused o_{t-1} -> o_t.
 
         The recording copied actions only between instances of one batch-episode at one
-        step, so partners never come from another episode's step.
+        step and one side of the split, so partners never come from another episode's step
+        and never cross the split.
         """
         if not has_current_pairing(self.manifest):
             raise DatasetError(
-                f"{self.directory} was recorded with the old same-action pairing (copies drawn with "
-                f"replacement): record it again with `vcrl record --task {self.task} --force`"
+                f"{self.directory} was recorded with an older same-action pairing ({pairing_of(self.manifest)}): "
+                f"record it again with `vcrl record --task {self.task} --force`"
             )
         shard, env, step, _ = self._locate(indices)
         source = self.action_sources()[shard, env, step - 1].astype(np.int64)

@@ -1,13 +1,21 @@
 """Record the SRL dataset of one task: ``vcrl record`` calls ``record``; ``vcrl features`` calls ``recompute_features``.
 
-The study's protocol (thesis 4.2.2, SPEC section 2): a numeric PPO agent (or uniform random
-actions where none exists) samples stochastic actions. The first half of the instances act
-on their own samples; the second half gets "the same set of actions, randomly assigned": a
-fresh random permutation of the first half's actions at every step, so each first-half
-action is applied by exactly one second-half instance and every point has a same-action
-partner at another state (``same_action_sources``). With an odd instance count the last
-instance applies the action of a random first-half instance (that action then has two
-partners), so it too has a partner.
+The study's protocol (thesis 4.2.2): a numeric PPO agent (or uniform random actions where
+none exists) samples stochastic actions "only for a randomly selected half of the
+simulations"; the other half gets "the same set of actions randomly assigned". Here:
+
+- each batch-episode first splits its instances into a training and a validation group
+  (``--val-fraction``; at least two instances in each), and the pairing happens inside each
+  group, so a point's same-action partner is always on its side of the split;
+- at every step each group draws anew which half of its instances sample their own action;
+  the other half apply a random permutation of those actions, so each sampled action is
+  applied by exactly two instances at different states (``same_action_sources``). Drawn per
+  step, not per episode, so that no instance always acts on the policy: every episode mixes
+  the policy's own actions with actions sampled at another state, which is what the thesis
+  gives as the reason for the scheme (it "thoroughly explores the state space"), and the
+  two groups' points are alike in distribution. With an odd group size the instance left
+  over applies the action of a random acting instance (that action then has two partners).
+
 Each shard is one batch-episode, recorded from its own seed, so a resumed recording gives
 exactly the points of an uninterrupted one.
 """
@@ -32,6 +40,7 @@ from vcrl.dataset import (
     Dataset,
     DatasetError,
     has_current_pairing,
+    pairing_of,
     shard_path,
     write_features,
     write_shard,
@@ -46,18 +55,36 @@ POINTS = 250_000
 NUM_ENVS = 100
 KEEP_IMAGES_UP_TO_POINTS = 50_000  # images cost ~15 kB a frame compressed: kept by default below this
 RERUN_EVERY_STEPS = 5
+MIN_GROUP = 2  # instances a split needs: one samples an action, one applies it at another state
 
 
-def same_action_sources(num_envs: int, rng: np.random.Generator) -> np.ndarray:
-    """(num_envs,) the instance whose sampled action each instance applies at one step.
+def same_action_sources(groups: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
+    """(E,) the instance whose sampled action each instance applies at one step, for E instances split into
+    ``groups`` (arrays of instance indices that together hold each instance once).
 
-    The first half (``num_envs // 2``) apply their own; the next half a random permutation of
-    the first half's; with an odd count, the last one a random first-half instance's."""
-    half = num_envs // 2
-    parts = [np.arange(half), rng.permutation(half)]
-    if num_envs % 2:
-        parts.append(rng.integers(0, half, 1))
-    return np.concatenate(parts)
+    In each group a random half (``len(group) // 2``) apply their own sampled action; the others a random
+    permutation of those actions; with an odd group size, the one left over a random acting instance's."""
+    source = np.empty(sum(len(g) for g in groups), np.int64)
+    for group in groups:
+        order = rng.permutation(np.asarray(group))
+        half = len(order) // 2
+        acting = order[:half]
+        source[acting] = acting
+        source[order[half : 2 * half]] = rng.permutation(acting)
+        if len(order) % 2:
+            source[order[-1]] = acting[rng.integers(0, half)]
+    return source
+
+
+def validation_instances(num_envs: int, val_fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """(E,) bool: the instances of one batch-episode that belong to the validation split. ``val_fraction``
+    of them, rounded, but at least two in each non-empty split so that every point has a partner."""
+    count = int(round(val_fraction * num_envs))
+    if val_fraction > 0:
+        count = min(max(count, MIN_GROUP), num_envs - MIN_GROUP)
+    validation = np.zeros(num_envs, bool)
+    validation[rng.permutation(num_envs)[:count]] = True
+    return validation
 
 
 @dataclass
@@ -87,10 +114,15 @@ class RecordConfig:
 
     def validate(self) -> None:
         check_tasks([self.task], "--task")
-        if self.num_envs < 2:
-            raise RunError(f"--num-envs must be at least 2 (half act, half apply their actions), got {self.num_envs}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise RunError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
+        need = 2 * MIN_GROUP if self.val_fraction > 0 else MIN_GROUP
+        if self.num_envs < need:
+            raise RunError(
+                f"--num-envs must be at least {need}, got {self.num_envs}: each split needs {MIN_GROUP} instances "
+                "(one samples an action, one applies it at another state)"
+                + ("; pass --val-fraction 0 to record training points only" if self.val_fraction > 0 else "")
+            )
         if self.points < 1:
             raise RunError(f"--points must be positive, got {self.points}")
         if self.keep_images is None:
@@ -169,7 +201,7 @@ def record(
         manifest = json.loads(manifest_path.read_text())
         if not has_current_pairing(manifest):
             raise RunError(
-                f"{directory} was recorded with the old same-action pairing (copies drawn with replacement): "
+                f"{directory} was recorded with an older same-action pairing ({pairing_of(manifest)}): "
                 "record it again with --force"
             )
         if manifest.get("task") != config.task:
@@ -256,10 +288,12 @@ def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
             images[:, t] = frames
         states[:, t], distance[:, t] = info["state"], info["distance_m"]
 
+    validation = validation_instances(e, config.val_fraction, rng)
+    groups = [g for g in (np.flatnonzero(~validation), np.flatnonzero(validation)) if len(g)]
     keep(0, frames, info)
     for t in range(t_max):
         sampled = np.asarray(act(info["state"], rng), dtype=np.float64)
-        source[:, t] = same_action_sources(e, rng)
+        source[:, t] = same_action_sources(groups, rng)
         actions[:, t] = np.clip(sampled[source[:, t]], -1.0, 1.0)
         frames, reward, _, info = batch.step(actions[:, t])
         rewards[:, t + 1] = reward
@@ -269,9 +303,6 @@ def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
         bar.update(e if t < t_max - 1 else 0)
     encode_pending()
     batch.close()
-    validation = np.zeros(e, bool)
-    val_episodes = int(round(config.val_fraction * e)) or (1 if config.val_fraction > 0 else 0)
-    validation[rng.permutation(e)[:val_episodes]] = True
     steps = {
         "actions": actions,
         "action_source": source,
@@ -302,7 +333,7 @@ def recompute_features(
     progress: bool = True,
     runtime: str = "auto",
 ) -> Path:
-    """Compute another backbone's features from a dataset's kept images, beside the old ones."""
+    """Compute another backbone's features from a dataset's kept images, beside the feature sets it has."""
     import h5py
     from tqdm import tqdm
 
