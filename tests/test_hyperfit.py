@@ -91,16 +91,16 @@ def test_default_hypernetwork_has_the_study_size():
     policy.load_state_dict(module.generate("reaching"))  # every tensor of the real network, strictly
 
 
-def test_targets_are_the_best_final_agents_and_only_the_hypernetwork_is_stored(fitted):
+def test_targets_are_the_best_agents_and_only_the_hypernetwork_is_stored(fitted):
     run = fitted
     rows = json.loads((run / "eval" / "ppo" / "ppo_eval.json").read_text())["snapshots"]
-    reaching = {r["seed"]: r["mean_distance_m"] for r in rows if r["task"] == "reaching" and r["step"] == 1_000}
+    reaching = min((r for r in rows if r["task"] == "reaching"), key=lambda r: (r["mean_distance_m"], r["seed"]))
     manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
     targets = {t["task"]: t for t in manifest["targets"]}
-    assert targets["reaching"]["seed"] == min(reaching, key=reaching.get) and targets["pushing"]["seed"] == 2
+    assert targets["reaching"]["seed"] == reaching["seed"] and targets["pushing"]["seed"] == 2
     assert (
         targets["reaching"]["snapshot"]
-        == f"ppo/reaching-numeric-seed{targets['reaching']['seed']}/snapshots/step_000001000.zip"
+        == f"ppo/reaching-numeric-seed{reaching['seed']}/snapshots/step_{reaching['step']:09d}.zip"
     )
     assert manifest["status"] == "finished" and manifest["config"]["hidden"] == [16, 16]
     ckpt = torch.load(hyperfit_dir(run, "numeric", 0) / CHECKPOINT, weights_only=False)
@@ -113,6 +113,42 @@ def test_targets_are_the_best_final_agents_and_only_the_hypernetwork_is_stored(f
     assert float(losses[0]["regulariser"]) == 0 and float(losses[-1]["regulariser"]) >= 0
     again = AgentHyperNet.load_from_checkpoint(hyperfit_dir(run, "numeric", 0) / CHECKPOINT, map_location="cpu")
     assert again.tasks == ["reaching", "pushing"] and again.tasks_done == 2
+
+
+def test_the_target_is_the_best_snapshot_over_the_whole_training_and_every_seed(fitted, tmp_path):
+    """Thesis 5.3: the agent that "performed best over the whole training and over all five seeds" - here an
+    earlier snapshot of seed 1 beats both seeds' final ones; a tie goes to the lower seed, then the earlier step."""
+    import shutil
+
+    from vcrl.hyperfit import best_agents
+
+    shutil.copytree(fitted / "ppo", tmp_path / "ppo")
+
+    def scored(distances):
+        rows = [
+            {"agent": f"{task}-numeric-seed{seed}", "task": task, "obs": "numeric", "seed": seed, "step": step}
+            | {"mean_distance_m": d, "success_rate": 0.0, "mean_return": 0.0}
+            for (task, seed, step), d in distances.items()
+        ]
+        eval_path = tmp_path / "eval" / "ppo" / "ppo_eval.json"
+        eval_path.parent.mkdir(parents=True, exist_ok=True)
+        eval_path.write_text(json.dumps({"snapshots": rows}))
+        return {t.task: (t.seed, t.step, t.mean_distance_m) for t in best_agents(tmp_path, "numeric", ["reaching"])}
+
+    distances = {
+        ("reaching", 0, 0): 0.9,
+        ("reaching", 0, 1_000): 0.5,
+        ("reaching", 1, 0): 0.3,
+        ("reaching", 1, 1_000): 0.6,
+        ("pushing", 2, 0): 0.2,
+        ("pushing", 2, 1_000): 0.4,
+    }
+    assert scored(distances) == {"reaching": (1, 0, 0.3)}  # not seed 0's final 0.5, the best final one
+    assert scored(distances | {("reaching", 0, 1_000): 0.3}) == {"reaching": (0, 1_000, 0.3)}  # the lower seed
+    assert scored(distances | {("reaching", 1, 1_000): 0.3}) == {"reaching": (1, 0, 0.3)}  # then the earlier step
+    del distances[("reaching", 1, 1_000)]
+    with pytest.raises(RunError, match="no score for the last snapshot of reaching-numeric-seed1.*vcrl eval"):
+        scored(distances)
 
 
 def test_regenerated_agents_match_their_originals_and_act_alike(fitted):
@@ -180,7 +216,8 @@ def test_bad_input_is_named_in_one_line(fitted, tmp_path):
     shutil.copytree(run / "eval" / "ppo", copy / "eval" / "ppo")
     pushing = agent_dir(copy, "pushing", "numeric", 2)
     wide = PPO(StudyActorCritic, WideEnv(), n_steps=8, batch_size=8, device="cpu")
-    wide.save(snapshots(pushing)[-1][1])
+    for _, path in snapshots(pushing):  # whichever snapshot is the best one
+        wide.save(path)
     with pytest.raises(
         RunError, match="has observation width 40, but the numeric agent of reaching has width 32: .*must share shapes"
     ):
@@ -270,7 +307,7 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
 
 
 def test_eval_scores_every_fits_agents_after_each_task_into_continual_learning_matrices(fitted):
-    """Issue 17: the fit keeps what it generates after each task; eval scores those agents into K x K matrices."""
+    """The fit keeps what it generates after each task; eval scores those agents into K x K matrices."""
     from vcrl.hyperfit import after_task_weights
     from vcrl.report import _cl_metrics_section
 
@@ -457,7 +494,7 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
 
 
 def test_a_task_that_comes_back_gets_its_own_embedding_agent_and_matrix_column(fitted, tmp_path):
-    """Issue 17: a fit over reaching -> pushing -> reaching. The second reaching is a position of its own: its
+    """A fit over reaching -> pushing -> reaching. The second reaching is a position of its own: its
     embedding regresses the same source agent, its regenerated agent is agents/reaching@2, and eval scores a
     3 x 3 matrix and a comparison row for it against reaching's baselines."""
     import shutil

@@ -1,7 +1,9 @@
 """Continual RL with a hypernetwork: ``vcrl hyperfit`` calls ``fit_hypernetwork`` and ``regenerate``.
 
-After PPO, the best agent of each task for one input type (lowest mean distance of its final
-snapshot in ``RUN/eval/ppo/ppo_eval.json``, written by ``vcrl eval``) is the target. One
+After PPO, the best agent of each task for one input type is the target: the snapshot with the
+lowest mean distance among every evaluated snapshot of every seed in ``RUN/eval/ppo/ppo_eval.json``
+(written by ``vcrl eval``), the agent that "performed best over the whole training and over all
+[...] seeds" (thesis 5.3). One
 hypernetwork (``AgentHyperNet``) learns the tasks in order, each from its own task embedding;
 the output regulariser keeps the earlier tasks' generated weights where they were (thesis
 4.3.3, eq. 4.13). It stores only its own weights and the embeddings:
@@ -122,7 +124,9 @@ def config_for_scale(scale, obs: str, seed: int, device: str = "cpu") -> Hyperfi
 
 
 def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
-    """Per task, the agent of input ``obs`` whose final snapshot scored the lowest mean distance."""
+    """Per task, the snapshot of an agent of input ``obs`` that scored the lowest mean distance among every scored
+    snapshot of every seed (thesis 5.3: best "over the whole training and over all five seeds"); ties go to the
+    lower seed, then the earlier step. Every agent's last snapshot must be scored (an evaluation that finished)."""
     run = Path(run)
     configs = {d: read_manifest(d)["config"] for d in agent_dirs(run)}
     for task in tasks:
@@ -141,7 +145,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
         raise RunError(f"{eval_path} is not a vcrl evaluation ({err}): run `vcrl eval --run {run}` again") from err
     targets = []
     for task in tasks:
-        finals = []
+        candidates = []
         for directory, config in configs.items():
             if config["task"] != task or config["obs"] != obs:
                 continue
@@ -152,8 +156,8 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
                     f"{eval_path} has no score for the last snapshot of {directory.name}: "
                     f"run `vcrl eval --run {run}` first"
                 )
-            finals.append(max(scored, key=lambda r: r["step"]))
-        best = min(finals, key=lambda r: (r["mean_distance_m"], r["seed"]))
+            candidates += scored
+        best = min(candidates, key=lambda r: (r["mean_distance_m"], r["seed"], r["step"]))
         path = snapshot_path(agent_dir(run, task, obs, best["seed"]), best["step"])
         targets.append(
             Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"])
@@ -402,7 +406,7 @@ def _record_task(
     manifest["tasks_done"] = k + 1
     _write(directory, manifest)
     # the module still references this Trainer: free Adam's moments (2x the hypernetwork, 760 MB at the
-    # features size) before the next task allocates its own (measured peak 3.0 -> 2.3 GB)
+    # features size) before the next task allocates its own (measured at that size: peak 2.3 GB, 3.0 GB without)
     trainer.strategy.optimizers, trainer.strategy.lr_scheduler_configs = [], []
 
 
