@@ -106,13 +106,18 @@ def test_eval_writes_the_srl_learners_matrices_metrics_heat_maps_report_and_reco
     metrics = write_cl_metrics(tmp_path)["srl"]
     assert metrics["forgetting"]["matrix"] == [[0.1, None, None], [0.4, 0.2, None], [0.5, 0.3, 0.15]]
     assert metrics["forgetting"]["forgetting"] == pytest.approx([0.4, 0.1, 0.0])
-    assert metrics["forgetting"]["forward_transfer"] == pytest.approx([0.0, 0.0, (0.3 - 0.15) / 0.3])
+    # areas under each phase's curve (the step-5 evaluation at 9.0, the step-10 one at the matrix's value)
+    oracle_area, own_area = (9.0 + 0.3) / 2, (9.0 + 0.15) / 2
+    assert metrics["forgetting"]["forward_transfer"] == pytest.approx(
+        [0.0, 0.0, (oracle_area - own_area) / oracle_area]
+    )
+    assert metrics["forgetting"]["forward_transfer_basis"] == "areas under the training curves"
     assert metrics["oracle"]["mean_forgetting"] == pytest.approx(0.0)
     for name in ("cl_metrics.json", "cl_srl_oracle.csv", "cl_srl_forgetting.csv", "cl_srl.png"):
         assert (tmp_path / "eval" / name).is_file(), name
     assert "2: pressing" in (tmp_path / "eval" / "cl_srl_forgetting.csv").read_text().splitlines()[0]
     section = "\n".join(_cl_metrics_section(tmp_path))
-    assert "| forgetting | 0.3167 | +0.4000, +0.1000, +0.0000 | +0.1667 | +0.1667 |" in section
+    assert f"| forgetting | 0.3167 | +0.4000, +0.1000, +0.0000 | +0.1667 | {0.15 / 9.3 / 3:+.4f} |" in section
     with open_recording(RerunSink("save", str(tmp_path / "run.rrd")), "test") as rec:
         _log_cl_metrics(rec, tmp_path)
     rows = rerun_rows(tmp_path / "run.rrd")
@@ -155,3 +160,66 @@ def test_the_srl_matrix_takes_each_phases_last_evaluation_averaged_over_seeds(tm
     assert csrl["tasks"] == ["reaching", "pushing"] and csrl["seeds"] == 2
     # phase 0, last evaluations 0.3 (seed 0) and 0.5 (seed 1); phase 1: 0.2 / 0.4 on reaching, +0.01 on pushing
     np.testing.assert_allclose(csrl["matrix"], [[0.4, np.nan], [0.3, 0.31]])
+
+
+def test_srl_forward_transfer_is_continual_worlds_from_the_areas_under_each_phases_probe_curve(tmp_path):
+    """FT_i = (AUC_i^b - AUC_i) / AUC_i^b for errors (Continual World's (AUC_i - AUC_i^b) / (1 - AUC_i^b) with
+    the best score 0 instead of 1), each AUC the mean of the phase's probe curve on its own task: two learners
+    that end a phase at the same error differ when one got there sooner."""
+    from vcrl.checkpoints import write_csv
+    from vcrl.cl_metrics import PHASE, run_cl_metrics
+
+    curves = {  # learner -> phase -> errors on the phase's task at steps 10, 20, 40 of the phase
+        "oracle": {0: (0.5, 0.3, 0.1), 1: (0.8, 0.4, 0.2)},
+        "csrl": {0: (0.5, 0.3, 0.1), 1: (0.4, 0.3, 0.2)},
+    }
+    rows = []
+    for learner, phases in curves.items():
+        for phase, errors in phases.items():
+            for seed, shift in (("0", -0.01), ("1", 0.01)):  # averaged over seeds: the shifts cancel
+                for step, error in zip((10, 20, 40), errors):
+                    for eval_task in ("reaching", "pushing")[: phase + 1]:
+                        own = eval_task == ("reaching", "pushing")[phase]
+                        rows.append(
+                            {
+                                "learner": learner,
+                                "seed": seed,
+                                "training_task": ("reaching", "pushing")[phase],
+                                "order": phase * PHASE + step,
+                                "eval_task": eval_task,
+                                "mean_abs_error": (error if own else 0.7) + shift,
+                            }
+                        )
+    write_csv(tmp_path / "encode" / "probe_errors.csv", rows)
+    csrl = run_cl_metrics(tmp_path)["srl"]["csrl"]
+
+    def area(e):  # trapezoids over progress 0.25, 0.5, 1.0, divided by the 0.75 they span
+        return (0.25 * (e[0] + e[1]) / 2 + 0.5 * (e[1] + e[2]) / 2) / 0.75
+
+    oracle_area, csrl_area = area(curves["oracle"][1]), area(curves["csrl"][1])
+    assert oracle_area == pytest.approx(0.4) and csrl_area == pytest.approx(0.2833333)
+    assert csrl["forward_transfer"] == pytest.approx([0.0, (oracle_area - csrl_area) / oracle_area])
+    assert csrl["forward_transfer_basis"] == "areas under the training curves"
+    np.testing.assert_allclose(np.diag(np.array(csrl["matrix"], dtype=float)), [0.1, 0.2])  # equal ends ...
+    ends = cl_metrics(np.array([[0.1, np.nan], [0.7, 0.2]]), PROBE_ERROR, reference=[0.1, 0.2])
+    assert ends["forward_transfer"] == pytest.approx([0.0, 0.0])  # ... so the end-of-phase ratio saw no transfer
+
+
+def test_the_agent_hypernetwork_reports_no_forward_transfer():
+    """Its only reference is the agent it regenerates: a transfer against it would measure fidelity instead."""
+    from vcrl.cl_metrics import hypernetwork_matrices
+
+    score = {"success_rate": 1.0, "mean_distance_m": 0.1}
+    fit = {
+        "tasks": ["reaching", "pushing"],
+        "obs": "numeric",
+        "regulariser": True,
+        "seed": 0,
+        "scores": {(0, 0): score, (1, 0): score, (1, 1): score},
+        "reference": {0: score, 1: score},
+    }
+    matrices = hypernetwork_matrices({"numeric-seed0": fit})
+    for key, value in (("success", 1.0), ("distance", 0.1)):
+        entry = matrices[key]["numeric"]
+        assert "forward_transfer" not in entry and "mean_forward_transfer" not in entry
+        assert entry["reference"] == [value, value] and entry["mean_forgetting"] == 0.0

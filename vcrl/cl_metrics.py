@@ -9,13 +9,19 @@ A sequence of K tasks (a task may appear twice: each position counts) gives a K 
   ``R[i, i] - R[K-1, i]``, signed so that a positive value is a loss whatever the score's direction
   (for distances and errors, ``R[K-1, i] - R[i, i]``); the last task's is 0 by definition, and the
   mean is over all K tasks, as Continual World averages it;
-- forward transfer of task i against a reference trained on that task alone (the baseline agent,
-  the oracle encoder): the fraction of the reference's distance to the best possible score that
-  training after the earlier tasks removes, ``(x_i - b_i) / (best - b_i)``. Continual World takes
-  ``x`` and ``b`` as the areas under the two training curves of success (best = 1); where a phase's
-  curve is given (``curves``) so do we, and otherwise the scores at the end of the phase. For
-  distances and errors best = 0, so the transfer is ``(b_i - x_i) / b_i``. A reference already at
-  the best score leaves it undefined (NaN).
+- forward transfer of task i against a reference trained on that task alone (the oracle encoder,
+  each task's own): Continual World's ``FT_i = (AUC_i - AUC_i^b) / (1 - AUC_i^b)``, where
+  ``AUC_i`` is the area under the learner's training curve of task i during its own phase (the
+  curve's mean: the trapezoid area over the evaluated part of the phase divided by its length)
+  and ``AUC_i^b`` the reference's. For errors, whose best value is 0 and not 1, the same fraction
+  of the reference's distance to the best score reads ``(AUC_i^b - AUC_i) / AUC_i^b``: positive
+  when the earlier tasks let the learner reach lower errors sooner. Without curves the scores at
+  the end of each phase stand in for the areas (``forward_transfer_basis`` says which was used).
+  A reference already at the best score leaves it undefined (NaN).
+
+The agent hypernetwork has no forward transfer here: its reference would be the very agent it
+regresses onto, so the fraction would measure how faithfully it regenerates that agent, which
+``vcrl eval``'s ratio tables already show.
 """
 
 from __future__ import annotations
@@ -74,14 +80,18 @@ def cl_metrics(matrix, score: Score, reference=None, curves=None, reference_curv
         b = np.asarray(reference, dtype=float)
         if b.shape != (k,):
             raise RunError(f"the reference needs one score per task of the sequence ({k}), got shape {b.shape}")
-        x = np.diag(r).copy()
+        x, basis = np.diag(r).copy(), "scores at the end of each phase"
         if curves is not None and reference_curves is not None:
+            if len(curves) != k or len(reference_curves) != k:
+                raise RunError(f"forward transfer needs one training curve per task of the sequence ({k})")
             x = np.array([_area(c) for c in curves])
             b = np.array([_area(c) for c in reference_curves])
+            basis = "areas under the training curves"
         with np.errstate(divide="ignore", invalid="ignore"):
             transfer = np.where(b == score.best, np.nan, (x - b) / (score.best - b)) + 0.0
         out["forward_transfer"] = [float(t) for t in transfer]
         out["mean_forward_transfer"] = float(np.nanmean(transfer)) if np.isfinite(transfer).any() else float("nan")
+        out["forward_transfer_basis"] = basis
     return out
 
 
@@ -90,9 +100,11 @@ PHASE = 10**9  # probe_errors.csv's ``order`` is phase * PHASE + step (vcrl.enco
 
 
 def srl_matrices(run) -> dict[str, dict]:
-    """Per SRL learner of ``run`` (RUN/encode/probe_errors.csv): its task sequence and the K x K matrix of
+    """Per SRL learner of ``run`` (RUN/encode/probe_errors.csv): its task sequence, the K x K matrix of
     probe errors (mean absolute error of the normalised state, averaged over seeds) at the end of each phase
-    on each task's validation data; NaN where a task was not learnt yet (the probes of later tasks are untrained)."""
+    on each task's validation data (NaN where a task was not learnt yet: the probes of later tasks are
+    untrained), and per phase its training curve: (progress through the phase in (0, 1], error on the phase's
+    own task averaged over seeds) at each probe evaluation of the phase."""
     import csv
 
     from vcrl.checkpoints import probe_errors_path
@@ -123,14 +135,29 @@ def srl_matrices(run) -> dict[str, dict]:
                 values = at_phase_end.get((k, task))
                 if values:
                     matrix[k, i] = float(np.mean(values))
-        out[learner] = {"tasks": tasks, "seeds": len(seeds), "matrix": matrix}
+        out[learner] = {"tasks": tasks, "seeds": len(seeds), "matrix": matrix, "curves": _phase_curves(mine, tasks)}
     return out
+
+
+def _phase_curves(rows: list[dict], tasks: list[str]) -> list[list[tuple[float, float]]]:
+    """Per phase k, the error on task k at each of the phase's probe evaluations, averaged over seeds, against
+    the evaluation's step divided by the phase's last step."""
+    curves = []
+    for k, task in enumerate(tasks):
+        by_step: dict[int, list[float]] = {}
+        for r in rows:
+            if int(r["order"]) // PHASE == k and r["eval_task"] == task:
+                by_step.setdefault(int(r["order"]) % PHASE, []).append(float(r["mean_abs_error"]))
+        last = max(by_step, default=0) or 1
+        curves.append([(step / last, float(np.mean(v))) for step, v in sorted(by_step.items())])
+    return curves
 
 
 def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
     """The agent hypernetworks' matrices from ``evaluate``'s scores of each fit's agents after each task:
     per score (success, distance) and per input type (``-noreg``: fitted without the regulariser), the K x K
-    matrix averaged over the hypernetwork seeds, the source agents' scores as the reference, and the metrics."""
+    matrix averaged over the hypernetwork seeds, the scores of the source agents it regenerates (``reference``),
+    and the metrics without forward transfer (see the module docstring)."""
     groups: dict[str, list[dict]] = {}
     for fit in fits.values():
         groups.setdefault(fit["obs"] + ("" if fit["regulariser"] else "-noreg"), []).append(fit)
@@ -149,7 +176,7 @@ def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
                 "seeds": len(members),
                 "reference": reference,
                 "matrix": _listed(matrix),
-            } | cl_metrics(matrix, score, reference)
+            } | cl_metrics(matrix, score)
     return out
 
 
@@ -160,15 +187,18 @@ def _listed(matrix: np.ndarray) -> list[list[float | None]]:
 def run_cl_metrics(run, hypernetwork: dict | None = None) -> dict:
     """Every continual-learning matrix of ``run`` and its metrics: the SRL learners on probe error (the oracle,
     each task's encoder trained alone, as the forward-transfer reference) and, from ``hypernetwork`` (the scores
-    ``evaluate`` took of each fit's agents after each task), the agent hypernetworks on success and distance."""
+    ``evaluate`` took of each fit's agents after each task), the agent hypernetworks on success and distance.
+    The SRL learners' forward transfer comes from the areas under their probe curves against the oracle's."""
     learners = srl_matrices(run)
     oracle = learners.get("oracle")
     out = {"srl": {}, "hypernetwork": hypernetwork_matrices(hypernetwork) if hypernetwork else {}}
     for learner, entry in learners.items():
-        reference = None
+        reference = reference_curves = curves = None
         if oracle is not None and oracle["tasks"] == entry["tasks"]:
             reference = np.diag(oracle["matrix"])
-        metrics = cl_metrics(entry["matrix"], PROBE_ERROR, reference)
+            if all(entry["curves"]) and all(oracle["curves"]):
+                curves, reference_curves = entry["curves"], oracle["curves"]
+        metrics = cl_metrics(entry["matrix"], PROBE_ERROR, reference, curves, reference_curves)
         out["srl"][learner] = {
             "tasks": entry["tasks"],
             "seeds": entry["seeds"],

@@ -113,14 +113,16 @@ def _cl_metrics_section(run: Path) -> list[str]:
     def number(value):
         return "–" if value is None or value != value else f"{value:+.4f}"
 
-    parts = ["## Continual-learning metrics (Continual World's definitions)"]
+    parts = ["## Continual-learning metrics (as Continual World defines them)"]
     if metrics.get("srl"):
         first = next(iter(metrics["srl"].values()))
         parts.append(
             f"SRL learners over {' → '.join(first['tasks'])}, on the probe error of the normalised state (lower is "
             "better): the average over every task after the last, the forgetting (error at the end of the "
             "sequence minus at the end of the task's own phase; positive: forgotten) and the forward transfer "
-            "against the oracle (each task's encoder trained alone; the fraction of its error removed). "
+            "against the oracle (each task's encoder trained alone) from the areas under the probe curves of each "
+            "task's own phase: the fraction of the oracle's area the learner's is below it (positive: the earlier "
+            "tasks helped). "
             "Matrices: `eval/cl_srl_LEARNER.csv`, `eval/cl_metrics.json`."
         )
         rows = [
@@ -148,8 +150,9 @@ def _cl_metrics_section(run: Path) -> list[str]:
         first = next(iter(fits.values()))
         parts.append(
             f"Agent hypernetworks over {' → '.join(first['tasks'])}, on the regenerated agents' {what}: after each "
-            "task of the fit, every task's agent so far, averaged over the hypernetwork seeds; forward transfer "
-            "against the source agents (the PPO agents it regenerates). `-noreg`: fitted without the regulariser. "
+            "task of the fit, every task's agent so far, averaged over the hypernetwork seeds. No forward transfer: "
+            "the only reference is the agent the hypernetwork regenerates, so it would measure how faithfully it "
+            "regenerates (the ratio tables above show that). `-noreg`: fitted without the regulariser. "
             f"Matrices: `eval/cl_hyperfit_INPUT_{key}.csv`."
         )
         rows = [
@@ -159,13 +162,10 @@ def _cl_metrics_section(run: Path) -> list[str]:
                 f"{m['average_performance']:.3f}",
                 ", ".join(number(f) for f in m["forgetting"]),
                 number(m["mean_forgetting"]),
-                number(m.get("mean_forward_transfer")),
             ]
             for name, m in fits.items()
         ]
-        parts.append(
-            _table(["fit", "seeds", "average", "forgetting per task", "mean forgetting", "forward transfer"], rows)
-        )
+        parts.append(_table(["fit", "seeds", "average", "forgetting per task", "mean forgetting"], rows))
         parts.append(_image(run, f"eval/cl_hyperfit_{key}.png", f"regenerated agents' {key} after each task") or "")
     return parts
 
@@ -226,7 +226,7 @@ def report_markdown(run: str | Path) -> str:
         )
         reference = (read_manifest_if_any(encode_dir(run)) or {}).get("probe_reference", {})
         first_reference = reference.get(summary[0]["task"])
-        if isinstance(first_reference, (int, float)):  # a manifest of vcrl before the errors in physical units
+        if isinstance(first_reference, (int, float)):  # a manifest that holds normalised errors only
             first_reference = {"mean_abs_error": first_reference}
 
         def cm(value):
