@@ -92,6 +92,10 @@ _STATE_FROM_SENSED = np.concatenate(
 INSTANCE_SPACING_M = 10.0
 FLOOR_COLOR = [0.55, 0.55, 0.55, 1.0]
 
+# SAPIEN compiles the camera's shaders when a render context first takes a picture (~5 s on lavapipe) and frees
+# them with the context's last scene: one scene of the process's first rendering world is kept for the process's
+# life, so that every later world (each evaluation, each test) finds them compiled (0.01 s instead of ~5 s).
+_SHADER_KEEPER: list = []
 LVP_ICD = "/usr/share/vulkan/icd.d/lvp_icd.json"
 SETUP_COMMAND = "bash scripts/setup.sh"
 
@@ -190,6 +194,8 @@ class IiwaWorld:
                 ) from err
             raise
         scenes = [scene for scene, _ in built]
+        if render and not _SHADER_KEEPER:
+            _SHADER_KEEPER.append(scenes[0])
         self.scenes = scenes
         self._physx = [scene.physx_system for scene in scenes]  # looked up once: stepped 5x per control step
         urdf = str(iiwa_urdf_path())
