@@ -1,5 +1,5 @@
-"""What a run directory holds, as names and numbers, for comparing two runs (issue 16: a restructuring
-must leave every artefact the same).
+"""What a run directory holds, as names and numbers, for comparing two runs (a change that does not mean
+to change what a run writes must leave every artefact the same).
 
 ``artefacts(run)`` maps each file's path to its numbers: every number of a JSON, CSV or Markdown
 file, in order, without what legitimately differs between two runs of the same code (durations,

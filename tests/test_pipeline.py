@@ -88,20 +88,19 @@ GOLDEN = Path(__file__).parent / "golden" / "smoke_artefacts.json"
 
 
 def test_the_smoke_run_writes_the_files_and_numbers_it_wrote_before_the_restructuring(smoke_run):
-    """Issue 16: restructuring changes no artefact. tests/golden/smoke_artefacts.json holds an uninterrupted smoke
-    run (``python -m tests.artefacts RUN``): of the code before the restructuring, then rewritten only where a
-    change meant to add artefacts (issue 17's continual-learning matrices: eval/cl_*, hyperfit/*/after_task/,
-    the report's section; the commit says so); this run was interrupted and continued, which must not change
-    a number either. Numbers are compared only on a machine like the one that wrote them (the
-    bf16 backbone's kernels depend on the processor); file names everywhere."""
+    """A change to the code changes no artefact unless it means to. tests/golden/smoke_artefacts.json holds an
+    uninterrupted smoke run (``python -m tests.artefacts RUN``), rewritten only by a change that means to change
+    what a run writes (the commit says so); this run was interrupted and continued, which must not change a
+    number either. Numbers are compared only on a machine like the one that wrote them (the bf16 backbone's
+    kernels depend on the processor); file names everywhere."""
     golden = json.loads(GOLDEN.read_text())
     ours = artefacts(smoke_run[0])
     assert sorted(ours) == sorted(golden["artefacts"])
     if golden["machine"] != machine():
         pytest.skip(f"numbers were recorded on {golden['machine']}, this is {machine()}")
     # numbers: the stages before the camera features. An interrupted and continued recording gives features
-    # ~1e-7 off the uninterrupted ones, which PPO on the SRL latents amplifies; the restructuring itself was
-    # checked on two uninterrupted runs, every number (the commit of issue 16)
+    # ~1e-7 off the uninterrupted ones, which PPO on the SRL latents amplifies (two uninterrupted runs agree in
+    # every number)
     upstream = [name for name in golden["artefacts"] if "-numeric-" in name or name.startswith("data/")]
     assert len(upstream) >= 4
     assert differences({n: golden["artefacts"][n] for n in upstream}, {n: ours[n] for n in upstream}) == []
@@ -227,7 +226,7 @@ def test_a_task_sequence_naming_an_unknown_task_or_none_is_a_one_line_error_befo
 
 @pytest.mark.slow
 def test_a_three_task_smoke_sequence_runs_every_stage_and_scores_three_by_three_matrices(tmp_path):
-    """Issue 17: record, encode, hyperfit and eval over reaching -> pushing -> pressing."""
+    """Record, encode, hyperfit and eval over a three-task sequence, reaching -> pushing -> pressing."""
     run = tmp_path / "run"
     tasks = ["reaching", "pushing", "pressing"]
     done = subprocess.run(

@@ -191,8 +191,8 @@ def test_jobs_wait_for_what_they_need():
 
 
 def test_a_task_that_comes_back_is_one_agent_and_dataset_and_a_position_of_every_fit():
-    """Issue 17 (CW20 repeats its tasks): reaching -> pushing -> reaching trains reaching's agents and records its
-    dataset once; the SRL learners and the hypernetwork learn the sequence of three."""
+    """Continual World's CW20 repeats its tasks: reaching -> pushing -> reaching trains reaching's agents and
+    records its dataset once; the SRL learners and the hypernetwork learn the sequence of three."""
     from vcrl.encode import config_for_scale as encode_config
     from vcrl.hyperfit import config_for_scale as hyperfit_config
 

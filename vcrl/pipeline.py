@@ -73,7 +73,9 @@ class Scale:
 SCALES = {
     "smoke": Scale(
         "smoke",
-        "every stage on a few hundred points: a check that the pipeline runs (minutes on 2 cores)",
+        "every stage on a few hundred points, in minutes on 2 cores: a check that the pipeline runs end to end; "
+        "none of its numbers is a result (the demo scale shows the study's numeric and SRL effects, "
+        "configs/cpu_vision.yaml its image-based agents)",
         seeds=1,
         vision_seeds=1,
         numeric_steps=1_000,
@@ -95,11 +97,16 @@ SCALES = {
     ),
     "demo": Scale(
         "demo",
-        "the README's main job: big enough to show the study's effects, under 20 minutes on 2 cores",
+        "the README's main job, under 20 minutes on 2 cores: it shows numeric PPO learning both tasks, SRL latents "
+        "that read the arm's state, CSRL keeping reaching where the forgetting model loses it, and one hypernetwork "
+        "regenerating the numeric agents; its image-based agents get one PPO update each, so their rows check "
+        "that the image path runs and are not a result (the image-based agents' result: configs/cpu_vision.yaml, "
+        "docs/cpu-vision.md)",
         # numeric PPO: 10 instances give 180 PPO updates in 450k steps (100 instances, 18), the two agents side by
-        # side, one core each (350k: pushing's success 0.00; 300k: reaching's 0.74); hyperfit: 8 epochs fit the
-        # numeric agents within 5 % (4 did not: +7-8 %); image agents: one PPO update of 4 instances each, which
-        # shows the stage run but not agents better than random (docs/demo.md: what that would cost)
+        # side, one core each (measured on 2 AMD EPYC cores, 2026-12: 350k steps leave pushing at success 0.00,
+        # 300k reaching at 0.74); hyperfit: 8 epochs fit the numeric agents within 5 % (4 epochs: +7-8 %); image
+        # agents: one PPO update of 4 instances each, which shows the stage run but not agents better than random
+        # (docs/demo.md: what that would cost)
         seeds=1,
         vision_seeds=1,
         numeric_steps=450_000,
@@ -123,12 +130,12 @@ SCALES = {
     ),
     "paper": Scale(
         "paper",
-        "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task; "
-        "meant for a GPU machine",
+        "the study's full setting (thesis chapter 4): 5 seeds, 1M steps per agent, 250k points per task, every "
+        "result of thesis chapter 5 at its own scale; meant for a GPU machine",
     ),
 }
 
-# measured on 2 CPU cores (benchmarks/): used only for the paper scale's cost estimate
+# measured on 2 CPU cores, 2026-12 (benchmarks/, docs/speed.md): used only for the paper scale's cost estimate
 NUMERIC_STEPS_PER_S_CPU = 3_100
 IMAGE_FRAMES_PER_S_CPU = (
     130  # vision env at 100 instances: 128-148 steps/s (benchmarks/vision_env_throughput.py); record 110

@@ -143,7 +143,7 @@ def test_shifted_output_equals_the_hypernetwork_on_shifted_weights():
 
 
 def test_the_look_ahead_regulariser_over_k_earlier_tasks_is_the_sum_of_its_terms():
-    """Issue 17: the earlier tasks go through the hypernetwork in one batch; value and gradient stay
+    """The earlier tasks go through the hypernetwork in one batch; value and gradient stay
     beta / (T - 1) * sum_t ||h*(e_t) - h(e_t; Theta + dTheta)||^2, written out term by term here."""
     torch.manual_seed(0)
     hnet = HyperNetwork([(5, 7), (5,)], embedding_dim=4, hidden=(8, 8))

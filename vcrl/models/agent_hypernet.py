@@ -1,4 +1,4 @@
-"""A hypernetwork that generates the PPO actor-critic of every task (thesis 4.3.3, SPEC section 6).
+"""A hypernetwork that generates the PPO actor-critic of every task (thesis 4.3.3).
 
 ``AgentHyperNet`` wraps ``HyperNetwork``: a task embedding e_T (32-d, ~N(0, 1)) goes through
 32 -> 256 -> 256 ReLU layers to every trainable tensor of the study's SB3 actor-critic
@@ -29,7 +29,7 @@ LEARNING_RATE = 3e-3  # Adam, for the hypernetwork's weights and for the embeddi
 STEP_EPOCHS, STEP_GAMMA = 5, 0.25  # step decay
 GRADIENT_CLIP = 5.0
 HUBER_DELTA = 1.0  # the thesis names the Huber loss without a delta: torch's default
-# --- ours: measured in tests/test_hyperfit.py and the README (relative error ~1e-5 at the study's size) ---
+# --- ours: measured in tests/test_hyperfit.py and docs/hyperfit.md (relative error ~1e-6 at the study's size) ---
 EPOCHS = 20  # four learning-rate levels: 3e-3, 7.5e-4, 1.9e-4, 4.7e-5
 STEPS_PER_EPOCH = 25
 OUTPUT_SCALE = 0.01  # output layer starts near zero (HyperNetwork's target_init): see _initial_outputs

@@ -1,4 +1,4 @@
-"""The three SRL learners over a task sequence, as one Lightning module (thesis 4.2, SPEC section 4).
+"""The three SRL learners over a task sequence, as one Lightning module (thesis 4.2).
 
 - ``oracle``: a separate encoder per task, frozen after its task;
 - ``forgetting``: one encoder trained on every task in turn, unprotected;
