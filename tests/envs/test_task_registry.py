@@ -152,6 +152,8 @@ def test_a_new_task_file_is_all_rollout_ppo_record_and_gymnasium_need(package_wi
         "10",
         "--num-envs",
         "2",
+        "--val-fraction",
+        "0",
         "--quiet",
     )
     data = json.loads((run / "data" / "low_reaching" / "manifest.json").read_text())
