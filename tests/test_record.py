@@ -20,6 +20,7 @@ from vcrl.record import (
     PAIRING,
     RERUN_EVERY_STEPS,
     RecordConfig,
+    acting_halves,
     record,
     same_action_sources,
     validation_instances,
@@ -77,10 +78,11 @@ def test_every_point_has_a_same_action_partner_on_its_own_side_of_the_split(reco
             partner = sources[shard, env, 1:250]
             np.testing.assert_array_equal(actions[shard, env], actions[shard, partner, np.arange(249)])
             copied = partner != env
-            # ... at another state: the copying instance has its own spawn
-            assert np.abs(states[shard, env][copied] - states[shard, partner[copied], np.arange(249)[copied]]).max() > 0
+            if copied.any():  # ... at another state: the copying instance has its own spawn
+                gap = states[shard, env][copied] - states[shard, partner[copied], np.arange(249)[copied]]
+                assert np.abs(gap).max(axis=1).min() > 0
     acted = sources == np.arange(E)[None, :, None]
-    assert np.all(acted.any(axis=2)) and np.all((~acted).any(axis=2))  # the acting half is drawn anew, not fixed
+    assert np.all(acted.all(axis=2) | (~acted).all(axis=2))  # an instance acts for a whole episode or never
     for validation in (False, True):  # within each split every transition's label is shared by another point
         _, counts = np.unique(data.transition_groups(data.split_indices(validation)), return_counts=True)
         assert counts.min() >= 2
@@ -88,28 +90,31 @@ def test_every_point_has_a_same_action_partner_on_its_own_side_of_the_split(reco
 
 def test_a_random_half_of_each_group_acts_and_the_rest_apply_a_permutation_of_their_actions():
     """Thesis 4.2.2: actions for "a randomly selected half of the simulations"; the other half gets "the same set
-    of actions randomly assigned"."""
+    of actions randomly assigned". The half is drawn once a batch-episode, the assignment at every step."""
     rng = np.random.default_rng(0)
     for sizes in ((2,), (8,), (100,), (80, 20), (5, 2), (7,)):
         bounds = np.cumsum((0,) + sizes)
         groups = [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        draws = np.stack([same_action_sources(groups, rng) for _ in range(300)])
-        for group in groups:
-            half = len(group) // 2
-            for row in draws:
-                src = row[group]
-                assert set(src) <= set(group)  # never from another group
-                acting = group[src == group]
-                assert len(acting) == half
-                copies = src[src != group]
-                if len(group) % 2 == 0:
-                    np.testing.assert_array_equal(np.sort(copies), acting)  # each acting action applied once more
-                else:  # the one left over applies a random acting instance's action: one action has three users
-                    assert set(copies) <= set(acting) and len(set(copies)) == half
-            acted = draws[:, group] == group
-            assert np.all(acted.any(axis=0)) and np.all((~acted).any(axis=0))  # every instance acts and copies
-            if half > 1:
-                assert len({tuple(row[group]) for row in draws}) > 1  # a random assignment, not a fixed one
+        episodes = [acting_halves(groups, rng) for _ in range(200)]
+        for group, parts in zip(groups, zip(*episodes)):
+            acting_sets = [frozenset(acting) for acting, _ in parts]
+            for acting, applying in parts:
+                assert len(acting) == len(group) // 2 and sorted([*acting, *applying]) == list(group)
+            seen = set().union(*acting_sets)
+            assert seen == set(group) and set(group) - frozenset.intersection(*acting_sets)  # a random half
+        halves = episodes[0]
+        draws = np.stack([same_action_sources(halves, rng) for _ in range(300)])  # the steps of one episode
+        for acting, applying in halves:
+            group = np.sort(np.concatenate([acting, applying]))
+            np.testing.assert_array_equal(draws[:, acting], np.broadcast_to(acting, (300, len(acting))))
+            copies = draws[:, applying]
+            assert np.isin(copies, acting).all()  # never from another group or from an applying instance
+            if len(group) % 2 == 0:  # each acting action applied once more
+                np.testing.assert_array_equal(np.sort(copies, axis=1), np.broadcast_to(np.sort(acting), copies.shape))
+            else:  # the one left over applies a random acting instance's action: one action has three users
+                assert all(len(set(row[: len(acting)])) == len(acting) for row in copies)
+            if len(acting) > 1:
+                assert len({tuple(row) for row in copies}) > 1  # assigned anew at every step
 
 
 def test_the_validation_split_takes_its_fraction_of_instances_and_never_fewer_than_two():

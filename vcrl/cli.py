@@ -487,8 +487,9 @@ def hyperfit(
     type=click.IntRange(min=2),
     default=100,
     show_default=True,
-    help="Instances in lockstep, split into training and validation ones; in each, a random half act on their own "
-    "samples at every step and the others apply a permutation of those actions (at least 4; 2 with --val-fraction 0).",
+    help="Instances in lockstep, split into training and validation ones; in each, a random half acts on its own "
+    "samples for the episode and the others apply a permutation of those actions at every step (at least 4; 2 with "
+    "--val-fraction 0).",
 )
 @click.option(
     "--val-fraction",

@@ -50,8 +50,8 @@ SCHEMA = {  # per shard: name -> (shape with E = instances, T = 250 steps, dtype
 # with replacement, about a third of the sampled actions without a partner).
 PAIRING = {
     "scheme": "random-half-within-split",
-    "acting_half": "drawn at random in each split's instances at every step",
-    "copies": "a random permutation of the acting half's actions",
+    "acting_half": "drawn at random among each split's instances at the start of every batch-episode",
+    "copies": "a fresh random permutation of the acting half's actions at every step",
     "split": "per instance; pairs form only inside the training or the validation instances",
     "odd_instance": "with an odd split size the instance left over applies a random acting instance's action",
 }

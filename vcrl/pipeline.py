@@ -106,14 +106,15 @@ SCALES = {
         # side, one core each (measured on 2 AMD EPYC cores, 2026-12: 350k steps leave pushing at success 0.00,
         # 300k reaching at 0.74); hyperfit: 8 epochs fit the numeric agents within 5 % (4 epochs: +7-8 %); image
         # agents: one PPO update of 4 instances each, which shows the stage run but not agents better than random
-        # (docs/demo.md: what that would cost)
+        # (docs/demo.md: what that would cost); the dataset: one batch-episode of 16 instances (13 for training,
+        # 3 for validation), where 8 (6 and 2) left the probes' errors to which two episodes were validation
         seeds=1,
         vision_seeds=1,
         numeric_steps=450_000,
         numeric_envs=10,
         numeric_snapshot_every=90_000,
-        record_points=1_992,
-        record_envs=8,
+        record_points=3_984,
+        record_envs=16,
         encode_epochs=5,
         encode_seeds=1,
         probe_steps=30,

@@ -7,14 +7,14 @@ simulations"; the other half gets "the same set of actions randomly assigned". H
 - each batch-episode first splits its instances into a training and a validation group
   (``--val-fraction``; at least two instances in each), and the pairing happens inside each
   group, so a point's same-action partner is always on its side of the split;
-- at every step each group draws anew which half of its instances sample their own action;
-  the other half apply a random permutation of those actions, so each sampled action is
-  applied by exactly two instances at different states (``same_action_sources``). Drawn per
-  step, not per episode, so that no instance always acts on the policy: every episode mixes
-  the policy's own actions with actions sampled at another state, which is what the thesis
-  gives as the reason for the scheme (it "thoroughly explores the state space"), and the
-  two groups' points are alike in distribution. With an odd group size the instance left
-  over applies the action of a random acting instance (that action then has two partners).
+- each group's acting half is drawn at random at the start of every batch-episode and samples
+  its own actions throughout; the other half applies a fresh random permutation of those
+  actions at every step, so each sampled action is applied by exactly two instances at
+  different states (``same_action_sources``). Drawn per episode, not per step, so that the
+  dataset holds whole episodes of the policy solving the task (the thesis's "meaningful
+  states") beside episodes that follow other instances' actions (its "random states": the
+  scheme "thoroughly explores the state space"). With an odd group size the instance left over
+  applies the action of a random acting instance (that action then has two partners).
 
 Each shard is one batch-episode, recorded from its own seed, so a resumed recording gives
 exactly the points of an uninterrupted one.
@@ -58,21 +58,26 @@ RERUN_EVERY_STEPS = 5
 MIN_GROUP = 2  # instances a split needs: one samples an action, one applies it at another state
 
 
-def same_action_sources(groups: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
-    """(E,) the instance whose sampled action each instance applies at one step, for E instances split into
-    ``groups`` (arrays of instance indices that together hold each instance once).
-
-    In each group a random half (``len(group) // 2``) apply their own sampled action; the others a random
-    permutation of those actions; with an odd group size, the one left over a random acting instance's."""
-    source = np.empty(sum(len(g) for g in groups), np.int64)
+def acting_halves(groups: list[np.ndarray], rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per group (an array of instance indices), a random half that acts on its own samples and the others, which
+    apply the acting half's actions: ``(acting, applying)``, drawn once per batch-episode."""
+    halves = []
     for group in groups:
         order = rng.permutation(np.asarray(group))
-        half = len(order) // 2
-        acting = order[:half]
+        halves.append((order[: len(order) // 2], order[len(order) // 2 :]))
+    return halves
+
+
+def same_action_sources(halves: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator) -> np.ndarray:
+    """(E,) the instance whose sampled action each instance applies at one step, for the ``acting_halves`` of E
+    instances: an acting instance its own, the others a fresh random permutation of the acting half's actions;
+    with an odd group size, the one left over a random acting instance's."""
+    source = np.empty(sum(len(a) + len(b) for a, b in halves), np.int64)
+    for acting, applying in halves:
         source[acting] = acting
-        source[order[half : 2 * half]] = rng.permutation(acting)
-        if len(order) % 2:
-            source[order[-1]] = acting[rng.integers(0, half)]
+        source[applying[: len(acting)]] = rng.permutation(acting)
+        if len(applying) > len(acting):
+            source[applying[-1]] = acting[rng.integers(0, len(acting))]
     return source
 
 
@@ -289,11 +294,11 @@ def _record_shard(config: RecordConfig, shard: int, act, backbone, rec, bar):
         states[:, t], distance[:, t] = info["state"], info["distance_m"]
 
     validation = validation_instances(e, config.val_fraction, rng)
-    groups = [g for g in (np.flatnonzero(~validation), np.flatnonzero(validation)) if len(g)]
+    halves = acting_halves([g for g in (np.flatnonzero(~validation), np.flatnonzero(validation)) if len(g)], rng)
     keep(0, frames, info)
     for t in range(t_max):
         sampled = np.asarray(act(info["state"], rng), dtype=np.float64)
-        source[:, t] = same_action_sources(groups, rng)
+        source[:, t] = same_action_sources(halves, rng)
         actions[:, t] = np.clip(sampled[source[:, t]], -1.0, 1.0)
         frames, reward, _, info = batch.step(actions[:, t])
         rewards[:, t + 1] = reward
