@@ -557,8 +557,8 @@ def comparison_table(report: dict) -> str:
         (
             "Mean distance over the episode in metres (lower is better), mean ± std over seeds with their number in "
             "brackets: baselines over PPO seeds at their final snapshot, hypernetwork agents over hypernetwork seeds "
-            f"(each regenerates the same best agent per task); the random agent is one run. {report['episodes']} "
-            "episodes each."
+            "(each regenerates the same snapshot per task, the best over the whole training and every PPO seed); the "
+            f"random agent is one run. {report['episodes']} episodes each."
         ),
         "",
         "| task | input | " + " | ".join(COMPARISON_COLUMNS[k] for k in kinds) + " | random agent |",
