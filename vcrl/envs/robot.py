@@ -94,7 +94,7 @@ FLOOR_COLOR = [0.55, 0.55, 0.55, 1.0]
 
 # SAPIEN compiles the camera's shaders when a render context first takes a picture (~5 s on lavapipe) and frees
 # them with the context's last scene: one scene of the process's first rendering world is kept for the process's
-# life, so that every later world (each evaluation, each test) finds them compiled (0.01 s instead of ~5 s).
+# life, so that every later world (each evaluation, each test) finds them compiled (benchmarks/image_world_start.py).
 _SHADER_KEEPER: list = []
 LVP_ICD = "/usr/share/vulkan/icd.d/lvp_icd.json"
 SETUP_COMMAND = "bash scripts/setup.sh"
