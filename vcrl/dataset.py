@@ -57,15 +57,19 @@ PAIRING = {
 }
 
 
+def _scheme(manifest: dict) -> str | None:
+    return manifest.get("pairing", {}).get("scheme")
+
+
 def pairing_of(manifest: dict) -> str:
     """The pairing scheme a dataset manifest names, in words for an error message."""
-    scheme = manifest.get("pairing", {}).get("scheme")
+    scheme = _scheme(manifest)
     return f"scheme {scheme!r}" if scheme else "copies drawn with replacement"
 
 
 def has_current_pairing(manifest: dict) -> bool:
     """Whether a dataset manifest was recorded with today's same-action pairing (``PAIRING``)."""
-    return manifest.get("pairing", {}).get("scheme") == PAIRING["scheme"]
+    return _scheme(manifest) == PAIRING["scheme"]
 
 
 class DatasetError(RunError):
