@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vcrl.checkpoints import RunError
 from vcrl.envs.shaders import colour_pack
 from vcrl.state_layout import STATE_DIM, STATE_LAYOUT, STATE_RANGE
 
@@ -104,13 +105,17 @@ class VulkanUnavailableError(RuntimeError):
     """SAPIEN found no Vulkan device to render with."""
 
 
+class MissingAssetError(RunError, FileNotFoundError):
+    """A file vcrl needs from an installed package is not there (a FileNotFoundError too, for library callers)."""
+
+
 def iiwa_urdf_path() -> Path:
     """The KUKA LBR iiwa URDF shipped in the pybullet package (BSD licence)."""
     import pybullet_data
 
     path = Path(pybullet_data.getDataPath()) / "kuka_iiwa" / "model.urdf"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing: reinstall pybullet ({SETUP_COMMAND})")
+        raise MissingAssetError(f"{path} is missing: reinstall pybullet ({SETUP_COMMAND})")
     return path
 
 
