@@ -33,7 +33,15 @@ from torch.nn import functional as F
 from vcrl.checkpoints import RunError, load_module
 from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
 from vcrl.models.probe import Probe
-from vcrl.models.srl import INVERSE_WEIGHT_DECAY, LOSS_VERSION, Encoder, InverseModel, RewardModel, srl_loss
+from vcrl.models.srl import (
+    INVERSE_WEIGHT_DECAY,
+    LOSS_VERSION,
+    Encoder,
+    InverseModel,
+    NonFiniteLossError,
+    RewardModel,
+    srl_loss,
+)
 from vcrl.names import LEARNERS, sequence_labels
 
 LEARNING_RATE = 3e-3
@@ -205,8 +213,8 @@ class SRLLearner(pl.LightningModule):
         optimizer.zero_grad()
         try:
             loss, probe_loss, terms, latent = self.task_loss(batch)
-        except FloatingPointError as err:  # name where it happened: the term alone does not find the batch
-            raise FloatingPointError(
+        except NonFiniteLossError as err:  # name where it happened: the term alone does not find the batch
+            raise NonFiniteLossError(
                 f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
                 f"batch {batch_idx}): {err}"
             ) from None

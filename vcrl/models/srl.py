@@ -30,6 +30,11 @@ INVERSE_WEIGHT_DECAY = 0.08  # thesis Table 4.3, inverse model only
 LOSS_VERSION = 2
 
 
+class NonFiniteLossError(RunError, FloatingPointError):
+    """A loss term went NaN or infinite (the message names the term, and the learner adds the step); a
+    FloatingPointError too, for library callers that catch that."""
+
+
 class Encoder(nn.Module):
     """``[features, previous action]`` (batch, feature_dim + 3) -> latent (batch, 128)."""
 
@@ -136,7 +141,7 @@ def srl_loss(
     total = sum(LOSS_WEIGHTS[name] * terms[name] for name in LOSS_WEIGHTS)
     for name, value in terms.items():
         if not torch.isfinite(value):
-            raise FloatingPointError(
+            raise NonFiniteLossError(
                 f"the SRL loss term {name!r} is {value.item()}: check the batch for NaN features or rewards"
             )
     terms["total"] = total
