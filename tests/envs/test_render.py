@@ -8,7 +8,7 @@ import pytest
 
 import vcrl.envs.robot as robot
 from vcrl.envs import shaders
-from vcrl.envs.pushing import TARGET_HALF_SIZE_M
+from vcrl.envs.robot import SQUARE_HALF_SIZE_M
 from vcrl.envs.task import task_names
 from vcrl.envs.vec import IiwaBatch
 
@@ -45,7 +45,7 @@ def test_an_unexpected_shader_source_falls_back_to_minimal():
 
 
 ARM_HALF_WIDTH_M = 0.05  # the iiwa's links, seen from above
-UNDER_ARM_M = ARM_HALF_WIDTH_M + TARGET_HALF_SIZE_M  # a target nearer the arm's line than this can be hidden by it
+UNDER_ARM_M = ARM_HALF_WIDTH_M + SQUARE_HALF_SIZE_M  # a target nearer the arm's line than this can be hidden by it
 
 
 @pytest.mark.parametrize("task", task_names())

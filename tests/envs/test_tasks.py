@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import sapien
 
-from vcrl.envs.pushing import BOX_HALF_SIZE_M, SPAWN_ANGLE_RANGE_RAD, SPAWN_RADIUS_M, Pushing
+from vcrl.envs.pushing import SPAWN_ANGLE_RANGE_RAD, SPAWN_RADIUS_M, Pushing
 from vcrl.envs.reaching import Reaching
-from vcrl.envs.robot import EPISODE_STEPS
+from vcrl.envs.robot import BOX_HALF_SIZE_M, EPISODE_STEPS
 from vcrl.envs.task import STUDY_TASKS, task_names
 from vcrl.envs.vec import IiwaBatch
 

@@ -20,9 +20,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from vcrl.envs.reaching import Reaching, arm_pose, track
+from vcrl.envs.robot import arm_pose, build_target_disk, track
 from vcrl.envs.task import register_task
 
+NAME = "pressing"
+INITIAL_ANGLES_DEG = (0.0, 0.0, 0.0, 0.0, 90.0, 0.0, 0.0)  # reaching's: the two tasks share an arm and a state
+CONTROLLED_JOINTS = (0, 1, 3)  # reaching's
 BUTTON_DIAMETER_M = 0.12  # ~40 pixels of the 224 x 224 frame (8 cm: 17)
 BUTTON_RADIUS_RANGE_M = (0.45, 0.85)
 PRESS_HEIGHT_M = 0.02  # the point the tool must hold, above the button's centre
@@ -32,24 +35,31 @@ AZIMUTH_LIMIT_RAD = 0.8 * np.pi  # spawns stay clear of joint 0's +-170 deg stop
 
 
 @register_task
-class Pressing(Reaching):
+class Pressing:
     """The pressing task: reaching's arm and joints, a button on the floor."""
 
-    name = "pressing"
-    penalises_floor_contact = False
+    name = NAME
+    initial_angles_deg = INITIAL_ANGLES_DEG
+    controlled_joints = CONTROLLED_JOINTS
+    has_object = False
+    penalises_floor_contact = False  # the tool must come down to the floor
 
     def build_props(self, sapien, scene):
-        """The button (a thin visual disk; its actor's origin is the point to press); no object."""
-        builder = scene.create_actor_builder()
-        flat = sapien.Pose([0.0, 0.0, 0.0015 - PRESS_HEIGHT_M], [np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0])
-        builder.add_cylinder_visual(flat, radius=BUTTON_DIAMETER_M / 2, half_length=0.0015, material=BUTTON_COLOR)
-        return builder.build_kinematic(name="target"), None
+        """The button (a 3 mm visual disk on the floor; its actor's origin is the point to press); no object."""
+        button = build_target_disk(
+            sapien, scene, BUTTON_DIAMETER_M, BUTTON_COLOR, half_thickness_m=0.0015, centre_z_m=0.0015 - PRESS_HEIGHT_M
+        )
+        return button, None
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, None]:
         """(n, 3) points to press, relative to the base."""
         alpha = rng.uniform(-AZIMUTH_LIMIT_RAD, AZIMUTH_LIMIT_RAD, n)
         radius = rng.uniform(*BUTTON_RADIUS_RANGE_M, n)
         return np.stack([radius * np.sin(alpha), radius * np.cos(alpha), np.full(n, PRESS_HEIGHT_M)], axis=1), None
+
+    def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
+        """(N,) tip-to-button distance in metres (to the point to press)."""
+        return np.sqrt(np.square(raw["tip_pos"] - raw["target_pos"]).sum(axis=1))
 
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,): reaching's shape with the button's tolerance and no contact penalty."""
@@ -62,4 +72,4 @@ class Pressing(Reaching):
         button = raw["target_pos"]
         lateral = np.linalg.norm(raw["tip_pos"][:, :2] - button[:, :2], axis=1)
         goal = button + np.minimum(2.0 * lateral, 0.15)[:, None] * [0.0, 0.0, 1.0]
-        return track(raw, arm_pose(goal), self.controlled_joints, gain_per_s)
+        return track(raw, arm_pose(goal), CONTROLLED_JOINTS, gain_per_s)

@@ -20,27 +20,55 @@ from __future__ import annotations
 
 import numpy as np
 
-from vcrl.envs.pushing_out import TARGET_OFFSET_M, PushingOut, radial_spawn
-from vcrl.envs.task import register_task
+from vcrl.envs.robot import build_box, build_target_square
+from vcrl.envs.task import push_along_ray, radial_spawn, register_task, tool_to_push_start_m
 
-BOX_RADIUS_RANGE_M = (0.65, 0.72)  # farther, the tool cannot get beyond the box
+NAME = "pulling_in"
 # beyond the box: started inside it (pushing out's pose), a 1M-step agent never moved the box (0.250 m): the way
 # to where a pull starts leads through the box, and a box pushed out is a lower reward
 INITIAL_ANGLES_DEG = (0.0, -69.0, 0.0, 56.0, 90.0, 0.0, 0.0)
+CONTROLLED_JOINTS = (0, 1, 3)  # pushing out's, the joints ``push_along_ray`` drives
 # the box within 18 deg of the arm's start: from beyond the box, a turn of the base low down sweeps the forearm
 # through the box (within pushing out's 45 deg, going straight to where a pull starts disturbed 98 % of the boxes
 # and pushed them out, 0.274 m on average; a 1M-step agent learnt to hover 9 cm above that point and never moved
 # the box, 0.250 m); within 18 deg the same straight move drags the box in (0.090 m)
 AZIMUTH_HALF_RANGE_RAD = 0.1 * np.pi
+BOX_RADIUS_RANGE_M = (0.65, 0.72)  # farther, the tool cannot get beyond the box
+TARGET_OFFSET_M = -0.25  # target radius minus box radius: 25 cm nearer the base
+SUCCESS_DISTANCE_M = 0.06
 
 
 @register_task
-class PullingIn(PushingOut):
+class PullingIn:
     """The pulling-in task: pushing out's box, target, arm and reward, in the other direction."""
 
-    name = "pulling_in"
+    name = NAME
     initial_angles_deg = INITIAL_ANGLES_DEG
+    controlled_joints = CONTROLLED_JOINTS
+    has_object = True
+    penalises_floor_contact = False
+
+    def build_props(self, sapien, scene):
+        """Pushing's red target square (visual, drawn on the floor) and green box (``robot.py``'s props)."""
+        return build_target_square(sapien, scene), build_box(sapien, scene)
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) target and box positions relative to the base (box centre height)."""
-        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, -TARGET_OFFSET_M, AZIMUTH_HALF_RANGE_RAD)
+        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, TARGET_OFFSET_M, AZIMUTH_HALF_RANGE_RAD)
+
+    def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
+        """(N,) box-to-target distance in metres."""
+        return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
+
+    def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
+        """(reward, success), each (N,): pushing out's, less half the tool's distance to where a pull starts
+        (beyond the box, at tool height)."""
+        success = distance_m < SUCCESS_DISTANCE_M
+        reward = np.maximum(1.0 - 2.0 * distance_m, -1.0) + success
+        if raw is not None:
+            reward = reward - 0.5 * np.minimum(tool_to_push_start_m(raw), 2.0)
+        return reward, success
+
+    def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
+        """(N, 3) actions of ``push_along_ray``, which pulls when the target lies nearer the base than the box."""
+        return push_along_ray(raw, gain_per_s)

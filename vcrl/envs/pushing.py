@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vcrl.envs.robot import VELOCITY_MULTIPLIER_RAD_S
+from vcrl.envs.robot import BOX_HALF_SIZE_M, VELOCITY_MULTIPLIER_RAD_S, build_box, build_target_square
 from vcrl.envs.task import register_task
 
 NAME = "pushing"
@@ -37,12 +37,7 @@ CONTROLLED_JOINTS = (0, 5, 6)
 SPAWN_RADIUS_M = 0.8
 SPAWN_ANGLE_RANGE_RAD = (0.25 * np.pi + 0.2, 0.5 * np.pi + 0.2)
 BOX_TO_TARGET_ANGLE_RAD = 0.25 * np.pi
-BOX_HALF_SIZE_M = 0.05
-BOX_MASS_KG = 0.5
-TARGET_HALF_SIZE_M = 0.05
 SUCCESS_DISTANCE_M = 0.1
-BOX_COLOR = [0.1, 0.75, 0.15, 1.0]
-TARGET_COLOR = [0.85, 0.1, 0.1, 1.0]
 
 
 def _on_circle(angle: np.ndarray, height: float) -> np.ndarray:
@@ -63,21 +58,8 @@ class Pushing:
     penalises_floor_contact = False
 
     def build_props(self, sapien, scene):
-        """The red target square (visual, drawn on the floor) and the green box."""
-        builder = scene.create_actor_builder()
-        flat = [TARGET_HALF_SIZE_M, TARGET_HALF_SIZE_M, 0.001]
-        builder.add_box_visual(sapien.Pose([0, 0, 0.0015 - BOX_HALF_SIZE_M]), half_size=flat, material=TARGET_COLOR)
-        target = builder.build_kinematic(name="target")
-
-        builder = scene.create_actor_builder()
-        material = scene.create_physical_material(static_friction=0.5, dynamic_friction=0.4, restitution=0.0)
-        half = [BOX_HALF_SIZE_M] * 3
-        builder.add_box_collision(half_size=half, material=material)
-        builder.add_box_visual(half_size=half, material=BOX_COLOR)
-        builder.set_mass_and_inertia(
-            BOX_MASS_KG, sapien.Pose(), np.full(3, BOX_MASS_KG * (2 * BOX_HALF_SIZE_M) ** 2 / 6)
-        )
-        return target, builder.build(name="box")
+        """The red target square (visual, drawn on the floor) and the green box (``robot.py``'s props)."""
+        return build_target_square(sapien, scene), build_box(sapien, scene)
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) target and box positions relative to the base (box centre height)."""

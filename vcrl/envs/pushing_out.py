@@ -25,84 +25,43 @@ from __future__ import annotations
 
 import numpy as np
 
-from vcrl.envs.pushing import BOX_HALF_SIZE_M, Pushing
-from vcrl.envs.reaching import CONTROLLED_JOINTS, arm_pose, track
-from vcrl.envs.task import register_task
+from vcrl.envs.robot import build_box, build_target_square
+from vcrl.envs.task import push_along_ray, radial_spawn, register_task, tool_to_push_start_m
 
+NAME = "pushing_out"
 # the tool low and in front, as pushing's starts beside its box: from reaching's upright start a 1M-step agent
 # spent its episodes coming down
 INITIAL_ANGLES_DEG = (0.0, -41.0, 0.0, 114.0, 90.0, 0.0, 0.0)
+CONTROLLED_JOINTS = (0, 1, 3)  # reaching's, the joints ``push_along_ray`` drives
 # the box within 45 deg of the arm's start: over pressing's +-144 deg a 1M-step agent spent its 40 updates on
 # turning toward the box and moved it 4 cm of 25 on average
 AZIMUTH_HALF_RANGE_RAD = 0.25 * np.pi
 BOX_RADIUS_RANGE_M = (0.55, 0.6)  # nearer, the tool cannot get behind the box: the elbow stops at 120 deg
-TARGET_OFFSET_M = 0.25  # target radius minus box radius: out (here) or in (pulling_in.py)
+TARGET_OFFSET_M = 0.25  # target radius minus box radius: 25 cm farther out
 SUCCESS_DISTANCE_M = 0.06
-TOOL_HEIGHT_M = 0.04  # the tool point while it pushes: low on the box's face
-APPROACH_HEIGHT_M = 0.15  # ... and while it moves around the box
-STANDOFF_M = BOX_HALF_SIZE_M + 0.07  # tool point to box centre, along the push, before it pushes
-
-
-def radial_spawn(
-    rng: np.random.Generator, n: int, box_range, offset: float, azimuth_half_range: float = AZIMUTH_HALF_RANGE_RAD
-) -> tuple[np.ndarray, np.ndarray]:
-    """(n, 3) target and box positions on one ray from the base, the target ``offset`` farther out, the ray
-    within ``azimuth_half_range`` of +y (where the arm starts)."""
-    alpha = rng.uniform(-azimuth_half_range, azimuth_half_range, n)
-    radius = rng.uniform(*box_range, n)
-    ray = np.stack([np.sin(alpha), np.cos(alpha), np.zeros(n)], axis=1)
-    height = np.array([0.0, 0.0, BOX_HALF_SIZE_M])
-    return (radius + offset)[:, None] * ray + height, radius[:, None] * ray + height
-
-
-def push_start(raw: dict[str, np.ndarray]) -> np.ndarray:
-    """(N, 3) where the tool point starts a push: on the box's far side from the target, at tool height."""
-    flat = np.array([1.0, 1.0, 0.0])
-    push = (raw["target_pos"] - raw["object_pos"]) * flat
-    push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-6)
-    return raw["object_pos"] * flat - STANDOFF_M * push + [0.0, 0.0, TOOL_HEIGHT_M]
-
-
-def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
-    """(N, 3) actions that push the box along its ray from the base toward the target (out or in).
-
-    The tool point goes to the box's far side from the target (the side it pushes from) at 15 cm,
-    comes down to 4 cm, then moves along the ray until the box's centre is within 2 cm of the target,
-    and holds still there; it lifts and comes round again whenever the box has slid off its line.
-    """
-    box, target, tip = raw["object_pos"], raw["target_pos"], raw["tip_pos"]
-    flat = np.array([1.0, 1.0, 0.0])
-    push = (target - box) * flat
-    push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-6)
-    behind = box * flat - STANDOFF_M * push  # where the tool point starts its push from
-    to_tool = (tip - box) * flat
-    along = np.sum(to_tool * push, axis=1)  # < 0: on the pushing side of the box
-    across = np.linalg.norm(to_tool - along[:, None] * push, axis=1)
-    remaining = np.sum((target - box) * push, axis=1)
-    low = tip[:, 2] < TOOL_HEIGHT_M + 0.03
-    in_place = (along < -BOX_HALF_SIZE_M) & (across < np.where(low, 0.05, 0.03))  # once down, some slack
-    goal = behind + [0.0, 0.0, APPROACH_HEIGHT_M]
-    goal = np.where((in_place & ~low)[:, None], behind + [0.0, 0.0, TOOL_HEIGHT_M], goal)
-    stroke = box * flat + (np.clip(remaining - 0.01, 0.0, 0.06) - STANDOFF_M + 0.02)[:, None] * push
-    goal = np.where((in_place & low)[:, None], stroke + [0.0, 0.0, TOOL_HEIGHT_M], goal)
-    left = np.linalg.norm((target - box) * flat, axis=1)
-    slow = np.where(left < 0.12, 0.5, 1.0)[:, None]  # the box slides on after a fast push
-    actions = slow * track(raw, arm_pose(goal), CONTROLLED_JOINTS, gain_per_s)
-    return np.where((left < 0.02)[:, None], 0.0, actions)  # there: hold still, or the next push overshoots
 
 
 @register_task
-class PushingOut(Pushing):
+class PushingOut:
     """The pushing-out task: pushing's box and target on one ray, reaching's arm and joints."""
 
-    name = "pushing_out"
+    name = NAME
     initial_angles_deg = INITIAL_ANGLES_DEG
     controlled_joints = CONTROLLED_JOINTS
+    has_object = True
     penalises_floor_contact = False
+
+    def build_props(self, sapien, scene):
+        """Pushing's red target square (visual, drawn on the floor) and green box (``robot.py``'s props)."""
+        return build_target_square(sapien, scene), build_box(sapien, scene)
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(n, 3) target and box positions relative to the base (box centre height)."""
-        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, TARGET_OFFSET_M)
+        return radial_spawn(rng, n, BOX_RADIUS_RANGE_M, TARGET_OFFSET_M, AZIMUTH_HALF_RANGE_RAD)
+
+    def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
+        """(N,) box-to-target distance in metres."""
+        return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
 
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,): pushing's shape with this task's tolerance, less half the tool's distance
@@ -111,7 +70,7 @@ class PushingOut(Pushing):
         success = distance_m < SUCCESS_DISTANCE_M
         reward = np.maximum(1.0 - 2.0 * distance_m, -1.0) + success
         if raw is not None:
-            reward = reward - 0.5 * np.minimum(np.linalg.norm(raw["tip_pos"] - push_start(raw), axis=1), 2.0)
+            reward = reward - 0.5 * np.minimum(tool_to_push_start_m(raw), 2.0)
         return reward, success
 
     def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:

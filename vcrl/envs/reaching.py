@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vcrl.envs.robot import VELOCITY_MULTIPLIER_RAD_S
+from vcrl.envs.robot import arm_pose, build_target_disk, track
 from vcrl.envs.task import register_task
 
 NAME = "reaching"
@@ -26,11 +26,6 @@ TARGET_HEIGHT_M = 0.5
 TARGET_RADIUS_RANGE_M = (0.5, 1.0)
 SUCCESS_DISTANCE_M = 0.1
 TARGET_COLOR = [0.02, 0.02, 0.02, 1.0]
-
-# Planar arm model for the scripted controller (URDF link lengths).
-SHOULDER_HEIGHT_M = 0.36
-UPPER_ARM_M = 0.42
-FOREARM_TO_TIP_M = 0.4 + 0.081 + 0.045
 
 
 @register_task
@@ -44,11 +39,8 @@ class Reaching:
     penalises_floor_contact = True
 
     def build_props(self, sapien, scene):
-        """The target disk (a thin visual cylinder turned upright); no object."""
-        builder = scene.create_actor_builder()
-        upright = sapien.Pose(q=[np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0])  # cylinder axis x -> z
-        builder.add_cylinder_visual(upright, radius=TARGET_DIAMETER_M / 2, half_length=0.002, material=TARGET_COLOR)
-        return builder.build_kinematic(name="target"), None
+        """The target disk (visual only, 4 mm thick); no object."""
+        return build_target_disk(sapien, scene, TARGET_DIAMETER_M, TARGET_COLOR, half_thickness_m=0.002), None
 
     def sample_spawn(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, None]:
         """(n, 3) target positions relative to the base."""
@@ -67,28 +59,9 @@ class Reaching:
         return 1.0 - distance_m + success - floor_contact.astype(np.float64), success
 
     def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 4.0) -> np.ndarray:
-        """(N, 3) actions of a proportional controller toward an inverse-kinematics pose.
+        """(N, 3) actions of a proportional controller toward the inverse-kinematics pose of the target.
 
         No learning: it proves the initial pose, the controlled joints and the velocity
         multiplier make the task solvable.
         """
         return track(raw, arm_pose(raw["target_pos"]), CONTROLLED_JOINTS, gain_per_s)
-
-
-def arm_pose(point: np.ndarray) -> np.ndarray:
-    """(N, 3) angles of joints 0, 1, 3 (base yaw, shoulder, elbow; elbow up, wrist straight) that put the
-    tool point at the (N, 3) ``point`` (base frame), or as close as the arm reaches toward it."""
-    azimuth = np.arctan2(point[:, 0], point[:, 1])  # from +y toward +x
-    dx = np.linalg.norm(point[:, :2], axis=1)
-    dz = point[:, 2] - SHOULDER_HEIGHT_M
-    reach = np.minimum(np.hypot(dx, dz), UPPER_ARM_M + FOREARM_TO_TIP_M - 1e-3)
-    cos_a = (UPPER_ARM_M**2 + reach**2 - FOREARM_TO_TIP_M**2) / (2 * UPPER_ARM_M * reach)
-    tilt_upper = np.arctan2(dx, dz) - np.arccos(np.clip(cos_a, -1.0, 1.0))  # from vertical, elbow up
-    tilt_fore = np.arctan2(dx - UPPER_ARM_M * np.sin(tilt_upper), dz - UPPER_ARM_M * np.cos(tilt_upper))
-    return np.stack([-azimuth, -tilt_upper, tilt_fore - tilt_upper], axis=1)
-
-
-def track(raw: dict[str, np.ndarray], desired: np.ndarray, joints, gain_per_s: float = 4.0) -> np.ndarray:
-    """(N, 3) velocity actions that turn ``joints`` toward the ``desired`` (N, 3) angles, proportionally."""
-    error = np.angle(np.exp(1j * (desired - raw["qpos"][:, list(joints)])))
-    return np.clip(gain_per_s * error / VELOCITY_MULTIPLIER_RAD_S, -1.0, 1.0)

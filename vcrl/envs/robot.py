@@ -3,7 +3,8 @@
 Every constant of the simulation lives here, with its source. A *task* (``reaching.py``,
 ``pushing.py``) says which joints move, where things spawn and what is rewarded; this
 module builds the scenes and reads the 32-entry numeric state out of them, for a whole
-batch of instances at once.
+batch of instances at once. Its last section holds the geometry the task files share: the
+arm's inverse kinematics (``arm_pose``), a joint tracker (``track``) and the props.
 
 Coordinates are SAPIEN's: z is up, the robot base stands at each instance's origin.
 The base is turned by -90 deg about z so that the arm's initial horizontal direction in
@@ -421,3 +422,69 @@ def normalise_state(raw: dict[str, np.ndarray], clip: bool = True) -> np.ndarray
 def _normalise(scaled: np.ndarray, clip: bool) -> np.ndarray:
     """float32 of ``scaled``, clipped in place to [-1, 1] if ``clip``."""
     return (np.clip(scaled, -1.0, 1.0, out=scaled) if clip else scaled).astype(np.float32)
+
+
+# --- what the task files share: the arm's reach, a joint tracker and the props ------------------
+# Planar model of the arm for the scripted controllers (the URDF's link lengths): the shoulder (joint 1) above
+# the base, the upper arm from it to the elbow (joint 3), the forearm from the elbow to the tool point.
+SHOULDER_HEIGHT_M = 0.36
+UPPER_ARM_M = 0.42
+FOREARM_TO_TIP_M = 0.4 + 0.081 + TIP_OFFSET_M
+ARM_POSE_JOINTS = (0, 1, 3)  # the joints ``arm_pose`` sets: base yaw, shoulder, elbow
+
+# Pushing's props (thesis 4.1.4): a 10 cm, 0.5 kg green box on the floor and a red square (visual only)
+# drawn on the floor, its actor's origin at the box centre's height.
+BOX_HALF_SIZE_M = 0.05
+BOX_MASS_KG = 0.5
+BOX_COLOR = [0.1, 0.75, 0.15, 1.0]
+SQUARE_HALF_SIZE_M = 0.05
+SQUARE_COLOR = [0.85, 0.1, 0.1, 1.0]
+
+
+def arm_pose(point: np.ndarray) -> np.ndarray:
+    """(N, 3) angles of joints 0, 1, 3 (base yaw, shoulder, elbow; elbow up, wrist straight) that put the
+    tool point at the (N, 3) ``point`` (base frame), or as close as the arm reaches toward it."""
+    azimuth = np.arctan2(point[:, 0], point[:, 1])  # from +y toward +x
+    dx = np.linalg.norm(point[:, :2], axis=1)
+    dz = point[:, 2] - SHOULDER_HEIGHT_M
+    reach = np.minimum(np.hypot(dx, dz), UPPER_ARM_M + FOREARM_TO_TIP_M - 1e-3)
+    cos_a = (UPPER_ARM_M**2 + reach**2 - FOREARM_TO_TIP_M**2) / (2 * UPPER_ARM_M * reach)
+    tilt_upper = np.arctan2(dx, dz) - np.arccos(np.clip(cos_a, -1.0, 1.0))  # from vertical, elbow up
+    tilt_fore = np.arctan2(dx - UPPER_ARM_M * np.sin(tilt_upper), dz - UPPER_ARM_M * np.cos(tilt_upper))
+    return np.stack([-azimuth, -tilt_upper, tilt_fore - tilt_upper], axis=1)
+
+
+def track(raw: dict[str, np.ndarray], desired: np.ndarray, joints, gain_per_s: float = 4.0) -> np.ndarray:
+    """(N, 3) velocity actions that turn ``joints`` toward the ``desired`` (N, 3) angles, proportionally."""
+    error = np.angle(np.exp(1j * (desired - raw["qpos"][:, list(joints)])))
+    return np.clip(gain_per_s * error / VELOCITY_MULTIPLIER_RAD_S, -1.0, 1.0)
+
+
+def build_target_disk(sapien, scene, diameter_m: float, color, half_thickness_m: float, centre_z_m: float = 0.0):
+    """A flat disk parallel to the floor (a thin visual cylinder turned upright), kinematic and named
+    ``target``; its centre ``centre_z_m`` above (negative: below) the actor's origin, the point the
+    task measures to."""
+    builder = scene.create_actor_builder()
+    upright = sapien.Pose([0.0, 0.0, centre_z_m], [np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0])  # cylinder axis x -> z
+    builder.add_cylinder_visual(upright, radius=diameter_m / 2, half_length=half_thickness_m, material=color)
+    return builder.build_kinematic(name="target")
+
+
+def build_target_square(sapien, scene):
+    """Pushing's red square (visual, kinematic, named ``target``), drawn on the floor below its origin,
+    which stands at the box centre's height."""
+    builder = scene.create_actor_builder()
+    flat = [SQUARE_HALF_SIZE_M, SQUARE_HALF_SIZE_M, 0.001]
+    builder.add_box_visual(sapien.Pose([0, 0, 0.0015 - BOX_HALF_SIZE_M]), half_size=flat, material=SQUARE_COLOR)
+    return builder.build_kinematic(name="target")
+
+
+def build_box(sapien, scene):
+    """Pushing's green box (dynamic, named ``box``): 10 cm, 0.5 kg, a solid cube's inertia."""
+    builder = scene.create_actor_builder()
+    material = scene.create_physical_material(static_friction=0.5, dynamic_friction=0.4, restitution=0.0)
+    half = [BOX_HALF_SIZE_M] * 3
+    builder.add_box_collision(half_size=half, material=material)
+    builder.add_box_visual(half_size=half, material=BOX_COLOR)
+    builder.set_mass_and_inertia(BOX_MASS_KG, sapien.Pose(), np.full(3, BOX_MASS_KG * (2 * BOX_HALF_SIZE_M) ** 2 / 6))
+    return builder.build(name="box")

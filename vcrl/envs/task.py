@@ -5,6 +5,11 @@ A task says which joints move, where its props spawn, what is rewarded and when 
 this package is imported when the registry is first read, so a new file is all a new task
 needs: the CLI's ``--task`` choices, ``gym.make("vcrl/NAME-v0")``, the task sequences of
 ``vcrl encode`` / ``hyperfit`` / ``run`` and the tests parametrised over ``task_names()`` pick it up.
+
+A task file derives from no other task: what several tasks share is a plain function, the arm's
+geometry and the props in ``robot.py`` (``arm_pose``, ``track``, ``build_box``, ...), and here the
+spawn, reward term and scripted controller of the tasks that push a box along a ray from the base
+(``radial_spawn``, ``push_start``, ``tool_to_push_start_m``, ``push_along_ray``).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from vcrl.checkpoints import RunError
+from vcrl.envs.robot import ARM_POSE_JOINTS, BOX_HALF_SIZE_M, arm_pose, track
 from vcrl.names import label_task
 
 STUDY_TASKS = ("reaching", "pushing")  # the thesis's sequence, in its order: the default of every --tasks
@@ -26,7 +32,8 @@ _loaded = False
 
 
 class Task(Protocol):
-    """What every task provides (``reaching.py`` and ``pushing.py`` are the examples)."""
+    """What every task provides (``reaching.py`` and ``pushing.py`` are the examples); a task class derives
+    from no other task's."""
 
     name: str  # lower-case identifier: --task NAME, gymnasium id vcrl/Name-v0
     initial_angles_deg: tuple[float, ...]  # the 7 joints' angles at every reset
@@ -117,3 +124,66 @@ def make_task(name: str) -> Task:
     """The task object for ``name``."""
     check_tasks([name], "--task")
     return _TASKS[name]()
+
+
+# --- pushing a box along a ray from the base (pushing_out.py, pulling_in.py) --------------------
+PUSH_TOOL_HEIGHT_M = 0.04  # the tool point while it pushes: low on the box's face
+APPROACH_HEIGHT_M = 0.15  # ... and while it moves around the box
+STANDOFF_M = BOX_HALF_SIZE_M + 0.07  # tool point to box centre, along the push, before it pushes
+
+
+def radial_spawn(
+    rng: np.random.Generator, n: int, box_radius_range_m, target_offset_m: float, azimuth_half_range_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) target and box positions (box centre height) on one ray from the base: the ray within
+    ``azimuth_half_range_rad`` of +y (where the arm starts), the box at a radius drawn from
+    ``box_radius_range_m``, the target ``target_offset_m`` farther out (negative: nearer the base)."""
+    alpha = rng.uniform(-azimuth_half_range_rad, azimuth_half_range_rad, n)
+    radius = rng.uniform(*box_radius_range_m, n)
+    ray = np.stack([np.sin(alpha), np.cos(alpha), np.zeros(n)], axis=1)
+    height = np.array([0.0, 0.0, BOX_HALF_SIZE_M])
+    return (radius + target_offset_m)[:, None] * ray + height, radius[:, None] * ray + height
+
+
+def push_start(raw: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, 3) where the tool point starts a push: on the box's far side from the target, ``STANDOFF_M`` from
+    its centre, at ``PUSH_TOOL_HEIGHT_M`` (from ``IiwaWorld.read``'s raw state)."""
+    flat = np.array([1.0, 1.0, 0.0])
+    push = (raw["target_pos"] - raw["object_pos"]) * flat
+    push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-6)
+    return raw["object_pos"] * flat - STANDOFF_M * push + [0.0, 0.0, PUSH_TOOL_HEIGHT_M]
+
+
+def tool_to_push_start_m(raw: dict[str, np.ndarray]) -> np.ndarray:
+    """(N,) the tool point's distance in metres to ``push_start``: the term a box task's reward subtracts
+    (scaled and capped by the task) so that the tool comes round to the box before the box can move."""
+    return np.linalg.norm(raw["tip_pos"] - push_start(raw), axis=1)
+
+
+def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
+    """(N, 3) actions for joints 0, 1, 3 that push the box along its ray from the base toward the target
+    (out or in).
+
+    The tool point goes to the box's far side from the target (the side it pushes from) at 15 cm,
+    comes down to 4 cm, then moves along the ray until the box's centre is within 2 cm of the target,
+    and holds still there; it lifts and comes round again whenever the box has slid off its line.
+    """
+    box, target, tip = raw["object_pos"], raw["target_pos"], raw["tip_pos"]
+    flat = np.array([1.0, 1.0, 0.0])
+    push = (target - box) * flat
+    push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-6)
+    behind = box * flat - STANDOFF_M * push  # where the tool point starts its push from
+    to_tool = (tip - box) * flat
+    along = np.sum(to_tool * push, axis=1)  # < 0: on the pushing side of the box
+    across = np.linalg.norm(to_tool - along[:, None] * push, axis=1)
+    remaining = np.sum((target - box) * push, axis=1)
+    low = tip[:, 2] < PUSH_TOOL_HEIGHT_M + 0.03
+    in_place = (along < -BOX_HALF_SIZE_M) & (across < np.where(low, 0.05, 0.03))  # once down, some slack
+    goal = behind + [0.0, 0.0, APPROACH_HEIGHT_M]
+    goal = np.where((in_place & ~low)[:, None], behind + [0.0, 0.0, PUSH_TOOL_HEIGHT_M], goal)
+    stroke = box * flat + (np.clip(remaining - 0.01, 0.0, 0.06) - STANDOFF_M + 0.02)[:, None] * push
+    goal = np.where((in_place & low)[:, None], stroke + [0.0, 0.0, PUSH_TOOL_HEIGHT_M], goal)
+    left = np.linalg.norm((target - box) * flat, axis=1)
+    slow = np.where(left < 0.12, 0.5, 1.0)[:, None]  # the box slides on after a fast push
+    actions = slow * track(raw, arm_pose(goal), ARM_POSE_JOINTS, gain_per_s)
+    return np.where((left < 0.02)[:, None], 0.0, actions)  # there: hold still, or the next push overshoots
