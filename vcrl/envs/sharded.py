@@ -12,7 +12,9 @@ torch and one lavapipe thread per core it is given. Shard ``k`` of a seed-``s`` 
 is seeded with ``SeedSequence([s, k])``, so a run is reproducible for a given number of
 workers; its trajectories differ from a single-process environment's.
 
-A worker that fails or dies stops the step with a one-line ``RunError`` naming it.
+A worker's ``RunError`` stops the step as a one-line ``RunError`` naming the worker; any other exception in
+a worker is a bug, raised here as a ``WorkerError`` carrying the worker's traceback; a worker that dies
+stops the step with a one-line ``RunError`` naming it.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ from vcrl.checkpoints import RunError
 from vcrl.envs.vec import BatchVecEnv
 
 
+class WorkerError(RuntimeError):
+    """A bug in an environment worker: the message holds the worker's exception and its traceback."""
+
+
 def shard_sizes(num_envs: int, workers: int) -> list[int]:
     """Instances per worker: as even as possible, larger shards first."""
     base, extra = divmod(num_envs, workers)
@@ -36,6 +42,15 @@ def shard_sizes(num_envs: int, workers: int) -> list[int]:
 
 def shard_seed(seed: int | None, k: int) -> int | None:
     return None if seed is None else int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
+
+
+def _failure(err: BaseException) -> tuple:
+    """What a worker sends back for ``err``: a RunError's line, or a bug's summary and formatted traceback."""
+    if isinstance(err, KeyboardInterrupt):  # Ctrl-C reaches every process of the terminal: the parent has it too
+        return ("interrupted", None)
+    if isinstance(err, RunError):
+        return ("run-error", str(err))
+    return ("error", f"{type(err).__name__}: {err}", "".join(traceback.format_exception(err)))
 
 
 def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, observer_factory, threads: int) -> None:
@@ -50,7 +65,7 @@ def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, obs
         env = IiwaVecEnv(task, num_envs, obs_mode, seed, observer)
         pipe.send(("ready", None))
     except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises it
-        pipe.send(("error", f"{type(err).__name__}: {err}"))
+        pipe.send(_failure(err))
         return
     while True:
         try:
@@ -71,9 +86,8 @@ def _worker(pipe, task: str, num_envs: int, obs_mode: str, seed: int | None, obs
                 env.close()
                 pipe.send(("ok", None))
                 break
-        except BaseException as err:  # noqa: BLE001
-            last = traceback.extract_tb(err.__traceback__)[-1]
-            pipe.send(("error", f"{type(err).__name__}: {err} (at {os.path.basename(last.filename)}:{last.lineno})"))
+        except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises it
+            pipe.send(_failure(err))
 
 
 class ShardedVecEnv(BatchVecEnv):
@@ -122,7 +136,7 @@ class ShardedVecEnv(BatchVecEnv):
         self._closed = False
         try:
             self._gather("start")
-        except RunError:
+        except BaseException:
             self.close()
             raise
 
@@ -134,15 +148,23 @@ class ShardedVecEnv(BatchVecEnv):
         )
 
     def _gather(self, what: str) -> list:
-        """Every worker's answer to the command just sent; RunError naming a failed or dead one."""
+        """Every worker's answer to the command just sent: a RunError naming a worker whose own RunError
+        stopped it or that died, a WorkerError with the traceback of a worker's bug."""
         results = []
         for k, pipe in enumerate(self.pipes):
             try:
-                status, value = pipe.recv()
+                status, value, *worker_traceback = pipe.recv()
             except (EOFError, ConnectionResetError):
                 raise self._died(k, what) from None
-            if status == "error":
+            if status == "interrupted":
+                raise KeyboardInterrupt
+            if status == "run-error":
                 raise RunError(f"environment worker {k} failed during {what}: {value}")
+            if status == "error":
+                raise WorkerError(
+                    f"environment worker {k} failed during {what}: {value}\n"
+                    f"the worker's traceback:\n{worker_traceback[0]}"
+                )
             results.append(value)
         return results
 
