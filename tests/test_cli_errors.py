@@ -1,15 +1,19 @@
 """One-line errors of the command line for what a user can hit (a full disk under h5py, a
-pipeline.json without a version, any of vcrl's own errors), and tracebacks for bugs."""
+pipeline.json without a version, any of vcrl's own errors, an unknown task in --tasks), and tracebacks
+for bugs; every option of every command explained by its --help."""
 
 import json
 import os
 
+import click
 import h5py
 import numpy as np
 import pytest
 
 from vcrl.checkpoints import RunError
 from vcrl.cli import _no_room
+from vcrl.envs.robot import MissingAssetError
+from vcrl.models.srl import NonFiniteLossError
 
 
 def test_a_full_disk_under_h5py_is_one_line_naming_the_file_and_errno(tmp_path):
@@ -86,10 +90,20 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
 
 @pytest.mark.parametrize(
     "raised, one_line",
-    [(RunError("--episodes must be at least 1, got 0"), True), (ValueError("math domain error"), False)],
+    [
+        (RunError("--episodes must be at least 1, got 0"), True),
+        (MissingAssetError("/site-packages/pybullet_data/kuka_iiwa/model.urdf is missing: reinstall pybullet"), True),
+        (NonFiniteLossError("reaching step 3 (epoch 0, batch 3): the SRL loss term 'reward' is nan"), True),
+        (ValueError("math domain error"), False),
+        (KeyError("obs"), False),
+        (FileNotFoundError(2, "No such file or directory", "/tmp/vcrl-internal.json"), False),
+        (FloatingPointError("overflow encountered in exp"), False),
+    ],
+    ids=lambda value: type(value).__name__ if isinstance(value, Exception) else str(value),
 )
 def test_vcrls_errors_are_one_line_and_a_bug_keeps_its_traceback(raised, one_line, monkeypatch, capsys):
-    """A ValueError from inside numpy, torch or SB3 is a bug: it must reach the user with its traceback."""
+    """A ValueError, KeyError, FileNotFoundError or FloatingPointError from inside numpy, torch, SB3 or vcrl is a
+    bug: it must reach the user with its traceback. What vcrl raises for the user is a RunError: one line."""
     import sys
 
     import vcrl.rollout
@@ -106,5 +120,100 @@ def test_vcrls_errors_are_one_line_and_a_bug_keeps_its_traceback(raised, one_lin
         assert exited.value.code == 2
         assert capsys.readouterr().err == f"error: {raised}\n"
     else:
-        with pytest.raises(ValueError, match="math domain error"):
+        with pytest.raises(type(raised)) as caught:
             cli.run(hard_exit=False)
+        assert caught.value is raised and capsys.readouterr().err == ""
+
+
+def test_a_bug_in_a_stage_reaches_the_user_as_its_traceback(tmp_path):
+    """The same as a user sees it: the vcrl entry point in its own process, a stage that hits a KeyError."""
+    import subprocess
+    import sys
+
+    code = (
+        "import vcrl.encode\n"
+        "def train_encoders(*args, **kwargs):\n"
+        "    return {}['oracle']\n"
+        "vcrl.encode.train_encoders = train_encoders\n"
+        "from vcrl.cli import run\n"
+        "run()\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code, "encode", "--run", str(tmp_path), "--tasks", "reaching", "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 1, done.stderr[-2000:]
+    assert "Traceback (most recent call last)" in done.stderr and "in train_encoders" in done.stderr
+    assert done.stderr.rstrip().endswith("KeyError: 'oracle'") and "error: " not in done.stderr
+
+
+@pytest.fixture
+def encode_config(monkeypatch, tmp_path):
+    """``vcrl encode`` with its stage replaced: the EncodeConfig the command built, once it has run."""
+    import vcrl.encode
+
+    built = []
+
+    def train_encoders(run, config, **kwargs):
+        built.append(config)
+        return tmp_path
+
+    monkeypatch.setattr(vcrl.encode, "train_encoders", train_encoders)
+    return built
+
+
+def _vcrl(monkeypatch, *args: str) -> None:
+    import sys
+
+    from vcrl import cli
+
+    monkeypatch.setattr(sys, "argv", ["vcrl", *args])
+    cli.run(hard_exit=False)
+
+
+def test_tasks_reach_the_stage_as_a_list_of_names(encode_config, monkeypatch, tmp_path):
+    with pytest.raises(SystemExit) as exited:
+        _vcrl(monkeypatch, "encode", "--run", str(tmp_path), "--tasks", " pushing , reaching,pushing", "--quiet")
+    assert exited.value.code == 0
+    assert [config.tasks for config in encode_config] == [["pushing", "reaching", "pushing"]]
+
+
+def test_the_default_tasks_are_the_study_sequence(encode_config, monkeypatch, tmp_path):
+    with pytest.raises(SystemExit):
+        _vcrl(monkeypatch, "encode", "--run", str(tmp_path), "--quiet")
+    assert encode_config[0].tasks == ["reaching", "pushing"]
+
+
+@pytest.mark.parametrize(
+    "tasks, message",
+    [
+        ("reaching,lifting", "unknown task 'lifting' in --tasks: choose from reaching, pushing, "),
+        (" , ", "--tasks names no task: choose from reaching, pushing, "),
+    ],
+)
+def test_an_unknown_task_or_none_is_one_line_before_the_stage_starts(
+    tasks, message, encode_config, monkeypatch, tmp_path, capsys
+):
+    with pytest.raises(SystemExit) as exited:
+        _vcrl(monkeypatch, "encode", "--run", str(tmp_path), "--tasks", tasks)
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and err.startswith(f"error: {message}") and err.count("\n") == 1
+    assert encode_config == []
+
+
+def test_every_option_of_every_command_is_explained_by_its_help():
+    from click.testing import CliRunner
+
+    from vcrl.cli import main
+
+    for name, command in main.commands.items():
+        result = CliRunner().invoke(main, [name, "--help"], terminal_width=200)
+        assert result.exit_code == 0, (name, result.output)
+        for param in command.params:
+            if isinstance(param, click.Option):
+                assert param.help, (name, param.name)
+                assert param.opts[0] in result.output, (name, param.name)
+    run_help = CliRunner().invoke(main, ["run", "--help"], terminal_width=200).output
+    assert "--dry-run" in run_help and "writes nothing to the run directory" in run_help

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import click
@@ -16,15 +17,10 @@ from vcrl.rerun_io import SINK_HELP, parse_sink
 STUDY_SEQUENCE = (
     "reaching,pushing"  # vcrl.envs.task.STUDY_TASKS, spelt out so that `vcrl --help` does not import the envs
 )
-# models/backbone.RUNTIMES, spelt out so that `vcrl --help` does not import torch
-backbone_runtime_option = click.option(
-    "--backbone-runtime",
-    type=click.Choice(["auto", "torch", "openvino"]),
-    default="auto",
-    show_default=True,
-    help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the "
-    "CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).",
-)
+DEVICES = ("auto", "cpu", "cuda")
+# models/backbone.FEATURE_DIMS's names and RUNTIMES, spelt out so that `vcrl --help` does not import torch
+BACKBONES = ("efficientnet-lite0", "densenet121")
+BACKBONE_RUNTIMES = ("auto", "torch", "openvino")
 
 
 class TaskChoice(click.Choice):
@@ -40,6 +36,22 @@ class TaskChoice(click.Choice):
         return tuple(task_names()) + self.extra
 
 
+class TaskSequence(click.ParamType):
+    """A comma-separated sequence of registered tasks, e.g. ``reaching,pushing,reaching``, as a list of names.
+
+    An unknown name or an empty sequence is the registry's one-line error naming the registered tasks
+    (``vcrl.envs.task.check_tasks``, imported here so that `vcrl --help` does not import the envs).
+    """
+
+    name = "tasks"
+
+    def convert(self, value, param, ctx) -> list[str]:
+        from vcrl.envs.task import check_tasks
+
+        names = value if isinstance(value, (list, tuple)) else [t.strip() for t in value.split(",") if t.strip()]
+        return check_tasks(names, param.opts[0] if param is not None else "--tasks")
+
+
 class _RerunSinkType(click.ParamType):
     name = "SINK"
 
@@ -48,6 +60,125 @@ class _RerunSinkType(click.ParamType):
             return parse_sink(value)
         except ValueError as err:
             self.fail(str(err), param, ctx)
+
+
+# --- options shared by several commands, each defined once; the help that differs in meaning is the caller's ---
+Decorator = Callable[[Callable], Callable]
+
+
+def run_option(help: str, default: Path = DEFAULT_RUNS_DIR / "main") -> Decorator:
+    return click.option(
+        "--run",
+        "run_dir",
+        type=click.Path(file_okay=False, path_type=Path),
+        default=default,
+        show_default=True,
+        help=help,
+    )
+
+
+def task_option(help: str) -> Decorator:
+    return click.option("--task", type=TaskChoice(), required=True, help=help)
+
+
+def tasks_option(help: str, default: str | None = STUDY_SEQUENCE) -> Decorator:
+    return click.option(
+        "--tasks", type=TaskSequence(), metavar="T1,T2,...", default=default, show_default=True, help=help
+    )
+
+
+def obs_option(help: str) -> Decorator:
+    return click.option("--obs", type=click.Choice(INPUTS), default="numeric", show_default=True, help=help)
+
+
+def seed_option(help: str, default: int | None = 0) -> Decorator:
+    return click.option("--seed", type=int, default=default, show_default=True, help=help)
+
+
+def device_option(help: str, default: str = "auto", choices: tuple[str, ...] = DEVICES) -> Decorator:
+    return click.option("--device", type=click.Choice(choices), default=default, show_default=True, help=help)
+
+
+backbone_device_option = device_option("Device of the backbone.", default="cpu", choices=("cpu", "cuda"))
+
+
+def num_envs_option(help: str, default: int, at_least: int = 1) -> Decorator:
+    return click.option("--num-envs", type=click.IntRange(min=at_least), default=default, show_default=True, help=help)
+
+
+def episodes_option(help: str, default: int) -> Decorator:
+    return click.option("--episodes", type=click.IntRange(min=1), default=default, show_default=True, help=help)
+
+
+def epochs_option(help: str, default: int) -> Decorator:
+    return click.option("--epochs", type=click.IntRange(min=1), default=default, show_default=True, help=help)
+
+
+def rerun_option(what: str, default: str | None = "none") -> Decorator:
+    """``--rerun SINK``: ``what`` is streamed there."""
+    return click.option(
+        "--rerun",
+        "rerun_sink",
+        type=_RerunSinkType(),
+        default=default,
+        show_default=True,
+        help=f"{what}: {SINK_HELP}.",
+    )
+
+
+def resume_option(help: str) -> Decorator:
+    return click.option("--resume", is_flag=True, help=help)
+
+
+def force_option(help: str) -> Decorator:
+    return click.option("--force", is_flag=True, help=help)
+
+
+def quiet_option(help: str = "No progress bar.") -> Decorator:
+    return click.option("--quiet", is_flag=True, help=help)
+
+
+def backbone_option(help: str, default: str | None = None, required: bool = False) -> Decorator:
+    return click.option(
+        "--backbone",
+        type=click.Choice(BACKBONES),
+        default=default,
+        required=required,
+        show_default=default is not None,
+        help=help,
+    )
+
+
+def backbone_weights_option(help: str = "Local weights file for the backbone.") -> Decorator:
+    return click.option("--backbone-weights", type=click.Path(dir_okay=False), default=None, help=help)
+
+
+untrained_backbone_option = click.option(
+    "--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest)."
+)
+backbone_runtime_option = click.option(
+    "--backbone-runtime",
+    type=click.Choice(BACKBONE_RUNTIMES),
+    default="auto",
+    show_default=True,
+    help="How the backbone runs: openvino (its CPU runtime, bf16 where the processor has it; what auto picks on the "
+    "CPU), or torch (the reference; what auto picks on CUDA and for an untrained backbone).",
+)
+
+
+# hyperfit and encode: several devices (vcrl.parallel)
+def devices_option(help: str) -> Decorator:
+    return click.option("--devices", type=click.IntRange(min=1), default=1, show_default=True, help=help)
+
+
+strategy_option = click.option(
+    "--strategy",
+    type=click.Choice(["auto", "ddp", "ddp_spawn"]),
+    default="auto",
+    show_default=True,
+    help="With --devices N > 1: ddp (auto) starts the other processes by running this command again; "
+    "ddp_spawn starts them from this one.",
+)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -71,29 +202,15 @@ def main() -> None:
     show_default=True,
     help="random: uniform actions (the study's floor); scripted: the task's hand-written controller.",
 )
-@click.option(
-    "--episodes",
-    type=click.IntRange(min=1),
-    default=1,
-    show_default=True,
-    help="Episodes per task (250 steps of 20 ms each), each run by all --num-envs instances: "
+@episodes_option(
+    "Episodes per task (250 steps of 20 ms each), each run by all --num-envs instances: "
     "episodes x num-envs in all, every frame rendered and, unless --rerun none, recorded.",
-)
-@click.option(
-    "--num-envs",
-    type=click.IntRange(min=1),
     default=1,
-    show_default=True,
-    help="Instances simulated side by side, each running every episode.",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed for spawns and random actions.")
-@click.option(
-    "--rerun",
-    "rerun_sink",
-    type=_RerunSinkType(),
-    default=f"save:{DEFAULT_RUNS_DIR}/rollout/rollout.rrd",
-    show_default=True,
-    help=f"Where to stream camera frames, states, actions and rewards: {SINK_HELP}.",
+@num_envs_option("Instances simulated side by side, each running every episode.", default=1)
+@seed_option("Seed for spawns and random actions.")
+@rerun_option(
+    "Where to stream camera frames, states, actions and rewards", default=f"save:{DEFAULT_RUNS_DIR}/rollout/rollout.rrd"
 )
 @click.option(
     "--contact-sheet",
@@ -109,7 +226,7 @@ def main() -> None:
     show_default=True,
     help="JSON file with the per-task results.",
 )
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option("No progress bars.")
 def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, summary, quiet) -> None:
     """Roll a policy out on a task and stream it to Rerun, so you can look at the task."""
     from vcrl.envs.task import task_names
@@ -127,14 +244,10 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 
 
 @main.command()
-@click.option("--task", type=TaskChoice(), required=True, help="Task to learn.")
-@click.option(
-    "--obs",
-    type=click.Choice(INPUTS),
-    default="numeric",
-    show_default=True,
-    help="Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
-    "the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode.",
+@task_option("Task to learn.")
+@obs_option(
+    "Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
+    "the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode."
 )
 @click.option(
     "--steps",
@@ -143,22 +256,9 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     show_default=True,
     help="Environment steps in all (the study: 1,000,000).",
 )
-@click.option(
-    "--num-envs",
-    type=click.IntRange(min=1),
-    default=100,
-    show_default=True,
-    help="Instances simulated in lockstep (the study: 100).",
-)
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the network, PPO and the spawns.")
-@click.option(
-    "--run",
-    "run_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_RUNS_DIR / "main",
-    show_default=True,
-    help="Run directory; the agent goes to RUN/ppo/TASK-OBS-seedS.",
-)
+@num_envs_option("Instances simulated in lockstep (the study: 100).", default=100)
+@seed_option("Seed of the network, PPO and the spawns.")
+@run_option("Run directory; the agent goes to RUN/ppo/TASK-OBS-seedS.")
 @click.option(
     "--snapshot-every",
     type=click.IntRange(min=1),
@@ -166,26 +266,12 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     show_default=True,
     help="Steps between snapshots (a multiple of num-envs x 250); the initial agent is snapshot too.",
 )
-@click.option(
-    "--device",
-    type=click.Choice(["auto", "cpu", "cuda"]),
-    default="auto",
-    show_default=True,
-    help="Torch device for the networks.",
+@device_option("Torch device for the networks.")
+@backbone_option(
+    "Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 "
+    "for features)."
 )
-@click.option(
-    "--backbone",
-    type=click.Choice(["efficientnet-lite0", "densenet121"]),
-    default=None,
-    help="Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 "
-    "for features).",
-)
-@click.option(
-    "--backbone-weights",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Image-based inputs: a local weights file for the backbone.",
-)
+@backbone_weights_option("Image-based inputs: a local weights file for the backbone.")
 @backbone_runtime_option
 @click.option(
     "--encoder-seed",
@@ -203,9 +289,9 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     "0: one single-threaded worker per torch thread for image-based inputs of at least 16 instances on the CPU, "
     "else 1.",
 )
-@click.option("--resume", is_flag=True, help="Continue an interrupted agent from its last snapshot.")
-@click.option("--force", is_flag=True, help="Delete an existing agent of the same task, obs and seed and start over.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@resume_option("Continue an interrupted agent from its last snapshot.")
+@force_option("Delete an existing agent of the same task, obs and seed and start over.")
+@quiet_option()
 def ppo(
     task,
     obs,
@@ -246,27 +332,9 @@ def ppo(
 
 
 @main.command("eval")
-@click.option(
-    "--run",
-    "run_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_RUNS_DIR / "main",
-    show_default=True,
-    help="Run directory whose PPO agents (RUN/ppo/*) are evaluated.",
-)
-@click.option(
-    "--episodes",
-    type=click.IntRange(min=1),
-    default=100,
-    show_default=True,
-    help="Evaluation episodes per snapshot (the study: 100).",
-)
-@click.option(
-    "--seed",
-    type=int,
-    default=None,
-    help="Evaluation seed (default: the fixed vcrl evaluation seed, never a training seed).",
-)
+@run_option("Run directory whose PPO agents (RUN/ppo/*) are evaluated.")
+@episodes_option("Evaluation episodes per snapshot (the study: 100).", default=100)
+@seed_option("Evaluation seed (default: the fixed vcrl evaluation seed, never a training seed).", default=None)
 @click.option(
     "--task", "tasks", multiple=True, type=TaskChoice(), help="Only agents of this task (repeatable; default: all)."
 )
@@ -279,7 +347,7 @@ def ppo(
     "the backbone.",
 )
 @click.option("--vision-final-only", is_flag=True, help="Score only the final snapshot of image-based agents.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option()
 def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, quiet) -> None:
     """Score every snapshot of every agent: mean distance, success, return; random agent as the floor."""
     from vcrl.evaluate import EVAL_SEED, EvalConfig, evaluate_run, final_table
@@ -313,56 +381,23 @@ def _widths(ctx, param, value: str) -> tuple[int, ...]:
     return widths
 
 
-# hyperfit and encode: several devices (vcrl.parallel)
-STRATEGY_CHOICES = ["auto", "ddp", "ddp_spawn"]
-STRATEGY_HELP = (
-    "With --devices N > 1: ddp (auto) starts the other processes by running this command again; "
-    "ddp_spawn starts them from this one."
-)
-
-
 @main.command()
-@click.option(
-    "--run",
-    "run_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_RUNS_DIR / "main",
-    show_default=True,
-    help="Run directory with PPO agents and their evaluation (RUN/eval/ppo); the fit goes to RUN/hyperfit/OBS-seedS.",
+@run_option(
+    "Run directory with PPO agents and their evaluation (RUN/eval/ppo); the fit goes to RUN/hyperfit/OBS-seedS."
 )
-@click.option(
-    "--obs",
-    default="numeric",
-    show_default=True,
-    help="Input type whose agents are fitted (numeric, features, srl or csrl); the best agent per task is the target.",
+@obs_option("Input type whose agents are fitted; the best agent per task is the target.")
+@tasks_option(
+    "Task sequence, comma-separated, fitted in this order; a task may come back (reaching,pushing,reaching: "
+    "each position gets its own embedding and agent, reaching@2)."
 )
-@click.option(
-    "--tasks",
-    default=STUDY_SEQUENCE,
-    show_default=True,
-    help="Task sequence, comma-separated, fitted in this order; a task may come back (reaching,pushing,reaching: "
-    "each position gets its own embedding and agent, reaching@2).",
-)
-@click.option(
-    "--seed",
-    type=int,
-    default=0,
-    show_default=True,
-    help="Seed of the hypernetwork's initialisation and task embeddings (the study: 5 seeds).",
-)
+@seed_option("Seed of the hypernetwork's initialisation and task embeddings (the study: 5 seeds).")
 @click.option(
     "--no-regulariser",
     is_flag=True,
     help="Fit each task without protecting the earlier ones (the drift comparison); goes to "
     "RUN/hyperfit/OBS-noreg-seedS.",
 )
-@click.option(
-    "--epochs",
-    type=click.IntRange(min=1),
-    default=20,
-    show_default=True,
-    help="Epochs per task; the learning rate drops x0.25 every 5 epochs (thesis Table 4.6).",
-)
+@epochs_option("Epochs per task; the learning rate drops x0.25 every 5 epochs (thesis Table 4.6).", default=20)
 @click.option(
     "--steps-per-epoch",
     type=click.IntRange(min=1),
@@ -377,34 +412,20 @@ STRATEGY_HELP = (
     callback=_widths,
     help="Hidden widths of the hypernetwork (the study: 256,256).",
 )
-@click.option(
-    "--device",
-    type=click.Choice(["auto", "cpu", "cuda"]),
-    default="cpu",
-    show_default=True,
-    help="Torch device of the hypernetwork.",
+@device_option("Torch device of the hypernetwork.", default="cpu")
+@devices_option(
+    "Fit on this many devices of --device's kind (DDP: every one regresses the same agents, so this adds no "
+    "data, only averages identical gradients)."
 )
-@click.option(
-    "--devices",
-    type=click.IntRange(min=1),
-    default=1,
-    show_default=True,
-    help="Fit on this many devices of --device's kind (DDP: every one regresses the same agents, so this adds no "
-    "data, only averages identical gradients).",
-)
-@click.option("--strategy", type=click.Choice(STRATEGY_CHOICES), default="auto", show_default=True, help=STRATEGY_HELP)
+@strategy_option
 @click.option(
     "--regenerate",
     is_flag=True,
     help="Instead of fitting: write an SB3 agent per task generated by the finished fit to "
     "RUN/hyperfit/OBS-seedS/agents/TASK (scored by `vcrl eval`).",
 )
-@click.option(
-    "--force",
-    is_flag=True,
-    help="Delete an existing fit of the same obs and seed (with its regenerated agents) and fit anew.",
-)
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@force_option("Delete an existing fit of the same obs and seed (with its regenerated agents) and fit anew.")
+@quiet_option("No progress bars.")
 def hyperfit(
     run_dir,
     obs,
@@ -439,7 +460,7 @@ def hyperfit(
         quiet_lightning()
     config = HyperfitConfig(
         obs=obs,
-        tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+        tasks=tasks,
         seed=seed,
         regulariser=not no_regulariser,
         epochs=epochs,
@@ -459,15 +480,8 @@ def hyperfit(
 
 
 @main.command()
-@click.option("--task", type=TaskChoice(), required=True, help="Task to record.")
-@click.option(
-    "--run",
-    "run_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_RUNS_DIR / "main",
-    show_default=True,
-    help="Run directory; the dataset goes to RUN/data/TASK.",
-)
+@task_option("Task to record.")
+@run_option("Run directory; the dataset goes to RUN/data/TASK.")
 @click.option(
     "--policy",
     default="random",
@@ -482,14 +496,12 @@ def hyperfit(
     show_default=True,
     help="Points to record, rounded up to whole batch-episodes of num-envs x 249 points (the study: ~250,000).",
 )
-@click.option(
-    "--num-envs",
-    type=click.IntRange(min=2),
-    default=100,
-    show_default=True,
-    help="Instances in lockstep, split into training and validation ones; in each, a random half acts on its own "
+@num_envs_option(
+    "Instances in lockstep, split into training and validation ones; in each, a random half acts on its own "
     "samples for the episode and the others apply a permutation of those actions at every step (at least 4; 2 with "
     "--val-fraction 0).",
+    default=100,
+    at_least=2,
 )
 @click.option(
     "--val-fraction",
@@ -498,41 +510,19 @@ def hyperfit(
     show_default=True,
     help="Fraction of each batch-episode's instances (episodes) in the validation split, at least 2 of them.",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of spawns, action sampling and the split.")
-@click.option(
-    "--backbone",
-    type=click.Choice(["efficientnet-lite0", "densenet121"]),
-    default="efficientnet-lite0",
-    show_default=True,
-    help="Frozen ImageNet backbone for the features.",
-)
-@click.option(
-    "--backbone-weights",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Local weights file for the backbone (e.g. torchvision's densenet121-a639ec97.pth).",
-)
-@click.option(
-    "--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest)."
-)
+@seed_option("Seed of spawns, action sampling and the split.")
+@backbone_option("Frozen ImageNet backbone for the features.", default="efficientnet-lite0")
+@backbone_weights_option("Local weights file for the backbone (e.g. torchvision's densenet121-a639ec97.pth).")
+@untrained_backbone_option
 @backbone_runtime_option
 @click.option(
     "--keep-images/--no-keep-images", default=None, help="Keep the uint8 frames (default: only up to 50,000 points)."
 )
-@click.option(
-    "--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone."
-)
-@click.option(
-    "--rerun",
-    "rerun_sink",
-    type=_RerunSinkType(),
-    default="none",
-    show_default=True,
-    help=f"Stream a subsample of frames, actions and rewards: {SINK_HELP}.",
-)
-@click.option("--resume", is_flag=True, help="Continue an interrupted recording.")
-@click.option("--force", is_flag=True, help="Delete an existing dataset of this task and record anew.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@backbone_device_option
+@rerun_option("Stream a subsample of frames, actions and rewards")
+@resume_option("Continue an interrupted recording.")
+@force_option("Delete an existing dataset of this task and record anew.")
+@quiet_option()
 def record(
     task,
     run_dir,
@@ -577,32 +567,14 @@ def record(
 
 
 @main.command()
-@click.option("--task", type=TaskChoice(), required=True, help="Task whose dataset gets new features.")
-@click.option(
-    "--run",
-    "run_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_RUNS_DIR / "main",
-    show_default=True,
-    help="Run directory holding RUN/data/TASK.",
-)
-@click.option(
-    "--backbone",
-    type=click.Choice(["efficientnet-lite0", "densenet121"]),
-    required=True,
-    help="Backbone of the new feature set.",
-)
-@click.option(
-    "--backbone-weights", type=click.Path(dir_okay=False), default=None, help="Local weights file for the backbone."
-)
-@click.option(
-    "--untrained-backbone", is_flag=True, help="Allow a backbone without ImageNet weights (flagged in the manifest)."
-)
+@task_option("Task whose dataset gets new features.")
+@run_option("Run directory holding RUN/data/TASK.")
+@backbone_option("Backbone of the new feature set.", required=True)
+@backbone_weights_option()
+@untrained_backbone_option
 @backbone_runtime_option
-@click.option(
-    "--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True, help="Device of the backbone."
-)
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@backbone_device_option
+@quiet_option()
 def features(task, run_dir, backbone, backbone_weights, untrained_backbone, backbone_runtime, device, quiet) -> None:
     """Recompute features from a dataset's kept images, into a new feature set beside the existing ones."""
     from vcrl.record import recompute_features
@@ -621,14 +593,7 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
 
 
 @main.command()
-@click.option(
-    "--run",
-    "run_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_RUNS_DIR / "main",
-    show_default=True,
-    help="Run directory with the recorded datasets (RUN/data/TASK); results go to RUN/encode.",
-)
+@run_option("Run directory with the recorded datasets (RUN/data/TASK); results go to RUN/encode.")
 @click.option(
     "--mode",
     type=click.Choice(LEARNERS + ("all",)),
@@ -636,19 +601,14 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     show_default=True,
     help="Which SRL learner(s) to train.",
 )
-@click.option(
-    "--tasks",
-    default=STUDY_SEQUENCE,
-    show_default=True,
-    help="Task sequence, comma-separated, learnt in this order; a task may come back (its second position is "
-    "reaching@2, with its own encoder, probe and matrix column).",
+@tasks_option(
+    "Task sequence, comma-separated, learnt in this order; a task may come back (its second position is "
+    "reaching@2, with its own encoder, probe and matrix column)."
 )
 @click.option(
     "--seeds", type=click.IntRange(min=1), default=1, show_default=True, help="Seeds per learner (the study: 5)."
 )
-@click.option(
-    "--epochs", type=click.IntRange(min=1), default=50, show_default=True, help="Epochs per task (the study: 50)."
-)
+@epochs_option("Epochs per task (the study: 50).", default=50)
 @click.option(
     "--probe-steps",
     type=click.IntRange(min=1),
@@ -670,29 +630,15 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     help="Minutes of training between the checkpoints an interrupted task resumes from, taken at an epoch's end "
     "(0: every epoch). CSRL's holds ~1.5 GB: at the demo scale, one every epoch took half of encode's time.",
 )
-@click.option(
-    "--force",
-    is_flag=True,
-    help="Train again even where a task's checkpoint exists (needed where one was trained with an older SRL loss "
-    "version).",
+@force_option(
+    "Train again even where a task's checkpoint exists (needed where one was trained with an older SRL loss version)."
 )
-@click.option(
-    "--rerun",
-    "rerun_sink",
-    type=_RerunSinkType(),
-    default="none",
-    show_default=True,
-    help=f"Stream probe errors, latents and loss terms: {SINK_HELP}.",
+@rerun_option("Stream probe errors, latents and loss terms")
+@devices_option(
+    "Train each learner data-parallel on this many devices (DDP; each draws its own batches of 256, so the "
+    "effective batch is N x 256)."
 )
-@click.option(
-    "--devices",
-    type=click.IntRange(min=1),
-    default=1,
-    show_default=True,
-    help="Train each learner data-parallel on this many devices (DDP; each draws its own batches of 256, so the "
-    "effective batch is N x 256).",
-)
-@click.option("--strategy", type=click.Choice(STRATEGY_CHOICES), default="auto", show_default=True, help=STRATEGY_HELP)
+@strategy_option
 @click.option(
     "--accelerator",
     type=click.Choice(["auto", "cpu", "gpu"]),
@@ -700,7 +646,7 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     show_default=True,
     help="Device kind: cpu (N processes with --devices N), gpu (N GPUs), auto (GPUs where there are any).",
 )
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option("No progress bars.")
 def encode(
     run_dir,
     mode,
@@ -723,7 +669,7 @@ def encode(
 
     config = EncodeConfig(
         modes=list(LEARNERS) if mode == "all" else [mode],
-        tasks=[t.strip() for t in tasks.split(",") if t.strip()],
+        tasks=tasks,
         seeds=seeds,
         epochs=epochs,
         backbone=backbone,
@@ -749,51 +695,38 @@ def encode(
     "study's full setting, for a GPU (its cost is printed first).",
 )
 @click.option(
-    "--run",
-    "run_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=DEFAULT_RUNS_DIR / "demo",
-    show_default=True,
-    help="Run directory for every stage's outputs, the report and the recording.",
-)
-@click.option(
-    "--rerun",
-    "rerun_sink",
-    type=_RerunSinkType(),
-    default=None,
-    help=f"Where the run's recording goes (default: save:RUN/run.rrd): {SINK_HELP}.",
-)
-@click.option(
-    "--device",
-    type=click.Choice(["auto", "cpu", "cuda"]),
-    default="auto",
-    show_default=True,
-    help="Torch device for the networks and the backbone.",
-)
-@click.option(
-    "--force",
+    "--dry-run",
     is_flag=True,
-    help="Delete a run directory made with another scale, other numbers or another vcrl version, and start over.",
+    help="Run every stage of the scale at its real sizes (datasets, networks, instances, batch sizes) for a few "
+    "iterations and print the measured time per iteration, the projected stage time and the peak memory beside the "
+    "scale's estimate; writes nothing to the run directory.",
 )
-@click.option("--quiet", is_flag=True, help="No progress bars: only each stage's start, end and summary.")
+@run_option("Run directory for every stage's outputs, the report and the recording.", default=DEFAULT_RUNS_DIR / "demo")
+@rerun_option("Where the run's recording goes (default: save:RUN/run.rrd)", default=None)
+@device_option("Torch device for the networks and the backbone.")
+@force_option("Delete a run directory made with another scale, other numbers or another vcrl version, and start over.")
+@quiet_option("No progress bars: only each stage's start, end and summary.")
 @click.option(
     "--verbose", is_flag=True, help="Also Lightning's banners and the per-epoch bars of the SRL and hypernetwork fits."
 )
-@click.option(
-    "--tasks",
-    default=None,
-    help="Task sequence, comma-separated: any registered tasks, in order, a task possibly more than once (default: "
+@tasks_option(
+    "Task sequence, comma-separated: any registered tasks, in order, a task possibly more than once (default: "
     "the scale's, the study's reaching,pushing).",
+    default=None,
 )
-def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose, tasks) -> None:
+def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbose, tasks) -> None:
     """Run the whole study: ppo-numeric -> record -> encode -> ppo-vision -> hyperfit -> eval -> rerun -> report.
 
     Finished stages are skipped, so an interrupted run continues where it stopped.
     """
+    if dry_run:
+        from vcrl.pipeline import dry_run as run_dry
+
+        run_dry(scale, device=device, tasks=tasks, echo=click.echo)
+        return
     from vcrl.checkpoints import RECORDING, REPORT_HTML, REPORT_MD
     from vcrl.pipeline import run_pipeline
 
-    sequence = None if tasks is None else [t.strip() for t in tasks.split(",") if t.strip()]
     run_pipeline(
         run_dir,
         scale,
@@ -803,7 +736,7 @@ def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose, tasks
         progress=not quiet,
         echo=click.echo,
         verbose=verbose,
-        tasks=sequence,
+        tasks=tasks,
     )
     click.echo(f"report:    {run_dir / REPORT_MD}  and  {run_dir / REPORT_HTML}")
     if (run_dir / RECORDING).is_file():
@@ -846,16 +779,8 @@ def run_command(scale, run_dir, rerun_sink, device, force, quiet, verbose, tasks
     default=None,
     help="Directory of the sweep's results (default: the file's `directory`).",
 )
-@click.option(
-    "--device",
-    type=click.Choice(["auto", "cpu", "cuda"]),
-    default="auto",
-    show_default=True,
-    help="auto: CUDA for jobs given gpus in the file's resources, the CPU for the others.",
-)
-@click.option(
-    "--force", is_flag=True, help="Delete a directory swept with other numbers or another vcrl version, and start over."
-)
+@device_option("auto: CUDA for jobs given gpus in the file's resources, the CPU for the others.")
+@force_option("Delete a directory swept with other numbers or another vcrl version, and start over.")
 def sweep(config_path, executor, address, cpus, directory, device, force) -> None:
     """Run a grid of stage jobs (tasks x inputs x seeds x learners), locally or on Ray.
 
@@ -908,9 +833,9 @@ def run(hard_exit: bool = True) -> None:
     except click.ClickException as err:  # usage errors: click's message and exit code
         err.show()
         sys.exit(err.exit_code)
-    except (VulkanUnavailableError, RunError, FileNotFoundError, FloatingPointError) as err:
-        # vcrl's own errors (RunError: DatasetError, BackboneError, every check of an option or file), a
-        # missing file and a non-finite loss naming its step; any other exception is a bug: its traceback
+    except (VulkanUnavailableError, RunError) as err:
+        # vcrl's own errors (RunError: DatasetError, BackboneError, a missing input, a non-finite loss naming its
+        # step, every check of an option or file); any other exception is a bug and keeps its traceback
         leave(2, f"error: {err}")
     except (KeyboardInterrupt, click.exceptions.Abort):
         leave(130, "interrupted: what was finished is kept; run the same command again to continue")
