@@ -71,8 +71,8 @@ def encode_child(way: str, run: str) -> None:
     """``vcrl encode --mode csrl`` in this (fresh) process with ``way``'s allocator; prints seconds as JSON."""
     import vcrl.encode
     from vcrl.cli import main as cli
-    from vcrl.pipeline import SCALES
     from vcrl.processes import freed_memory_kept
+    from vcrl.scales import SCALES
 
     vcrl.encode.freed_memory_kept = freed_memory_kept if WAYS[way][1] else lambda: contextlib.nullcontext(False)
     epochs = SCALES["demo"].encode_epochs
@@ -99,7 +99,7 @@ def in_child(flag: str, way: str, thp: str, *args: str) -> dict:
 
 def record_demo_data(run: Path) -> None:
     from vcrl.cli import main as cli
-    from vcrl.pipeline import SCALES
+    from vcrl.scales import SCALES
 
     scale = SCALES["demo"]
     for task in ("reaching", "pushing"):

@@ -44,7 +44,7 @@ def main() -> None:
 
     from vcrl.envs import robot
     from vcrl.envs.vec import ACTION_DIM
-    from vcrl.evaluate import evaluate_policy
+    from vcrl.scoring import evaluate_policy
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=3)

@@ -26,8 +26,8 @@ import torch
 def build(env, seed=0):
     from stable_baselines3 import PPO
 
+    from vcrl.agents import BATCH_SIZE, MAX_GRAD_NORM, N_EPOCHS, N_STEPS, ExponentialDecay
     from vcrl.models.policy import StudyActorCritic
-    from vcrl.ppo import BATCH_SIZE, MAX_GRAD_NORM, N_EPOCHS, N_STEPS, ExponentialDecay
 
     return PPO(
         StudyActorCritic,

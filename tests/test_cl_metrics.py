@@ -91,10 +91,10 @@ def _probe_rows(learner, tasks, errors):
 def test_eval_writes_the_srl_learners_matrices_metrics_heat_maps_report_and_recording(tmp_path):
     from tests.conftest import rerun_rows
     from vcrl.checkpoints import write_csv
-    from vcrl.evaluate import write_cl_metrics
     from vcrl.report import _cl_metrics_section
     from vcrl.rerun_io import RerunSink, open_recording
     from vcrl.run_recording import _log_cl_metrics
+    from vcrl.scoring import write_cl_metrics
 
     tasks = ["reaching", "pushing", "pressing"]
     oracle = [[0.1], [0.1, 0.2], [0.1, 0.2, 0.3]]
@@ -129,8 +129,8 @@ def test_the_srl_matrix_takes_each_phases_last_evaluation_averaged_over_seeds(tm
     must not count, and rows of another learner that must not leak in."""
     import csv
 
-    from vcrl.checkpoints import probe_errors_path
     from vcrl.cl_metrics import PHASE, srl_matrices
+    from vcrl.run_dir import RunDir
 
     rows = []
     for seed, errors in (("0", {0: (0.5, 0.3), 1: (0.4, 0.2)}), ("1", {0: (0.7, 0.5), 1: (0.6, 0.4)})):
@@ -150,7 +150,7 @@ def test_the_srl_matrix_takes_each_phases_last_evaluation_averaged_over_seeds(tm
                         }
                     )
     rows.append(dict(rows[2], learner="oracle", mean_abs_error=9.0))
-    path = probe_errors_path(tmp_path)
+    path = RunDir(tmp_path).probe_errors
     path.parent.mkdir(parents=True)
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))

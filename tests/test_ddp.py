@@ -20,11 +20,11 @@ import pytest
 import torch
 
 from tests.conftest import TASKS, rerun_rows
-from vcrl.checkpoints import encoder_checkpoint_path
 from vcrl.encode import EncodeConfig, TaskData, _batch_rng, _EpochLoader, load_encoder, train_encoders
 from vcrl.models.learners import SRLLearner
 from vcrl.parallel import Devices, resolve_devices
 from vcrl.rerun_io import RerunSink
+from vcrl.run_dir import RunDir
 
 REPO = Path(__file__).resolve().parents[1]
 DUMPS = "rank-dumps"
@@ -62,7 +62,7 @@ def _probe_rows(run: Path, mode: str) -> list[dict]:
     return [
         row
         for k, task in enumerate(TASKS)
-        for row in json.loads(encoder_checkpoint_path(run, mode, 0, k, task).with_suffix(".probe.json").read_text())
+        for row in json.loads(RunDir(run).encoder_checkpoint(mode, 0, k, task).with_suffix(".probe.json").read_text())
     ]
 
 
@@ -125,7 +125,7 @@ def test_encode_under_ddp_keeps_the_ranks_identical_and_writes_once(encoded, tmp
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["devices"] == 2 and manifest["batch_size"] == 512
 
-    trained = load_encoder(encoder_checkpoint_path(tmp_path, "csrl", 0, 1, "pushing")).learner
+    trained = load_encoder(RunDir(tmp_path).encoder_checkpoint("csrl", 0, 1, "pushing")).learner
     untrained = SRLLearner(trained.hparams.feature_dim, TASKS, "csrl", seed=0)  # where seed 0 starts
     for task in TASKS:
         with torch.no_grad():
@@ -152,7 +152,7 @@ def test_encode_under_ddp_spawn_runs_from_python_and_streams_once(encoded, tmp_p
 def test_an_interrupted_ddp_task_resumes_from_its_last_epoch(encoded, tmp_path):
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    last = encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
+    last = RunDir(tmp_path).encoder_checkpoint("csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
     # its own process group: the rank Lightning starts joins it, so one signal stops both
     proc = subprocess.Popen(
         _ddp_encode(tmp_path, "--epochs", "4"),
@@ -172,7 +172,7 @@ def test_an_interrupted_ddp_task_resumes_from_its_last_epoch(encoded, tmp_path):
         _ddp_encode(tmp_path, "--epochs", "4"), check=False, capture_output=True, text=True, env=_env(tmp_path)
     )
     assert done.returncode == 0, done.stderr
-    first = torch.load(encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching"), weights_only=False)
+    first = torch.load(RunDir(tmp_path).encoder_checkpoint("csrl", 0, 0, "reaching"), weights_only=False)
     assert epoch_at_kill < 4 and first["epoch"] == 4 and not last.parent.exists()
     for k, task in enumerate(TASKS):
         rank0, rank1 = _ranks(tmp_path, k, task)

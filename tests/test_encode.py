@@ -8,17 +8,18 @@ import pytest
 import torch
 
 from tests.conftest import TASKS, rerun_rows
-from vcrl.checkpoints import RunError, encoder_checkpoint_path
+from vcrl.checkpoints import RunError
 from vcrl.encode import EncodeConfig, TaskData, config_for_scale, load_encoder, train_encoders
 from vcrl.models.learners import load_learner
 from vcrl.models.srl import InverseModel, RewardModel, srl_loss
+from vcrl.run_dir import RunDir
 
 
 def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
     run, out = encoded
     for mode in ("oracle", "forgetting", "csrl"):
         for k, task in enumerate(TASKS):
-            assert encoder_checkpoint_path(run, mode, 0, k, task).is_file()
+            assert RunDir(run).encoder_checkpoint(mode, 0, k, task).is_file()
     lines = (out / "probe_errors.csv").read_text().splitlines()
     header = lines[0].split(",")
     assert {"learner", "eval_task", "iteration", "ee_pos_x_m", "object_dir_z", "mean_abs_error"} <= set(header)
@@ -55,7 +56,7 @@ def test_checkpoint_reloads_alone_and_gives_identical_latents(encoded):
     run, _ = encoded
     data = TaskData.load(run, "reaching")
     for mode in ("oracle", "csrl"):
-        path = encoder_checkpoint_path(run, mode, 0, 1, "pushing")
+        path = RunDir(run).encoder_checkpoint(mode, 0, 1, "pushing")
         encode = load_encoder(path)
         again = load_learner(path)
         features, prev_action = data.val["features"][:50], data.val["prev_action"][:50]
@@ -72,8 +73,8 @@ def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encod
     drift = {}
     for mode in ("forgetting", "csrl"):
         before, after = (
-            load_learner(encoder_checkpoint_path(run, mode, 0, 0, "reaching")),
-            load_learner(encoder_checkpoint_path(run, mode, 0, 1, "pushing")),
+            load_learner(RunDir(run).encoder_checkpoint(mode, 0, 0, "reaching")),
+            load_learner(RunDir(run).encoder_checkpoint(mode, 0, 1, "pushing")),
         )
         with torch.no_grad():
             w0 = torch.cat([w.flatten() for w in before.encoder_weights("reaching")])
@@ -91,7 +92,7 @@ def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encod
 
 def test_finished_tasks_are_not_trained_again(encoded):
     run, _ = encoded
-    path = encoder_checkpoint_path(run, "csrl", 0, 1, "pushing")
+    path = RunDir(run).encoder_checkpoint("csrl", 0, 1, "pushing")
     stamp = path.stat().st_mtime_ns
     # summary=False: the shared run's probe_errors.csv and manifest stay those of all three learners
     train_encoders(run, EncodeConfig(modes=["csrl"], tasks=TASKS, seeds=1, epochs=3), progress=False, summary=False)
@@ -124,7 +125,7 @@ def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
         "--quiet",
     ]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    last = encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
+    last = RunDir(tmp_path).encoder_checkpoint("csrl", 0, 0, "reaching").with_suffix(".partial") / "last.ckpt"
     deadline = time.time() + 300
     while not last.is_file() and time.time() < deadline:
         assert proc.poll() is None, proc.stderr.read().decode()
@@ -132,20 +133,22 @@ def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     epoch_at_kill = torch.load(last, weights_only=False)["epoch"]
-    assert not encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching").exists()
+    assert not RunDir(tmp_path).encoder_checkpoint("csrl", 0, 0, "reaching").exists()
     done = subprocess.run(args, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    final = torch.load(encoder_checkpoint_path(tmp_path, "csrl", 0, 1, "pushing"), weights_only=False)
-    first = torch.load(encoder_checkpoint_path(tmp_path, "csrl", 0, 0, "reaching"), weights_only=False)
+    final = torch.load(RunDir(tmp_path).encoder_checkpoint("csrl", 0, 1, "pushing"), weights_only=False)
+    first = torch.load(RunDir(tmp_path).encoder_checkpoint("csrl", 0, 0, "reaching"), weights_only=False)
     assert epoch_at_kill < 4 and first["epoch"] == 4 and final["epoch"] == 4  # the reaching phase went on, not over
     assert not last.parent.exists()  # the partial checkpoint is cleaned up once the task is done
-    rows = json.loads(encoder_checkpoint_path(tmp_path, "csrl", 0, 1, "pushing").with_suffix(".probe.json").read_text())
+    rows = json.loads(
+        RunDir(tmp_path).encoder_checkpoint("csrl", 0, 1, "pushing").with_suffix(".probe.json").read_text()
+    )
     assert rows and all(r["training_task"] == "pushing" for r in rows)
 
 
 def test_bad_encode_input_is_named(encoded):
     run, _ = encoded
-    encode = load_encoder(encoder_checkpoint_path(run, "oracle", 0, 0, "reaching"))
+    encode = load_encoder(RunDir(run).encoder_checkpoint("oracle", 0, 0, "reaching"))
     with pytest.raises(ValueError, match="trained on 1280-d features"):
         encode(np.zeros((2, 1024), np.float32), np.zeros((2, 3), np.float32), "reaching")
     with pytest.raises(ValueError, match="knows the tasks \\['reaching', 'pushing'\\], not 'stacking'"):
@@ -207,7 +210,7 @@ def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encode
     )
     assert done.returncode == 2 and done.stderr.strip().count("\n") == 0, done.stderr[-2000:]
     assert "reaching step 0" in done.stderr and "is nan" in done.stderr
-    assert not encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching").exists()
+    assert not RunDir(tmp_path).encoder_checkpoint("oracle", 0, 0, "reaching").exists()
 
 
 def test_a_dataset_without_same_action_pairs_is_refused_with_how_to_record_one(encoded, tmp_path):
@@ -243,30 +246,32 @@ def test_the_accelerator_asked_for_is_the_one_recorded_with_the_loss_version(enc
     with open(out / "probe_errors.csv", newline="") as f:
         assert {r["device"] for r in csv.DictReader(f)} == {"cpu"}  # the torch device each phase trained on
     checkpoint = torch.load(
-        encoder_checkpoint_path(run, "oracle", 0, 1, "pushing"), map_location="cpu", mmap=True, weights_only=True
+        RunDir(run).encoder_checkpoint("oracle", 0, 1, "pushing"), map_location="cpu", mmap=True, weights_only=True
     )
     assert checkpoint["hyper_parameters"]["loss_version"] == LOSS_VERSION
 
 
 def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path, monkeypatch):
     import vcrl.encode
-    from vcrl import pipeline, sweep
+    from vcrl import sweep
+    from vcrl.encode import STAGE
+    from vcrl.run_dir import RunDir
+    from vcrl.scales import SCALES
+    from vcrl.stages import StageContext
 
-    assert config_for_scale(pipeline.SCALES["demo"], "cuda").accelerator == "gpu"
-    assert config_for_scale(pipeline.SCALES["demo"], "cpu").accelerator == "cpu"
-    demo = config_for_scale(pipeline.SCALES["demo"], "cuda")
+    assert config_for_scale(SCALES["demo"], "cuda").accelerator == "gpu"
+    assert config_for_scale(SCALES["demo"], "cpu").accelerator == "cpu"
+    demo = config_for_scale(SCALES["demo"], "cuda")
     assert (demo.epochs, demo.seeds, demo.tasks) == (5, 1, ["reaching", "pushing"])
     with pytest.raises(RunError, match="unknown device 'tpu'"):
-        config_for_scale(pipeline.SCALES["demo"], "tpu")
+        config_for_scale(SCALES["demo"], "tpu")
     asked = []
     monkeypatch.setattr(vcrl.encode, "train_encoders", lambda run, config, **kw: asked.append((config, kw)))
-    pipeline.stage_encode(
-        tmp_path, pipeline.SCALES["smoke"], pipeline.StageContext("cuda")
-    )  # what `vcrl run --device cuda` does
+    STAGE.run(RunDir(tmp_path), STAGE.config(SCALES["smoke"], "cuda"), StageContext("cuda"))  # `vcrl run --device cuda`
     job = sweep.Job("encode-csrl-seed0", "encode", {"learner": "csrl", "seed": 0}, (), 2.0, 1.0)
-    sweep._run_kind(tmp_path, pipeline.SCALES["smoke"], ["oracle", "csrl"], job, "cuda")  # a job given a GPU
+    sweep._run_kind(tmp_path, SCALES["smoke"], ["oracle", "csrl"], job, "cuda")  # a job given a GPU
     summary = sweep.Job("encode-summary", "encode", {"learner": "all"}, (), 2.0, 0.0)
-    sweep._run_kind(tmp_path, pipeline.SCALES["smoke"], ["oracle", "csrl"], summary, "cpu")
+    sweep._run_kind(tmp_path, SCALES["smoke"], ["oracle", "csrl"], summary, "cpu")
     (run_config, _), (job_config, job_kw), (summary_config, summary_kw) = asked
     assert run_config.accelerator == job_config.accelerator == "gpu" and summary_config.accelerator == "cpu"
     assert (job_config.modes, job_config.seeds, job_kw["summary"]) == (["csrl"], [0], False)
@@ -311,10 +316,10 @@ def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, t
 
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
-    old = encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching")
+    old = RunDir(tmp_path).encoder_checkpoint("oracle", 0, 0, "reaching")
     old.parent.mkdir(parents=True)
     checkpoint = torch.load(
-        encoder_checkpoint_path(run, "oracle", 0, 0, "reaching"), map_location="cpu", weights_only=True
+        RunDir(run).encoder_checkpoint("oracle", 0, 0, "reaching"), map_location="cpu", weights_only=True
     )
     del checkpoint["hyper_parameters"]["loss_version"]  # as vcrl wrote it before the loss version
     torch.save(checkpoint, old)
@@ -349,7 +354,7 @@ def test_a_task_that_comes_back_gets_its_own_position_probe_and_matrix_column(en
     out = train_encoders(tmp_path, EncodeConfig(modes=["oracle", "csrl"], tasks=tasks, epochs=1), progress=False)
     for mode in ("oracle", "csrl"):
         for k, task in enumerate(tasks):
-            assert encoder_checkpoint_path(tmp_path, mode, 0, k, task).is_file()
+            assert RunDir(tmp_path).encoder_checkpoint(mode, 0, k, task).is_file()
     with open(out / "probe_errors.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     last = [r for r in rows if r["learner"] == "oracle" and r["training_task"] == "reaching@2"]
@@ -360,12 +365,12 @@ def test_a_task_that_comes_back_gets_its_own_position_probe_and_matrix_column(en
         "reaching@2",
     }
 
-    first = load_learner(encoder_checkpoint_path(tmp_path, "oracle", 0, 0, "reaching"))
-    final = load_learner(encoder_checkpoint_path(tmp_path, "oracle", 0, 2, "reaching"))
+    first = load_learner(RunDir(tmp_path).encoder_checkpoint("oracle", 0, 0, "reaching"))
+    final = load_learner(RunDir(tmp_path).encoder_checkpoint("oracle", 0, 2, "reaching"))
     for kept, now in zip(first.encoder_weights(0), final.encoder_weights(0)):
         torch.testing.assert_close(kept, now, rtol=0, atol=0)  # the oracle froze position 0 after its phase
     assert any(not torch.equal(a, b) for a, b in zip(final.encoder_weights(0), final.encoder_weights(2)))
-    csrl = load_learner(encoder_checkpoint_path(tmp_path, "csrl", 0, 2, "reaching"))
+    csrl = load_learner(RunDir(tmp_path).encoder_checkpoint("csrl", 0, 2, "reaching"))
     assert any(not torch.equal(a, b) for a, b in zip(csrl.encoder_weights(0), csrl.encoder_weights(2)))
 
     metrics = run_cl_metrics(tmp_path)["srl"]

@@ -21,22 +21,14 @@ import torch
 from stable_baselines3 import PPO
 
 from tests.conftest import WideEnv
-from vcrl.checkpoints import RunError, agent_dir, hyperfit_dir, snapshots
-from vcrl.evaluate import EvalConfig, evaluate_run, evaluate_snapshot
-from vcrl.hyperfit import (
-    AFTER_TASK,
-    CHECKPOINT,
-    LOSSES,
-    TIMING_KEYS,
-    HyperfitConfig,
-    agent_weights,
-    fit_hypernetwork,
-    regenerate,
-)
+from vcrl.checkpoints import RunError
+from vcrl.hyperfit import TIMING_KEYS, HyperfitConfig, agent_weights, fit_hypernetwork, regenerate
 from vcrl.models.agent_hypernet import AgentHyperNet, weight_match
 from vcrl.models.policy import StudyActorCritic
 from vcrl.ppo import PPOConfig, train_ppo
 from vcrl.processes import torch_threads
+from vcrl.run_dir import AFTER_TASK, HYPERNET_CHECKPOINT, LOSSES, RunDir, snapshots
+from vcrl.scoring import EvalConfig, evaluate_run, evaluate_snapshot
 
 SMALL = {"hidden": (16, 16)}
 EPISODES = 4
@@ -95,7 +87,7 @@ def test_targets_are_the_best_agents_and_only_the_hypernetwork_is_stored(fitted)
     run = fitted
     rows = json.loads((run / "eval" / "ppo" / "ppo_eval.json").read_text())["snapshots"]
     reaching = min((r for r in rows if r["task"] == "reaching"), key=lambda r: (r["mean_distance_m"], r["seed"]))
-    manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
+    manifest = json.loads((RunDir(run).hyperfit("numeric", 0) / "manifest.json").read_text())
     targets = {t["task"]: t for t in manifest["targets"]}
     assert targets["reaching"]["seed"] == reaching["seed"] and targets["pushing"]["seed"] == 2
     assert (
@@ -103,15 +95,17 @@ def test_targets_are_the_best_agents_and_only_the_hypernetwork_is_stored(fitted)
         == f"ppo/reaching-numeric-seed{reaching['seed']}/snapshots/step_{reaching['step']:09d}.zip"
     )
     assert manifest["status"] == "finished" and manifest["config"]["hidden"] == [16, 16]
-    ckpt = torch.load(hyperfit_dir(run, "numeric", 0) / CHECKPOINT, weights_only=False)
+    ckpt = torch.load(RunDir(run).hyperfit("numeric", 0) / HYPERNET_CHECKPOINT, weights_only=False)
     assert all(key.startswith("hnet.") for key in ckpt["state_dict"]) and "optimizer_states" not in ckpt
     assert sum(v.numel() for v in ckpt["state_dict"].values()) == manifest["num_parameters"]
-    with open(hyperfit_dir(run, "numeric", 0) / LOSSES) as f:
+    with open(RunDir(run).hyperfit("numeric", 0) / LOSSES) as f:
         losses = list(csv.DictReader(f))
     assert len(losses) == 2 * 20 * 25 and {"task_loss", "regulariser", "lr"} <= set(losses[0])
     assert float(losses[-1]["lr"]) == pytest.approx(3e-3 * 0.25**3)  # step decay 5 epochs x 0.25
     assert float(losses[0]["regulariser"]) == 0 and float(losses[-1]["regulariser"]) >= 0
-    again = AgentHyperNet.load_from_checkpoint(hyperfit_dir(run, "numeric", 0) / CHECKPOINT, map_location="cpu")
+    again = AgentHyperNet.load_from_checkpoint(
+        RunDir(run).hyperfit("numeric", 0) / HYPERNET_CHECKPOINT, map_location="cpu"
+    )
     assert again.tasks == ["reaching", "pushing"] and again.tasks_done == 2
 
 
@@ -153,10 +147,10 @@ def test_the_target_is_the_best_snapshot_over_the_whole_training_and_every_seed(
 
 def test_regenerated_agents_match_their_originals_and_act_alike(fitted):
     run = fitted
-    manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
+    manifest = json.loads((RunDir(run).hyperfit("numeric", 0) / "manifest.json").read_text())
     observations = np.random.default_rng(0).uniform(-1, 1, (512, 32)).astype(np.float32)
     for target in manifest["targets"]:
-        regenerated = hyperfit_dir(run, "numeric", 0) / "agents" / target["task"]
+        regenerated = RunDir(run).hyperfit("numeric", 0) / "agents" / target["task"]
         original_zip = run / target["snapshot"]
         match = weight_match(_weights_of(regenerated), agent_weights(original_zip))
         print(f"{target['task']}: relative error {match['relative_error']:.2e}, largest {match['max_abs_error']:.2e}")
@@ -164,7 +158,7 @@ def test_regenerated_agents_match_their_originals_and_act_alike(fitted):
         mine = json.loads((regenerated / "manifest.json").read_text())
         assert (
             mine["config"]
-            == json.loads((agent_dir(run, target["task"], "numeric", target["seed"]) / "manifest.json").read_text())[
+            == json.loads((RunDir(run).agent(target["task"], "numeric", target["seed"]) / "manifest.json").read_text())[
                 "config"
             ]
         )
@@ -178,10 +172,10 @@ def test_regenerated_agents_match_their_originals_and_act_alike(fitted):
 
 def test_regulariser_keeps_reaching_while_the_unregularised_fit_drifts(fitted):
     run = fitted
-    manifest = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())
+    manifest = json.loads((RunDir(run).hyperfit("numeric", 0) / "manifest.json").read_text())
     original = agent_weights(run / manifest["targets"][0]["snapshot"])
     drift = {
-        reg: weight_match(_weights_of(hyperfit_dir(run, "numeric", 0, reg) / "agents" / "reaching"), original)[
+        reg: weight_match(_weights_of(RunDir(run).hyperfit("numeric", 0, reg) / "agents" / "reaching"), original)[
             "relative_error"
         ]
         for reg in (True, False)
@@ -192,7 +186,7 @@ def test_regulariser_keeps_reaching_while_the_unregularised_fit_drifts(fitted):
         f"ratio {ratio:.1e}"
     )
     assert ratio < 0.3 and drift[False] > 0.1
-    pushing = json.loads((hyperfit_dir(run, "numeric", 0, False) / "manifest.json").read_text())["match"][-1]
+    pushing = json.loads((RunDir(run).hyperfit("numeric", 0, False) / "manifest.json").read_text())["match"][-1]
     assert (
         pushing["task"] == "pushing" and pushing["relative_error"] < RELATIVE_TOLERANCE
     )  # the new task is learnt either way
@@ -214,7 +208,7 @@ def test_bad_input_is_named_in_one_line(fitted, tmp_path):
     with pytest.raises(RunError, match=f"{copy} has no evaluation .*run `vcrl eval --run {copy}` first"):
         fit_hypernetwork(copy, HyperfitConfig(**SMALL), progress=False)
     shutil.copytree(run / "eval" / "ppo", copy / "eval" / "ppo")
-    pushing = agent_dir(copy, "pushing", "numeric", 2)
+    pushing = RunDir(copy).agent("pushing", "numeric", 2)
     wide = PPO(StudyActorCritic, WideEnv(), n_steps=8, batch_size=8, device="cpu")
     for _, path in snapshots(pushing):  # whichever snapshot is the best one
         wide.save(path)
@@ -234,7 +228,7 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
     shutil.copytree(run / "eval" / "ppo", tmp_path / "eval" / "ppo")
     args = [sys.executable, "-m", "vcrl.cli", "hyperfit", "--run", str(tmp_path), "--hidden", "16,16", "--quiet"]
     env = dict(os.environ, OMP_NUM_THREADS="1")  # the reference fit ran on one thread (the fixture sets it)
-    directory = hyperfit_dir(tmp_path, "numeric", 0)
+    directory = RunDir(tmp_path).hyperfit("numeric", 0)
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     deadline = time.time() + 240
     while time.time() < deadline:
@@ -255,14 +249,16 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
     done = subprocess.run(args, check=False, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
     assert "reaching: regenerates reaching-numeric-seed" in done.stdout
-    reference = hyperfit_dir(run, "numeric", 0)
+    reference = RunDir(run).hyperfit("numeric", 0)
     assert (directory / LOSSES).read_text() == (reference / LOSSES).read_text()
     mine, theirs = (json.loads((d / "manifest.json").read_text()) for d in (directory, reference))
     assert set(mine["timings"]) == set(TIMING_KEYS) and set(mine["timings"]["fit_seconds"]) == {"reaching", "pushing"}
     assert {k: v for k, v in mine.items() if k != "timings"} == {k: v for k, v in theirs.items() if k != "timings"}
-    a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
+    a, b = (torch.load(d / HYPERNET_CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert sorted(p.name for p in directory.iterdir()) == sorted([AFTER_TASK, CHECKPOINT, LOSSES, "manifest.json"])
+    assert sorted(p.name for p in directory.iterdir()) == sorted(
+        [AFTER_TASK, HYPERNET_CHECKPOINT, LOSSES, "manifest.json"]
+    )
 
 
 def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
@@ -273,12 +269,12 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
     assert (out / "ppo" / "learning_curves.png").is_file() and (out / "ppo" / "table.md").is_file()  # as before
     hyper = {(r["task"], r["kind"]): r for r in report["hypernetwork"]}
     assert set(hyper) == {(t, k) for t in ("reaching", "pushing") for k in ("hypernetwork", "hypernetwork-noreg")}
-    directory = hyperfit_dir(run, "numeric", 0) / "agents" / "reaching"
+    directory = RunDir(run).hyperfit("numeric", 0) / "agents" / "reaching"
     config = json.loads((directory / "manifest.json").read_text())["config"]
     direct = evaluate_snapshot(run, config, snapshots(directory)[-1][1], EPISODES)
     assert hyper[("reaching", "hypernetwork")]["mean_distance_m"] == direct.mean_distance_m
     # the regenerated agent acts like its source, so it scores like it
-    source = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())["targets"][0]
+    source = json.loads((RunDir(run).hyperfit("numeric", 0) / "manifest.json").read_text())["targets"][0]
     assert direct.mean_distance_m == pytest.approx(source["mean_distance_m"], abs=1e-3)
 
     final = {r["task"]: r for r in report["final"]}
@@ -308,14 +304,14 @@ def test_eval_scores_regenerated_agents_beside_the_baselines(fitted):
 
 def test_eval_scores_every_fits_agents_after_each_task_into_continual_learning_matrices(fitted):
     """The fit keeps what it generates after each task; eval scores those agents into K x K matrices."""
-    from vcrl.hyperfit import after_task_weights
+    from vcrl.agents import after_task_weights
     from vcrl.report import _cl_metrics_section
 
     run = fitted
-    rows = after_task_weights(hyperfit_dir(run, "numeric", 0))
+    rows = after_task_weights(RunDir(run).hyperfit("numeric", 0))
     assert [(k, tasks, len(w)) for k, tasks, w in rows] == [(0, ["reaching"], 1), (1, ["reaching", "pushing"], 2)]
     final = fit_hypernetwork(run, HyperfitConfig(**SMALL), progress=False)  # finished: loaded, not refitted
-    generated = AgentHyperNet.load_from_checkpoint(final / CHECKPOINT, map_location="cpu").generate(1)
+    generated = AgentHyperNet.load_from_checkpoint(final / HYPERNET_CHECKPOINT, map_location="cpu").generate(1)
     assert all(torch.equal(generated[name], rows[1][2][1][name]) for name in generated)  # the last row: the final fit
 
     report = evaluate_run(run, EvalConfig(episodes=EPISODES), progress=False)
@@ -325,7 +321,7 @@ def test_eval_scores_every_fits_agents_after_each_task_into_continual_learning_m
     assert distance["matrix"][0][1] is None and distance["seeds"] == 1  # pushing's agent before pushing: not scored
     regenerated = {r["task"]: r for r in report["hypernetwork"] if r["kind"] == "hypernetwork"}
     assert distance["matrix"][1] == pytest.approx([regenerated[t]["mean_distance_m"] for t in ("reaching", "pushing")])
-    targets = json.loads((hyperfit_dir(run, "numeric", 0) / "manifest.json").read_text())["targets"]
+    targets = json.loads((RunDir(run).hyperfit("numeric", 0) / "manifest.json").read_text())["targets"]
     assert distance["reference"] == pytest.approx([t["mean_distance_m"] for t in targets])  # the source agents
     assert distance["forgetting"][0] == pytest.approx(distance["matrix"][1][0] - distance["matrix"][0][0])
     for name in ("cl_hyperfit_success.png", "cl_hyperfit_distance.png", "cl_hyperfit_numeric-noreg_distance.csv"):
@@ -347,11 +343,13 @@ def test_a_fit_on_two_processes_matches_the_single_device_fit(fitted, tmp_path):
         tmp_path / "ddp", short, progress=False, devices=2, strategy="ddp_spawn", accelerator="cpu"
     )
     print(f"2 tasks x 20 steps on 2 CPU processes (ddp_spawn): {time.perf_counter() - started:.0f} s")
-    assert sorted(p.name for p in directory.iterdir()) == sorted([AFTER_TASK, CHECKPOINT, LOSSES, "manifest.json"])
+    assert sorted(p.name for p in directory.iterdir()) == sorted(
+        [AFTER_TASK, HYPERNET_CHECKPOINT, LOSSES, "manifest.json"]
+    )
     assert sorted(p.name for p in (directory / AFTER_TASK).iterdir()) == ["0.pt", "1.pt"]  # one writer, no temporaries
     mine, theirs = (json.loads((d / "manifest.json").read_text()) for d in (directory, reference))
     assert mine["status"] == "finished" and mine["devices"] == 2 and theirs["devices"] == 1
-    a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
+    a, b = (torch.load(d / HYPERNET_CHECKPOINT, weights_only=False)["state_dict"] for d in (directory, reference))
     assert a.keys() == b.keys()
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-6)
@@ -381,8 +379,8 @@ def _regenerated_row(seed: int, kind: str, distance_m: float, success: float) ->
 def test_comparison_is_mean_and_std_over_the_hypernetwork_seeds(tmp_path):
     """Known per-seed scores in, their mean and (population, as for the PPO seeds) std out: in the
     report, comparison.csv/.md, the ratio tables and the bars of the figure."""
-    from vcrl.evaluate import _write_comparison, comparison, comparison_table
     from vcrl.plots import comparison_bars
+    from vcrl.scoring import _write_comparison, comparison, comparison_table
 
     report = {
         "episodes": 4,
@@ -442,7 +440,9 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     import functools
 
     import vcrl.hyperfit
-    from vcrl.pipeline import SCALES, Scale, StageContext, stage_hyperfit
+    from vcrl.hyperfit import STAGE
+    from vcrl.scales import SCALES, Scale
+    from vcrl.stages import StageContext
 
     assert [SCALES[s].hyperfit_seeds for s in ("smoke", "demo", "paper")] == [1, 1, 5] and Scale(
         "x", "y"
@@ -461,13 +461,13 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
         hyperfit_seeds=2,
         eval_episodes=EPISODES,
     )
-    stage_hyperfit(run, scale, StageContext("cpu"))
+    STAGE.run(RunDir(run), STAGE.config(scale, "cpu"), StageContext("cpu"))
 
-    fits = [hyperfit_dir(run, "numeric", seed) for seed in (0, 1)]
+    fits = [RunDir(run).hyperfit("numeric", seed) for seed in (0, 1)]
     manifests = [json.loads((d / "manifest.json").read_text()) for d in fits]
     assert [m["config"]["seed"] for m in manifests] == [0, 1] and all(m["status"] == "finished" for m in manifests)
     assert manifests[0]["targets"] == manifests[1]["targets"]  # the same source agents, other hypernetworks
-    a, b = (torch.load(d / CHECKPOINT, weights_only=False)["state_dict"] for d in fits)
+    a, b = (torch.load(d / HYPERNET_CHECKPOINT, weights_only=False)["state_dict"] for d in fits)
     assert a.keys() == b.keys() and not all(torch.equal(a[k], b[k]) for k in a)
     for task in ("reaching", "pushing"):
         agents = [d / "agents" / task for d in fits]
@@ -504,12 +504,12 @@ def test_a_task_that_comes_back_gets_its_own_embedding_agent_and_matrix_column(f
     evaluate_run(run, EvalConfig(episodes=2), progress=False)
     tasks = ["reaching", "pushing", "reaching"]
     fit_hypernetwork(run, HyperfitConfig(**SMALL, tasks=tasks, epochs=2, steps_per_epoch=25), progress=False)
-    directory = hyperfit_dir(run, "numeric", 0)
+    directory = RunDir(run).hyperfit("numeric", 0)
     manifest = json.loads((directory / "manifest.json").read_text())
     assert [t["task"] for t in manifest["targets"]] == tasks
     assert manifest["targets"][2]["snapshot"] == manifest["targets"][0]["snapshot"]  # the same best reaching agent
     assert [m["task"] for m in manifest["match"] if m["after_task_index"] == 2] == ["reaching", "pushing", "reaching@2"]
-    module = AgentHyperNet.load_from_checkpoint(directory / CHECKPOINT, map_location="cpu")
+    module = AgentHyperNet.load_from_checkpoint(directory / HYPERNET_CHECKPOINT, map_location="cpu")
     assert not torch.equal(module.hnet.embeddings[0], module.hnet.embeddings[2])  # two positions, two embeddings
 
     agents = regenerate(run, "numeric", 0)

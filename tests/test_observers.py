@@ -6,13 +6,14 @@ import sys
 import numpy as np
 import pytest
 
-from vcrl.checkpoints import RunError, agent_dir, snapshots
+from vcrl.checkpoints import RunError
 from vcrl.encode import load_encoder
 from vcrl.envs.vec import IiwaBatch, make_vec_env
-from vcrl.evaluate import evaluate_snapshot
 from vcrl.models.backbone import Backbone
 from vcrl.observers import ObservationSource, encoder_checkpoint, make_observer
 from vcrl.ppo import PPOConfig, train_ppo
+from vcrl.run_dir import RunDir, snapshots
+from vcrl.scoring import evaluate_snapshot
 
 VCRL = [sys.executable, "-m", "vcrl.cli"]
 
@@ -103,4 +104,4 @@ def test_bad_image_inputs_get_one_line_errors(encoded_run, tmp_path):
     )
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("error: no oracle encoder in")
-    assert not agent_dir(tmp_path, "reaching", "srl", 0).exists()  # nothing half-made is left behind
+    assert not RunDir(tmp_path).agent("reaching", "srl", 0).exists()  # nothing half-made is left behind

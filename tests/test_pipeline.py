@@ -12,8 +12,12 @@ import pytest
 from tests.artefacts import artefacts, differences, machine
 from tests.conftest import rerun_rows
 from vcrl.checkpoints import RunError
-from vcrl.pipeline import SCALES, STAGES, run_pipeline
+from vcrl.pipeline import run_pipeline
 from vcrl.report import build_report
+from vcrl.scales import SCALES
+from vcrl.stages import stage_names
+
+STAGES = stage_names()
 
 VCRL = [sys.executable, "-m", "vcrl.cli"]
 
@@ -193,7 +197,7 @@ def test_lightning_banners_reach_the_terminal_only_when_asked(verbose):
     per-epoch bars of the inner fits with them; a fit's warnings still show."""
     code = (
         "import torch, lightning.pytorch as pl\n"
-        "from vcrl.parallel import quiet_lightning\nfrom vcrl.pipeline import StageContext\n"
+        "from vcrl.parallel import quiet_lightning\nfrom vcrl.stages import StageContext\n"
         f"verbose = {verbose}\n"
         "if not verbose: quiet_lightning()\n"
         "class M(pl.LightningModule):\n"

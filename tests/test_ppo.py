@@ -16,11 +16,13 @@ from click.testing import CliRunner
 from stable_baselines3 import PPO
 
 from tests.conftest import WideEnv
-from vcrl.checkpoints import RunError, agent_dir, snapshots
+from vcrl.agents import ExponentialDecay
+from vcrl.checkpoints import RunError
 from vcrl.cli import main
-from vcrl.evaluate import EvalConfig, evaluate_run
 from vcrl.models.policy import StudyActorCritic, parameter_count
-from vcrl.ppo import ExponentialDecay, PPOConfig, train_ppo
+from vcrl.ppo import PPOConfig, train_ppo
+from vcrl.run_dir import RunDir, snapshots
+from vcrl.scoring import EvalConfig, evaluate_run
 
 TINY = dict(task="reaching", steps=2_000, num_envs=4, snapshot_every=1_000)  # 2 rollouts of 4 x 250
 
@@ -114,7 +116,7 @@ def test_killed_run_resumes_from_its_last_snapshot(tmp_path):
         "--device",
         "cpu",
     ]
-    directory = agent_dir(tmp_path, "pushing", "numeric", 0)
+    directory = RunDir(tmp_path).agent("pushing", "numeric", 0)
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
     while not any(step == 1_000 for step, _ in snapshots(directory)) and time.time() < deadline:
@@ -195,12 +197,12 @@ def test_eval_names_a_corrupt_or_foreign_snapshot(tiny_run, tmp_path):
     run, directory = tiny_run
     copy = tmp_path / "run"
     shutil.copytree(run / "ppo", copy / "ppo")
-    victim = snapshots(agent_dir(copy, "reaching", "numeric", 0))[1][1]
+    victim = snapshots(RunDir(copy).agent("reaching", "numeric", 0))[1][1]
     victim.write_bytes(victim.read_bytes()[:300])  # truncated
     with pytest.raises(RunError, match=f"{victim.name} is not a readable PPO snapshot"):
         evaluate_run(copy, EvalConfig(episodes=2), progress=False)
 
-    foreign = snapshots(agent_dir(copy, "reaching", "numeric", 0))[2][1]
+    foreign = snapshots(RunDir(copy).agent("reaching", "numeric", 0))[2][1]
     wide = PPO(StudyActorCritic, WideEnv(), n_steps=8, batch_size=8, device="cpu")
     wide.save(foreign)
     victim.unlink()

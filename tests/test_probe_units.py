@@ -70,7 +70,7 @@ def test_the_validation_sample_spreads_over_every_validation_shard(encoded, tmp_
 
 
 def test_probe_csv_has_physical_and_group_columns_against_iterations_and_the_figure_a_panel_per_group(encoded):
-    from vcrl.report import forgetting_summary
+    from vcrl.cl_metrics import forgetting_summary
 
     run, out = encoded
     with open(out / "probe_errors.csv", newline="") as f:

@@ -7,8 +7,9 @@ import sys
 import pytest
 import torch
 
-from vcrl.checkpoints import RunError, agent_dir, snapshots
+from vcrl.checkpoints import RunError
 from vcrl.processes import side_by_side, torch_threads
+from vcrl.run_dir import RunDir, snapshots
 
 
 def threads_and_pid(value: int) -> tuple[int, int, int]:
@@ -48,17 +49,22 @@ def test_torch_threads_are_given_back():
 def test_numeric_agents_side_by_side_are_the_agents_trained_one_after_another(tmp_path):
     """`vcrl run` trains its numeric agents in one process per core: the same weights, and the caller's threads
     (which the later stages use) untouched; in turn, train_ppo gives them back too."""
-    from vcrl import pipeline
+    from dataclasses import replace
 
-    scale = pipeline.SCALES["smoke"]
+    from vcrl.ppo import NUMERIC_STAGE
+    from vcrl.scales import SCALES
+    from vcrl.stages import StageContext
+
+    config = NUMERIC_STAGE.config(SCALES["smoke"], "cpu")
+    assert config.side_by_side and len(config.agents) == 2
     before = torch.get_num_threads()
-    pipeline.stage_ppo_numeric(tmp_path / "side", scale, pipeline.StageContext())
+    NUMERIC_STAGE.run(RunDir(tmp_path / "side"), config, StageContext())
     assert torch.get_num_threads() == before
-    pipeline._ppo_agents(tmp_path / "turn", scale, ["numeric"], "cpu", False, scale.seeds)
+    NUMERIC_STAGE.run(RunDir(tmp_path / "turn"), replace(config, side_by_side=False), StageContext())
     assert torch.get_num_threads() == before
     for task in ("reaching", "pushing"):
-        side, turn = (snapshots(agent_dir(tmp_path / d, task, "numeric", 0)) for d in ("side", "turn"))
-        assert [s for s, _ in side] == [s for s, _ in turn] == [0, scale.numeric_steps]
+        side, turn = (snapshots(RunDir(tmp_path / d).agent(task, "numeric", 0)) for d in ("side", "turn"))
+        assert [s for s, _ in side] == [s for s, _ in turn] == [0, SCALES["smoke"].numeric_steps]
         a, b = (torch.load(s[-1][1].with_suffix(".pt"), weights_only=True) for s in (side, turn))
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), task
 

@@ -19,9 +19,11 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from vcrl.checkpoints import RunError, agent_dir, snapshots
+from vcrl.agents import load_snapshot
+from vcrl.checkpoints import RunError
 from vcrl.cli import main
-from vcrl.ppo import PPOConfig, load_snapshot, train_ppo
+from vcrl.ppo import PPOConfig, train_ppo
+from vcrl.run_dir import RunDir, snapshots
 
 
 class Payload:
@@ -77,7 +79,7 @@ def _copy_run(agent, tmp_path) -> tuple[Path, Path]:
     run, directory = agent
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
-    return copy, agent_dir(copy, "reaching", "numeric", 0)
+    return copy, RunDir(copy).agent("reaching", "numeric", 0)
 
 
 def test_the_payloads_are_live_under_sb3s_own_loader(agent, tmp_path):

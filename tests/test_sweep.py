@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from vcrl.checkpoints import RunError, snapshots
+from vcrl.checkpoints import RunError
+from vcrl.run_dir import snapshots
 from vcrl.sweep import load_sweep, parse_sweep, run_sweep
 
 VCRL = [sys.executable, "-m", "vcrl.cli"]

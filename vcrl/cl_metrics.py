@@ -26,15 +26,18 @@ regresses onto, so the fraction would measure how faithfully it regenerates that
 
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from vcrl.checkpoints import RunError
+from vcrl.run_dir import RunDir
 
 
 @dataclass(frozen=True)
-class Score:
+class Metric:
     """How a score reads: ``higher_is_better`` and its ``best`` possible value."""
 
     name: str
@@ -42,9 +45,9 @@ class Score:
     best: float
 
 
-SUCCESS = Score("success rate", True, 1.0)
-DISTANCE = Score("mean distance (m)", False, 0.0)
-PROBE_ERROR = Score("probe error", False, 0.0)
+SUCCESS = Metric("success rate", True, 1.0)
+DISTANCE = Metric("mean distance (m)", False, 0.0)
+PROBE_ERROR = Metric("probe error", False, 0.0)
 
 
 def _area(curve) -> float:
@@ -56,7 +59,7 @@ def _area(curve) -> float:
     return float(np.sum((x[1:] - x[:-1]) * (y[1:] + y[:-1]) / 2) / (x[-1] - x[0]))
 
 
-def cl_metrics(matrix, score: Score, reference=None, curves=None, reference_curves=None) -> dict:
+def cl_metrics(matrix, score: Metric, reference=None, curves=None, reference_curves=None) -> dict:
     """The metrics of one learner's K x K ``matrix`` (rows: after the k-th task; columns: the i-th task).
 
     ``reference``: (K,) the score of a learner trained on each task alone (forward transfer needs it);
@@ -107,9 +110,7 @@ def srl_matrices(run) -> dict[str, dict]:
     own task averaged over seeds) at each probe evaluation of the phase."""
     import csv
 
-    from vcrl.checkpoints import probe_errors_path
-
-    path = probe_errors_path(run)
+    path = RunDir(run).probe_errors
     if not path.is_file():
         return {}
     with open(path, newline="") as f:
@@ -204,4 +205,49 @@ def run_cl_metrics(run, hypernetwork: dict | None = None) -> dict:
             "seeds": entry["seeds"],
             "matrix": _listed(entry["matrix"]),
         } | metrics
+    return out
+
+
+POSITION_COLUMNS = {"ee_pos_mean_m": "end effector", "target_pos_mean_m": "target", "object_pos_mean_m": "object"}
+
+
+def forgetting_summary(run: Path) -> list[dict]:
+    """Per learner: the first task's probe error at the end of its own phase and at the end of the sequence
+    (``after_own``, ``after_sequence``: mean absolute error of the normalised state, averaged over seeds),
+    and its position errors in metres then (``positions_own``, ``positions_after``: POSITION_COLUMNS)."""
+    path = RunDir(run).probe_errors
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    tasks = list(dict.fromkeys(r["training_task"] for r in sorted(rows, key=lambda r: int(r["order"]))))
+    first, last = tasks[0], tasks[-1]
+    out = []
+    for learner in dict.fromkeys(r["learner"] for r in rows):
+        mine = [r for r in rows if r["learner"] == learner and r["eval_task"] == first]
+
+        def final_error(phase, column="mean_abs_error", mine=mine):
+            phase_rows = [r for r in mine if r["training_task"] == phase]
+            if not phase_rows:
+                return None
+            top = max(int(r["order"]) for r in phase_rows)
+            values = [
+                float(r[column]) for r in phase_rows if int(r["order"]) == top and r.get(column) not in (None, "")
+            ]
+            return sum(values) / len(values) if values else None
+
+        after_own, after_all = final_error(first), final_error(last)
+        if after_own is not None and after_all is not None:
+            out.append(
+                {
+                    "learner": learner,
+                    "task": first,
+                    "after_own": after_own,
+                    "after_sequence": after_all,
+                    "increase": after_all - after_own,
+                    "last_task": last,
+                    "positions_own": {c: final_error(first, c) for c in POSITION_COLUMNS},
+                    "positions_after": {c: final_error(last, c) for c in POSITION_COLUMNS},
+                }
+            )
     return out

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import click
 
-from vcrl.checkpoints import CHECKPOINT_MINUTES, DEFAULT_RUNS_DIR, write_json
+from vcrl.checkpoints import CHECKPOINT_MINUTES, write_json
 from vcrl.names import INPUTS, LEARNERS
 from vcrl.rerun_io import SINK_HELP, parse_sink
+from vcrl.run_dir import DEFAULT_RUNS_DIR, RECORDING, REPORT_HTML, REPORT_MD, RunDir
 
 STUDY_SEQUENCE = (
     "reaching,pushing"  # vcrl.envs.task.STUDY_TASKS, spelt out so that `vcrl --help` does not import the envs
@@ -350,7 +351,7 @@ def ppo(
 @quiet_option()
 def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, quiet) -> None:
     """Score every snapshot of every agent: mean distance, success, return; random agent as the floor."""
-    from vcrl.evaluate import EVAL_SEED, EvalConfig, evaluate_run, final_table
+    from vcrl.scoring import EVAL_SEED, EvalConfig, evaluate_run, final_table
 
     config = EvalConfig(
         episodes=episodes,
@@ -362,11 +363,10 @@ def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_
     )
     report = evaluate_run(run_dir, config, progress=not quiet)
     click.echo(final_table(report))
-    from vcrl.checkpoints import eval_dir, ppo_eval_dir
-
-    click.echo(f"written: {ppo_eval_dir(run_dir)}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
+    run = RunDir(run_dir)
+    click.echo(f"written: {run.ppo_eval_dir}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
     click.echo(
-        f"         {eval_dir(run_dir)}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
+        f"         {run.eval}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
         "(baselines beside hypernetwork agents, mean ± std over seeds)"
     )
 
@@ -724,7 +724,6 @@ def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbo
 
         run_dry(scale, device=device, tasks=tasks, echo=click.echo)
         return
-    from vcrl.checkpoints import RECORDING, REPORT_HTML, REPORT_MD
     from vcrl.pipeline import run_pipeline
 
     run_pipeline(
@@ -789,7 +788,6 @@ def sweep(config_path, executor, address, cpus, directory, device, force) -> Non
     is never run again, so running the same command after an interruption continues the sweep.
     `vcrl eval --run DIR` and `vcrl report DIR` read its directory as a whole.
     """
-    from vcrl.checkpoints import REPORT_HTML, REPORT_MD
     from vcrl.sweep import load_sweep, run_sweep
 
     spec = load_sweep(config_path, directory)

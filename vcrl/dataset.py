@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import MANIFEST, RunError, atomic_path, data_dir
+from vcrl.checkpoints import RunError, atomic_path
+from vcrl.run_dir import MANIFEST, RunDir
 
 SCHEMA_VERSION = 1
 SCHEMA = {  # per shard: name -> (shape with E = instances, T = 250 steps, dtype, meaning)
@@ -164,7 +165,7 @@ class Dataset:
     """
 
     def __init__(self, run: str | os.PathLike, task: str, backbone: str | None = None):
-        self.directory = data_dir(run, task)
+        self.directory = RunDir(run).data(task)
         path = self.directory / MANIFEST
         if not path.is_file():
             raise DatasetError(

@@ -11,6 +11,7 @@ encoder with ``load_encoder``, which refuses one trained by older SRL maths (``L
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
@@ -20,17 +21,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import (
-    CHECKPOINT_MINUTES,
-    PROBE_ERRORS,
-    RunError,
-    encode_dir,
-    encoder_checkpoint_path,
-    package_versions,
-    save_weights,
-    write_csv,
-    write_json,
-)
+from vcrl.checkpoints import CHECKPOINT_MINUTES, RunError, package_versions, save_weights, write_csv, write_json
+from vcrl.cl_metrics import forgetting_summary
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.envs.task import STUDY_TASKS, check_tasks
 from vcrl.models.learners import SRLLearner, check_loss_version, checkpoint_header, load_learner
@@ -51,6 +43,9 @@ from vcrl.parallel import (
 )
 from vcrl.processes import freed_memory_kept
 from vcrl.rerun_io import RerunSink, open_recording
+from vcrl.run_dir import MANIFEST, PROBE_ERRORS, RunDir
+from vcrl.scales import CSRL_STEP_S, Scale
+from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
 BATCH_SIZE = 256  # thesis Table 4.3
@@ -340,9 +335,9 @@ ACCELERATOR_OF_DEVICE = {"cpu": "cpu", "cuda": "gpu", "auto": "auto"}  # torch d
 
 
 def config_for_scale(
-    scale, device: str = "cpu", modes: list[str] | None = None, seeds: int | list[int] | None = None
+    scale: Scale, device: str = "cpu", modes: list[str] | None = None, seeds: int | list[int] | None = None
 ) -> EncodeConfig:
-    """The ``EncodeConfig`` of a ``pipeline.Scale``'s SRL learners (every learner and encoder seed unless ``modes``
+    """The ``EncodeConfig`` of a scale's SRL learners (every learner and encoder seed unless ``modes``
     or ``seeds`` say otherwise), trained on ``device`` (cpu or cuda: one CPU process or one GPU)."""
     if device not in ACCELERATOR_OF_DEVICE:
         raise RunError(
@@ -390,38 +385,40 @@ def train_encoders(
     """
     config.validate()
     where = resolve_devices(config.devices, config.strategy, config.accelerator)
-    if force and is_rank_zero():  # here, before the other ranks start, so that every rank sees no partial checkpoint
-        for mode in config.modes:
-            for seed in config.seed_list:
+    run = RunDir(run)
+    learners = [(mode, seed) for mode in config.modes for seed in config.seed_list]
+    with contextlib.ExitStack() as held:
+        for mode, seed in learners:
+            held.enter_context(run.hold(run.learner(mode, seed)))
+        if summary:
+            held.enter_context(run.hold(run.encode))
+        if is_rank_zero():  # here, before the other ranks start, so that every rank sees what is left
+            for mode, seed in learners:
+                _claim_learner(run, mode, seed, config.tasks, force)
+        if not force:  # before any training: an old checkpoint found after an hour of training would waste it
+            for mode, seed in learners:
                 for k, task in enumerate(config.tasks):
-                    shutil.rmtree(
-                        encoder_checkpoint_path(run, mode, seed, k, task).with_suffix(".partial"), ignore_errors=True
-                    )
-    if not force:  # before any training: an old checkpoint found after an hour of training would waste it
-        for mode in config.modes:
-            for seed in config.seed_list:
-                for k, task in enumerate(config.tasks):
-                    path = encoder_checkpoint_path(run, mode, seed, k, task)
+                    path = run.encoder_checkpoint(mode, seed, k, task)
                     for found in (path, path.with_suffix(".partial") / "last.ckpt"):
                         check_loss_version(found)
-    args = (run, config, progress, force, rerun, where, summary, checkpoint_s)
-    if where.strategy == "ddp_spawn":
-        spawn(where, _train_encoders, *args)
-        return encode_dir(run)
-    return _train_encoders(*args)
+        args = (run.path, config, progress, rerun, where, summary, checkpoint_s)
+        if where.strategy == "ddp_spawn":
+            spawn(where, _train_encoders, *args)
+            return run.encode
+        return _train_encoders(*args)
 
 
-def _train_encoders(run, config: EncodeConfig, progress, force, rerun, where: Devices, summary, checkpoint_s) -> Path:
+def _train_encoders(run, config: EncodeConfig, progress, rerun, where: Devices, summary, checkpoint_s) -> Path:
     # every rank: the CSRL step allocates 372 MB gradients every step; kept, they reuse their pages
     # (benchmarks/csrl_allocator.py); the memory goes back when encoding ends
     with (
         freed_memory_kept(),
         open_recording(rerun if is_rank_zero() else RerunSink("none"), "vcrl-encode") as rec,
     ):
-        return _train_learners(run, config, progress, force, rec, where, summary, checkpoint_s)
+        return _train_learners(run, config, progress, rec, where, summary, checkpoint_s)
 
 
-def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devices, summary, checkpoint_s) -> Path:
+def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, summary, checkpoint_s) -> Path:
     import lightning.pytorch as pl
 
     if not progress:
@@ -434,13 +431,12 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
     if len(set(backbones.values())) > 1:
         raise RunError(f"the datasets hold features of different backbones ({backbones}): pass --backbone to pick one")
     backbone_info = datas[tasks[0]].backbone
-    out = encode_dir(run)
+    out = RunDir(run).encode
     rows: list[dict] = []
     started = time.perf_counter()
     for mode in config.modes:
         for seed in config.seed_list:
             pl.seed_everything(seed, verbose=False)
-            _check_sequence(encoder_checkpoint_path(run, mode, seed, 0, tasks[0]).parent, tasks, force)
             learner = SRLLearner(
                 feature_dim,
                 tasks,
@@ -454,10 +450,10 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
                 0  # training steps of the tasks before this one: probe rows count iterations from the sequence's start
             )
             for k, task in enumerate(tasks):
-                path = encoder_checkpoint_path(run, mode, seed, k, task)
+                path = RunDir(run).encoder_checkpoint(mode, seed, k, task)
                 rows_path = path.with_suffix(".probe.json")
                 partial = path.with_suffix(".partial")  # Lightning's last.ckpt while the task trains
-                if not force and path.is_file():
+                if path.is_file():
                     learner = load_learner(path)  # this task is done: not trained again
                     learner.start_task(k)
                     rows += json.loads(rows_path.read_text()) if rows_path.is_file() else []
@@ -523,26 +519,20 @@ def _train_learners(run, config: EncodeConfig, progress, force, rec, where: Devi
     return out
 
 
-def _check_sequence(directory: Path, tasks: list[str], force: bool) -> None:
-    """Refuse to continue a learner of another task sequence (with ``force``: drop its checkpoints)."""
-    found = {}
-    for path in directory.glob("task-*-*.ckpt"):
-        k, task = path.stem.split("-", 2)[1:]
-        found[int(k)] = (task, path)
-    wrong = [k for k, (task, _) in found.items() if k >= len(tasks) or tasks[k] != task]
-    if not wrong:
-        return
-    if not force:
-        had = " -> ".join(found[k][0] for k in sorted(found))
-        raise RunError(
-            f"{directory} holds a learner of the task sequence {had}, not {' -> '.join(tasks)}: pass the "
-            "same --tasks, use another --run, or --force to train it anew"
-        )
-    for k in wrong:  # missing_ok: under ddp_spawn every rank gets here
-        path = found[k][1]
-        path.unlink(missing_ok=True)
-        path.with_suffix(".probe.json").unlink(missing_ok=True)
-        shutil.rmtree(path.with_suffix(".partial"), ignore_errors=True)
+def _claim_learner(run: RunDir, mode: str, seed: int, tasks: list[str], force: bool) -> None:
+    """A learner's checkpoints continue only over the same task sequence (``force``: the learner starts anew)."""
+
+    def sequence(directory: Path) -> dict | None:
+        found = {int(p.stem.split("-", 2)[1]): p.stem.split("-", 2)[2] for p in directory.glob("task-*-*.ckpt")}
+        return {"tasks": [found[k] for k in sorted(found)], "positions": sorted(found)} if directory.is_dir() else None
+
+    def problem(found: dict) -> str | None:
+        if all(k < len(tasks) and tasks[k] == t for k, t in zip(found["positions"], found["tasks"])):
+            return None
+        return f"holds a learner of the task sequence {' -> '.join(found['tasks'])}, not {' -> '.join(tasks)}"
+
+    redo = "pass the same --tasks, or --force to train it anew"
+    run.claim(run.learner(mode, seed), "learner", problem, None, force, sequence, "vcrl encode", redo)
 
 
 def load_encoder(path: str | Path):
@@ -576,3 +566,45 @@ def _write_probe_outputs(out: Path, rows: list[dict], tasks: list[str], referenc
     from vcrl.plots import forgetting_curves
 
     forgetting_curves(rows, tasks, out / "forgetting.png", reference)
+
+
+# --- the stage -------------------------------------------------------------------------------------------------
+class EncodeStage:
+    """``encode``: the SRL oracle, forgetting model and CSRL (or the learners a config names) over the task
+    sequence, with their probe curves."""
+
+    name = "encode"
+    reads = ("data/TASK/",)
+    writes = ("encode/MODE-seedS/", "encode/manifest.json", "encode/probe_errors.csv", "encode/forgetting.png")
+
+    def config(self, scale: Scale, device: str) -> EncodeConfig:
+        return config_for_scale(scale, device)
+
+    def status(self, run: RunDir, config: EncodeConfig) -> str:
+        done = [
+            run.encoder_checkpoint(mode, seed, k, task).is_file()
+            for mode in config.modes
+            for seed in config.seed_list
+            for k, task in enumerate(config.tasks)
+        ]
+        if all(done) and (run.encode / MANIFEST).is_file():
+            return FINISHED
+        return PARTIAL if any(done) else NEW
+
+    def run(self, run: RunDir, config: EncodeConfig, ctx: StageContext) -> None:
+        train_encoders(run.path, config, progress=ctx.fit_progress)
+        for row in forgetting_summary(run.path):
+            ctx.echo(
+                f"  {row['learner']}: {row['task']}'s probe error {row['after_own']:.3f} at the end of its phase, "
+                f"{row['after_sequence']:.3f} after {row['last_task']}"
+            )
+
+    def estimate(self, config: EncodeConfig, scale: Scale, gpu: bool) -> Estimate:
+        """CSRL's step, the costliest, for every learner's every step (the scale's training points per task)."""
+        step = CSRL_STEP_S["gpu" if gpu else "cpu"]
+        batches = scale.record_points * 0.8 / BATCH_SIZE  # training points: the validation split is a fifth
+        steps = len(config.modes) * len(config.seed_list) * len(config.tasks) * config.epochs * batches
+        return Estimate(steps * step, basis=f"{step} s a full-size CSRL step")
+
+
+STAGE = EncodeStage()

@@ -35,20 +35,14 @@ import lightning.pytorch as pl
 import torch
 
 from vcrl.checkpoints import (
-    MANIFEST,
     RunError,
-    agent_dir,
-    agent_dirs,
     atomic_path,
     clear_partials,
-    hyperfit_dir,
     load_module,
     package_versions,
-    ppo_eval_path,
     read_manifest,
+    read_manifest_if_any,
     save_weights,
-    snapshot_path,
-    snapshots,
     write_csv,
     write_json,
 )
@@ -67,10 +61,12 @@ from vcrl.models.agent_hypernet import (
 from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
 from vcrl.names import label_task, sequence_labels
 from vcrl.parallel import Devices, fit, is_rank_zero, resolve_devices, spawn
+from vcrl.run_dir import AFTER_TASK, HYPERNET_CHECKPOINT, LOSSES, MANIFEST, RunDir, snapshot_path, snapshots
+from vcrl.scales import HYPERFIT_STEP_S, Scale
+from vcrl.scoring import EvalConfig, evaluate_run
+from vcrl.scoring import config_for_scale as eval_config_for_scale
+from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
 
-CHECKPOINT = "hypernet.ckpt"
-AFTER_TASK = "after_task"  # after_task/K.pt: {"tasks": [...], "weights": [state dict of task 0, ..., task K]}
-LOSSES = "losses.csv"
 TIMING_KEYS = ("started", "finished", "fit_seconds", "seconds_per_step")  # differ between identical fits
 
 
@@ -117,8 +113,8 @@ class Target:
     mean_distance_m: float
 
 
-def config_for_scale(scale, obs: str, seed: int, device: str = "cpu") -> HyperfitConfig:
-    """The ``HyperfitConfig`` of a ``pipeline.Scale``'s hypernetwork over ``obs`` agents, seed ``seed``."""
+def config_for_scale(scale: Scale, obs: str, seed: int, device: str = "cpu") -> HyperfitConfig:
+    """The ``HyperfitConfig`` of a scale's hypernetwork over ``obs`` agents, seed ``seed``."""
     config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), seed=seed, device=device)
     return config if scale.hyperfit_epochs is None else replace(config, epochs=scale.hyperfit_epochs)
 
@@ -128,7 +124,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
     snapshot of every seed (thesis 5.3: best "over the whole training and over all five seeds"); ties go to the
     lower seed, then the earlier step. Every agent's last snapshot must be scored (an evaluation that finished)."""
     run = Path(run)
-    configs = {d: read_manifest(d)["config"] for d in agent_dirs(run)}
+    configs = {d: read_manifest(d)["config"] for d in RunDir(run).agents()}
     for task in tasks:
         if not any(c["task"] == task and c["obs"] == obs for c in configs.values()):
             have = sorted({f"{c['task']}/{c['obs']}" for c in configs.values()}) or ["none"]
@@ -136,7 +132,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
                 f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
                 f"train one with `vcrl ppo --task {task} --obs {obs} --run {run}`"
             )
-    eval_path = ppo_eval_path(run)
+    eval_path = RunDir(run).ppo_eval
     if not eval_path.is_file():
         raise RunError(f"{run} has no evaluation ({eval_path} is missing): run `vcrl eval --run {run}` first")
     try:
@@ -158,7 +154,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
                 )
             candidates += scored
         best = min(candidates, key=lambda r: (r["mean_distance_m"], r["seed"], r["step"]))
-        path = snapshot_path(agent_dir(run, task, obs, best["seed"]), best["step"])
+        path = snapshot_path(RunDir(run).agent(task, obs, best["seed"]), best["step"])
         targets.append(
             Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"])
         )
@@ -167,7 +163,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
 
 def agent_weights(path: str | Path) -> dict[str, torch.Tensor]:
     """Every trainable tensor of a snapshot's actor-critic, by state_dict name (log_std included)."""
-    from vcrl.ppo import load_snapshot
+    from vcrl.agents import load_snapshot
 
     policy = load_snapshot(path, device="cpu").policy
     return {name: p.detach().clone() for name, p in policy.named_parameters() if p.requires_grad}
@@ -208,7 +204,7 @@ def fit_hypernetwork(
     no faster. It is there so that a multi-device job runs this stage like the others. Global rank 0
     alone writes.
     """
-    from vcrl.ppo import resolve_device
+    from vcrl.devices import resolve_device
 
     run = Path(run)
     config.validate()
@@ -216,29 +212,30 @@ def fit_hypernetwork(
         accelerator = "gpu" if resolve_device(config.device) == "cuda" else "cpu"
     where = resolve_devices(devices, strategy, accelerator)
     targets = best_agents(run, config.obs, config.tasks)
-    directory = hyperfit_dir(run, config.obs, config.seed, config.regulariser)
+    run_dir = RunDir(run)
+    directory = run_dir.hyperfit(config.obs, config.seed, config.regulariser)
     wanted = {"config": config.fingerprint(), "targets": [asdict(t) for t in targets]}
-    if (directory / MANIFEST).exists():
-        manifest = read_manifest(directory)
-        same = manifest.get("config") == wanted["config"] and manifest.get("targets") == wanted["targets"]
-        if force:
-            if is_rank_zero():  # here, before the other ranks start, so that every rank sees the fit anew
-                shutil.rmtree(directory)
-        elif not same:
-            raise RunError(
-                f"{directory} holds a fit with another configuration or other target agents "
-                f"({manifest.get('config')}, targets {[t['agent'] for t in manifest.get('targets', [])]}): "
-                "use --force to fit anew"
-            )
-        elif manifest.get("status") == "finished":
+
+    def problem(manifest: dict) -> str | None:
+        if manifest.get("config") == wanted["config"] and manifest.get("targets") == wanted["targets"]:
+            return None
+        agents = [t["agent"] for t in manifest.get("targets", [])]
+        return f"holds a fit with another configuration or other target agents ({manifest.get('config')}, {agents})"
+
+    with run_dir.hold(directory):
+        if is_rank_zero():  # here, before the other ranks start, so that every rank sees the fit anew
+            manifest = run_dir.claim(directory, "hypernetwork fit", problem, None, force, made_by="vcrl hyperfit")
+        else:
+            manifest = read_manifest_if_any(directory)
+        if manifest is not None and manifest.get("status") == "finished":
             return directory
-    weights = [agent_weights(run / t.snapshot) for t in targets]
-    _check_shapes(run, targets, weights, config.obs)
-    args = (config, weights, wanted, directory, progress, where)
-    if where.strategy == "ddp_spawn":
-        spawn(where, _fit, *args)
-        return directory
-    return _fit(*args)
+        weights = [agent_weights(run / t.snapshot) for t in targets]
+        _check_shapes(run, targets, weights, config.obs)
+        args = (config, weights, wanted, directory, progress, where)
+        if where.strategy == "ddp_spawn":
+            spawn(where, _fit, *args)
+            return directory
+        return _fit(*args)
 
 
 def _fit(
@@ -267,7 +264,7 @@ def _start_or_resume(
 ) -> tuple[AgentHyperNet, list[dict], dict]:
     """(module, loss rows, manifest): a new fit's, or those of an interrupted one at the first task it had not
     finished (the rows and matches of later tasks dropped)."""
-    ckpt = directory / CHECKPOINT
+    ckpt = directory / HYPERNET_CHECKPOINT
     if ckpt.is_file():
         for folder in (directory, directory / AFTER_TASK):
             clear_partials(folder)  # a killed fit's half-written files
@@ -402,7 +399,7 @@ def _record_task(
             generated = {"tasks": config.tasks[: k + 1], "weights": [module.generate(t) for t in range(k + 1)]}
         with atomic_path(directory / AFTER_TASK / f"{k}.pt") as tmp:
             torch.save(generated, tmp)
-    save_weights(trainer, directory / CHECKPOINT)  # every rank takes part; rank 0 writes
+    save_weights(trainer, directory / HYPERNET_CHECKPOINT)  # every rank takes part; rank 0 writes
     manifest["tasks_done"] = k + 1
     _write(directory, manifest)
     # the module still references this Trainer: free Adam's moments (2x the hypernetwork, 760 MB at the
@@ -417,18 +414,6 @@ def _write(directory: Path, manifest: dict, rows: list[dict] | None = None) -> N
     if rows is not None:
         write_csv(directory / LOSSES, rows)
     write_json(directory / MANIFEST, manifest)
-
-
-def after_task_weights(directory: str | Path) -> list[tuple[int, list[str], list[dict[str, torch.Tensor]]]]:
-    """(k, tasks 0..k, the weights generated for each right after task k) of a fit, by k; read weights-only."""
-    out = []
-    for path in sorted(Path(directory, AFTER_TASK).glob("*.pt"), key=lambda p: int(p.stem)):
-        try:
-            data = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # a truncated or foreign file: name it
-            raise RunError(f"{path} is not readable ({type(err).__name__}): fit again with --force") from None
-        out.append((int(path.stem), list(data["tasks"]), list(data["weights"])))
-    return out
 
 
 def fit_summary(directory: str | Path) -> str:
@@ -479,10 +464,15 @@ def load_hypernetwork(path: str | Path) -> AgentHyperNet:
 def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = True) -> list[Path]:
     """Write an SB3-loadable agent per position of a finished fit's task sequence to RUN/hyperfit/FIT/agents/LABEL
     (the task's name, ``NAME@N`` where it comes back: ``sequence_labels``); returns them."""
-    from vcrl.ppo import load_snapshot, save_snapshot
-
     run = Path(run)
-    directory = hyperfit_dir(run, obs, seed, regulariser)
+    directory = RunDir(run).hyperfit(obs, seed, regulariser)
+    with RunDir(run).hold(directory):
+        return _regenerate(run, directory, obs, seed, regulariser)
+
+
+def _regenerate(run: Path, directory: Path, obs: str, seed: int, regulariser: bool) -> list[Path]:
+    from vcrl.agents import load_snapshot, save_snapshot
+
     flag = "" if regulariser else " --no-regulariser"
     if not (directory / MANIFEST).is_file():
         raise RunError(
@@ -495,7 +485,7 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
             f"{directory} is not finished ({manifest.get('tasks_done', 0)} of {len(manifest['targets'])} tasks): "
             f"rerun `vcrl hyperfit --run {run} --obs {obs} --seed {seed}{flag}` to resume it"
         )
-    module = load_hypernetwork(directory / CHECKPOINT)
+    module = load_hypernetwork(directory / HYPERNET_CHECKPOINT)
     out = []
     labels = sequence_labels(target["task"] for target in manifest["targets"])
     for k, target in enumerate(manifest["targets"]):
@@ -508,7 +498,7 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
         model.policy.load_state_dict(state)
         agent = directory / "agents" / labels[k]
         shutil.rmtree(agent / "snapshots", ignore_errors=True)
-        source_manifest = read_manifest(agent_dir(run, target["task"], obs, target["seed"]))
+        source_manifest = read_manifest(RunDir(run).agent(target["task"], obs, target["seed"]))
         write_json(
             agent / MANIFEST,
             {
@@ -534,3 +524,57 @@ def regenerate(run: str | Path, obs: str, seed: int = 0, regulariser: bool = Tru
         save_snapshot(model, agent)
         out.append(agent)
     return out
+
+
+# --- the stage -------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class HyperfitStageConfig:
+    """The evaluation that picks each task's best snapshot, and the fits: per input type and hypernetwork seed."""
+
+    eval: EvalConfig
+    fits: tuple[HyperfitConfig, ...]
+
+
+def fit_and_regenerate(run: str | Path, config: HyperfitConfig, progress: bool = False) -> Path:
+    """The fit of ``config`` (continued where it was interrupted between tasks) and its regenerated agents
+    (RUN/hyperfit/FIT/agents/TASK); returns the fit's directory. The run must be evaluated (``vcrl.scoring``)."""
+    directory = fit_hypernetwork(run, config, progress=progress)
+    regenerate(run, config.obs, config.seed, config.regulariser)
+    return directory
+
+
+class HyperfitStage:
+    """``hyperfit``: every agent scored, then per input type and hypernetwork seed the hypernetwork that
+    regenerates every task's best agent, and its regenerated agents."""
+
+    name = "hyperfit"
+    reads = ("ppo/", "eval/ppo/ppo_eval.json")
+    writes = ("hyperfit/OBS-seedS/", "eval/")
+
+    def config(self, scale: Scale, device: str) -> HyperfitStageConfig:
+        fits = tuple(
+            config_for_scale(scale, obs, seed, device)
+            for obs in scale.hyperfit_obs
+            for seed in range(scale.hyperfit_seeds)  # the same target agents, another hypernetwork initialisation
+        )
+        return HyperfitStageConfig(eval_config_for_scale(scale), fits)
+
+    def status(self, run: RunDir, config: HyperfitStageConfig) -> str:
+        found = [read_manifest_if_any(run.hyperfit(f.obs, f.seed, f.regulariser)) for f in config.fits]
+        if all(m is not None and m.get("status") == "finished" for m in found):
+            return FINISHED
+        return NEW if all(m is None for m in found) else PARTIAL
+
+    def run(self, run: RunDir, config: HyperfitStageConfig, ctx: StageContext) -> None:
+        evaluate_run(run.path, config.eval, progress=ctx.progress)  # the best agent per task, by its evaluation
+        for one in config.fits:
+            directory = fit_and_regenerate(run.path, one, ctx.fit_progress)
+            ctx.echo("\n".join(f"  {directory.name}: {line}" for line in fit_summary(directory).splitlines()))
+
+    def estimate(self, config: HyperfitStageConfig, scale: Scale, gpu: bool) -> Estimate:
+        step = HYPERFIT_STEP_S["gpu" if gpu else "cpu"]
+        steps = sum(len(f.tasks) * f.epochs * f.steps_per_epoch for f in config.fits)
+        return Estimate(steps * step, basis=f"{step} s a features-size step, before the evaluation")
+
+
+STAGE = HyperfitStage()

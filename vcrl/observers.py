@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, encoder_checkpoints
+from vcrl.checkpoints import RunError
 from vcrl.names import ENCODER_OF, IMAGE_INPUTS
+from vcrl.run_dir import RunDir
 
 
 @dataclass
@@ -120,7 +121,7 @@ def encoder_checkpoint(run: str | Path, obs: str, seed: int = 0) -> Path:
     """The SRL checkpoint an ``srl`` / ``csrl`` agent observes through: the encoder learner's
     checkpoint after the last task of its sequence (it holds every task's encoder)."""
     mode = ENCODER_OF[obs]
-    done = encoder_checkpoints(run, mode, seed)
+    done = RunDir(run).encoder_checkpoints(mode, seed)
     if not done:
         raise RunError(
             f"no {mode} encoder in {Path(run) / 'encode'}: train one with `vcrl encode --run {run} --mode {mode}`"

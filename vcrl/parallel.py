@@ -123,8 +123,8 @@ def is_rank_zero() -> bool:
 
 def spawn(devices: Devices, function: Callable, *args) -> None:
     """Run ``function(*args)`` in ``devices.count`` new processes, one per rank, with the environment
-    Lightning's ddp reads; returns once all have finished. A user error in a rank (a RunError or a
-    missing file) comes back as RunError, after the other ranks are stopped."""
+    Lightning's ddp reads; returns once all have finished. A user error in a rank (a RunError)
+    comes back as RunError, after the other ranks are stopped."""
     import torch.multiprocessing as mp
     from lightning.fabric.plugins.environments.lightning import find_free_network_port
 
@@ -150,7 +150,7 @@ def _rank_main(local_rank: int, env: dict, errors, function: Callable, args: tup
     rank_zero_only.rank = local_rank  # set on import from the environment, but lightning may be imported already
     try:
         function(*args)
-    except (RunError, FileNotFoundError) as err:  # user errors, as vcrl.cli sees them
+    except RunError as err:  # user errors, as vcrl.cli sees them (any other keeps its traceback in the rank)
         errors.put(str(err))
         raise
 

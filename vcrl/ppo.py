@@ -7,9 +7,6 @@ instance (n_steps = episode length), so snapshots and resumes fall on episode bo
 from __future__ import annotations
 
 import functools
-import json
-import math
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,52 +14,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import (
-    MANIFEST,
-    SNAPSHOT_DIR,
-    RunError,
-    agent_dir,
-    atomic_path,
-    clear_partials,
-    package_versions,
-    read_manifest,
-    snapshot_path,
-    snapshots,
-    write_json,
+from vcrl.agents import (
+    NUM_ENVS,
+    SNAPSHOT_EVERY,
+    STUDY_HYPERPARAMETERS,
+    TOTAL_STEPS,
+    load_snapshot,
+    new_model,
+    save_policy_weights,
+    save_snapshot,
 )
-from vcrl.envs.robot import EPISODE_STEPS
+from vcrl.checkpoints import RunError, clear_partials, package_versions, read_manifest_if_any, write_json
+from vcrl.devices import resolve_device
 from vcrl.envs.task import check_tasks
-from vcrl.envs.vec import ACTION_DIM, make_vec_env
-from vcrl.names import INPUTS
-
-# --- thesis Table 4.5 ------------------------------------------------------------------
-LEARNING_RATE = 1e-3
-LR_DECAY_FACTOR = 5.0  # exponential decay: lr = 1e-3 * exp(-5 * fraction of training done)
-MAX_GRAD_NORM = 0.5
-N_STEPS = EPISODE_STEPS  # one update per episode
-BATCH_SIZE = 250
-N_EPOCHS = 10
-NUM_ENVS = 100
-TOTAL_STEPS = 1_000_000
-SNAPSHOT_EVERY = 100_000  # 11 snapshots with the initial one
-STUDY_HYPERPARAMETERS = {
-    "learning_rate": LEARNING_RATE,
-    "lr_decay_factor": LR_DECAY_FACTOR,
-    "max_grad_norm": MAX_GRAD_NORM,
-    "n_steps": N_STEPS,
-    "batch_size": BATCH_SIZE,
-    "n_epochs": N_EPOCHS,
-}
-
-
-class ExponentialDecay:
-    """SB3 learning-rate schedule ``lr0 * exp(-factor * (1 - progress_remaining))`` (picklable)."""
-
-    def __init__(self, initial: float = LEARNING_RATE, factor: float = LR_DECAY_FACTOR):
-        self.initial, self.factor = initial, factor
-
-    def __call__(self, progress_remaining: float) -> float:
-        return self.initial * math.exp(-self.factor * (1.0 - progress_remaining))
+from vcrl.envs.vec import make_vec_env
+from vcrl.names import INPUTS, unique_tasks
+from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
+from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, NUMERIC_STEPS_PER_S_CPU, Scale
+from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
 
 
 @dataclass
@@ -166,155 +135,6 @@ def training_env(run: str | Path, config: PPOConfig, device: str):
     return ShardedVecEnv(config.task, config.num_envs, config.obs, config.seed, factory, space, workers, threads)
 
 
-def resolve_device(device: str) -> str:
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise RunError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
-    return device
-
-
-def new_model(env, seed: int | None = None, device: str = "cpu", hyperparameters: dict | None = None):
-    """The study's PPO (thesis Table 4.5) on ``env``, built from ``hyperparameters`` (a
-    ``PPOConfig.hyperparameters`` dict; default: the study's)."""
-    from stable_baselines3 import PPO
-
-    from vcrl.models.policy import StudyActorCritic
-
-    h = STUDY_HYPERPARAMETERS if hyperparameters is None else hyperparameters
-    return PPO(
-        StudyActorCritic,
-        env,
-        learning_rate=ExponentialDecay(h["learning_rate"], h["lr_decay_factor"]),
-        n_steps=h["n_steps"],
-        batch_size=h["batch_size"],
-        n_epochs=h["n_epochs"],
-        max_grad_norm=h["max_grad_norm"],
-        seed=seed,
-        device=device,
-        verbose=0,
-    )
-
-
-def read_snapshot(path: str | Path) -> tuple[dict, dict | None, dict]:
-    """(policy state_dict, optimiser state or None, counters) of an SB3 snapshot zip, read as data.
-
-    Nothing in the zip is unpickled: the tensors go through ``torch.load(weights_only=True)``
-    (which refuses any other object), and of the ``data`` entry (JSON whose objects are
-    cloudpickled) only the plain integers ``num_timesteps`` and ``_n_updates`` are read.
-    RunError naming the file for anything that is not such a snapshot.
-    """
-    import io
-    import zipfile
-
-    path = Path(path)
-    if not path.is_file():
-        raise RunError(f"snapshot {path} does not exist")
-
-    def tensors(archive, name):
-        return torch.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
-
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = set(archive.namelist())
-            if "policy.pth" not in names:
-                raise RunError(
-                    f"{path} is not a PPO snapshot: it has no policy.pth (it holds "
-                    f"{', '.join(sorted(names)) or 'nothing'})"
-                )
-            policy = tensors(archive, "policy.pth")
-            optimizer = tensors(archive, "policy.optimizer.pth") if "policy.optimizer.pth" in names else None
-            data = json.loads(archive.read("data")) if "data" in names else {}
-    except RunError:
-        raise
-    except Exception as err:  # a truncated zip, a pickled object where tensors belong, bad JSON
-        message = str(err).splitlines()[0] if str(err) else ""
-        raise RunError(
-            f"{path} is not a readable PPO snapshot ({type(err).__name__}: {message}); delete it or rerun with --force"
-        ) from None
-    if not isinstance(policy, dict) or not all(isinstance(v, torch.Tensor) for v in policy.values()):
-        raise RunError(f"{path} is not a readable PPO snapshot: its policy.pth is not a state_dict of tensors")
-    counters = {
-        k: data[k] for k in ("num_timesteps", "_n_updates") if isinstance(data, dict) and type(data.get(k)) is int
-    }
-    return policy, optimizer if isinstance(optimizer, dict) else None, counters
-
-
-def load_snapshot(
-    path: str | Path, env=None, device: str = "cpu", obs_dim: int | None = None, hyperparameters: dict | None = None
-):
-    """The study's PPO model with a snapshot's weights (and optimiser state and step count), read
-    as data (``read_snapshot``): a crafted snapshot runs no code here.
-
-    The architecture is vcrl's actor-critic, its input width taken from the weights: a snapshot of
-    another architecture is refused in one line, as is one whose width is not ``obs_dim`` (or
-    ``env``'s). ``env``: the environment to continue training on (None: evaluation only).
-    ``stable_baselines3.PPO.load`` still reads vcrl's snapshots, for users who trust them.
-    """
-    policy_state, optimizer_state, counters = read_snapshot(path)
-    first = policy_state.get("mlp_extractor.shared.0.weight")
-    if first is None or first.ndim != 2:
-        raise RunError(
-            f"{path} is not a vcrl actor-critic snapshot (its policy weights have no "
-            "mlp_extractor.shared.0.weight): train the agent with `vcrl ppo`"
-        )
-    width = int(first.shape[1])
-    wanted = (
-        obs_dim if obs_dim is not None else (int(np.prod(env.observation_space.shape)) if env is not None else None)
-    )
-    if wanted is not None and width != wanted:
-        raise RunError(
-            f"{path} holds an agent of {width}-entry observations, not {wanted}: it belongs to another "
-            "task or input type"
-        )
-    model = new_model(env if env is not None else _stub_vec_env(width), device=device, hyperparameters=hyperparameters)
-    try:
-        model.policy.load_state_dict(policy_state)
-        if optimizer_state is not None:
-            model.policy.optimizer.load_state_dict(optimizer_state)
-    except (RuntimeError, ValueError, KeyError) as err:
-        raise RunError(
-            f"{path} does not fit vcrl's actor-critic ({str(err).splitlines()[0]}); train the agent with `vcrl ppo`"
-        ) from None
-    model.num_timesteps = counters.get("num_timesteps", 0)
-    model._n_updates = counters.get("_n_updates", 0)
-    return model
-
-
-def _stub_vec_env(obs_dim: int):
-    """A vec env that only has spaces: what PPO needs to build a policy it will not train."""
-    import gymnasium as gym
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    class SpacesOnly(gym.Env):
-        observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
-        action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
-
-        def reset(self, *, seed=None, options=None):
-            return np.zeros(obs_dim, np.float32), {}
-
-        def step(self, action):
-            raise RuntimeError("a snapshot loaded without an environment steps none")
-
-    return DummyVecEnv([SpacesOnly])
-
-
-def save_snapshot(model, directory: Path) -> Path:
-    """Save a plain ``state_dict`` (.pt) of the policy and the SB3 zip, each atomically. The zip is what
-    marks a snapshot as taken (``snapshots`` lists zips), so it is written last: a process killed between
-    the two leaves no snapshot at that step, not a zip without its weights."""
-    path = snapshot_path(directory, model.num_timesteps)
-    _save_policy_weights(model, path.with_suffix(".pt"))
-    with atomic_path(path) as tmp:
-        model.save(tmp)
-    return path
-
-
-def _save_policy_weights(model, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(model.policy.state_dict(), tmp)
-
-
 def _callbacks(directory: Path, config: PPOConfig, progress: bool, bar_position: int = 0):
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
@@ -354,16 +174,17 @@ def _callbacks(directory: Path, config: PPOConfig, progress: bool, bar_position:
 def train_ppo(
     run: str | Path,
     config: PPOConfig,
-    resume: bool = False,
+    resume: bool | None = False,
     force: bool = False,
     progress: bool = True,
     bar_position: int = 0,
 ) -> Path:
     """Train (or resume) one PPO agent in ``run``; returns its directory.
 
-    An existing agent is never overwritten unless ``force``; ``resume`` continues from its
-    last snapshot with the same configuration. ``bar_position``: the progress bar's line, for agents trained
-    side by side.
+    ``resume``: False starts a new agent (one that is there is refused unless ``force``, which starts it
+    over); True continues one from its last snapshot with the same configuration; None does whichever fits
+    (a finished agent is left as it is): what ``vcrl run`` and sweeps do. ``bar_position``: the progress
+    bar's line, for agents trained side by side.
     """
     from vcrl.processes import torch_threads
 
@@ -371,43 +192,55 @@ def train_ppo(
     device = resolve_device(config.device)
     # measured: the small MLP updates as fast on one thread; the caller's thread count comes back afterwards
     threads = 1 if device == "cpu" and config.obs == "numeric" else torch.get_num_threads()
-    with torch_threads(threads):
-        return _train_ppo(run, config, device, resume, force, progress, bar_position)
+    run = RunDir(run)
+    directory = run.agent(config.task, config.obs, config.seed)
+    with torch_threads(threads), run.hold(directory):
+        return _train_ppo(run, directory, config, device, resume, force, progress, bar_position)
+
+
+def _other_run(config: PPOConfig):
+    def problem(manifest: dict) -> str | None:
+        same = config.same_run_as(manifest.get("config", {}))
+        return None if same else f"was trained with another configuration ({manifest.get('config')})"
+
+    return problem
 
 
 def _train_ppo(
-    run: str | Path, config: PPOConfig, device: str, resume: bool, force: bool, progress: bool, bar_position: int
+    run: RunDir,
+    directory: Path,
+    config: PPOConfig,
+    device: str,
+    resume: bool | None,
+    force: bool,
+    progress: bool,
+    bar_position: int,
 ) -> Path:
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecMonitor
 
-    directory = agent_dir(run, config.task, config.obs, config.seed)
-    existing = (directory / MANIFEST).exists()
-    if existing and force:
-        shutil.rmtree(directory)
-        existing = False
-    if existing and not resume:
-        raise RunError(f"{directory} already holds an agent: pass --resume to continue it or --force to start over")
-    if resume and not existing:
-        raise RunError(f"nothing to resume: {directory} holds no agent (drop --resume to start one)")
-
-    env = VecMonitor(training_env(run, config, device))  # before touching the directory: a missing encoder is an error
-    try:
-        if existing:
-            manifest = read_manifest(directory)
-            if not config.same_run_as(manifest["config"]):
-                raise RunError(
-                    f"{directory} was trained with another configuration ({manifest['config']}); use --force to "
-                    "start over"
-                )
-            clear_partials(directory / SNAPSHOT_DIR)  # a killed run's half-written files
-            taken = snapshots(directory)
-            if not taken:
+    def claim(force: bool) -> dict | None:
+        manifest = run.claim(directory, "agent", _other_run(config), resume, force, made_by="vcrl ppo")
+        if manifest is not None and not snapshots(directory):  # killed before its first snapshot
+            if resume:
                 raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
-            model = _newest_readable(taken, env, device, config)
+            run.clear(directory)
+            return None
+        return manifest
+
+    manifest = None if force else claim(force=False)  # with --force, nothing is deleted before the env builds
+    if manifest is not None and manifest.get("status") == "finished" and resume is None:
+        return directory
+    env = VecMonitor(training_env(run.path, config, device))  # a missing encoder is an error before anything goes
+    try:
+        if force:
+            manifest = claim(force=True)
+        if manifest is not None:
+            clear_partials(directory / SNAPSHOT_DIR)  # a killed run's half-written files
+            model = _newest_readable(snapshots(directory), env, device, config)
             weights = snapshot_path(directory, model.num_timesteps).with_suffix(".pt")
             if not weights.exists():  # a zip without its .pt (left by a writer that saved the zip first)
-                _save_policy_weights(model, weights)
+                save_policy_weights(model, weights)
             env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
         else:
             directory.mkdir(parents=True, exist_ok=True)
@@ -442,6 +275,27 @@ def _train_ppo(
     return directory
 
 
+def agent_status(run: str | Path, config: PPOConfig) -> str:
+    """FINISHED, PARTIAL (snapshots to continue from) or NEW: what ``run`` holds of the agent of ``config``."""
+    directory = RunDir(run).agent(config.task, config.obs, config.seed)
+    manifest = read_manifest_if_any(directory)
+    if manifest is None or not snapshots(directory):
+        return NEW
+    same = config.same_run_as(manifest.get("config", {}))
+    return FINISHED if same and manifest.get("status") == "finished" else PARTIAL
+
+
+def train_agent(run: str | Path, config: PPOConfig, progress: bool = False, bar_position: int = 0) -> dict:
+    """The agent of ``config``, trained, continued from its last snapshot, or left as it is when finished
+    (how ``vcrl run`` and sweeps train agents). Returns ``{"resumed_from": steps or None, "skipped": bool}``."""
+    status = agent_status(run, config)
+    if status == FINISHED:
+        return {"resumed_from": None, "skipped": True}
+    taken = snapshots(RunDir(run).agent(config.task, config.obs, config.seed))
+    train_ppo(run, config, resume=None, progress=progress, bar_position=bar_position)
+    return {"resumed_from": taken[-1][0] if status == PARTIAL else None, "skipped": False}
+
+
 def _newest_readable(taken: list[tuple[int, Path]], env, device: str, config: PPOConfig):
     """The model of the newest snapshot that reads; a cut one (a crash while it was written) is skipped
     with a line on stderr, and the next snapshot at its step replaces it."""
@@ -461,3 +315,64 @@ def _has_tensorboard() -> bool:
     except ImportError:
         return False
     return True
+
+
+# --- the stages: numeric agents, then image-based ones ---------------------------------------------------------
+@dataclass(frozen=True)
+class PPOStageConfig:
+    """The PPO agents of one stage; ``side_by_side``: numeric agents on the CPU, one spawned process per core."""
+
+    agents: tuple[PPOConfig, ...]
+    side_by_side: bool = False
+
+
+class PPOStage:
+    """``ppo-numeric`` (numeric agents per task and seed) or ``ppo-vision`` (agents per image-based input, task
+    and seed)."""
+
+    def __init__(self, name: str, vision: bool):
+        self.name, self.vision = name, vision
+        self.reads = ("data/*/", "encode/*-seed*/") if vision else ()
+        self.writes = ("ppo/TASK-OBS-seedS/",)
+
+    def config(self, scale: Scale, device: str) -> PPOStageConfig:
+        inputs = scale.vision_obs if self.vision else ("numeric",)
+        seeds = scale.vision_seeds if self.vision else scale.seeds
+        agents = tuple(
+            config_for_scale(scale, task, obs, seed, device)
+            for obs in inputs
+            for task in unique_tasks(scale.tasks)
+            for seed in range(seeds)
+        )
+        return PPOStageConfig(agents, side_by_side=not self.vision and device == "cpu")
+
+    def status(self, run: RunDir, config: PPOStageConfig) -> str:
+        found = {agent_status(run.path, agent) for agent in config.agents}
+        return FINISHED if found <= {FINISHED} else NEW if found == {NEW} else PARTIAL
+
+    def run(self, run: RunDir, config: PPOStageConfig, ctx: StageContext) -> None:
+        from vcrl.processes import side_by_side
+
+        at_once = min(torch.get_num_threads(), len(config.agents))
+        if not config.side_by_side or at_once < 2:
+            for agent in config.agents:
+                train_agent(run.path, agent, ctx.progress)
+            return
+        # numeric agents step and update on one thread each: one process per core trains them side by side (the
+        # same agents as one after another, in a fraction of the time)
+        calls = [(run.path, agent, ctx.progress, i % at_once) for i, agent in enumerate(config.agents)]
+        side_by_side(train_agent, calls, at_once)
+
+    def estimate(self, config: PPOStageConfig, scale: Scale, gpu: bool) -> Estimate:
+        steps = sum(agent.steps for agent in config.agents)
+        if not self.vision:
+            at_once = max(1, min(torch.get_num_threads(), len(config.agents))) if config.side_by_side else 1
+            return Estimate(
+                steps / NUMERIC_STEPS_PER_S_CPU / at_once, basis=f"{NUMERIC_STEPS_PER_S_CPU} steps/s a core"
+            )
+        frames = IMAGE_FRAMES_PER_S_GPU if gpu else IMAGE_FRAMES_PER_S_CPU
+        return Estimate(steps / frames, basis=f"{frames} image steps/s")
+
+
+NUMERIC_STAGE = PPOStage("ppo-numeric", vision=False)
+VISION_STAGE = PPOStage("ppo-vision", vision=True)

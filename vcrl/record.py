@@ -24,15 +24,14 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from vcrl.checkpoints import MANIFEST, RunError, clear_partials, data_dir, package_versions, write_json
+from vcrl.checkpoints import RunError, clear_partials, package_versions, read_manifest_if_any, write_json
 from vcrl.dataset import (
     PAIRING,
     SCHEMA,
@@ -48,7 +47,11 @@ from vcrl.dataset import (
 from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
 from vcrl.envs.task import check_tasks
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
+from vcrl.names import unique_tasks
 from vcrl.rerun_io import RerunSink, open_recording
+from vcrl.run_dir import MANIFEST, RunDir
+from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, Scale
+from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
 
 VAL_FRACTION = 0.2  # thesis: ~200k training and ~50k validation points per task
 POINTS = 250_000
@@ -145,7 +148,7 @@ def _policy(config: RecordConfig):
     """A function (numeric states (E, 32), generator) -> sampled actions (E, 3)."""
     if config.policy == "random":
         return lambda states, rng: rng.uniform(-1.0, 1.0, (len(states), ACTION_DIM))
-    from vcrl.ppo import load_snapshot
+    from vcrl.agents import load_snapshot
 
     model = load_snapshot(config.policy, device="cpu")
     if tuple(model.observation_space.shape) != (STATE_DIM,):
@@ -163,8 +166,8 @@ def _policy(config: RecordConfig):
     return lambda states, rng: model.predict(states, deterministic=False)[0]
 
 
-def config_for_scale(scale, task: str, policy: str | Path, device: str = "cpu") -> RecordConfig:
-    """The ``RecordConfig`` of a ``pipeline.Scale``'s dataset of ``task``, sampled from the snapshot ``policy``
+def config_for_scale(scale: Scale, task: str, policy: str | Path, device: str = "cpu") -> RecordConfig:
+    """The ``RecordConfig`` of a scale's dataset of ``task``, sampled from the snapshot ``policy``
     (``device`` already resolved to cpu or cuda)."""
     return RecordConfig(
         task=task, policy=str(policy), points=scale.record_points, num_envs=scale.record_envs, device=device
@@ -174,66 +177,78 @@ def config_for_scale(scale, task: str, policy: str | Path, device: str = "cpu") 
 def record(
     run: str | Path,
     config: RecordConfig,
-    resume: bool = False,
+    resume: bool | None = False,
     force: bool = False,
     rerun: RerunSink = RerunSink("none"),
     progress: bool = True,
 ) -> Path:
-    """Record ``config.points`` points (rounded up to whole batch-episodes) into RUN/data/TASK."""
-    from tqdm import tqdm
+    """Record ``config.points`` points (rounded up to whole batch-episodes) into RUN/data/TASK.
 
+    ``resume``: False records a new dataset (one that is there is refused unless ``force``, which records it
+    anew); True continues one (more points may be asked for); None does whichever fits and leaves a finished
+    dataset as it is: what ``vcrl run`` and sweeps do."""
     from vcrl.models.backbone import Backbone
 
     config.validate()
-    directory = data_dir(run, config.task)
+    run = RunDir(run)
+    directory = run.data(config.task)
     manifest_path = directory / MANIFEST
-    if manifest_path.exists() and force:
-        shutil.rmtree(directory)
-    if manifest_path.exists() and not resume:
-        raise RunError(f"{directory} already holds a dataset: pass --resume to continue it or --force to record anew")
-    if resume and not manifest_path.exists():
-        raise RunError(f"nothing to resume: {directory} holds no dataset (drop --resume to start one)")
-    act = _policy(config)
-    backbone = Backbone(
-        config.backbone,
-        config.backbone_weights,
-        config.device,
-        allow_untrained=config.untrained_backbone,
-        runtime=config.backbone_runtime,
-    )
-    if manifest_path.exists():
-        clear_partials(directory)  # a killed recording's half-written shard
-        manifest = json.loads(manifest_path.read_text())
+    with run.hold(directory):
+        manifest = None if force else _claim(run, directory, config, resume, force=False)
+        if manifest is not None and manifest.get("status") == "finished" and resume is None:
+            return directory
+        act = _policy(config)
+        backbone = Backbone(
+            config.backbone,
+            config.backbone_weights,
+            config.device,
+            allow_untrained=config.untrained_backbone,
+            runtime=config.backbone_runtime,
+        )
+        if force:  # only now: a policy or backbone that cannot be used deletes nothing
+            manifest = _claim(run, directory, config, resume, force=True)
+        if manifest is not None:
+            clear_partials(directory)  # a killed recording's half-written shard
+        else:
+            directory.mkdir(parents=True, exist_ok=True)
+            manifest = {
+                "stage": "record",
+                "task": config.task,
+                "config": asdict(config),
+                "schema_version": SCHEMA_VERSION,
+                "schema": SCHEMA,
+                "pairing": PAIRING,
+                "num_envs": config.num_envs,
+                "frames_per_episode": EPISODE_STEPS + 1,
+                "backbone": backbone.describe(),
+                "feature_sets": {config.backbone: backbone.describe()},
+                "versions": package_versions(),
+                "shards": [],
+                "status": "recording",
+            }
+            write_json(manifest_path, manifest)
+        return _record_shards(directory, manifest, config, act, backbone, rerun, progress)
+
+
+def _claim(run: RunDir, directory: Path, config: RecordConfig, resume: bool | None, force: bool) -> dict | None:
+    def problem(manifest: dict) -> str | None:
         if not has_current_pairing(manifest):
-            raise RunError(
-                f"{directory} was recorded with an older same-action pairing ({pairing_of(manifest)}): "
-                "record it again with --force"
-            )
+            return f"was recorded with an older same-action pairing ({pairing_of(manifest)})"
         if manifest.get("task") != config.task:
-            raise RunError(f"{directory} holds a {manifest.get('task')} dataset, not {config.task}")
-        if not config.same_recording_as(manifest["config"]):
-            raise RunError(
-                f"{directory} was recorded with another configuration ({manifest['config']}); use --force to record "
-                "anew"
-            )
-    else:
-        directory.mkdir(parents=True, exist_ok=True)
-        manifest = {
-            "stage": "record",
-            "task": config.task,
-            "config": asdict(config),
-            "schema_version": SCHEMA_VERSION,
-            "schema": SCHEMA,
-            "pairing": PAIRING,
-            "num_envs": config.num_envs,
-            "frames_per_episode": EPISODE_STEPS + 1,
-            "backbone": backbone.describe(),
-            "feature_sets": {config.backbone: backbone.describe()},
-            "versions": package_versions(),
-            "shards": [],
-            "status": "recording",
-        }
-        write_json(manifest_path, manifest)
+            return f"holds a {manifest.get('task')} dataset, not {config.task}"
+        if not config.same_recording_as(manifest.get("config", {})):
+            return f"was recorded with another configuration ({manifest.get('config')})"
+        return None
+
+    return run.claim(
+        directory, "dataset", problem, resume, force, made_by="vcrl record", redo="record it again with --force"
+    )
+
+
+def _record_shards(directory: Path, manifest: dict, config: RecordConfig, act, backbone, rerun, progress) -> Path:
+    from tqdm import tqdm
+
+    manifest_path = directory / MANIFEST
     manifest["config"]["points"] = config.points  # more points may be asked for on resume
     todo = [k for k in range(config.num_shards) if k not in manifest["shards"]]
     bar = tqdm(
@@ -359,3 +374,44 @@ def recompute_features(
     dataset.manifest["feature_sets"][backbone_name] = backbone.describe()
     write_json(dataset.directory / MANIFEST, dataset.manifest)
     return dataset.directory
+
+
+# --- the stage -------------------------------------------------------------------------------------------------
+POLICY_SEED = 0  # the numeric agent whose final snapshot samples a task's dataset
+
+
+class RecordStage:
+    """``record``: the SRL dataset of every task, sampled from the task's numeric agent of seed 0."""
+
+    name = "record"
+    reads = ("ppo/TASK-numeric-seed0/",)
+    writes = ("data/TASK/",)
+
+    def config(self, scale: Scale, device: str) -> tuple[RecordConfig, ...]:
+        """One dataset per task; each config's policy is set when the stage runs (its agent's last snapshot)."""
+        return tuple(config_for_scale(scale, task, "", device) for task in unique_tasks(scale.tasks))
+
+    def status(self, run: RunDir, config: tuple[RecordConfig, ...]) -> str:
+        found = [read_manifest_if_any(run.data(c.task)) for c in config]
+        if all(m is not None and m.get("status") == "finished" for m in found):
+            return FINISHED
+        return NEW if all(m is None for m in found) else PARTIAL
+
+    def run(self, run: RunDir, config: tuple[RecordConfig, ...], ctx: StageContext) -> None:
+        for recording in config:
+            record_task(run, recording, ctx.progress)
+
+    def estimate(self, config: tuple[RecordConfig, ...], scale: Scale, gpu: bool) -> Estimate:
+        frames = IMAGE_FRAMES_PER_S_GPU if gpu else IMAGE_FRAMES_PER_S_CPU
+        points = sum(c.num_shards * c.points_per_shard for c in config)
+        return Estimate(points / frames, basis=f"{frames} frames/s rendered and encoded")
+
+
+def record_task(run: RunDir, config: RecordConfig, progress: bool = False) -> Path:
+    """The dataset of ``config.task``, sampled from the task's numeric agent of seed 0: recorded, continued, or
+    left as it is when finished (how ``vcrl run`` and sweeps record)."""
+    policy = run.final_snapshot(config.task, "numeric", POLICY_SEED)
+    return record(run.path, replace(config, policy=str(policy)), resume=None, progress=progress)
+
+
+STAGE = RecordStage()

@@ -8,7 +8,6 @@ timings and the package versions come from ``pipeline.json``.
 from __future__ import annotations
 
 import base64
-import csv
 import html
 import json
 import mimetypes
@@ -19,23 +18,11 @@ import markdown
 from markdown.extensions import Extension
 from markdown.treeprocessors import Treeprocessor
 
-from vcrl.checkpoints import (
-    CL_METRICS,
-    PIPELINE_MANIFEST,
-    RECORDING,
-    REPORT_HTML,
-    REPORT_MD,
-    STAGES,
-    SWEEP_MANIFEST,
-    RunError,
-    atomic_path,
-    encode_dir,
-    eval_dir,
-    ppo_eval_dir,
-    probe_errors_path,
-    read_manifest,
-    read_manifest_if_any,
-)
+from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any
+from vcrl.cl_metrics import POSITION_COLUMNS, forgetting_summary
+from vcrl.run_dir import CL_METRICS, PIPELINE_MANIFEST, RECORDING, REPORT_HTML, REPORT_MD, SWEEP_MANIFEST, RunDir
+from vcrl.scales import Scale
+from vcrl.stages import FINISHED, NEW, Estimate, StageContext
 
 
 def _table(header: list[str], rows: list[list]) -> str:
@@ -46,51 +33,6 @@ def _table(header: list[str], rows: list[list]) -> str:
 
 def _image(run: Path, relative: str, caption: str) -> str | None:
     return f"![{caption}]({relative})" if (run / relative).is_file() else None
-
-
-POSITION_COLUMNS = {"ee_pos_mean_m": "end effector", "target_pos_mean_m": "target", "object_pos_mean_m": "object"}
-
-
-def forgetting_summary(run: Path) -> list[dict]:
-    """Per learner: the first task's probe error at the end of its own phase and at the end of the sequence
-    (``after_own``, ``after_sequence``: mean absolute error of the normalised state, averaged over seeds),
-    and its position errors in metres then (``positions_own``, ``positions_after``: POSITION_COLUMNS)."""
-    path = probe_errors_path(run)
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    tasks = list(dict.fromkeys(r["training_task"] for r in sorted(rows, key=lambda r: int(r["order"]))))
-    first, last = tasks[0], tasks[-1]
-    out = []
-    for learner in dict.fromkeys(r["learner"] for r in rows):
-        mine = [r for r in rows if r["learner"] == learner and r["eval_task"] == first]
-
-        def final_error(phase, column="mean_abs_error", mine=mine):
-            phase_rows = [r for r in mine if r["training_task"] == phase]
-            if not phase_rows:
-                return None
-            top = max(int(r["order"]) for r in phase_rows)
-            values = [
-                float(r[column]) for r in phase_rows if int(r["order"]) == top and r.get(column) not in (None, "")
-            ]
-            return sum(values) / len(values) if values else None
-
-        after_own, after_all = final_error(first), final_error(last)
-        if after_own is not None and after_all is not None:
-            out.append(
-                {
-                    "learner": learner,
-                    "task": first,
-                    "after_own": after_own,
-                    "after_sequence": after_all,
-                    "increase": after_all - after_own,
-                    "last_task": last,
-                    "positions_own": {c: final_error(first, c) for c in POSITION_COLUMNS},
-                    "positions_after": {c: final_error(last, c) for c in POSITION_COLUMNS},
-                }
-            )
-    return out
 
 
 def _nested(text: str) -> str:
@@ -105,7 +47,7 @@ def _cl_metrics_section(run: Path) -> list[str]:
     """The continual-learning metrics of RUN/eval/cl_metrics.json (vcrl.cl_metrics), with their heat maps."""
     from vcrl.names import learner_order
 
-    path = eval_dir(run) / CL_METRICS
+    path = RunDir(run).eval / CL_METRICS
     if not path.is_file():
         return []
     metrics = json.loads(path.read_text())
@@ -197,7 +139,7 @@ def report_markdown(run: str | Path) -> str:
         )
 
     parts.append("## Results: PPO agents (thesis 5.1)")
-    table = ppo_eval_dir(run) / "table.md"
+    table = RunDir(run).ppo_eval_dir / "table.md"
     if table.is_file():
         parts.append(
             "Mean distance over the episode (lower is better), final snapshot, mean ± std over seeds; "
@@ -207,7 +149,7 @@ def report_markdown(run: str | Path) -> str:
     parts.append(_image(run, "eval/ppo/learning_curves.png", "learning curves") or "")
 
     comparison = [p for p in ("eval/comparison.md", "eval/ratios.md") if (run / p).is_file()]
-    if comparison or (eval_dir(run) / "comparison.png").is_file():
+    if comparison or (RunDir(run).eval / "comparison.png").is_file():
         parts.append("## Results: hypernetwork continual RL (thesis 5.3, Tables 5.1 and 5.2)")
         for p in comparison:
             parts.append(_nested((run / p).read_text()))
@@ -224,7 +166,7 @@ def report_markdown(run: str | Path) -> str:
             f"after {last}). The oracle is frozen after its task; CSRL should stay close to it while the "
             "forgetting model drifts. Last row: always predicting the training data's mean state."
         )
-        reference = (read_manifest_if_any(encode_dir(run)) or {}).get("probe_reference", {})
+        reference = (read_manifest_if_any(RunDir(run).encode) or {}).get("probe_reference", {})
         first_reference = reference.get(summary[0]["task"])
         if isinstance(first_reference, (int, float)):  # a manifest that holds normalised errors only
             first_reference = {"mean_abs_error": first_reference}
@@ -296,7 +238,9 @@ def report_markdown(run: str | Path) -> str:
     )
     parts.append("## Timings")
     # the report stage itself is still running while it writes this
-    stages = {name: pipeline["stages"][name] for name in STAGES[:-1] if name in pipeline.get("stages", {})}
+    from vcrl.stages import stage_names
+
+    stages = {name: pipeline["stages"][name] for name in stage_names()[:-1] if name in pipeline.get("stages", {})}
     parts.append(
         _table(
             ["stage", "status", "seconds"],
@@ -375,11 +319,35 @@ def markdown_to_html(text: str, run: Path, title: str) -> str:
 
 def build_report(run: str | Path) -> tuple[Path, Path]:
     """Write RUN/report.md and RUN/report.html; returns their paths."""
-    run = Path(run)
-    text = report_markdown(run)
-    md_path, html_path = run / REPORT_MD, run / REPORT_HTML
-    with atomic_path(md_path) as tmp:
-        tmp.write_text(text)
-    with atomic_path(html_path) as tmp:
-        tmp.write_text(markdown_to_html(text, run, f"vcrl report: {run.name}"))
+    run_dir = RunDir(run)
+    run, md_path, html_path = run_dir.path, run_dir.report_md, run_dir.report_html
+    with run_dir.hold(md_path):
+        text = report_markdown(run)
+        with atomic_path(md_path) as tmp:
+            tmp.write_text(text)
+        with atomic_path(html_path) as tmp:
+            tmp.write_text(markdown_to_html(text, run, f"vcrl report: {run.name}"))
     return md_path, html_path
+
+
+class ReportStage:
+    """``report``: report.md and report.html from what the run holds."""
+
+    name = "report"
+    reads = ("pipeline.json", "ppo/", "encode/", "hyperfit/", "eval/")
+    writes = (REPORT_MD, REPORT_HTML)
+
+    def config(self, scale: Scale, device: str) -> None:
+        return None
+
+    def status(self, run: RunDir, config: None) -> str:
+        return FINISHED if run.report_md.is_file() and run.report_html.is_file() else NEW
+
+    def run(self, run: RunDir, config: None, ctx: StageContext) -> None:
+        build_report(run.path)
+
+    def estimate(self, config: None, scale: Scale, gpu: bool) -> Estimate:
+        return Estimate(5.0, basis="a few seconds of plots and text")
+
+
+STAGE = ReportStage()

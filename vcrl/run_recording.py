@@ -16,19 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import (
-    CL_METRICS,
-    agent_dir,
-    agent_dirs,
-    encode_dir,
-    eval_dir,
-    ppo_eval_path,
-    probe_errors_path,
-    read_manifest,
-    snapshots,
-)
+from vcrl.checkpoints import read_manifest
 from vcrl.envs.task import task_order
 from vcrl.rerun_io import RerunSink, open_recording
+from vcrl.run_dir import CL_METRICS, RECORDING, RunDir, snapshots
+from vcrl.scales import Scale
+from vcrl.stages import FINISHED, NEW, Estimate, StageContext
 from vcrl.state_layout import FIGURE_GROUPS, group_column
 
 SHOWCASE_ORDER = ("csrl", "srl", "features")  # the input whose episode is shown, first found
@@ -50,7 +43,7 @@ def _float(value) -> float | None:
 def showcase_agent(run: Path, task: str) -> Path | None:
     """The agent directory of the episode shown for ``task``: seed 0 of the first input found."""
     for obs in SHOWCASE_ORDER:
-        directory = agent_dir(run, task, obs, 0)
+        directory = RunDir(run).agent(task, obs, 0)
         if (directory / "manifest.json").is_file() and snapshots(directory):
             return directory
     return None
@@ -112,7 +105,7 @@ def _log_cl_metrics(rec, run: Path) -> None:
 
     import rerun as rr
 
-    path = eval_dir(run) / CL_METRICS
+    path = RunDir(run).eval / CL_METRICS
     if not path.is_file():
         return
     metrics = json.loads(path.read_text())
@@ -135,7 +128,7 @@ def _log_cl_metrics(rec, run: Path) -> None:
 
 def _tasks(run: Path) -> list[str]:
     tasks = []
-    for directory in agent_dirs(run):
+    for directory in RunDir(run).agents():
         task = read_manifest(directory)["config"]["task"]
         if task not in tasks:
             tasks.append(task)
@@ -156,11 +149,11 @@ class _KeepFrames:
 def _log_episode(rec, run: Path, task: str) -> None:
     import rerun as rr
 
+    from vcrl.agents import load_snapshot
     from vcrl.envs.robot import EPISODE_STEPS
     from vcrl.envs.vec import IiwaBatch
-    from vcrl.evaluate import EVAL_SEED
     from vcrl.observers import agent_observer
-    from vcrl.ppo import load_snapshot
+    from vcrl.scoring import EVAL_SEED
 
     directory = showcase_agent(run, task)
     if directory is None:
@@ -189,7 +182,7 @@ def _log_episode(rec, run: Path, task: str) -> None:
 def _log_encode(rec, run: Path) -> None:
     import rerun as rr
 
-    probe = probe_errors_path(run)
+    probe = RunDir(run).probe_errors
     if probe.is_file():
         rows = sorted(_rows(probe), key=lambda r: (r["learner"], r["seed"], int(r["order"])))
         ticks: dict[tuple, int] = {}
@@ -208,7 +201,7 @@ def _log_encode(rec, run: Path) -> None:
                         f"{prefix}/probe_group_error/{row['eval_task']}/{group}",
                         rr.Scalars(float(row[group_column(group)])),
                     )
-    for metrics in sorted(encode_dir(run).glob("*-seed*/logs/version_*/metrics.csv")):
+    for metrics in sorted(RunDir(run).encode.glob("*-seed*/logs/version_*/metrics.csv")):
         learner = metrics.parents[2].name
         for row in _rows(metrics):
             step = _float(row.get("step"))
@@ -225,7 +218,7 @@ def _log_encode(rec, run: Path) -> None:
 def _log_ppo(rec, run: Path) -> None:
     import rerun as rr
 
-    for directory in agent_dirs(run):
+    for directory in RunDir(run).agents():
         progress = directory / "logs" / "progress.csv"
         if not progress.is_file():
             continue
@@ -242,7 +235,7 @@ def _log_eval(rec, run: Path) -> None:
 
     import rerun as rr
 
-    path = ppo_eval_path(run)
+    path = RunDir(run).ppo_eval
     if not path.is_file():
         return
     for group, curve in json.loads(path.read_text())["curves"].items():
@@ -250,3 +243,28 @@ def _log_eval(rec, run: Path) -> None:
         for point in curve:
             rec.set_time("env_step", sequence=int(point["step"]))
             rec.log(f"eval/{task}/{obs}/mean_distance_m", rr.Scalars(point["mean_distance_m"]))
+
+
+class RecordingStage:
+    """``rerun``: the run's Rerun recording (RUN/run.rrd unless ``vcrl run --rerun`` says otherwise)."""
+
+    name = "rerun"
+    reads = ("ppo/", "encode/", "eval/")
+    writes = (RECORDING,)
+
+    def config(self, scale: Scale, device: str) -> None:
+        return None
+
+    def status(self, run: RunDir, config: None) -> str:
+        return FINISHED if run.recording.is_file() else NEW
+
+    def run(self, run: RunDir, config: None, ctx: StageContext) -> None:
+        sink = ctx.rerun if ctx.rerun is not None else RerunSink("save", str(run.recording))
+        with run.hold(run.recording):
+            write_run_recording(run.path, sink)
+
+    def estimate(self, config: None, scale: Scale, gpu: bool) -> Estimate:
+        return Estimate(15.0, basis="one rendered episode per task and the run's curves")
+
+
+STAGE = RecordingStage()

@@ -3,7 +3,7 @@
 A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers, and the grid::
 
     directory: runs/sweep        # where every job writes (one run directory for the whole sweep)
-    scale: smoke                 # smoke | demo | paper: the base numbers (vcrl/pipeline.py SCALES)
+    scale: smoke                 # smoke | demo | paper: the base numbers (vcrl/scales.py SCALES)
     overrides: {numeric_steps: 20000, eval_episodes: 10}   # any number of the scale
     tasks: [reaching, pushing]
     inputs: [numeric, features, srl, csrl]                 # PPO input types
@@ -43,10 +43,12 @@ import traceback
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from vcrl.checkpoints import SWEEP_MANIFEST, RunError, claim_directory, jsonable, package_versions, write_json
+from vcrl.checkpoints import RunError, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
 from vcrl.names import ENCODER_OF, INPUTS, LEARNERS, unique_tasks
-from vcrl.pipeline import SCALES, Scale
+from vcrl.run_dir import SWEEP_MANIFEST, RunDir
+from vcrl.scales import SCALES, Scale
+from vcrl.stages import pipeline_stages
 
 JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "rerun", "report")
 KEYS = (
@@ -303,7 +305,7 @@ def run_job(directory: str, scale: dict, learners: list[str], job: dict, device:
     run = Path(directory)
     scale = Scale(**{k: tuple(v) if isinstance(v, list) else v for k, v in scale.items()})
     job = Job(**{**job, "deps": tuple(job["deps"])})
-    jobs_dir, logs_dir = run / "sweep" / "jobs", run / "sweep" / "logs"
+    jobs_dir, logs_dir = RunDir(run).sweep_jobs, RunDir(run).sweep_logs
     jobs_dir.mkdir(parents=True, exist_ok=True)
     logs_dir.mkdir(parents=True, exist_ok=True)
     marker = jobs_dir / f"{job.id}.json"
@@ -360,13 +362,19 @@ def run_job(directory: str, scale: dict, learners: list[str], job: dict, device:
 
 
 def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: str) -> dict:
-    from vcrl import pipeline
+    """One job: one part of a stage (an agent, a dataset, a learner, a fit) or a whole stage (the evaluation,
+    the recording, the report), with the config the stage derives from the sweep's scale."""
+    from vcrl.stages import StageContext
 
-    a = job.args
+    a, ctx = job.args, StageContext(device=device, echo=lambda line: print(line, flush=True))
     if job.kind == "ppo":
-        return pipeline.train_agent(run, scale, a["task"], a["obs"], a["seed"], device, progress=False)
+        from vcrl.ppo import config_for_scale, train_agent
+
+        return train_agent(run, config_for_scale(scale, a["task"], a["obs"], a["seed"], device))
     if job.kind == "record":
-        pipeline.record_task(run, scale, a["task"], device, progress=False)
+        from vcrl.record import config_for_scale, record_task
+
+        record_task(RunDir(run), config_for_scale(scale, a["task"], "", device))
     elif job.kind == "encode":
         from vcrl.encode import config_for_scale, train_encoders
 
@@ -375,18 +383,13 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
             scale, device, modes=learners if summary else [a["learner"]], seeds=None if summary else [a["seed"]]
         )  # a job given gpus trains on one
         train_encoders(run, config, progress=False, summary=summary)
-    elif job.kind == "eval":
-        pipeline.evaluate_scale(run, scale, progress=False)
     elif job.kind == "hyperfit":
-        pipeline.fit_and_regenerate(run, scale, a["obs"], a["seed"], device, progress=False)
-    elif job.kind == "rerun":
-        from vcrl.run_recording import write_run_recording
+        from vcrl.hyperfit import config_for_scale, fit_and_regenerate
 
-        write_run_recording(run, pipeline.default_recording(run))
-    elif job.kind == "report":
-        from vcrl.report import build_report
-
-        build_report(run)
+        fit_and_regenerate(run, config_for_scale(scale, a["obs"], a["seed"], device))
+    elif job.kind in ("eval", "rerun", "report"):
+        stage = next(s for s in pipeline_stages() if s.name == job.kind)
+        stage.run(RunDir(run), stage.config(scale, device), ctx)
     else:
         raise RunError(f"unknown job kind {job.kind!r}")
     return {}
@@ -567,14 +570,19 @@ def run_sweep(
     echo=print,
 ) -> dict:
     """Run every job of ``sweep`` not finished before; returns the sweep manifest (RUN/sweep.json)."""
+    run_dir = RunDir(sweep.directory)
+    with run_dir.hold(run_dir.path):
+        return _run_sweep(run_dir, sweep, executor, address, cpus, device, force, echo)
+
+
+def _run_sweep(run_dir: RunDir, sweep: Sweep, executor, address, cpus, device, force, echo) -> dict:
     import vcrl
 
-    run = sweep.directory
+    run, path = run_dir.path, run_dir.sweep_manifest
     jobs = sweep.jobs()
-    path = run / SWEEP_MANIFEST
     config = jsonable(asdict(sweep.scale))
-    manifest = claim_directory(
-        run, SWEEP_MANIFEST, lambda m: _mismatch(m, config, vcrl.__version__), "vcrl sweep", "directory", force
+    manifest = run_dir.claim(
+        run, "sweep", lambda m: _mismatch(m, config, vcrl.__version__), None, force, SWEEP_MANIFEST, "vcrl sweep"
     )
     pool = make_executor(executor, address, cpus)  # before anything is written: an unreachable cluster writes nothing
     if manifest is None:

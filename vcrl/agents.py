@@ -1,0 +1,202 @@
+"""The study's PPO agent on disk: its hyperparameters (thesis Table 4.5), building one, and its snapshots and
+generated weights read as data and written atomically.
+
+Every stage that trains, scores, records with or regenerates an agent goes through here; nothing in a
+snapshot is unpickled (``read_snapshot``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vcrl.checkpoints import RunError, atomic_path
+from vcrl.envs.robot import EPISODE_STEPS
+from vcrl.envs.vec import ACTION_DIM
+from vcrl.run_dir import AFTER_TASK, snapshot_path
+
+# --- thesis Table 4.5 ------------------------------------------------------------------
+LEARNING_RATE = 1e-3
+LR_DECAY_FACTOR = 5.0  # exponential decay: lr = 1e-3 * exp(-5 * fraction of training done)
+MAX_GRAD_NORM = 0.5
+N_STEPS = EPISODE_STEPS  # one update per episode
+BATCH_SIZE = 250
+N_EPOCHS = 10
+NUM_ENVS = 100
+TOTAL_STEPS = 1_000_000
+SNAPSHOT_EVERY = 100_000  # 11 snapshots with the initial one
+STUDY_HYPERPARAMETERS = {
+    "learning_rate": LEARNING_RATE,
+    "lr_decay_factor": LR_DECAY_FACTOR,
+    "max_grad_norm": MAX_GRAD_NORM,
+    "n_steps": N_STEPS,
+    "batch_size": BATCH_SIZE,
+    "n_epochs": N_EPOCHS,
+}
+
+
+class ExponentialDecay:
+    """SB3 learning-rate schedule ``lr0 * exp(-factor * (1 - progress_remaining))`` (picklable)."""
+
+    def __init__(self, initial: float = LEARNING_RATE, factor: float = LR_DECAY_FACTOR):
+        self.initial, self.factor = initial, factor
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * math.exp(-self.factor * (1.0 - progress_remaining))
+
+
+def new_model(env, seed: int | None = None, device: str = "cpu", hyperparameters: dict | None = None):
+    """The study's PPO (thesis Table 4.5) on ``env``, built from ``hyperparameters`` (a
+    ``PPOConfig.hyperparameters`` dict; default: the study's)."""
+    from stable_baselines3 import PPO
+
+    from vcrl.models.policy import StudyActorCritic
+
+    h = STUDY_HYPERPARAMETERS if hyperparameters is None else hyperparameters
+    return PPO(
+        StudyActorCritic,
+        env,
+        learning_rate=ExponentialDecay(h["learning_rate"], h["lr_decay_factor"]),
+        n_steps=h["n_steps"],
+        batch_size=h["batch_size"],
+        n_epochs=h["n_epochs"],
+        max_grad_norm=h["max_grad_norm"],
+        seed=seed,
+        device=device,
+        verbose=0,
+    )
+
+
+def read_snapshot(path: str | Path) -> tuple[dict, dict | None, dict]:
+    """(policy state_dict, optimiser state or None, counters) of an SB3 snapshot zip, read as data.
+
+    Nothing in the zip is unpickled: the tensors go through ``torch.load(weights_only=True)``
+    (which refuses any other object), and of the ``data`` entry (JSON whose objects are
+    cloudpickled) only the plain integers ``num_timesteps`` and ``_n_updates`` are read.
+    RunError naming the file for anything that is not such a snapshot.
+    """
+    import io
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"snapshot {path} does not exist")
+
+    def tensors(archive, name):
+        return torch.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+            if "policy.pth" not in names:
+                raise RunError(
+                    f"{path} is not a PPO snapshot: it has no policy.pth (it holds "
+                    f"{', '.join(sorted(names)) or 'nothing'})"
+                )
+            policy = tensors(archive, "policy.pth")
+            optimizer = tensors(archive, "policy.optimizer.pth") if "policy.optimizer.pth" in names else None
+            data = json.loads(archive.read("data")) if "data" in names else {}
+    except RunError:
+        raise
+    except Exception as err:  # a truncated zip, a pickled object where tensors belong, bad JSON
+        message = str(err).splitlines()[0] if str(err) else ""
+        raise RunError(
+            f"{path} is not a readable PPO snapshot ({type(err).__name__}: {message}); delete it or rerun with --force"
+        ) from None
+    if not isinstance(policy, dict) or not all(isinstance(v, torch.Tensor) for v in policy.values()):
+        raise RunError(f"{path} is not a readable PPO snapshot: its policy.pth is not a state_dict of tensors")
+    counters = {
+        k: data[k] for k in ("num_timesteps", "_n_updates") if isinstance(data, dict) and type(data.get(k)) is int
+    }
+    return policy, optimizer if isinstance(optimizer, dict) else None, counters
+
+
+def load_snapshot(
+    path: str | Path, env=None, device: str = "cpu", obs_dim: int | None = None, hyperparameters: dict | None = None
+):
+    """The study's PPO model with a snapshot's weights (and optimiser state and step count), read
+    as data (``read_snapshot``): a crafted snapshot runs no code here.
+
+    The architecture is vcrl's actor-critic, its input width taken from the weights: a snapshot of
+    another architecture is refused in one line, as is one whose width is not ``obs_dim`` (or
+    ``env``'s). ``env``: the environment to continue training on (None: evaluation only).
+    ``stable_baselines3.PPO.load`` still reads vcrl's snapshots, for users who trust them.
+    """
+    policy_state, optimizer_state, counters = read_snapshot(path)
+    first = policy_state.get("mlp_extractor.shared.0.weight")
+    if first is None or first.ndim != 2:
+        raise RunError(
+            f"{path} is not a vcrl actor-critic snapshot (its policy weights have no "
+            "mlp_extractor.shared.0.weight): train the agent with `vcrl ppo`"
+        )
+    width = int(first.shape[1])
+    wanted = (
+        obs_dim if obs_dim is not None else (int(np.prod(env.observation_space.shape)) if env is not None else None)
+    )
+    if wanted is not None and width != wanted:
+        raise RunError(
+            f"{path} holds an agent of {width}-entry observations, not {wanted}: it belongs to another "
+            "task or input type"
+        )
+    model = new_model(env if env is not None else _stub_vec_env(width), device=device, hyperparameters=hyperparameters)
+    try:
+        model.policy.load_state_dict(policy_state)
+        if optimizer_state is not None:
+            model.policy.optimizer.load_state_dict(optimizer_state)
+    except (RuntimeError, ValueError, KeyError) as err:
+        raise RunError(
+            f"{path} does not fit vcrl's actor-critic ({str(err).splitlines()[0]}); train the agent with `vcrl ppo`"
+        ) from None
+    model.num_timesteps = counters.get("num_timesteps", 0)
+    model._n_updates = counters.get("_n_updates", 0)
+    return model
+
+
+def _stub_vec_env(obs_dim: int):
+    """A vec env that only has spaces: what PPO needs to build a policy it will not train."""
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    class SpacesOnly(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            return np.zeros(obs_dim, np.float32), {}
+
+        def step(self, action):
+            raise RuntimeError("a snapshot loaded without an environment steps none")
+
+    return DummyVecEnv([SpacesOnly])
+
+
+def save_snapshot(model, directory: Path) -> Path:
+    """Save a plain ``state_dict`` (.pt) of the policy and the SB3 zip, each atomically. The zip is what
+    marks a snapshot as taken (``snapshots`` lists zips), so it is written last: a process killed between
+    the two leaves no snapshot at that step, not a zip without its weights."""
+    path = snapshot_path(directory, model.num_timesteps)
+    save_policy_weights(model, path.with_suffix(".pt"))
+    with atomic_path(path) as tmp:
+        model.save(tmp)
+    return path
+
+
+def save_policy_weights(model, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(model.policy.state_dict(), tmp)
+
+
+def after_task_weights(directory: str | Path) -> list[tuple[int, list[str], list[dict[str, torch.Tensor]]]]:
+    """(k, tasks 0..k, the weights generated for each right after task k) of a fit, by k; read weights-only."""
+    out = []
+    for path in sorted((Path(directory) / AFTER_TASK).glob("*.pt"), key=lambda p: int(p.stem)):
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # a truncated or foreign file: name it
+            raise RunError(f"{path} is not readable ({type(err).__name__}): fit again with --force") from None
+        out.append((int(path.stem), list(data["tasks"]), list(data["weights"])))
+    return out
