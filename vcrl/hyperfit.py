@@ -61,7 +61,16 @@ from vcrl.models.agent_hypernet import (
 from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
 from vcrl.names import label_task, sequence_labels
 from vcrl.parallel import Devices, fit, is_rank_zero, resolve_devices, spawn
-from vcrl.run_dir import AFTER_TASK, HYPERNET_CHECKPOINT, LOSSES, MANIFEST, RunDir, snapshot_path, snapshots
+from vcrl.run_dir import (
+    AFTER_TASK,
+    HYPERNET_CHECKPOINT,
+    LOSSES,
+    MANIFEST,
+    SNAPSHOT_DIR,
+    RunDir,
+    snapshot_path,
+    snapshots,
+)
 from vcrl.scales import HYPERFIT_STEP_S, Scale
 from vcrl.scoring import EvalConfig, evaluate_run
 from vcrl.scoring import config_for_scale as eval_config_for_scale
@@ -496,8 +505,8 @@ def _regenerate(run: Path, directory: Path, obs: str, seed: int, regulariser: bo
         state = model.policy.state_dict()
         state.update(generated)
         model.policy.load_state_dict(state)
-        agent = directory / "agents" / labels[k]
-        shutil.rmtree(agent / "snapshots", ignore_errors=True)
+        agent = RunDir(run).regenerated_agent(directory, labels[k])
+        shutil.rmtree(agent / SNAPSHOT_DIR, ignore_errors=True)
         source_manifest = read_manifest(RunDir(run).agent(target["task"], obs, target["seed"]))
         write_json(
             agent / MANIFEST,
