@@ -50,7 +50,12 @@ from vcrl.run_dir import SWEEP_MANIFEST, RunDir
 from vcrl.scales import SCALES, Scale
 from vcrl.stages import pipeline_stages
 
-JOB_KINDS = ("ppo", "record", "encode", "eval", "hyperfit", "rerun", "report")
+PPO_JOB = "ppo"  # one kind of job for both PPO stages: an agent, whatever its input
+
+
+def job_kinds() -> tuple[str, ...]:
+    """The kinds of job a sweep runs: ``ppo`` (an agent of either PPO stage) and every other stage's name."""
+    return (PPO_JOB,) + tuple(stage.name for stage in pipeline_stages() if not stage.name.startswith(PPO_JOB))
 KEYS = (
     "directory",
     "scale",
@@ -117,7 +122,7 @@ class Sweep:
         if "numeric" in self.inputs:
             for task in tasks:
                 for seed in self.seeds:
-                    add(ppo_id(task, "numeric", seed), "ppo", {"task": task, "obs": "numeric", "seed": seed})
+                    add(ppo_id(task, "numeric", seed), PPO_JOB, {"task": task, "obs": "numeric", "seed": seed})
         if self.learners:
             for task in tasks:
                 add(f"record-{task}", "record", {"task": task}, [ppo_id(task, "numeric", 0)])
@@ -138,8 +143,8 @@ class Sweep:
             for task in tasks:
                 for seed in self.seeds:
                     deps = [encode_id(ENCODER_OF[obs], seed % scale.encode_seeds)] if obs in ENCODER_OF else []
-                    add(ppo_id(task, obs, seed), "ppo", {"task": task, "obs": obs, "seed": seed}, deps)
-        agents = [j for j in jobs if jobs[j].kind == "ppo"]
+                    add(ppo_id(task, obs, seed), PPO_JOB, {"task": task, "obs": obs, "seed": seed}, deps)
+        agents = [j for j in jobs if jobs[j].kind == PPO_JOB]
         fits = []
         if scale.hyperfit_obs:
             add("eval-agents", "eval", {"final": False}, agents)
@@ -241,8 +246,8 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     if not isinstance(resources, dict):
         _fail(f"sweep key 'resources' must map job kinds to {{cpus, gpus}}, got {resources!r}")
     for kind, res in resources.items():
-        if kind not in JOB_KINDS:
-            _fail(f"resources for unknown job kind {kind!r}: the kinds are {', '.join(JOB_KINDS)}")
+        if kind not in job_kinds():
+            _fail(f"resources for unknown job kind {kind!r}: the kinds are {', '.join(job_kinds())}")
         if not isinstance(res, dict) or any(k not in ("cpus", "gpus") for k in res):
             _fail(f"resources.{kind} takes cpus and gpus, got {res!r}")
         for k, v in res.items():
@@ -367,7 +372,7 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
     from vcrl.stages import StageContext
 
     a, ctx = job.args, StageContext(device=device, echo=lambda line: print(line, flush=True))
-    if job.kind == "ppo":
+    if job.kind == PPO_JOB:
         from vcrl.ppo import config_for_scale, train_agent
 
         return train_agent(run, config_for_scale(scale, a["task"], a["obs"], a["seed"], device))
@@ -555,8 +560,10 @@ def make_executor(name: str, address: str | None = None, cpus: int | None = None
 
 # --- the driver ---------------------------------------------------------------------------
 def _stage_name(job: Job) -> str:
-    if job.kind == "ppo":
-        return "ppo-numeric" if job.args["obs"] == "numeric" else "ppo-vision"
+    if job.kind == PPO_JOB:
+        from vcrl.ppo import NUMERIC_STAGE, VISION_STAGE
+
+        return (NUMERIC_STAGE if job.args["obs"] == "numeric" else VISION_STAGE).name
     return job.kind
 
 
