@@ -56,6 +56,8 @@ PPO_JOB = "ppo"  # one kind of job for both PPO stages: an agent, whatever its i
 def job_kinds() -> tuple[str, ...]:
     """The kinds of job a sweep runs: ``ppo`` (an agent of either PPO stage) and every other stage's name."""
     return (PPO_JOB,) + tuple(stage.name for stage in pipeline_stages() if not stage.name.startswith(PPO_JOB))
+
+
 KEYS = (
     "directory",
     "scale",
