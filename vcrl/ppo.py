@@ -82,8 +82,8 @@ class PPOConfig:
         return all(mine[key] == other.get(key) for key in keys)
 
 
-def config_for_scale(scale, task: str, obs: str, seed: int, device: str = "cpu") -> PPOConfig:
-    """The ``PPOConfig`` of a ``pipeline.Scale``'s agent for ``task``, ``obs`` and ``seed``."""
+def config_for_scale(scale: Scale, task: str, obs: str, seed: int, device: str = "cpu") -> PPOConfig:
+    """The ``PPOConfig`` of a scale's agent for ``task``, ``obs`` and ``seed``."""
     vision = obs != "numeric"
     return PPOConfig(
         task=task,

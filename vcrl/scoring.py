@@ -30,6 +30,7 @@ from vcrl.envs.task import task_order
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
 from vcrl.names import input_order, label_task
 from vcrl.run_dir import CL_METRICS, PPO_EVAL, RunDir, snapshots
+from vcrl.scales import Scale
 
 EVAL_SEED = 1_000_003  # never a training seed
 EVAL_EPISODES = 100
@@ -73,8 +74,8 @@ class Result:
     mean_return: float
 
 
-def config_for_scale(scale) -> EvalConfig:
-    """The ``EvalConfig`` of a ``pipeline.Scale``: its episode counts; every task and input."""
+def config_for_scale(scale: Scale) -> EvalConfig:
+    """The ``EvalConfig`` of a scale: its episode counts; every task and input."""
     return EvalConfig(
         episodes=scale.eval_episodes,
         vision_episodes=scale.vision_eval_episodes,
