@@ -12,7 +12,7 @@ The four ways:
 - huge pages + kept: both.
 
 Part ``step``: seconds per full-size CSRL step with the look-ahead regulariser (93 M-parameter hypernetwork,
-batch 512, the second task). Part ``encode``: seconds of ``vcrl encode --mode csrl`` over reaching then
+batch 512, the second task). Part ``encode``: seconds of ``vcrl encode --learner csrl`` over reaching then
 pushing at the demo scale's points and epochs (recorded once by ``vcrl record`` unless ``--run`` names a
 run that has both datasets).
 
@@ -68,7 +68,7 @@ def step_in_this_process(steps: int) -> None:
 
 
 def encode_child(way: str, run: str) -> None:
-    """``vcrl encode --mode csrl`` in this (fresh) process with ``way``'s allocator; prints seconds as JSON."""
+    """``vcrl encode --learner csrl`` in this (fresh) process with ``way``'s allocator; prints seconds as JSON."""
     import vcrl.encode
     from vcrl.cli import main as cli
     from vcrl.processes import freed_memory_kept
@@ -76,7 +76,7 @@ def encode_child(way: str, run: str) -> None:
 
     vcrl.encode.freed_memory_kept = freed_memory_kept if WAYS[way][1] else lambda: contextlib.nullcontext(False)
     epochs = SCALES["demo"].encode_epochs
-    args = ["encode", "--run", run, "--mode", "csrl", "--epochs", str(epochs), "--force", "--quiet"]
+    args = ["encode", "--run", run, "--learner", "csrl", "--epochs", str(epochs), "--force", "--quiet"]
     started = time.perf_counter()
     cli.main(args, standalone_mode=False)
     seconds = time.perf_counter() - started
@@ -141,7 +141,7 @@ def step_part(rounds: int, steps: int) -> dict:
 
 def encode_part(rounds: int, run: Path) -> dict:
     record_demo_data(run)
-    print(f"vcrl encode --mode csrl, demo scale, median of {rounds} (faults: the whole process's):")
+    print(f"vcrl encode --learner csrl, demo scale, median of {rounds} (faults: the whole process's):")
     return compare("--encode-child", rounds, "--run", str(run))
 
 

@@ -53,7 +53,7 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
         "encode",
         "--run",
         str(tmp_path),
-        "--mode",
+        "--learner",
         "oracle",
         "--tasks",
         "reaching",

@@ -37,7 +37,7 @@ def _ddp_encode(run: Path, *options: str) -> list[str]:
         "encode",
         "--run",
         str(run),
-        "--mode",
+        "--learner",
         "csrl",
         "--devices",
         "2",
@@ -58,11 +58,12 @@ def _env(run: Path) -> dict:
     )
 
 
-def _probe_rows(run: Path, mode: str) -> list[dict]:
+def _probe_rows(run: Path, learner: str) -> list[dict]:
+    rows = RunDir(run)
     return [
         row
         for k, task in enumerate(TASKS)
-        for row in json.loads(RunDir(run).encoder_checkpoint(mode, 0, k, task).with_suffix(".probe.json").read_text())
+        for row in json.loads(rows.encoder_checkpoint(learner, 0, k, task).with_suffix(".probe.json").read_text())
     ]
 
 
@@ -137,7 +138,7 @@ def test_encode_under_ddp_spawn_runs_from_python_and_streams_once(encoded, tmp_p
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
     config = EncodeConfig(
-        modes=["forgetting"], tasks=TASKS, epochs=2, devices=2, strategy="ddp_spawn", accelerator="cpu"
+        learners=["forgetting"], tasks=TASKS, epochs=2, devices=2, strategy="ddp_spawn", accelerator="cpu"
     )
     out = train_encoders(tmp_path, config, progress=False, rerun=RerunSink("save", str(tmp_path / "encode.rrd")))
     assert json.loads((out / "manifest.json").read_text())["devices"] == 2

@@ -17,9 +17,9 @@ from vcrl.run_dir import RunDir
 
 def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
     run, out = encoded
-    for mode in ("oracle", "forgetting", "csrl"):
+    for learner in ("oracle", "forgetting", "csrl"):
         for k, task in enumerate(TASKS):
-            assert RunDir(run).encoder_checkpoint(mode, 0, k, task).is_file()
+            assert RunDir(run).encoder_checkpoint(learner, 0, k, task).is_file()
     lines = (out / "probe_errors.csv").read_text().splitlines()
     header = lines[0].split(",")
     assert {"learner", "eval_task", "iteration", "ee_pos_x_m", "object_dir_z", "mean_abs_error"} <= set(header)
@@ -44,19 +44,21 @@ def test_every_learner_leaves_a_checkpoint_per_task_and_probe_curves(encoded):
 def test_probe_errors_latents_and_losses_stream_to_rerun(encoded):
     run, _ = encoded
     rows = rerun_rows(run / "encode.rrd")
-    for mode in ("oracle", "forgetting", "csrl"):
+    for learner in ("oracle", "forgetting", "csrl"):
         assert (
-            rows[f"/encode/{mode}-seed0/probe_error/reaching"] > rows[f"/encode/{mode}-seed0/probe_error/pushing"] > 0
+            rows[f"/encode/{learner}-seed0/probe_error/reaching"]
+            > rows[f"/encode/{learner}-seed0/probe_error/pushing"]
+            > 0
         )
-        assert rows[f"/encode/{mode}-seed0/latents/reaching"] > 0
+        assert rows[f"/encode/{learner}-seed0/latents/reaching"] > 0
     assert any("/loss/pushing/inverse" in path for path in rows)
 
 
 def test_checkpoint_reloads_alone_and_gives_identical_latents(encoded):
     run, _ = encoded
     data = TaskData.load(run, "reaching")
-    for mode in ("oracle", "csrl"):
-        path = RunDir(run).encoder_checkpoint(mode, 0, 1, "pushing")
+    for learner in ("oracle", "csrl"):
+        path = RunDir(run).encoder_checkpoint(learner, 0, 1, "pushing")
         encode = load_encoder(path)
         again = load_learner(path)
         features, prev_action = data.val["features"][:50], data.val["prev_action"][:50]
@@ -71,16 +73,16 @@ def test_csrl_keeps_its_reaching_encoder_while_the_forgetting_model_drifts(encod
     data = TaskData.load(run, "reaching")
     features, prev_action = data.val["features"], data.val["prev_action"]
     drift = {}
-    for mode in ("forgetting", "csrl"):
+    for learner in ("forgetting", "csrl"):
         before, after = (
-            load_learner(RunDir(run).encoder_checkpoint(mode, 0, 0, "reaching")),
-            load_learner(RunDir(run).encoder_checkpoint(mode, 0, 1, "pushing")),
+            load_learner(RunDir(run).encoder_checkpoint(learner, 0, 0, "reaching")),
+            load_learner(RunDir(run).encoder_checkpoint(learner, 0, 1, "pushing")),
         )
         with torch.no_grad():
             w0 = torch.cat([w.flatten() for w in before.encoder_weights("reaching")])
             w1 = torch.cat([w.flatten() for w in after.encoder_weights("reaching")])
             z0, z1 = before.encode(features, prev_action, "reaching"), after.encode(features, prev_action, "reaching")
-        drift[mode] = ((w1 - w0).norm() / w0.norm()).item(), ((z1 - z0).norm() / z0.norm()).item()
+        drift[learner] = ((w1 - w0).norm() / w0.norm()).item(), ((z1 - z0).norm() / z0.norm()).item()
     weight_ratio = drift["csrl"][0] / drift["forgetting"][0]
     latent_ratio = drift["csrl"][1] / drift["forgetting"][1]
     print(
@@ -95,7 +97,7 @@ def test_finished_tasks_are_not_trained_again(encoded):
     path = RunDir(run).encoder_checkpoint("csrl", 0, 1, "pushing")
     stamp = path.stat().st_mtime_ns
     # summary=False: the shared run's probe_errors.csv and manifest stay those of all three learners
-    train_encoders(run, EncodeConfig(modes=["csrl"], tasks=TASKS, seeds=1, epochs=3), progress=False, summary=False)
+    train_encoders(run, EncodeConfig(learners=["csrl"], tasks=TASKS, seeds=1, epochs=3), progress=False, summary=False)
     assert path.stat().st_mtime_ns == stamp
 
 
@@ -116,7 +118,7 @@ def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
         "encode",
         "--run",
         str(tmp_path),
-        "--mode",
+        "--learner",
         "csrl",
         "--epochs",
         "4",
@@ -153,14 +155,14 @@ def test_bad_encode_input_is_named(encoded):
         encode(np.zeros((2, 1024), np.float32), np.zeros((2, 3), np.float32), "reaching")
     with pytest.raises(ValueError, match="knows the tasks \\['reaching', 'pushing'\\], not 'stacking'"):
         encode(np.zeros((2, 1280), np.float32), np.zeros((2, 3), np.float32), "stacking")
-    with pytest.raises(RunError, match="unknown --mode 'ewc'"):
-        train_encoders(run, EncodeConfig(modes=["ewc"], tasks=TASKS))
+    with pytest.raises(RunError, match="unknown --learner 'ewc'"):
+        train_encoders(run, EncodeConfig(learners=["ewc"], tasks=TASKS))
     with pytest.raises(RunError, match="no dataset for pushing"):
-        train_encoders(run / "elsewhere", EncodeConfig(modes=["oracle"], tasks=["pushing"]))
+        train_encoders(run / "elsewhere", EncodeConfig(learners=["oracle"], tasks=["pushing"]))
     with pytest.raises(
         RunError, match="holds a learner of the task sequence reaching -> pushing, not pushing -> reaching"
     ):
-        train_encoders(run, EncodeConfig(modes=["csrl"], tasks=["pushing", "reaching"], epochs=1), progress=False)
+        train_encoders(run, EncodeConfig(learners=["csrl"], tasks=["pushing", "reaching"], epochs=1), progress=False)
 
 
 def test_nan_in_a_batch_stops_with_the_term_that_produced_it():
@@ -187,7 +189,7 @@ def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encode
     with pytest.raises(
         FloatingPointError, match=r"reaching step 0 \(epoch 0, batch 0\): the SRL loss term '\w+' is nan"
     ):
-        train_encoders(tmp_path, EncodeConfig(modes=["oracle"], tasks=["reaching"], epochs=1), progress=False)
+        train_encoders(tmp_path, EncodeConfig(learners=["oracle"], tasks=["reaching"], epochs=1), progress=False)
     done = subprocess.run(
         [
             sys.executable,
@@ -196,7 +198,7 @@ def test_nan_in_a_recorded_reward_stops_training_naming_the_step_and_term(encode
             "encode",
             "--run",
             str(tmp_path),
-            "--mode",
+            "--learner",
             "oracle",
             "--tasks",
             "reaching",
@@ -231,7 +233,7 @@ def test_a_dataset_without_same_action_pairs_is_refused_with_how_to_record_one(e
     with pytest.raises(
         DatasetError, match="has no same-action pairs in its training split: record it with `vcrl record`"
     ):
-        train_encoders(tmp_path, EncodeConfig(modes=["csrl"], tasks=["reaching"], epochs=1), progress=False)
+        train_encoders(tmp_path, EncodeConfig(learners=["csrl"], tasks=["reaching"], epochs=1), progress=False)
     assert not (tmp_path / "encode").exists()
 
 
@@ -242,7 +244,7 @@ def test_the_accelerator_asked_for_is_the_one_recorded_with_the_loss_version(enc
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config"]["accelerator"] == manifest["accelerator"] == "cpu"  # the fixture's EncodeConfig()
     assert manifest["trained_on"] == ["cpu"] and manifest["loss_version"] == LOSS_VERSION
-    assert manifest["config"]["modes"] == ["oracle", "forgetting", "csrl"] and manifest["config"]["epochs"] == 3
+    assert manifest["config"]["learners"] == ["oracle", "forgetting", "csrl"] and manifest["config"]["epochs"] == 3
     with open(out / "probe_errors.csv", newline="") as f:
         assert {r["device"] for r in csv.DictReader(f)} == {"cpu"}  # the torch device each phase trained on
     checkpoint = torch.load(
@@ -274,14 +276,14 @@ def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path,
     sweep._run_kind(tmp_path, SCALES["smoke"], ["oracle", "csrl"], summary, "cpu")
     (run_config, _), (job_config, job_kw), (summary_config, summary_kw) = asked
     assert run_config.accelerator == job_config.accelerator == "gpu" and summary_config.accelerator == "cpu"
-    assert (job_config.modes, job_config.seeds, job_kw["summary"]) == (["csrl"], [0], False)
-    assert (summary_config.modes, summary_config.seeds, summary_kw["summary"]) == (["oracle", "csrl"], 1, True)
+    assert (job_config.learners, job_config.seeds, job_kw["summary"]) == (["csrl"], [0], False)
+    assert (summary_config.learners, summary_config.seeds, summary_kw["summary"]) == (["oracle", "csrl"], 1, True)
 
 
 @pytest.mark.parametrize(
     "change, message",
     [
-        ({"modes": []}, "--mode must name at least one learner"),
+        ({"learners": []}, "--learner must name at least one learner"),
         ({"tasks": []}, "--tasks names no task"),
         ({"seeds": 0}, "--seeds must be a positive number of seeds, got 0"),
         ({"seeds": [1, 1]}, "seeds must be distinct non-negative integers"),
@@ -325,12 +327,12 @@ def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, t
     torch.save(checkpoint, old)
     expected = (
         f"{old} was trained with SRL loss version 1 (older priors and pairs), this vcrl computes version "
-        f"{LOSS_VERSION}: train it again with `vcrl encode --run {tmp_path} --mode oracle --force`"
+        f"{LOSS_VERSION}: train it again with `vcrl encode --run {tmp_path} --learner oracle --force`"
     )
     with pytest.raises(RunError) as err:
         load_learner(old)
     assert str(err.value) == expected
-    config = EncodeConfig(modes=["oracle"], tasks=["reaching"], epochs=1)
+    config = EncodeConfig(learners=["oracle"], tasks=["reaching"], epochs=1)
     with pytest.raises(RunError) as err:
         train_encoders(tmp_path, config, progress=False)
     assert str(err.value) == expected and old.is_file()  # nothing deleted without force
@@ -351,10 +353,10 @@ def test_a_task_that_comes_back_gets_its_own_position_probe_and_matrix_column(en
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
     tasks = ["reaching", "pushing", "reaching"]
-    out = train_encoders(tmp_path, EncodeConfig(modes=["oracle", "csrl"], tasks=tasks, epochs=1), progress=False)
-    for mode in ("oracle", "csrl"):
+    out = train_encoders(tmp_path, EncodeConfig(learners=["oracle", "csrl"], tasks=tasks, epochs=1), progress=False)
+    for learner in ("oracle", "csrl"):
         for k, task in enumerate(tasks):
-            assert RunDir(tmp_path).encoder_checkpoint(mode, 0, k, task).is_file()
+            assert RunDir(tmp_path).encoder_checkpoint(learner, 0, k, task).is_file()
     with open(out / "probe_errors.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     last = [r for r in rows if r["learner"] == "oracle" and r["training_task"] == "reaching@2"]
@@ -402,7 +404,7 @@ def test_a_task_checkpoints_at_an_epochs_end_once_its_minutes_have_passed(encode
         return original(self, trainer, filepath)
 
     monkeypatch.setattr(pl.callbacks.ModelCheckpoint, "_save_checkpoint", counting)
-    config = EncodeConfig(modes=["oracle"], tasks=["reaching"], epochs=6)
+    config = EncodeConfig(learners=["oracle"], tasks=["reaching"], epochs=6)
     for spacing, expected in ((0, [0, 1, 2, 3, 4]), (15, [1, 3]), (1e6, [])):
         saved.clear()
         clock = iter(range(0, 10_000, 10))

@@ -45,12 +45,12 @@ def test_the_srl_loss_is_priors_plus_10_l1_inverse_plus_5_l1_reward_on_fixed_hea
     assert total.item() == pytest.approx(priors.item() + 10 * inverse_l1 + 5 * reward_l1)
 
 
-@pytest.mark.parametrize("mode", ["oracle", "forgetting", "csrl"])
-def test_the_srl_optimiser_decays_only_the_inverse_model_and_steps_down_by_a_quarter_every_5_epochs(mode):
+@pytest.mark.parametrize("name", ["oracle", "forgetting", "csrl"])
+def test_the_srl_optimiser_decays_only_the_inverse_model_and_steps_down_by_a_quarter_every_5_epochs(name):
     """Thesis Table 4.3/4.4: Adam at 0.003, weight decay 0.08 on the inverse model only, step decay (5, 0.25);
     each task its own heads, a new optimiser and a restarted decay."""
     torch.manual_seed(0)
-    learner = SRLLearner(12, ["reaching", "pushing"], mode, seed=0)
+    learner = SRLLearner(12, ["reaching", "pushing"], name, seed=0)
     for task in (0, 1):
         learner.start_task(task)
         (optimizer, _), (scheduler,) = learner.configure_optimizers()

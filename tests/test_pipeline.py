@@ -70,8 +70,8 @@ def test_every_stage_left_its_artefacts(smoke_run):
         assert f"data/{task}/manifest.json" in files and f"data/{task}/shard_00000.h5" in files
         assert f"ppo/{task}-numeric-seed0/snapshots/step_000001000.zip" in files
         assert f"ppo/{task}-csrl-seed0/snapshots/step_000000500.zip" in files
-        for mode in ("oracle", "forgetting", "csrl"):
-            assert any(f.startswith(f"encode/{mode}-seed0/task-") and f.endswith(f"-{task}.ckpt") for f in files)
+        for learner in ("oracle", "forgetting", "csrl"):
+            assert any(f.startswith(f"encode/{learner}-seed0/task-") and f.endswith(f"-{task}.ckpt") for f in files)
     for name in (
         "eval/ppo/ppo_eval.json",
         "eval/ppo/table.md",
@@ -242,8 +242,8 @@ def test_a_three_task_smoke_sequence_runs_every_stage_and_scores_three_by_three_
     assert done.returncode == 0, done.stderr[-3000:]
     for k, task in enumerate(tasks):
         assert (run / "data" / task / "manifest.json").is_file()
-        for mode in ("oracle", "forgetting", "csrl"):
-            assert (run / "encode" / f"{mode}-seed0" / f"task-{k}-{task}.ckpt").is_file()
+        for learner in ("oracle", "forgetting", "csrl"):
+            assert (run / "encode" / f"{learner}-seed0" / f"task-{k}-{task}.ckpt").is_file()
         assert (run / "hyperfit" / "csrl-seed0" / "after_task" / f"{k}.pt").is_file()
     metrics = json.loads((run / "eval" / "cl_metrics.json").read_text())
     for learner in ("oracle", "forgetting", "csrl"):

@@ -595,11 +595,13 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
 @main.command()
 @run_option("Run directory with the recorded datasets (RUN/data/TASK); results go to RUN/encode.")
 @click.option(
+    "--learner",
     "--mode",
+    "learner",
     type=click.Choice(LEARNERS + ("all",)),
     default="all",
     show_default=True,
-    help="Which SRL learner(s) to train.",
+    help="Which SRL learner(s) to train (--mode: its older name).",
 )
 @tasks_option(
     "Task sequence, comma-separated, learnt in this order; a task may come back (its second position is "
@@ -649,7 +651,7 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
 @quiet_option("No progress bars.")
 def encode(
     run_dir,
-    mode,
+    learner,
     tasks,
     seeds,
     epochs,
@@ -668,7 +670,7 @@ def encode(
     from vcrl.parallel import is_rank_zero
 
     config = EncodeConfig(
-        modes=list(LEARNERS) if mode == "all" else [mode],
+        learners=list(LEARNERS) if learner == "all" else [learner],
         tasks=tasks,
         seeds=seeds,
         epochs=epochs,

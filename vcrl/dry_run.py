@@ -248,23 +248,23 @@ def _repeat_rollout(buffer, steps: int) -> None:
     buffer.pos, buffer.full = buffer.buffer_size, True
 
 
-def _write_untrained_encoder(run: RunDir, mode: str, seed: int, tasks: tuple[str, ...]) -> None:
-    """An untrained SRL learner ``mode`` of the real size, as the checkpoint after the last task of ``tasks``."""
+def _write_untrained_encoder(run: RunDir, learner: str, seed: int, tasks: tuple[str, ...]) -> None:
+    """An untrained SRL learner ``learner`` of the real size, as the checkpoint after the last task of ``tasks``."""
     import lightning
     import torch
 
     from vcrl.models.backbone import DEFAULT_BACKBONE, FEATURE_DIMS
     from vcrl.models.learners import SRLLearner
 
-    learner = SRLLearner(
-        FEATURE_DIMS[DEFAULT_BACKBONE], list(tasks), mode, seed=seed, backbone={"name": DEFAULT_BACKBONE}
+    module = SRLLearner(
+        FEATURE_DIMS[DEFAULT_BACKBONE], list(tasks), learner, seed=seed, backbone={"name": DEFAULT_BACKBONE}
     )
     last = len(tasks) - 1
-    path = run.encoder_checkpoint(mode, seed, last, tasks[last])
+    path = run.encoder_checkpoint(learner, seed, last, tasks[last])
     path.parent.mkdir(parents=True, exist_ok=True)
     checkpoint = {
-        "state_dict": learner.state_dict(),
-        "hyper_parameters": dict(learner.hparams),
+        "state_dict": module.state_dict(),
+        "hyper_parameters": dict(module.hparams),
         "pytorch-lightning_version": lightning.__version__,
         "srl_current_task": last,  # every task learnt: any agent's task may observe through it
     }
@@ -362,29 +362,29 @@ def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> 
     last = len(config.tasks) - 1
     step_s: dict[tuple[str, bool], float] = {}  # (learner, a later task) -> seconds
     with freed_memory_kept():  # as vcrl encode trains: CSRL's large gradients reuse their pages
-        for mode in config.modes:
+        for name in config.learners:
             learner = SRLLearner(
-                feature_dim, list(config.tasks), mode, backbone={"name": "dry-run"}, probe_steps=config.probe_steps
+                feature_dim, list(config.tasks), name, backbone={"name": "dry-run"}, probe_steps=config.probe_steps
             )
-            for k in [0, last] if mode == "csrl" and last > 0 else [0]:
+            for k in [0, last] if name == "csrl" and last > 0 else [0]:
                 learner.start_task(k)
-                steps = ENCODE_STEPS.get(mode, OTHER_ENCODE_STEPS)
-                step_s[(mode, k > 0)] = _lightning_steps(learner, [batch] * (steps + 1), where, scratch)
+                steps = ENCODE_STEPS.get(name, OTHER_ENCODE_STEPS)
+                step_s[(name, k > 0)] = _lightning_steps(learner, [batch] * (steps + 1), where, scratch)
             del learner
     projected = iterations = 0
-    for mode in config.modes:
+    for name in config.learners:
         for k, task in enumerate(config.tasks):
             steps = len(config.seed_list) * config.epochs * per_epoch[task]
             iterations += steps
-            projected += steps * step_s[(mode, mode == "csrl" and k > 0)]
+            projected += steps * step_s[(name, name == "csrl" and k > 0)]
     each = ", ".join(
-        f"{mode} {_short(step_s[(mode, False)])}"
-        + (f" (first task), {_short(step_s[(mode, True)])} (later tasks, with the look-ahead)" if later else "")
-        for mode, later in [(mode, (mode, True) in step_s) for mode in config.modes]
+        f"{name} {_short(step_s[(name, False)])}"
+        + (f" (first task), {_short(step_s[(name, True)])} (later tasks, with the look-ahead)" if later else "")
+        for name, later in [(name, (name, True) in step_s) for name in config.learners]
     )
     return Measured(
         projected / iterations,
-        min(ENCODE_STEPS.get(mode, OTHER_ENCODE_STEPS) for mode in config.modes),
+        min(ENCODE_STEPS.get(name, OTHER_ENCODE_STEPS) for name in config.learners),
         iterations,
         peak_bytes(),
         f"one SRL step of {ANCHORS} anchors and {ANCHORS} same-action partners ({feature_dim}-d features): {each}; "

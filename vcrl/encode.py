@@ -2,7 +2,7 @@
 
 For each learner (oracle, forgetting, csrl) and seed, the tasks are learnt in order from
 their recorded datasets (RUN/data/TASK); after each task the learner is checkpointed
-(``RUN/encode/MODE-seedS/task-K-TASK.ckpt``), and the ground-truth probes are scored on
+(``RUN/encode/LEARNER-seedS/task-K-TASK.ckpt``), and the ground-truth probes are scored on
 every task's validation data at regular intervals through the whole sequence
 (``probe_errors.csv``: absolute error per state entry in metres, radians and radians per
 second, and per entry group; ``forgetting.png`` like thesis Figure 5.2). Later stages load an
@@ -59,7 +59,7 @@ VAL_SAMPLE_SEED = 0  # ... drawn with this seed over all of them: the same point
 class EncodeConfig:
     """Everything that decides ``vcrl encode``'s learners and where they train; stored in its manifest."""
 
-    modes: list[str] = field(default_factory=lambda: list(LEARNERS))
+    learners: list[str] = field(default_factory=lambda: list(LEARNERS))
     tasks: list[str] = field(default_factory=lambda: list(STUDY_TASKS))
     seeds: int | list[int] = 1  # a count (seeds 0 .. seeds-1) or the seeds themselves
     epochs: int = EPOCHS  # per task
@@ -75,11 +75,11 @@ class EncodeConfig:
 
     def validate(self) -> None:
         """RunError, in one line naming the option, for a value no learner can be trained with."""
-        for mode in self.modes:
-            if mode not in LEARNERS:
-                raise RunError(f"unknown --mode {mode!r}: choose one of {', '.join(LEARNERS)} or all")
-        if not self.modes:
-            raise RunError(f"--mode must name at least one learner ({', '.join(LEARNERS)} or all)")
+        for learner in self.learners:
+            if learner not in LEARNERS:
+                raise RunError(f"unknown --learner {learner!r}: choose one of {', '.join(LEARNERS)} or all")
+        if not self.learners:
+            raise RunError(f"--learner must name at least one learner ({', '.join(LEARNERS)} or all)")
         check_tasks(self.tasks)  # a task may come back (its positions are told apart by sequence_labels)
         if isinstance(self.seeds, bool) or (isinstance(self.seeds, int) and self.seeds < 1):
             raise RunError(f"--seeds must be a positive number of seeds, got {self.seeds!r}")
@@ -335,16 +335,16 @@ ACCELERATOR_OF_DEVICE = {"cpu": "cpu", "cuda": "gpu", "auto": "auto"}  # torch d
 
 
 def config_for_scale(
-    scale: Scale, device: str = "cpu", modes: list[str] | None = None, seeds: int | list[int] | None = None
+    scale: Scale, device: str = "cpu", learners: list[str] | None = None, seeds: int | list[int] | None = None
 ) -> EncodeConfig:
-    """The ``EncodeConfig`` of a scale's SRL learners (every learner and encoder seed unless ``modes``
+    """The ``EncodeConfig`` of a scale's SRL learners (every learner and encoder seed unless ``learners``
     or ``seeds`` say otherwise), trained on ``device`` (cpu or cuda: one CPU process or one GPU)."""
     if device not in ACCELERATOR_OF_DEVICE:
         raise RunError(
             f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}"
         )
     return EncodeConfig(
-        modes=list(modes or LEARNERS),
+        learners=list(learners or LEARNERS),
         tasks=list(scale.tasks),
         seeds=scale.encode_seeds if seeds is None else seeds,
         epochs=scale.encode_epochs,
@@ -362,7 +362,7 @@ def train_encoders(
     summary: bool = True,
     checkpoint_s: float = 60 * CHECKPOINT_MINUTES,
 ) -> Path:
-    """Train every learner of ``config.modes`` over ``config.tasks`` for its seeds; returns RUN/encode.
+    """Train every learner of ``config.learners`` over ``config.tasks`` for its seeds; returns RUN/encode.
 
     An interrupted task resumes from its last checkpoint, taken at the end of an epoch once ``checkpoint_s``
     seconds of training have passed since the task's start or the one before (0: every epoch).
@@ -386,19 +386,19 @@ def train_encoders(
     config.validate()
     where = resolve_devices(config.devices, config.strategy, config.accelerator)
     run = RunDir(run)
-    learners = [(mode, seed) for mode in config.modes for seed in config.seed_list]
+    parts = [(learner, seed) for learner in config.learners for seed in config.seed_list]
     with contextlib.ExitStack() as held:
-        for mode, seed in learners:
-            held.enter_context(run.hold(run.learner(mode, seed)))
+        for learner, seed in parts:
+            held.enter_context(run.hold(run.learner(learner, seed)))
         if summary:
             held.enter_context(run.hold(run.encode))
         if is_rank_zero():  # here, before the other ranks start, so that every rank sees what is left
-            for mode, seed in learners:
-                _claim_learner(run, mode, seed, config.tasks, force)
+            for learner, seed in parts:
+                _claim_learner(run, learner, seed, config.tasks, force)
         if not force:  # before any training: an old checkpoint found after an hour of training would waste it
-            for mode, seed in learners:
+            for learner, seed in parts:
                 for k, task in enumerate(config.tasks):
-                    path = run.encoder_checkpoint(mode, seed, k, task)
+                    path = run.encoder_checkpoint(learner, seed, k, task)
                     for found in (path, path.with_suffix(".partial") / "last.ckpt"):
                         check_loss_version(found)
         args = (run.path, config, progress, rerun, where, summary, checkpoint_s)
@@ -434,13 +434,13 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
     out = RunDir(run).encode
     rows: list[dict] = []
     started = time.perf_counter()
-    for mode in config.modes:
+    for name in config.learners:
         for seed in config.seed_list:
             pl.seed_everything(seed, verbose=False)
             learner = SRLLearner(
                 feature_dim,
                 tasks,
-                mode,
+                name,
                 seed=seed,
                 backbone=backbone_info,  # carries LOSS_VERSION
                 probe_steps=config.probe_steps,
@@ -450,7 +450,7 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                 0  # training steps of the tasks before this one: probe rows count iterations from the sequence's start
             )
             for k, task in enumerate(tasks):
-                path = RunDir(run).encoder_checkpoint(mode, seed, k, task)
+                path = RunDir(run).encoder_checkpoint(name, seed, k, task)
                 rows_path = path.with_suffix(".probe.json")
                 partial = path.with_suffix(".partial")  # Lightning's last.ckpt while the task trains
                 if path.is_file():
@@ -470,11 +470,11 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                     max_epochs=epochs,
                     **where.trainer_options(),
                     log_every_n_steps=min(50, steps_per_epoch),
-                    logger=pl.loggers.CSVLogger(out / f"{mode}-seed{seed}", name="logs"),
+                    logger=pl.loggers.CSVLogger(out / f"{name}-seed{seed}", name="logs"),
                     enable_progress_bar=progress,
                     enable_model_summary=False,
                     callbacks=[
-                        _probe_callback(datas, phase_rows, mode, seed, every, rec, offset),
+                        _probe_callback(datas, phase_rows, name, seed, every, rec, offset),
                         _spaced_checkpoint(partial, checkpoint_s),
                     ],
                 )
@@ -519,7 +519,7 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
     return out
 
 
-def _claim_learner(run: RunDir, mode: str, seed: int, tasks: list[str], force: bool) -> None:
+def _claim_learner(run: RunDir, learner: str, seed: int, tasks: list[str], force: bool) -> None:
     """A learner's checkpoints continue only over the same task sequence (``force``: the learner starts anew)."""
 
     def sequence(directory: Path) -> dict | None:
@@ -532,7 +532,7 @@ def _claim_learner(run: RunDir, mode: str, seed: int, tasks: list[str], force: b
         return f"holds a learner of the task sequence {' -> '.join(found['tasks'])}, not {' -> '.join(tasks)}"
 
     redo = "pass the same --tasks, or --force to train it anew"
-    run.claim(run.learner(mode, seed), "learner", problem, None, force, sequence, "vcrl encode", redo)
+    run.claim(run.learner(learner, seed), "learner", problem, None, force, sequence, "vcrl encode", redo)
 
 
 def load_encoder(path: str | Path):
@@ -575,15 +575,15 @@ class EncodeStage:
 
     name = "encode"
     reads = ("data/TASK/",)
-    writes = ("encode/MODE-seedS/", "encode/manifest.json", "encode/probe_errors.csv", "encode/forgetting.png")
+    writes = ("encode/LEARNER-seedS/", "encode/manifest.json", "encode/probe_errors.csv", "encode/forgetting.png")
 
     def config(self, scale: Scale, device: str) -> EncodeConfig:
         return config_for_scale(scale, device)
 
     def status(self, run: RunDir, config: EncodeConfig) -> str:
         done = [
-            run.encoder_checkpoint(mode, seed, k, task).is_file()
-            for mode in config.modes
+            run.encoder_checkpoint(learner, seed, k, task).is_file()
+            for learner in config.learners
             for seed in config.seed_list
             for k, task in enumerate(config.tasks)
         ]
@@ -603,7 +603,7 @@ class EncodeStage:
         """CSRL's step, the costliest, for every learner's every step (the scale's training points per task)."""
         step = CSRL_STEP_S["gpu" if gpu else "cpu"]
         batches = scale.record_points * 0.8 / BATCH_SIZE  # training points: the validation split is a fifth
-        steps = len(config.modes) * len(config.seed_list) * len(config.tasks) * config.epochs * batches
+        steps = len(config.learners) * len(config.seed_list) * len(config.tasks) * config.epochs * batches
         return Estimate(steps * step, basis=f"{step} s a full-size CSRL step")
 
 

@@ -86,9 +86,9 @@ def make_observer(source: ObservationSource) -> VisionObserver:
             raise RunError(f"--obs {source.obs} needs an SRL checkpoint: train one with `vcrl encode`")
         learner = load_learner(source.encoder)
         want = ENCODER_OF[source.obs]
-        if learner.mode != want:
+        if learner.name != want:
             raise RunError(
-                f"{source.encoder} is a {learner.mode} checkpoint, but --obs {source.obs} needs a {want} one"
+                f"{source.encoder} is a {learner.name} checkpoint, but --obs {source.obs} needs a {want} one"
             )
         if source.task not in learner.tasks:
             raise RunError(
@@ -120,12 +120,12 @@ def make_observer(source: ObservationSource) -> VisionObserver:
 def encoder_checkpoint(run: str | Path, obs: str, seed: int = 0) -> Path:
     """The SRL checkpoint an ``srl`` / ``csrl`` agent observes through: the encoder learner's
     checkpoint after the last task of its sequence (it holds every task's encoder)."""
-    mode = ENCODER_OF[obs]
-    done = RunDir(run).encoder_checkpoints(mode, seed)
+    learner = ENCODER_OF[obs]
+    done = RunDir(run).encoder_checkpoints(learner, seed)
     if not done:
         raise RunError(
-            f"no {mode} encoder in {Path(run) / 'encode'}: train one with `vcrl encode --run {run} --mode {mode}`"
-            + (f" --seeds {seed + 1}" if seed else "")
+            f"no {learner} encoder in {RunDir(run).encode}: train one with "
+            f"`vcrl encode --run {run} --learner {learner}`" + (f" --seeds {seed + 1}" if seed else "")
         )
     return done[-1]
 

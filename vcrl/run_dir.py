@@ -8,7 +8,7 @@ outputs through a ``RunDir``; nothing else builds a path inside a run. Its layou
       pipeline.json | sweep.json      what `vcrl run` / `vcrl sweep` ran: its numbers and every stage's or job's status
       ppo/TASK-OBS-seedS/             one PPO agent: manifest.json, snapshots/step_*.zip (and .pt), logs/
       data/TASK/                      one task's SRL dataset (vcrl.dataset)
-      encode/MODE-seedS/task-K-TASK.ckpt   an SRL learner after the K-th task (its probe rows beside it, .probe.json);
+      encode/LEARNER-seedS/task-K-TASK.ckpt   an SRL learner after the K-th task (its probe rows beside it);
                                       encode/manifest.json, probe_errors.csv, forgetting.png
       hyperfit/OBS[-noreg]-seedS/     one agent hypernetwork fit: hypernet.ckpt, after_task/K.pt, losses.csv;
                                       agents/TASK/ its regenerated agents
@@ -134,18 +134,18 @@ class RunDir:
         """Every probe evaluation of every SRL learner: RUN/encode/probe_errors.csv."""
         return self.encode / PROBE_ERRORS
 
-    def learner(self, mode: str, seed: int) -> Path:
-        """One SRL learner's per-task checkpoints: RUN/encode/MODE-seedS."""
-        return self.encode / f"{mode}-seed{seed}"
+    def learner(self, learner: str, seed: int) -> Path:
+        """One SRL learner's per-task checkpoints: RUN/encode/LEARNER-seedS."""
+        return self.encode / f"{learner}-seed{seed}"
 
-    def encoder_checkpoint(self, mode: str, seed: int, k: int, task: str) -> Path:
-        """The SRL learner ``mode``'s checkpoint after task ``k`` (``task``) of its sequence:
-        RUN/encode/MODE-seedS/task-K-TASK.ckpt (its probe rows beside it, ``.probe.json``)."""
-        return self.learner(mode, seed) / f"task-{k}-{task}.ckpt"
+    def encoder_checkpoint(self, learner: str, seed: int, k: int, task: str) -> Path:
+        """The SRL learner ``learner``'s checkpoint after task ``k`` (``task``) of its sequence:
+        RUN/encode/LEARNER-seedS/task-K-TASK.ckpt (its probe rows beside it, ``.probe.json``)."""
+        return self.learner(learner, seed) / f"task-{k}-{task}.ckpt"
 
-    def encoder_checkpoints(self, mode: str, seed: int) -> list[Path]:
+    def encoder_checkpoints(self, learner: str, seed: int) -> list[Path]:
         """Every finished per-task checkpoint of one SRL learner, in the order of its task sequence."""
-        found = self.learner(mode, seed).glob("task-*-*.ckpt")
+        found = self.learner(learner, seed).glob("task-*-*.ckpt")
         return sorted(found, key=lambda p: int(p.name.split("-")[1]))
 
     # --- agent hypernetworks ---------------------------------------------------------------------

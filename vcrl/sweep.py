@@ -387,7 +387,7 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
 
         summary = a["learner"] == "all"  # the summary trains nothing: it loads every learner's finished tasks
         config = config_for_scale(
-            scale, device, modes=learners if summary else [a["learner"]], seeds=None if summary else [a["seed"]]
+            scale, device, learners=learners if summary else [a["learner"]], seeds=None if summary else [a["seed"]]
         )  # a job given gpus trains on one
         train_encoders(run, config, progress=False, summary=summary)
     elif job.kind == "hyperfit":

@@ -37,10 +37,12 @@ def _batches(count: int, size: int = 16, scale: float = 1.0) -> list[dict]:
     return out
 
 
-def _learner(mode: str, task: int, train_probes: bool, state: dict | None = None, probe_steps: int = 1) -> SRLLearner:
+def _learner(
+    learner: str, task: int, train_probes: bool, state: dict | None = None, probe_steps: int = 1
+) -> SRLLearner:
     torch.manual_seed(0)
     learner = SRLLearner(
-        FEATURES, ["reaching", "pushing"], mode, seed=0, train_probes=train_probes, probe_steps=probe_steps
+        FEATURES, ["reaching", "pushing"], learner, seed=0, train_probes=train_probes, probe_steps=probe_steps
     )
     if state is not None:
         learner.load_state_dict(state)
@@ -78,16 +80,16 @@ def _encoder_state(learner: SRLLearner) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in learner.state_dict().items() if not k.startswith("probes.")}
 
 
-@pytest.mark.parametrize("mode, task", [("oracle", 0), ("forgetting", 1), ("csrl", 1)])
-def test_training_the_probes_leaves_the_encoder_bitwise_unchanged(mode, task):
+@pytest.mark.parametrize("learner, task", [("oracle", 0), ("forgetting", 1), ("csrl", 1)])
+def test_training_the_probes_leaves_the_encoder_bitwise_unchanged(learner, task):
     """Large probe gradients (scaled-up states) would shrink the encoder's step under a shared clip."""
     batches = _batches(3)
     for batch in batches:
         batch["state"] = batch["state"] * 1e4  # a probe loss far above the SRL loss
-    reference = _learner(mode, task, train_probes=True)
+    reference = _learner(learner, task, train_probes=True)
     start = {k: v.clone() for k, v in reference.state_dict().items()}
-    with_probes, without = reference, _learner(mode, task, train_probes=False, state=start)
-    if mode == "csrl":  # h* of the first task, taken from the same weights
+    with_probes, without = reference, _learner(learner, task, train_probes=False, state=start)
+    if learner == "csrl":  # h* of the first task, taken from the same weights
         without.targets = {t: v.clone() for t, v in with_probes.targets.items()}
     _fit(with_probes, batches)
     _fit(without, batches)
@@ -128,16 +130,16 @@ def test_the_probe_has_its_own_optimiser_without_the_srl_step_decay():
     assert scheduler.optimizer is srl
 
 
-@pytest.mark.parametrize("mode, task", [("oracle", 0), ("csrl", 1)])
-def test_more_probe_steps_fit_the_probe_better_and_leave_the_encoder_bitwise_unchanged(mode, task):
+@pytest.mark.parametrize("learner, task", [("oracle", 0), ("csrl", 1)])
+def test_more_probe_steps_fit_the_probe_better_and_leave_the_encoder_bitwise_unchanged(learner, task):
     """probe_steps=K: K probe updates per batch on its detached latents; the encoder trains as with one."""
     from torch.nn import functional as F
 
     batches = _batches(3)
-    reference = _learner(mode, task, train_probes=True)
+    reference = _learner(learner, task, train_probes=True)
     start = {k: v.clone() for k, v in reference.state_dict().items()}
-    many = _learner(mode, task, train_probes=True, state=start, probe_steps=20)
-    if mode == "csrl":
+    many = _learner(learner, task, train_probes=True, state=start, probe_steps=20)
+    if learner == "csrl":
         many.targets = {t: v.clone() for t, v in reference.targets.items()}
     _fit(reference, batches)
     _fit(many, batches)

@@ -52,13 +52,14 @@ PROBE_GRADIENT_CLIP = 1.0
 
 
 class SRLLearner(pl.LightningModule):
-    """An SRL learner (``mode``) over ``tasks``; ``start_task(k)`` moves it to the k-th task."""
+    """An SRL learner (oracle, forgetting or csrl: ``learner``, kept as ``name``) over ``tasks``;
+    ``start_task(k)`` moves it to the k-th task."""
 
     def __init__(
         self,
         feature_dim: int,
         tasks: list[str],
-        mode: str,
+        learner: str,
         lr: float = LEARNING_RATE,
         beta: float = BETA,
         seed: int = 0,
@@ -74,17 +75,17 @@ class SRLLearner(pl.LightningModule):
         ``probe_steps``: probe updates per training batch, on the batch's detached latents (a short
         run gives the probe too few steps to read what the latent holds; the encoder never sees them)."""
         super().__init__()
-        if mode not in LEARNERS:
-            raise RunError(f"unknown SRL mode {mode!r}: choose one of {', '.join(LEARNERS)}")
+        if learner not in LEARNERS:
+            raise RunError(f"unknown SRL learner {learner!r}: choose one of {', '.join(LEARNERS)}")
         self.save_hyperparameters()
         self.automatic_optimization = False
-        self.tasks, self.mode = list(tasks), mode
+        self.tasks, self.name = list(tasks), learner
         self.labels = sequence_labels(self.tasks)  # a name per position (reaching@2 where a task comes back)
         n = len(self.tasks)
         self.shell = Encoder(feature_dim, own_weights=False)
-        if mode == "oracle":
+        if learner == "oracle":
             self.encoders = nn.ModuleList([Encoder(feature_dim) for _ in range(n)])
-        elif mode == "forgetting":
+        elif learner == "forgetting":
             self.encoder = Encoder(feature_dim)
         else:
             generator = torch.Generator().manual_seed(seed)
@@ -113,9 +114,9 @@ class SRLLearner(pl.LightningModule):
     def encoder_weights(self, task: str | int) -> list[torch.Tensor]:
         """The encoder weights used for ``task`` (generated for csrl)."""
         k = self.task_index(task)
-        if self.mode == "oracle":
+        if self.name == "oracle":
             return list(self.encoders[k].weights)
-        if self.mode == "forgetting":
+        if self.name == "forgetting":
             return list(self.encoder.weights)
         return self.hnet(k)
 
@@ -155,9 +156,9 @@ class SRLLearner(pl.LightningModule):
             train = j == k
             for module in (self.inverse[j], self.reward_models[j], self.probes[j]):
                 module.requires_grad_(train)
-            if self.mode == "oracle":
+            if self.name == "oracle":
                 self.encoders[j].requires_grad_(train)
-        if self.mode == "csrl":
+        if self.name == "csrl":
             for j, embedding in enumerate(self.hnet.embeddings):
                 embedding.requires_grad_(j == k)
             self.targets = self.hnet.frozen_targets(range(k))
@@ -173,9 +174,9 @@ class SRLLearner(pl.LightningModule):
     # --- training ----------------------------------------------------------------------
     def configure_optimizers(self):
         k = self.current
-        if self.mode == "oracle":
+        if self.name == "oracle":
             encoder_params = list(self.encoders[k].parameters())
-        elif self.mode == "forgetting":
+        elif self.name == "forgetting":
             encoder_params = list(self.encoder.parameters())
         else:
             encoder_params = list(self.hnet.net.parameters()) + [self.hnet.embeddings[k]]
@@ -218,7 +219,7 @@ class SRLLearner(pl.LightningModule):
                 f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
                 f"batch {batch_idx}): {err}"
             ) from None
-        lookahead = self.mode == "csrl" and bool(self.targets)
+        lookahead = self.name == "csrl" and bool(self.targets)
         probe_optimizer.zero_grad()
         # one backward pass (one DDP reduction); the probe reads detached latents, so its loss reaches
         # the probe's weights alone and the two gradients are disjoint
@@ -297,7 +298,7 @@ def check_loss_version(path: str | Path) -> None:
     if version != LOSS_VERSION:
         directory = path.parent if path.parent.suffix != ".partial" else path.parent.parent
         again = (
-            f"vcrl encode --run {directory.parent.parent} --mode {directory.name.rsplit('-seed', 1)[0]} --force"
+            f"vcrl encode --run {directory.parent.parent} --learner {directory.name.rsplit('-seed', 1)[0]} --force"
             if directory.parent.name == "encode" and "-seed" in directory.name
             else "vcrl encode ... --force"
         )
