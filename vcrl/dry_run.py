@@ -274,17 +274,10 @@ def _write_untrained_encoder(run: RunDir, learner: str, seed: int, tasks: tuple[
 # --- record ------------------------------------------------------------------------------------------------------
 def _measure_record(stage, config, scale: Scale, device: str, scratch: Path) -> Measured:
     from vcrl.envs.vec import IiwaBatch
-    from vcrl.models.backbone import Backbone
-    from vcrl.record import acting_halves, same_action_sources, validation_instances
+    from vcrl.record import acting_halves, recording_backbone, same_action_sources, validation_instances
 
     first = config[0]
-    backbone = Backbone(
-        first.backbone,
-        first.backbone_weights,
-        first.device,
-        allow_untrained=first.untrained_backbone,
-        runtime=first.backbone_runtime,
-    )
+    backbone = recording_backbone(first)
     policy = _spaces_only_model(STATE_DIM)  # the numeric agent samples the actions (on the CPU, as record loads it)
     rng = np.random.default_rng(0)
     batch, (_, info), build = _second_build(lambda: IiwaBatch(first.task, first.num_envs, "image", seed=0), backbone)

@@ -74,7 +74,7 @@ from vcrl.run_dir import (
 from vcrl.scales import HYPERFIT_STEP_S, Scale
 from vcrl.scoring import EvalConfig, evaluate_run
 from vcrl.scoring import config_for_scale as eval_config_for_scale
-from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
+from vcrl.stages import Estimate, StageContext, combined_status, part_status
 
 TIMING_KEYS = ("started", "finished", "fit_seconds", "seconds_per_step")  # differ between identical fits
 
@@ -569,10 +569,8 @@ class HyperfitStage:
         return HyperfitStageConfig(eval_config_for_scale(scale), fits)
 
     def status(self, run: RunDir, config: HyperfitStageConfig) -> str:
-        found = [read_manifest_if_any(run.hyperfit(f.obs, f.seed, f.regulariser)) for f in config.fits]
-        if all(m is not None and m.get("status") == "finished" for m in found):
-            return FINISHED
-        return NEW if all(m is None for m in found) else PARTIAL
+        fits = (read_manifest_if_any(run.hyperfit(f.obs, f.seed, f.regulariser)) for f in config.fits)
+        return combined_status(part_status(manifest) for manifest in fits)
 
     def run(self, run: RunDir, config: HyperfitStageConfig, ctx: StageContext) -> None:
         evaluate_run(run.path, config.eval, progress=ctx.progress)  # the best agent per task, by its evaluation

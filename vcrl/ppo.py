@@ -31,7 +31,7 @@ from vcrl.envs.vec import make_vec_env
 from vcrl.names import INPUTS, unique_tasks
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, NUMERIC_STEPS_PER_S_CPU, Scale
-from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
+from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext, combined_status
 
 
 @dataclass
@@ -347,8 +347,7 @@ class PPOStage:
         return PPOStageConfig(agents, side_by_side=not self.vision and device == "cpu")
 
     def status(self, run: RunDir, config: PPOStageConfig) -> str:
-        found = {agent_status(run.path, agent) for agent in config.agents}
-        return FINISHED if found <= {FINISHED} else NEW if found == {NEW} else PARTIAL
+        return combined_status(agent_status(run.path, agent) for agent in config.agents)
 
     def run(self, run: RunDir, config: PPOStageConfig, ctx: StageContext) -> None:
         from vcrl.processes import side_by_side

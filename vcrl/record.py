@@ -51,7 +51,7 @@ from vcrl.names import unique_tasks
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.run_dir import MANIFEST, RunDir
 from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, Scale
-from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
+from vcrl.stages import Estimate, StageContext, combined_status, part_status
 
 VAL_FRACTION = 0.2  # thesis: ~200k training and ~50k validation points per task
 POINTS = 250_000
@@ -187,7 +187,6 @@ def record(
     ``resume``: False records a new dataset (one that is there is refused unless ``force``, which records it
     anew); True continues one (more points may be asked for); None does whichever fits and leaves a finished
     dataset as it is: what ``vcrl run`` and sweeps do."""
-    from vcrl.models.backbone import Backbone
 
     config.validate()
     run = RunDir(run)
@@ -198,13 +197,7 @@ def record(
         if manifest is not None and manifest.get("status") == "finished" and resume is None:
             return directory
         act = _policy(config)
-        backbone = Backbone(
-            config.backbone,
-            config.backbone_weights,
-            config.device,
-            allow_untrained=config.untrained_backbone,
-            runtime=config.backbone_runtime,
-        )
+        backbone = recording_backbone(config)
         if force:  # only now: a policy or backbone that cannot be used deletes nothing
             manifest = _claim(run, directory, config, resume, force=True)
         if manifest is not None:
@@ -228,6 +221,19 @@ def record(
             }
             write_json(manifest_path, manifest)
         return _record_shards(directory, manifest, config, act, backbone, rerun, progress)
+
+
+def recording_backbone(config: RecordConfig):
+    """The backbone that encodes the frames of ``config``'s dataset."""
+    from vcrl.models.backbone import Backbone
+
+    return Backbone(
+        config.backbone,
+        config.backbone_weights,
+        config.device,
+        allow_untrained=config.untrained_backbone,
+        runtime=config.backbone_runtime,
+    )
 
 
 def _claim(run: RunDir, directory: Path, config: RecordConfig, resume: bool | None, force: bool) -> dict | None:
@@ -392,10 +398,7 @@ class RecordStage:
         return tuple(config_for_scale(scale, task, "", device) for task in unique_tasks(scale.tasks))
 
     def status(self, run: RunDir, config: tuple[RecordConfig, ...]) -> str:
-        found = [read_manifest_if_any(run.data(c.task)) for c in config]
-        if all(m is not None and m.get("status") == "finished" for m in found):
-            return FINISHED
-        return NEW if all(m is None for m in found) else PARTIAL
+        return combined_status(part_status(read_manifest_if_any(run.data(c.task))) for c in config)
 
     def run(self, run: RunDir, config: tuple[RecordConfig, ...], ctx: StageContext) -> None:
         for recording in config:

@@ -101,6 +101,19 @@ class Stage(Protocol):
         """The stage's cost from assumed rates (no work done)."""
 
 
+def part_status(manifest: dict | None) -> str:
+    """The status of one part of a stage from its manifest (None: not begun)."""
+    if manifest is None:
+        return NEW
+    return FINISHED if manifest.get("status") == "finished" else PARTIAL
+
+
+def combined_status(statuses) -> str:
+    """A stage's status from its parts': FINISHED where every part is, NEW where none has begun, else PARTIAL."""
+    found = set(statuses)
+    return FINISHED if found <= {FINISHED} else NEW if found == {NEW} else PARTIAL
+
+
 def resolve(entry: str) -> Stage:
     module, _, name = entry.partition(":")
     return getattr(importlib.import_module(module), name)

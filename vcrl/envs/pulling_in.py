@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from vcrl.envs.robot import build_box, build_target_square
-from vcrl.envs.task import push_along_ray, radial_spawn, register_task, tool_to_push_start_m
+from vcrl.envs.task import approach_shaped_box_reward, box_to_target_m, push_along_ray, radial_spawn, register_task
 
 NAME = "pulling_in"
 # beyond the box: started inside it (pushing out's pose), a 1M-step agent never moved the box (0.250 m): the way
@@ -58,16 +58,12 @@ class PullingIn:
 
     def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N,) box-to-target distance in metres."""
-        return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
+        return box_to_target_m(raw)
 
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,): pushing out's, less half the tool's distance to where a pull starts
         (beyond the box, at tool height)."""
-        success = distance_m < SUCCESS_DISTANCE_M
-        reward = np.maximum(1.0 - 2.0 * distance_m, -1.0) + success
-        if raw is not None:
-            reward = reward - 0.5 * np.minimum(tool_to_push_start_m(raw), 2.0)
-        return reward, success
+        return approach_shaped_box_reward(distance_m, SUCCESS_DISTANCE_M, raw)
 
     def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
         """(N, 3) actions of ``push_along_ray``, which pulls when the target lies nearer the base than the box."""

@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from vcrl.envs.robot import BOX_HALF_SIZE_M, VELOCITY_MULTIPLIER_RAD_S, build_box, build_target_square
-from vcrl.envs.task import register_task
+from vcrl.envs.task import box_to_target_m, register_task
 
 NAME = "pushing"
 INITIAL_ANGLES_DEG = (0.0, -118.8, 0.0, -18.0, 90.0, 0.0, 0.0)
@@ -71,7 +71,7 @@ class Pushing:
 
     def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N,) box-to-target distance in metres."""
-        return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
+        return box_to_target_m(raw)
 
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,), from ``distance``; no contact penalty (thesis eq. 4.2)."""

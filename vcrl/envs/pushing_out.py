@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from vcrl.envs.robot import build_box, build_target_square
-from vcrl.envs.task import push_along_ray, radial_spawn, register_task, tool_to_push_start_m
+from vcrl.envs.task import approach_shaped_box_reward, box_to_target_m, push_along_ray, radial_spawn, register_task
 
 NAME = "pushing_out"
 # the tool low and in front, as pushing's starts beside its box: from reaching's upright start a 1M-step agent
@@ -61,17 +61,13 @@ class PushingOut:
 
     def distance(self, raw: dict[str, np.ndarray]) -> np.ndarray:
         """(N,) box-to-target distance in metres."""
-        return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
+        return box_to_target_m(raw)
 
     def reward(self, distance_m: np.ndarray, floor_contact: np.ndarray, raw=None) -> tuple[np.ndarray, np.ndarray]:
         """(reward, success), each (N,): pushing's shape with this task's tolerance, less half the tool's distance
         to where a push starts (the box's far side from the target, at tool height): unlike pushing, whose tool
         starts beside the box, here the tool starts on another azimuth and the box moves only when touched."""
-        success = distance_m < SUCCESS_DISTANCE_M
-        reward = np.maximum(1.0 - 2.0 * distance_m, -1.0) + success
-        if raw is not None:
-            reward = reward - 0.5 * np.minimum(tool_to_push_start_m(raw), 2.0)
-        return reward, success
+        return approach_shaped_box_reward(distance_m, SUCCESS_DISTANCE_M, raw)
 
     def scripted_action(self, raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
         """(N, 3) actions of ``push_along_ray``; at 4/s the box slid off its line in 4-5 % of the episodes (at 3/s

@@ -160,6 +160,24 @@ def tool_to_push_start_m(raw: dict[str, np.ndarray]) -> np.ndarray:
     return np.linalg.norm(raw["tip_pos"] - push_start(raw), axis=1)
 
 
+def box_to_target_m(raw: dict[str, np.ndarray]) -> np.ndarray:
+    """(N,) the box's distance in metres to its target: what a box task scores."""
+    return np.sqrt(np.square(raw["object_pos"] - raw["target_pos"]).sum(axis=1))
+
+
+def approach_shaped_box_reward(
+    distance_m: np.ndarray, success_distance_m: float, raw: dict[str, np.ndarray] | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(reward, success), each (N,), of a box task whose tool starts away from the box: pushing's
+    ``max(1 - 2 d, -1) + 1[d < success]`` less ``0.5 min(tool_to_push_start_m, 2)`` where ``raw`` is given, so that
+    the tool comes round to where a push starts before the box can move."""
+    success = distance_m < success_distance_m
+    reward = np.maximum(1.0 - 2.0 * distance_m, -1.0) + success
+    if raw is not None:
+        reward = reward - 0.5 * np.minimum(tool_to_push_start_m(raw), 2.0)
+    return reward, success
+
+
 def push_along_ray(raw: dict[str, np.ndarray], gain_per_s: float = 3.0) -> np.ndarray:
     """(N, 3) actions for joints 0, 1, 3 that push the box along its ray from the base toward the target
     (out or in).
