@@ -20,7 +20,7 @@ overrides:
   hyperfit_seeds: 1
   eval_episodes: 100
 tasks: [reaching, pressing, pushing_out, pulling_in]
-inputs: [numeric]
+obs: [numeric]
 seeds: 1
 learners: [oracle, forgetting, csrl]
 hyperfit: [numeric]

@@ -1,6 +1,6 @@
 # Image-based agents as far as a 2-core CPU machine goes in under an hour (docs/cpu-vision.md:
 # its results, 39 min on the 2 cores of the Intel Xeon development machine, 2026-12): one seed of
-# every input type on both tasks, 32,000 steps per image-based agent (16 PPO updates of 8 instances),
+# every observation type on both tasks, 32,000 steps per image-based agent (16 PPO updates of 8 instances),
 # a dataset of 10,000 points asked for per task (11,952 recorded: whole batch-episodes of 16 x 249).
 # The numbers are pinned to that run's where the demo scale differs.
 #
@@ -19,9 +19,9 @@ overrides:
   vision_eval_episodes: 4
   vision_eval_final_only: true
   hyperfit_epochs: 8      # 4 left regenerated agents at the edge of 5 % of their sources
-  hyperfit_seeds: 1       # one hypernetwork seed per input (each more: a few minutes)
+  hyperfit_seeds: 1       # one hypernetwork seed per observation type (each more: a few minutes)
 tasks: [reaching, pushing]
-inputs: [numeric, features, srl, csrl]
+obs: [numeric, features, srl, csrl]
 seeds: 1
 hyperfit: [numeric, features, csrl]
 resources:

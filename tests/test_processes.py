@@ -1,14 +1,16 @@
 """Work side by side in spawned processes: results, errors, and `vcrl run`'s numeric agents trained that way."""
 
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
 
 from vcrl.checkpoints import RunError
-from vcrl.processes import side_by_side, torch_threads
+from vcrl.processes import interrupts_held, side_by_side, torch_threads
 from vcrl.run_dir import RunDir, snapshots
 
 
@@ -100,3 +102,22 @@ def test_freed_memory_is_kept_inside_the_block_and_returned_after_it():
     assert applied == "True"
     assert int(before) >= pages and int(after) >= pages  # glibc's default: mapped afresh, every page faulted in
     assert int(inside) < pages // 100  # kept: the freed block's pages are reused
+
+
+def test_ctrl_c_inside_a_held_block_is_raised_when_it_ends_and_not_before():
+    reached_the_end = False
+    with pytest.raises(KeyboardInterrupt):
+        with interrupts_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # a C extension's initialisation, which an interrupt here would break
+            reached_the_end = True
+    assert reached_the_end and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with interrupts_held():  # nothing pressed: nothing raised
+        pass
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:  # a process that ignores Ctrl-C keeps ignoring it
+        with interrupts_held():
+            os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -82,7 +82,7 @@ def minimal_run(directory):
     )
     (directory / "eval" / "ppo").mkdir(parents=True)
     (directory / "eval" / "ppo" / "table.md").write_text(
-        "| task | input | seeds | mean distance (m) | random agent (m) |\n|---|---|---|---|---|\n"
+        "| task | obs | seeds | mean distance (m) | random agent (m) |\n|---|---|---|---|---|\n"
         "| reaching | numeric | 2 | 0.122 ± 0.003 | 1.134 |\n| pushing | csrl | 2 | 0.612 ± 0.000 | 0.583 |\n"
     )
     Image.new("RGB", (8, 4), (200, 30, 30)).save(directory / "eval" / "ppo" / "learning_curves.png")
@@ -111,7 +111,7 @@ def test_report_html_shows_the_reports_tables_plots_headings_and_code(tmp_path):
         assert {tag for tag, _ in table[0]} == {"th"}
         assert all(len(row) == len(table[0]) and {tag for tag, _ in row} == {"td"} for row in table[1:])
     ppo, configuration, timings, versions = page.tables
-    assert [text for _, text in ppo[0]] == ["task", "input", "seeds", "mean distance (m)", "random agent (m)"]
+    assert [text for _, text in ppo[0]] == ["task", "obs", "seeds", "mean distance (m)", "random agent (m)"]
     assert [text for _, text in ppo[1]] == ["reaching", "numeric", "2", "0.122 ± 0.003", "1.134"]
     assert [[text for _, text in row] for row in configuration[1:]] == [
         ["seeds", "2"],

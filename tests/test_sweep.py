@@ -22,11 +22,11 @@ from vcrl.run_dir import snapshots
 from vcrl.sweep import load_sweep, parse_sweep, run_sweep
 
 VCRL = [sys.executable, "-m", "vcrl.cli"]
-# 2 seeds x 2 input types at smoke scale, one task, with a hyperfit of the numeric agents
+# 2 seeds x 2 observation types at smoke scale, one task, with a hyperfit of the numeric agents
 SMALL = {
     "scale": "smoke",
     "tasks": ["reaching"],
-    "inputs": ["numeric", "features"],
+    "obs": ["numeric", "features"],
     "seeds": 2,
     "hyperfit": ["numeric"],
     "recording": False,  # the slow SRL sweep writes one; the smoke pipeline test checks its content
@@ -162,7 +162,7 @@ def test_jobs_wait_for_what_they_need():
         {
             "directory": "x",
             "tasks": ["reaching", "pushing"],
-            "inputs": ["numeric", "srl", "csrl"],
+            "obs": ["numeric", "srl", "csrl"],
             "seeds": 2,
             "learners": ["oracle", "forgetting", "csrl"],
             "hyperfit": ["csrl"],
@@ -182,7 +182,7 @@ def test_jobs_wait_for_what_they_need():
         set(jobs["eval-agents"].deps) == {j for j in jobs if j.startswith("ppo-")}
         and len(jobs["eval-agents"].deps) == 12
     )
-    fits = [j for j in jobs if jobs[j].kind == "hyperfit"]  # one per input and hypernetwork seed
+    fits = [j for j in jobs if jobs[j].kind == "hyperfit"]  # one per observation type and hypernetwork seed
     assert fits == ["hyperfit-csrl-seed0", "hyperfit-csrl-seed1"] and [jobs[j].args["seed"] for j in fits] == [0, 1]
     assert all(jobs[j].deps == ("eval-agents",) for j in fits)
     assert set(fits) <= set(jobs["eval"].deps) and set(jobs["rerun"].deps) == {"eval", "encode-summary"}
@@ -199,7 +199,7 @@ def test_a_task_that_comes_back_is_one_agent_and_dataset_and_a_position_of_every
 
     tasks = ["reaching", "pushing", "reaching"]
     sweep = parse_sweep(
-        {"directory": "x", "tasks": tasks, "inputs": ["numeric"], "learners": ["csrl"], "hyperfit": ["numeric"]}
+        {"directory": "x", "tasks": tasks, "obs": ["numeric"], "learners": ["csrl"], "hyperfit": ["numeric"]}
     )
     jobs = sweep.jobs()
     assert sorted(j for j in jobs if jobs[j].kind in ("ppo", "record")) == [
@@ -210,7 +210,13 @@ def test_a_task_that_comes_back_is_one_agent_and_dataset_and_a_position_of_every
     ]
     assert encode_config(sweep.scale).tasks == tasks and hyperfit_config(sweep.scale, "numeric", 0).tasks == tasks
     with pytest.raises(RunError, match="names an entry twice"):  # other lists still name each entry once
-        parse_sweep({"directory": "x", "inputs": ["numeric", "numeric"]})
+        parse_sweep({"directory": "x", "obs": ["numeric", "numeric"]})
+
+
+def test_a_sweep_file_of_an_older_vcrl_with_inputs_for_obs_makes_the_same_jobs():
+    source = {"directory": "x", "obs": ["numeric", "features"], "hyperfit": ["numeric"]}
+    old = {("inputs" if k == "obs" else k): v for k, v in source.items()}
+    assert parse_sweep(old).jobs() == parse_sweep(source).jobs()
 
 
 def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
@@ -219,7 +225,7 @@ def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
     from vcrl.sweep import _mismatch
 
     def config(**overrides):
-        sweep = parse_sweep({"directory": "x", "inputs": ["numeric"], "hyperfit": ["numeric"], "overrides": overrides})
+        sweep = parse_sweep({"directory": "x", "obs": ["numeric"], "hyperfit": ["numeric"], "overrides": overrides})
         return jsonable(asdict(sweep.scale))
 
     before = {"stage": "sweep", "vcrl_version": vcrl.__version__, "config": config()}
@@ -233,12 +239,13 @@ def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
 @pytest.mark.parametrize(
     "source, message",
     [
-        ({"inputs": ["numeric"], "seed": 3}, "unknown sweep key 'seed'"),
-        ({"inputs": ["pixels"]}, "unknown 'pixels'"),
-        ({"inputs": ["numeric", "srl"], "learners": ["csrl"]}, "input 'srl' observes through the 'oracle' learner"),
-        ({"inputs": ["features", "csrl"]}, "sampled from each task's numeric agent of seed 0"),
-        ({"inputs": ["numeric"], "seeds": [1, 2], "learners": ["oracle"]}, "add numeric to 'inputs' and seed 0"),
-        ({"inputs": ["numeric"], "hyperfit": ["features"]}, "hyperfit of 'features' needs 'features' agents"),
+        ({"obs": ["numeric"], "seed": 3}, "unknown sweep key 'seed'"),
+        ({"obs": ["pixels"]}, "unknown 'pixels'"),
+        ({"obs": ["numeric", "srl"], "learners": ["csrl"]}, "obs 'srl' comes through the 'oracle' learner's encoder"),
+        ({"obs": ["features", "csrl"]}, "sampled from each task's numeric agent of seed 0"),
+        ({"obs": ["numeric"], "seeds": [1, 2], "learners": ["oracle"]}, "add numeric to 'obs' and seed 0"),
+        ({"obs": ["numeric"], "hyperfit": ["features"]}, "hyperfit of 'features' needs 'features' agents"),
+        ({"obs": ["numeric"], "inputs": ["numeric"]}, "both 'obs' and 'inputs', the old name of 'obs'"),
         ({"overrides": {"numeric_step": 10}}, "unknown override 'numeric_step'"),
         ({"overrides": {"seeds": 3}}, "override 'seeds' is part of the grid"),
         ({"overrides": {"numeric_steps": -5}}, "overrides.numeric_steps' must be an integer >= 1"),
@@ -250,7 +257,7 @@ def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
         ({"scale": "huge"}, "unknown scale 'huge'"),
         (
             {
-                "inputs": ["numeric", "features"],
+                "obs": ["numeric", "features"],
                 "overrides": {"vision_envs": 8, "vision_steps": 24000, "vision_snapshot_every": 5000},
             },
             "features agents cannot train (vision_steps, vision_envs, vision_snapshot_every): --snapshot-every 5000 "
@@ -267,7 +274,7 @@ def test_bad_sweep_files_are_named(source, message):
 
 def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     bad = tmp_path / "bad.yaml"
-    bad.write_text("directory: out\ninputs: [numeric\n")
+    bad.write_text("directory: out\nobs: [numeric\n")
     done = subprocess.run(
         VCRL + ["sweep", "--config", str(bad)], check=False, capture_output=True, text=True, cwd=tmp_path
     )
@@ -294,7 +301,7 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_sweep_with_srl_inputs_records_and_encodes_first(tmp_path):
+def test_a_sweep_with_srl_agents_records_and_encodes_first(tmp_path):
     """The SRL branch of the graph on the local executor: record -> encode (per learner) -> summary -> srl/csrl
     agents."""
     sweep = parse_sweep(
@@ -302,7 +309,7 @@ def test_a_sweep_with_srl_inputs_records_and_encodes_first(tmp_path):
             "directory": str(tmp_path / "run"),
             "scale": "smoke",
             "tasks": ["reaching", "pushing"],
-            "inputs": ["numeric", "srl", "csrl"],
+            "obs": ["numeric", "srl", "csrl"],
             "seeds": 1,
             "learners": ["oracle", "forgetting", "csrl"],
             "overrides": {
@@ -334,7 +341,7 @@ def test_a_killed_driver_takes_its_jobs_with_it_and_the_sweep_continues(tmp_path
                 "directory": str(tmp_path / "run"),
                 "scale": "smoke",
                 "tasks": ["reaching"],
-                "inputs": ["numeric"],
+                "obs": ["numeric"],
                 "seeds": 1,
                 "recording": False,
                 "overrides": {"numeric_steps": 20000, "eval_episodes": 1},

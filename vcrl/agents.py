@@ -140,7 +140,7 @@ def load_snapshot(
     if wanted is not None and width != wanted:
         raise RunError(
             f"{path} holds an agent of {width}-entry observations, not {wanted}: it belongs to another "
-            "task or input type"
+            "task or observation type"
         )
     model = new_model(env if env is not None else _stub_vec_env(width), device=device, hyperparameters=hyperparameters)
     try:

@@ -156,7 +156,7 @@ def _phase_curves(rows: list[dict], tasks: list[str]) -> list[list[tuple[float, 
 
 def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
     """The agent hypernetworks' matrices from ``evaluate``'s scores of each fit's agents after each task:
-    per score (success, distance) and per input type (``-noreg``: fitted without the regulariser), the K x K
+    per score (success, distance) and per observation type (``-noreg``: fitted without the regulariser), the K x K
     matrix averaged over the hypernetwork seeds, the scores of the source agents it regenerates (``reference``),
     and the metrics without forward transfer (see the module docstring)."""
     groups: dict[str, list[dict]] = {}

@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from vcrl.checkpoints import CHECKPOINT_MINUTES, write_json
-from vcrl.names import INPUTS, LEARNERS
+from vcrl.names import LEARNERS, OBS_TYPES
 from vcrl.rerun_io import SINK_HELP, parse_sink
 from vcrl.run_dir import DEFAULT_RUNS_DIR, RECORDING, REPORT_HTML, REPORT_MD, RunDir
 
@@ -89,7 +89,7 @@ def tasks_option(help: str, default: str | None = STUDY_SEQUENCE) -> Decorator:
 
 
 def obs_option(help: str) -> Decorator:
-    return click.option("--obs", type=click.Choice(INPUTS), default="numeric", show_default=True, help=help)
+    return click.option("--obs", type=click.Choice(OBS_TYPES), default="numeric", show_default=True, help=help)
 
 
 def seed_option(help: str, default: int | None = 0) -> Decorator:
@@ -247,7 +247,7 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 @main.command()
 @task_option("Task to learn.")
 @obs_option(
-    "Observation input: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
+    "What the agent observes: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
     "the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode."
 )
 @click.option(
@@ -269,10 +269,10 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 )
 @device_option("Torch device for the networks.")
 @backbone_option(
-    "Image-based inputs: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 "
+    "Image-based observations: the frozen backbone (default: the one the encoder was trained on; efficientnet-lite0 "
     "for features)."
 )
-@backbone_weights_option("Image-based inputs: a local weights file for the backbone.")
+@backbone_weights_option("Image-based observations: a local weights file for the backbone.")
 @backbone_runtime_option
 @click.option(
     "--encoder-seed",
@@ -287,7 +287,7 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     default=0,
     show_default=True,
     help="Processes the instances are split over, each rendering and encoding its share while the others do theirs; "
-    "0: one single-threaded worker per torch thread for image-based inputs of at least 16 instances on the CPU, "
+    "0: one single-threaded worker per torch thread for image-based observations of at least 16 instances on the CPU, "
     "else 1.",
 )
 @resume_option("Continue an interrupted agent from its last snapshot.")
@@ -339,7 +339,7 @@ def ppo(
 @click.option(
     "--task", "tasks", multiple=True, type=TaskChoice(), help="Only agents of this task (repeatable; default: all)."
 )
-@click.option("--obs", "obs", multiple=True, help="Only agents with this input (repeatable; default: all).")
+@click.option("--obs", "obs", multiple=True, help="Only agents that observe this (repeatable; default: all).")
 @click.option(
     "--vision-episodes",
     type=click.IntRange(min=1),
@@ -750,7 +750,7 @@ def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbo
     "config_path",
     type=click.Path(dir_okay=False, path_type=Path),
     required=True,
-    help="The sweep file (YAML): directory, scale, overrides, tasks, inputs, seeds, learners, encode_seeds, "
+    help="The sweep file (YAML): directory, scale, overrides, tasks, obs, seeds, learners, encode_seeds, "
     "hyperfit, resources, retries, recording; see docs/sweep.md.",
 )
 @click.option(
@@ -783,7 +783,7 @@ def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbo
 @device_option("auto: CUDA for jobs given gpus in the file's resources, the CPU for the others.")
 @force_option("Delete a directory swept with other numbers or another vcrl version, and start over.")
 def sweep(config_path, executor, address, cpus, directory, device, force) -> None:
-    """Run a grid of stage jobs (tasks x inputs x seeds x learners), locally or on Ray.
+    """Run a grid of stage jobs (tasks x obs x seeds x learners), locally or on Ray.
 
     Jobs wait for what they need (an srl agent for its encoder, hyperfit for an evaluation of
     every agent); a failed or killed job is retried from its last checkpoint, and a finished one
@@ -834,8 +834,9 @@ def run(hard_exit: bool = True) -> None:
         err.show()
         sys.exit(err.exit_code)
     except (VulkanUnavailableError, RunError) as err:
-        # vcrl's own errors (RunError: DatasetError, BackboneError, a missing input, a non-finite loss naming its
-        # step, every check of an option or file); any other exception is a bug and keeps its traceback
+        # vcrl's own errors (RunError: DatasetError, BackboneError, a missing encoder or dataset, a non-finite
+        # loss naming its step, every check of an option or file); any other exception is a bug and keeps its
+        # traceback
         leave(2, f"error: {err}")
     except (KeyboardInterrupt, click.exceptions.Abort):
         leave(130, "interrupted: what was finished is kept; run the same command again to continue")

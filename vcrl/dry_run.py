@@ -15,15 +15,15 @@ The times are wall-clock: on a machine shared with other work they come out high
 What one iteration is, and what the projection leaves out:
 
 - ``ppo-numeric`` / ``ppo-vision``: one PPO iteration of one agent: ``n_steps`` (250) steps of its instances with
-  the policy acting, then one update (``model.train()``: 10 epochs over the rollout). Each input is measured on
-  its task's first agent, built as ``vcrl ppo`` builds it (``training_env``: one process, or the instances split
-  over workers, with its observer; the study's PPO from ``new_model``): numeric agents on one full rollout (on
-  one thread, as they train), image-based ones on ``IMAGE_ROLLOUT_STEPS`` steps, their rollout repeated to fill
-  the full-size buffer for the update (timed once: each real update starts on a fresh buffer too). srl and csrl
-  agents observe through an untrained encoder of the real size (written into the scratch directory); an srl
-  agent costs what a csrl one does (the same encoder shape, the same latent), so only csrl is measured where the
-  scale has both. Iterations: the updates of every agent
-  (``steps / (num_envs x n_steps)``, rounded up); numeric agents trained side by side (one process per core)
+  the policy acting, then one update (``model.train()``: 10 epochs over the rollout). Each observation type is
+  measured on its task's first agent, built as ``vcrl ppo`` builds it (``training_env``: one process, or the
+  instances split over workers, with its observer; the study's PPO from ``new_model``): numeric agents on one
+  full rollout (on one thread, as they train), image-based ones on ``IMAGE_ROLLOUT_STEPS`` steps, their rollout
+  repeated to fill the full-size buffer for the update (timed once: each real update starts on a fresh buffer
+  too). srl and csrl agents observe through an untrained encoder of the real size (written into the scratch
+  directory); an srl agent costs what a csrl one does (the same encoder shape, the same latent), so only csrl is
+  measured where the scale has both. Iterations: the updates of every agent (``steps / (num_envs x n_steps)``,
+  rounded up); numeric agents trained side by side (one process per core)
   count one iteration per round of agents. Left out: snapshots, logs, and the other task's physics (pushing
   has a box).
 - ``record``: one control step of ``record_envs`` image instances, the numeric agent acting (untrained, of the
@@ -42,7 +42,7 @@ What one iteration is, and what the projection leaves out:
   (counted under ``eval``: ``hyperfit`` runs it first, ``eval`` then reads it from the cache) and regenerating
   the agents.
 - ``eval``: one step of ``MAX_INSTANCES`` (or as many as the episodes) instances being scored, the agent acting
-  deterministically; numeric and one image-based input (csrl where the scale has it). Iterations: 250 steps per
+  deterministically; numeric and one image-based observation (csrl where the scale has it). Iterations: 250 steps per
   round of episodes for every policy scored: each snapshot, the random floors, and each hypernetwork fit's
   regenerated agents and after-task agents (its continual-learning matrix). Left out: the tables and figures.
 - ``rerun`` and ``report``: not measured (their estimate only).
@@ -158,10 +158,10 @@ def _measure_ppo(stage, config, scale: Scale, device: str, scratch: Path) -> Mea
     agents = list(config.agents)
     if not agents:
         return Measured(0.0, 0, 0, peak_bytes(), "no agents at this scale")
-    at_once = min(torch.get_num_threads(), len(agents)) if config.side_by_side else 1
+    at_once = config.at_once
     if at_once > 1:  # side by side, one process per core: the agents of a round cost what one does
         agents = agents[::at_once]
-    charged = {agent.obs: _measured_input(agent.obs, {a.obs for a in agents}) for agent in agents}
+    charged = {agent.obs: _measured_obs(agent.obs, {a.obs for a in agents}) for agent in agents}
     run = RunDir(scratch / "run")
     costs, peaks = {}, []
     for obs in dict.fromkeys(charged.values()):
@@ -196,9 +196,9 @@ def _measure_ppo(stage, config, scale: Scale, device: str, scratch: Path) -> Mea
     )
 
 
-def _measured_input(obs: str, inputs: set[str]) -> str:
-    """The input whose measurement ``obs`` agents are charged: srl agents cost what csrl ones do."""
-    return "csrl" if obs == "srl" and "csrl" in inputs else obs
+def _measured_obs(obs: str, measured: set[str]) -> str:
+    """The observation type whose measurement ``obs`` agents are charged: srl agents cost what csrl ones do."""
+    return "csrl" if obs == "srl" and "csrl" in measured else obs
 
 
 def _ppo_iteration(run: RunDir, agent, device: str, peaks: list[int]) -> dict[str, float]:
@@ -508,7 +508,7 @@ def _measure_hyperfit(stage, config, scale: Scale, device: str, scratch: Path) -
 
 
 def _observation_width(obs: str) -> int:
-    """The width of an agent's observation of input ``obs`` (the default backbone's features, 128-d latents)."""
+    """The width of an agent's observation ``obs`` (the default backbone's features, 128-d latents)."""
     from vcrl.models.backbone import DEFAULT_BACKBONE, FEATURE_DIMS
     from vcrl.models.srl import LATENT
 
@@ -612,7 +612,7 @@ def _scored_step(task: str, obs: str, instances: int, scale: Scale, device: str)
 
 
 def _untrained_observer(obs: str, task: str, tasks: tuple[str, ...], device: str):
-    """The observer of input ``obs`` with the default backbone and, for srl and csrl, an untrained encoder of the
+    """The observer of ``obs`` with the default backbone and, for srl and csrl, an untrained encoder of the
     real size that has learnt every task."""
     from vcrl.models.backbone import DEFAULT_BACKBONE, Backbone
     from vcrl.models.learners import SRLLearner

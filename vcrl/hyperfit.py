@@ -1,6 +1,6 @@
 """Continual RL with a hypernetwork: ``vcrl hyperfit`` calls ``fit_hypernetwork`` and ``regenerate``.
 
-After PPO, the best agent of each task for one input type is the target: the snapshot with the
+After PPO, the best agent of each task for one observation type is the target: the snapshot with the
 lowest mean distance among every evaluated snapshot of every seed in ``RUN/eval/ppo/ppo_eval.json``
 (written by ``vcrl eval``), the agent that "performed best over the whole training and over all
 [...] seeds" (thesis 5.3). One
@@ -129,7 +129,7 @@ def config_for_scale(scale: Scale, obs: str, seed: int, device: str = "cpu") -> 
 
 
 def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
-    """Per task, the snapshot of an agent of input ``obs`` that scored the lowest mean distance among every scored
+    """Per task, the snapshot of an agent observing ``obs`` that scored the lowest mean distance among every scored
     snapshot of every seed (thesis 5.3: best "over the whole training and over all five seeds"); ties go to the
     lower seed, then the earlier step. Every agent's last snapshot must be scored (an evaluation that finished)."""
     run = Path(run)
@@ -185,8 +185,8 @@ def _check_shapes(run: Path, targets: list[Target], weights: list[dict[str, torc
         if mine != first:
             raise RunError(
                 f"{run / target.snapshot} has observation width {_observation_width(w)}, but the {obs} agent of "
-                f"{targets[0].task} has width {_observation_width(weights[0])}: all tasks' agents of one input "
-                "must share shapes (retrain it with the same observations)"
+                f"{targets[0].task} has width {_observation_width(weights[0])}: all tasks' agents of one "
+                "observation type must share shapes (retrain it with the same observations)"
             )
 
 
@@ -538,7 +538,7 @@ def _regenerate(run: Path, directory: Path, obs: str, seed: int, regulariser: bo
 # --- the stage -------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class HyperfitStageConfig:
-    """The evaluation that picks each task's best snapshot, and the fits: per input type and hypernetwork seed."""
+    """The evaluation that picks each task's best snapshot, and the fits: per observation type and hypernetwork seed."""
 
     eval: EvalConfig
     fits: tuple[HyperfitConfig, ...]
@@ -553,7 +553,7 @@ def fit_and_regenerate(run: str | Path, config: HyperfitConfig, progress: bool =
 
 
 class HyperfitStage:
-    """``hyperfit``: every agent scored, then per input type and hypernetwork seed the hypernetwork that
+    """``hyperfit``: every agent scored, then per observation type and hypernetwork seed the hypernetwork that
     regenerates every task's best agent, and its regenerated agents."""
 
     name = "hyperfit"

@@ -1,15 +1,15 @@
 """The names vcrl's stages share, each list defined once (the tasks have their registry: ``vcrl/envs/task.py``;
 the positions of a task sequence their labels, ``sequence_labels``)."""
 
-INPUTS = ("numeric", "features", "srl", "csrl")  # what a PPO agent observes (thesis 5.1), in the thesis's order
-IMAGE_INPUTS = INPUTS[1:]  # rendered, then turned into vectors by a ``vcrl.observers.VisionObserver``
+OBS_TYPES = ("numeric", "features", "srl", "csrl")  # what a PPO agent observes, ``--obs`` (thesis 4.1.3), in its order
+IMAGE_OBS_TYPES = OBS_TYPES[1:]  # rendered, then turned into vectors by a ``vcrl.observers.VisionObserver``
 LEARNERS = ("oracle", "forgetting", "csrl")  # the SRL learners of ``vcrl encode`` (thesis 4.2)
-ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an image-based input observes through
+ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an image-based observation comes through
 
 
-def input_order(obs: str) -> tuple:
-    """Sort key that lists inputs in the thesis's order (unknown names last)."""
-    return (INPUTS.index(obs) if obs in INPUTS else len(INPUTS), obs)
+def obs_order(obs: str) -> tuple:
+    """Sort key that lists observation types in the thesis's order (unknown names last)."""
+    return (OBS_TYPES.index(obs) if obs in OBS_TYPES else len(OBS_TYPES), obs)
 
 
 def learner_order(learner: str) -> tuple:

@@ -23,13 +23,13 @@ import numpy as np
 import torch
 
 from vcrl.checkpoints import RunError
-from vcrl.names import ENCODER_OF, IMAGE_INPUTS
+from vcrl.names import ENCODER_OF, IMAGE_OBS_TYPES
 from vcrl.run_dir import RunDir
 
 
 @dataclass
 class ObservationSource:
-    """Where an image-based input comes from; stored in the agent's manifest.
+    """Where an image-based observation comes from; stored in the agent's manifest.
 
     ``encoder``: the SRL checkpoint (for ``srl`` / ``csrl``); ``backbone``: None means the
     encoder's backbone, or the default backbone for ``features``.
@@ -75,8 +75,8 @@ def make_observer(source: ObservationSource) -> VisionObserver:
     factory a worker process of ``envs.sharded.ShardedVecEnv`` builds its own observer with."""
     from vcrl.models.backbone import DEFAULT_BACKBONE, Backbone
 
-    if source.obs not in IMAGE_INPUTS:
-        raise RunError(f"{source.obs!r} is not an image-based input: choose one of {', '.join(IMAGE_INPUTS)}")
+    if source.obs not in IMAGE_OBS_TYPES:
+        raise RunError(f"{source.obs!r} is not an image-based observation: choose one of {', '.join(IMAGE_OBS_TYPES)}")
     learner = None
     backbone_name = source.backbone or DEFAULT_BACKBONE
     if source.obs in ENCODER_OF:

@@ -3,7 +3,7 @@
 The stages are those of ``vcrl.stages.PIPELINE``, in order (each reads its inputs from the run directory and
 writes its outputs there): ``ppo-numeric`` (numeric PPO agents per task and seed), ``record`` (the SRL dataset
 of every task, sampled from its numeric agent), ``encode`` (SRL oracle, forgetting model and CSRL over the task
-sequence), ``ppo-vision`` (PPO agents on backbone features, SRL and CSRL latents), ``hyperfit`` (per input type
+sequence), ``ppo-vision`` (PPO agents on backbone features, SRL and CSRL latents), ``hyperfit`` (per observation type
 and hypernetwork seed, the hypernetwork that regenerates every task's agent), ``eval`` (every agent and
 regenerated agent, the comparison tables and figures), ``rerun`` (one Rerun recording of the run) and
 ``report`` (report.md and report.html).

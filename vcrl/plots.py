@@ -30,7 +30,7 @@ def contact_sheet(rows: dict[str, list[tuple[str, np.ndarray]]], path: str | os.
 
 
 def learning_curves(report: dict, path: str | os.PathLike) -> None:
-    """Mean distance over training per input type, one panel per task (like thesis Figure 5.1)."""
+    """Mean distance over training per observation type, one panel per task (like thesis Figure 5.1)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -141,7 +141,7 @@ def forgetting_curves(
 
 
 def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
-    """Baseline, hypernetwork and random agents per input type, one panel per task (like thesis Figure 5.3).
+    """Baseline, hypernetwork and random agents per observation type, one panel per task (like thesis Figure 5.3).
 
     Bars are the mean distance over seeds, error bars one std (``report["comparison"]``: PPO seeds
     for the baselines, hypernetwork seeds for the regenerated agents); the legend gives the seed
@@ -173,11 +173,11 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
     width = 0.8 / len(kinds)
     drawn = []
     for ax, task in zip(axes[0], tasks):
-        inputs = list(dict.fromkeys(g["obs"] for g in groups if g["task"] == task))
+        observed = list(dict.fromkeys(g["obs"] for g in groups if g["task"] == task))
         floor = report["random"].get(label_task(task), {}).get("mean_distance_m")  # reaching@2: reaching's
         for i, kind in enumerate(kinds):
             x, mean, std = [], [], []
-            for j, obs in enumerate(inputs):
+            for j, obs in enumerate(observed):
                 found = [g for g in groups if g["task"] == task and g["obs"] == obs and g["kind"] == kind]
                 if kind == "random":
                     found = [{"mean_distance_m": floor, "std_distance_m": 0.0, "seeds": 1}] if floor is not None else []
@@ -204,8 +204,8 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
                 color=colours.get(kind),
                 label=names.get(kind, kind) + _seed_counts([g["seeds"] for g in groups if g["kind"] == kind]),
             )
-        ax.set_xticks(range(len(inputs)), inputs)
-        ax.set(title=task, xlabel="input", ylabel="mean distance over the episode (m)", ylim=(0, None))
+        ax.set_xticks(range(len(observed)), observed)
+        ax.set(title=task, xlabel="observation", ylabel="mean distance over the episode (m)", ylim=(0, None))
     handles, labels = axes[0, 0].get_legend_handles_labels()
     columns = min(len(kinds), 2 * len(axes[0]))  # the labels with their seed counts: two per 5.5-inch panel
     fig.legend(handles, labels, loc="lower center", ncol=columns, fontsize=8, frameon=False)

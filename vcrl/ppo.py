@@ -28,7 +28,7 @@ from vcrl.checkpoints import RunError, clear_partials, package_versions, read_ma
 from vcrl.devices import resolve_device
 from vcrl.envs.task import check_tasks
 from vcrl.envs.vec import make_vec_env
-from vcrl.names import INPUTS, unique_tasks
+from vcrl.names import OBS_TYPES, unique_tasks
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, NUMERIC_STEPS_PER_S_CPU, Scale
 from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext, combined_status
@@ -45,11 +45,11 @@ class PPOConfig:
     seed: int = 0
     snapshot_every: int = SNAPSHOT_EVERY
     device: str = "auto"
-    backbone: str | None = None  # image-based inputs: None = the encoder's backbone (or the default one)
+    backbone: str | None = None  # image-based observations: None = the encoder's backbone (or the default one)
     backbone_weights: str | None = None
     backbone_runtime: str = "auto"  # how frames are encoded (models/backbone.RUNTIMES); not part of what decides a run
     encoder_seed: int = 0  # srl / csrl: which `vcrl encode` seed's encoder the agent observes through
-    env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image inputs on the CPU
+    env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image obs on the CPU
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
 
     @property
@@ -58,8 +58,8 @@ class PPOConfig:
 
     def validate(self) -> None:
         check_tasks([self.task], "--task")
-        if self.obs not in INPUTS:
-            raise RunError(f"--obs {self.obs!r} is not available yet: choose one of {', '.join(INPUTS)}")
+        if self.obs not in OBS_TYPES:
+            raise RunError(f"--obs {self.obs!r} is not available yet: choose one of {', '.join(OBS_TYPES)}")
         if self.num_envs < 1:
             raise RunError(f"--num-envs must be positive, got {self.num_envs}")
         if self.steps < self.rollout_steps:
@@ -106,9 +106,9 @@ SHARDED_FROM_INSTANCES = 16
 def env_workers(config: PPOConfig, device: str) -> int:
     """How many processes step the agent's instances (``config.env_workers``, 0 = automatic).
 
-    Automatic: image-based inputs on the CPU with at least ``SHARDED_FROM_INSTANCES`` instances get one
+    Automatic: image-based observations on the CPU with at least ``SHARDED_FROM_INSTANCES`` instances get one
     single-threaded worker per torch thread, so that rendering in one overlaps the backbone in another;
-    fewer instances, numeric inputs and GPUs, one.
+    fewer instances, numeric observations and GPUs, one.
     """
     if config.env_workers > 0:
         return min(config.env_workers, config.num_envs)
@@ -325,9 +325,14 @@ class PPOStageConfig:
     agents: tuple[PPOConfig, ...]
     side_by_side: bool = False
 
+    @property
+    def at_once(self) -> int:
+        """How many agents train at a time: one per torch thread side by side, else one."""
+        return max(1, min(torch.get_num_threads(), len(self.agents))) if self.side_by_side else 1
+
 
 class PPOStage:
-    """``ppo-numeric`` (numeric agents per task and seed) or ``ppo-vision`` (agents per image-based input, task
+    """``ppo-numeric`` (numeric agents per task and seed) or ``ppo-vision`` (agents per image-based observation, task
     and seed)."""
 
     def __init__(self, name: str, vision: bool):
@@ -336,11 +341,11 @@ class PPOStage:
         self.writes = ("ppo/TASK-OBS-seedS/",)
 
     def config(self, scale: Scale, device: str) -> PPOStageConfig:
-        inputs = scale.vision_obs if self.vision else ("numeric",)
+        observed = scale.vision_obs if self.vision else ("numeric",)
         seeds = scale.vision_seeds if self.vision else scale.seeds
         agents = tuple(
             config_for_scale(scale, task, obs, seed, device)
-            for obs in inputs
+            for obs in observed
             for task in unique_tasks(scale.tasks)
             for seed in range(seeds)
         )
@@ -352,8 +357,8 @@ class PPOStage:
     def run(self, run: RunDir, config: PPOStageConfig, ctx: StageContext) -> None:
         from vcrl.processes import side_by_side
 
-        at_once = min(torch.get_num_threads(), len(config.agents))
-        if not config.side_by_side or at_once < 2:
+        at_once = config.at_once
+        if at_once < 2:
             for agent in config.agents:
                 train_agent(run.path, agent, ctx.progress)
             return
@@ -365,9 +370,8 @@ class PPOStage:
     def estimate(self, config: PPOStageConfig, scale: Scale, gpu: bool) -> Estimate:
         steps = sum(agent.steps for agent in config.agents)
         if not self.vision:
-            at_once = max(1, min(torch.get_num_threads(), len(config.agents))) if config.side_by_side else 1
             return Estimate(
-                steps / NUMERIC_STEPS_PER_S_CPU / at_once, basis=f"{NUMERIC_STEPS_PER_S_CPU} steps/s a core"
+                steps / NUMERIC_STEPS_PER_S_CPU / config.at_once, basis=f"{NUMERIC_STEPS_PER_S_CPU} steps/s a core"
             )
         frames = IMAGE_FRAMES_PER_S_GPU if gpu else IMAGE_FRAMES_PER_S_CPU
         return Estimate(steps / frames, basis=f"{frames} image steps/s")

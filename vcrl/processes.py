@@ -29,6 +29,31 @@ def die_with_parent() -> None:
         os._exit(1)
 
 
+@contextmanager
+def interrupts_held() -> Iterator[None]:
+    """Ctrl-C held back until the block ends, then raised as the ``KeyboardInterrupt`` it is.
+
+    A ``KeyboardInterrupt`` raised while a C extension initialises (``import sapien``, OpenVINO compiling
+    a model, a Vulkan device starting) comes out as an ``ImportError`` or a ``RuntimeError``, or is lost
+    inside it, so a run interrupted there would fail with a wrong message or go on. Only the main thread
+    with Python's own handler is changed (a child that ignores SIGINT keeps ignoring it)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or (
+        signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield
+        return
+    pressed = []
+    signal.signal(signal.SIGINT, lambda *_: pressed.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if pressed:
+        raise KeyboardInterrupt
+
+
 # glibc's mallopt parameters (malloc.h)
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
 GLIBC_MMAP_MAX, GLIBC_TRIM_THRESHOLD = 65536, 128 * 1024  # glibc's defaults

@@ -24,7 +24,7 @@ from vcrl.scales import Scale
 from vcrl.stages import FINISHED, NEW, Estimate, StageContext
 from vcrl.state_layout import FIGURE_GROUPS, group_column
 
-SHOWCASE_ORDER = ("csrl", "srl", "features")  # the input whose episode is shown, first found
+SHOWCASE_ORDER = ("csrl", "srl", "features")  # the observation type whose episode is shown, first found
 
 
 def _rows(path: Path) -> list[dict]:
@@ -41,7 +41,7 @@ def _float(value) -> float | None:
 
 
 def showcase_agent(run: Path, task: str) -> Path | None:
-    """The agent directory of the episode shown for ``task``: seed 0 of the first input found."""
+    """The agent directory of the episode shown for ``task``: seed 0 of the first observation type found."""
     for obs in SHOWCASE_ORDER:
         directory = RunDir(run).agent(task, obs, 0)
         if (directory / "manifest.json").is_file() and snapshots(directory):

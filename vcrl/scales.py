@@ -19,7 +19,7 @@ class Scale:
     description: str
     tasks: tuple[str, ...] = STUDY_TASKS
     seeds: int = 5  # PPO seeds per task for numeric agents
-    vision_seeds: int = 5  # PPO seeds per task for each image-based input
+    vision_seeds: int = 5  # PPO seeds per task for each image-based observation
     numeric_steps: int = 1_000_000
     numeric_envs: int = 100
     numeric_snapshot_every: int = 100_000
@@ -34,7 +34,7 @@ class Scale:
     vision_snapshot_every: int = 100_000
     hyperfit_obs: tuple[str, ...] = ("numeric", "features", "srl", "csrl")
     hyperfit_epochs: int | None = None  # per task; None: the hyperfit stage's default
-    hyperfit_seeds: int = 5  # hypernetwork seeds per input type (thesis Figure 5.3: "over 5 training seeds")
+    hyperfit_seeds: int = 5  # hypernetwork seeds per observation type (thesis Figure 5.3: "over 5 training seeds")
     eval_episodes: int = 100
     vision_eval_episodes: int = 100
     vision_eval_final_only: bool = False  # image-based agents: score only the final snapshot

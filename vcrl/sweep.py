@@ -6,19 +6,19 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
     scale: smoke                 # smoke | demo | paper: the base numbers (vcrl/scales.py SCALES)
     overrides: {numeric_steps: 20000, eval_episodes: 10}   # any number of the scale
     tasks: [reaching, pushing]
-    inputs: [numeric, features, srl, csrl]                 # PPO input types
-    seeds: 5                     # PPO seeds per task and input: a count, or a list of seeds
-    learners: [oracle, forgetting, csrl]                   # SRL learners (default: those the inputs need)
+    obs: [numeric, features, srl, csrl]                    # what the PPO agents observe
+    seeds: 5                     # PPO seeds per task and observation type: a count, or a list of seeds
+    learners: [oracle, forgetting, csrl]                   # SRL learners (default: those the obs need)
     encode_seeds: 1
-    hyperfit: [numeric, csrl]    # input types whose agents a hypernetwork regenerates
+    hyperfit: [numeric, csrl]    # observation types whose agents a hypernetwork regenerates
     resources: {ppo: {cpus: 1}, encode: {cpus: 2, gpus: 1}}  # per job kind
     retries: 2                   # a failed or killed job is run again up to this often
     recording: true              # the sweep's Rerun recording (DIR/run.rrd)
 
-Jobs and their dependencies: one PPO agent per (task, input, seed); a dataset per task
+Jobs and their dependencies: one PPO agent per (task, obs, seed); a dataset per task
 (``record``, sampled from the task's numeric agent of seed 0); one SRL learner per (learner,
 seed) over the task sequence (needs every dataset), then the probe summary; an ``srl`` agent
-needs the oracle of its encoder seed, a ``csrl`` agent the CSRL learner; one ``hyperfit`` per (input,
+needs the oracle of its encoder seed, a ``csrl`` agent the CSRL learner; one ``hyperfit`` per (obs,
 hypernetwork seed: the ``hyperfit_seeds`` override) needs an evaluation of every agent (it fits the best
 one per task); the final ``eval``, the Rerun recording and ``report`` come last. Every job writes into the
 one run directory the stages of ``vcrl run`` use, so ``vcrl eval`` and ``vcrl report`` read the sweep as a whole.
@@ -45,12 +45,12 @@ from pathlib import Path
 
 from vcrl.checkpoints import RunError, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
-from vcrl.names import ENCODER_OF, INPUTS, LEARNERS, unique_tasks
+from vcrl.names import ENCODER_OF, LEARNERS, OBS_TYPES, unique_tasks
 from vcrl.run_dir import SWEEP_MANIFEST, RunDir
 from vcrl.scales import SCALES, Scale
 from vcrl.stages import pipeline_stages
 
-PPO_JOB = "ppo"  # one kind of job for both PPO stages: an agent, whatever its input
+PPO_JOB = "ppo"  # one kind of job for both PPO stages: an agent, whatever it observes
 
 
 def job_kinds() -> tuple[str, ...]:
@@ -63,7 +63,7 @@ KEYS = (
     "scale",
     "overrides",
     "tasks",
-    "inputs",
+    "obs",
     "seeds",
     "learners",
     "encode_seeds",
@@ -99,7 +99,7 @@ class Sweep:
     directory: Path
     scale: Scale
     seeds: list[int]
-    inputs: list[str]
+    obs: list[str]
     learners: list[str]
     resources: dict[str, dict]
     retries: int
@@ -121,7 +121,7 @@ class Sweep:
         def encode_id(learner, k):
             return f"encode-{learner}-seed{k}"
 
-        if "numeric" in self.inputs:
+        if "numeric" in self.obs:
             for task in tasks:
                 for seed in self.seeds:
                     add(ppo_id(task, "numeric", seed), PPO_JOB, {"task": task, "obs": "numeric", "seed": seed})
@@ -139,7 +139,7 @@ class Sweep:
                 {"learner": "all"},
                 [encode_id(m, k) for m in self.learners for k in range(scale.encode_seeds)],
             )
-        for obs in self.inputs:
+        for obs in self.obs:
             if obs == "numeric":
                 continue
             for task in tasks:
@@ -187,8 +187,8 @@ def _count(value, key: str, minimum: int) -> int:
 def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     """A Sweep from the parsed sweep file; RunError naming the first problem."""
     if not isinstance(source, dict):
-        _fail("a sweep file holds a mapping of keys (directory, scale, tasks, inputs, seeds, ...)")
-    unknown = [k for k in source if k not in KEYS]
+        _fail("a sweep file holds a mapping of keys (directory, scale, tasks, obs, seeds, ...)")
+    unknown = [k for k in source if k not in KEYS and k != "inputs"]
     if unknown:
         _fail(f"unknown sweep key {unknown[0]!r}: the keys are {', '.join(KEYS)}")
     base = source.get("scale", "smoke")
@@ -205,7 +205,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     for key, value in overrides.items():
         if key in GRID_FIELDS:
             _fail(
-                f"override {key!r} is part of the grid: set it with the sweep's own keys (tasks, inputs, seeds, "
+                f"override {key!r} is part of the grid: set it with the sweep's own keys (tasks, obs, seeds, "
                 "learners, encode_seeds, hyperfit)"
             )
         if key not in numbers:
@@ -218,7 +218,11 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             _count(value, f"overrides.{key}", 1)
 
     tasks = _names(source.get("tasks", list(SCALES[base].tasks)), "tasks", task_names(), repeats=True)  # as in CW20
-    inputs = _names(source.get("inputs", ["numeric"]), "inputs", INPUTS)
+    if "inputs" in source:  # the key's name before vcrl 0.2.0
+        if "obs" in source:
+            _fail("the sweep has both 'obs' and 'inputs', the old name of 'obs': keep 'obs'")
+        source = {("obs" if k == "inputs" else k): v for k, v in source.items()}
+    observed = _names(source.get("obs", ["numeric"]), "obs", OBS_TYPES)
     seeds_value = source.get("seeds", 1)
     if isinstance(seeds_value, list):
         seeds = [_count(s, "seeds", 0) for s in seeds_value]
@@ -226,23 +230,24 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             _fail(f"sweep key 'seeds' must list distinct seeds, got {seeds_value!r}")
     else:
         seeds = list(range(_count(seeds_value, "seeds", 1)))
-    needed = [ENCODER_OF[i] for i in inputs if i in ENCODER_OF]
+    needed = [ENCODER_OF[o] for o in observed if o in ENCODER_OF]
     learners = _names(source["learners"], "learners", LEARNERS) if "learners" in source else needed
-    for obs in inputs:
+    for obs in observed:
         if obs in ENCODER_OF and ENCODER_OF[obs] not in learners:
             _fail(
-                f"input {obs!r} observes through the {ENCODER_OF[obs]!r} learner, which 'learners' leaves out: add it"
+                f"obs {obs!r} comes through the {ENCODER_OF[obs]!r} learner's encoder, which 'learners' leaves "
+                "out: add it"
             )
-    if learners and ("numeric" not in inputs or 0 not in seeds):
+    if learners and ("numeric" not in observed or 0 not in seeds):
         _fail(
             "SRL learners train on recorded datasets, which are sampled from each task's numeric agent of seed 0: "
-            "add numeric to 'inputs' and seed 0 to 'seeds'"
+            "add numeric to 'obs' and seed 0 to 'seeds'"
         )
     encode_seeds = _count(source.get("encode_seeds", SCALES[base].encode_seeds), "encode_seeds", 1)
-    fits = _names(source["hyperfit"], "hyperfit", INPUTS) if source.get("hyperfit") else []
+    fits = _names(source["hyperfit"], "hyperfit", OBS_TYPES) if source.get("hyperfit") else []
     for obs in fits:
-        if obs not in inputs:
-            _fail(f"hyperfit of {obs!r} needs {obs!r} agents, which 'inputs' leaves out: add it to inputs")
+        if obs not in observed:
+            _fail(f"hyperfit of {obs!r} needs {obs!r} agents, which 'obs' leaves out: add it to obs")
 
     resources = source.get("resources") or {}
     if not isinstance(resources, dict):
@@ -264,18 +269,18 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         SCALES[base],
         **overrides,
         name=f"sweep ({base})",
-        description=f"a sweep over {len(tasks)} task(s), {len(inputs)} input(s) and {len(seeds)} seed(s) "
+        description=f"a sweep over {len(tasks)} task(s), {len(observed)} observation type(s) and {len(seeds)} seed(s) "
         f"on the {base} scale's numbers",
         tasks=tuple(tasks),
         seeds=len(seeds),
         vision_seeds=len(seeds),
-        vision_obs=tuple(i for i in inputs if i != "numeric"),
+        vision_obs=tuple(o for o in observed if o != "numeric"),
         hyperfit_obs=tuple(fits),
         encode_seeds=encode_seeds,
     )
     from vcrl.ppo import config_for_scale as ppo_config_for_scale
 
-    for obs in inputs:  # numbers PPO refuses (a snapshot interval that is no whole rollout, ...) fail here, not later
+    for obs in observed:  # numbers PPO refuses (a snapshot interval that is no whole rollout, ...) fail here, not later
         try:
             ppo_config_for_scale(scale, tasks[0], obs, seeds[0]).validate()
         except RunError as err:
@@ -283,7 +288,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             _fail(
                 f"the sweep's {obs} agents cannot train ({prefix}_steps, {prefix}_envs, {prefix}_snapshot_every): {err}"
             )
-    return Sweep(Path(directory), scale, seeds, inputs, learners, resources, retries, source, recording)
+    return Sweep(Path(directory), scale, seeds, observed, learners, resources, retries, source, recording)
 
 
 def load_sweep(path: str | Path, directory: str | Path | None = None) -> Sweep:

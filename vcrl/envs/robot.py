@@ -21,6 +21,7 @@ import numpy as np
 
 from vcrl.checkpoints import RunError
 from vcrl.envs.shaders import colour_pack
+from vcrl.processes import interrupts_held
 from vcrl.state_layout import STATE_DIM, STATE_LAYOUT, STATE_RANGE
 
 # --- simulation constants (thesis section 4.1) ---------------------------------------------
@@ -138,7 +139,8 @@ def configure_vulkan() -> None:
 def import_sapien():
     """Import SAPIEN with the right Vulkan driver and the fast camera shader."""
     configure_vulkan()
-    import sapien
+    with interrupts_held():  # Ctrl-C during the extension's initialisation would be an ImportError
+        import sapien
 
     return sapien
 
@@ -191,7 +193,8 @@ class IiwaWorld:
             # float -> unorm store rounds to nearest itself (one level off our rounding of the float
             # picture on ~1 subpixel in 20 million, tests/envs/test_render.py)
             sapien.render.set_picture_format("Color", PICTURE_FORMAT)
-            built = [_new_scene(sapien) for _ in range(num_envs if render else 1)]
+            with interrupts_held():  # the first scene starts the Vulkan device, in C++
+                built = [_new_scene(sapien) for _ in range(num_envs if render else 1)]
         except RuntimeError as err:
             if "device" in str(err).lower() or "vulkan" in str(err).lower():
                 raise VulkanUnavailableError(

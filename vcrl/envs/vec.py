@@ -19,7 +19,7 @@ from vcrl.checkpoints import RunError
 from vcrl.envs.robot import EPISODE_STEPS, IMAGE_SIZE, STATE_DIM, IiwaWorld
 from vcrl.envs.task import make_task
 
-OBS_MODES = ("numeric", "image")  # what the simulation gives; an observer turns frames into other inputs
+OBS_MODES = ("numeric", "image")  # what the simulation gives; an observer turns frames into the image-based obs types
 ACTION_DIM = 3
 
 
@@ -33,7 +33,7 @@ def observation_space(obs_mode: str, observer=None) -> gym.spaces.Box:
     if observer is None:
         raise RunError(
             f"unknown obs_mode {obs_mode!r} without an observer: choose {' or '.join(OBS_MODES)}, or pass the "
-            "observer of an image-based input (features, srl, csrl: vcrl.observers.make_observer)"
+            "observer of an image-based observation (features, srl, csrl: vcrl.observers.make_observer)"
         )
     return gym.spaces.Box(-np.inf, np.inf, (observer.dim,), np.float32)
 
@@ -49,7 +49,7 @@ class IiwaBatch:
 
     def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None, observer=None):
         """``observer`` (a ``vcrl.observers.VisionObserver``) turns frames and previous actions into the
-        observations of the image-based inputs ``features``, ``srl`` and ``csrl``."""
+        observations of the image-based observations ``features``, ``srl`` and ``csrl``."""
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise RunError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.task = make_task(task)
@@ -198,5 +198,5 @@ def make_vec_env(
     task: str, num_envs: int = 100, obs_mode: str = "numeric", seed: int | None = None, observer=None
 ) -> IiwaVecEnv:
     """``num_envs`` instances of ``task`` as one SB3 ``VecEnv`` (the study uses 100); image-based
-    inputs (features, srl, csrl) need ``observer`` (``vcrl.observers.make_observer``)."""
+    observations (features, srl, csrl) need ``observer`` (``vcrl.observers.make_observer``)."""
     return IiwaVecEnv(task, num_envs, obs_mode, seed, observer)

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from vcrl.checkpoints import RunError
+from vcrl.processes import interrupts_held
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -151,6 +152,10 @@ class _OpenVINONet:
 
     def __init__(self, net: nn.Module, name: str, image_size: int = 224, bf16: bool | None = None):
         """``bf16``: None for bf16 where the processor has it, else fp32."""
+        with interrupts_held():  # Ctrl-C inside OpenVINO's C++ would come out as another error, or be lost
+            self._compile(net, name, image_size, bf16)
+
+    def _compile(self, net: nn.Module, name: str, image_size: int, bf16: bool | None) -> None:
         try:
             import openvino as ov
         except ImportError as err:
