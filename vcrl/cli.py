@@ -10,8 +10,9 @@ from pathlib import Path
 
 import click
 
+from vcrl.baselines import EWC_GAMMA, EWC_LAMBDA, REPLAY_POINTS, SI_C, SI_DAMPING
 from vcrl.checkpoints import CHECKPOINT_MINUTES, write_json
-from vcrl.names import LEARNERS, OBS_TYPES
+from vcrl.names import LEARNER_GROUPS, LEARNERS, OBS_TYPES
 from vcrl.rerun_io import SINK_HELP, parse_sink
 from vcrl.run_dir import DEFAULT_RUNS_DIR, RECORDING, REPORT_HTML, REPORT_MD, RunDir
 
@@ -86,6 +87,14 @@ def tasks_option(help: str, default: str | None = STUDY_SEQUENCE) -> Decorator:
     return click.option(
         "--tasks", type=TaskSequence(), metavar="T1,T2,...", default=default, show_default=True, help=help
     )
+
+
+def parse_learners(text: str) -> list[str]:
+    """``--learner``'s names, comma-separated, a group word (study, baselines, all) standing for its learners."""
+    names: list[str] = []
+    for word in (w.strip() for w in text.split(",") if w.strip()):
+        names += list(LEARNER_GROUPS.get(word, (word,)))
+    return list(dict.fromkeys(names))  # EncodeConfig.validate names an unknown one
 
 
 def obs_option(help: str) -> Decorator:
@@ -598,10 +607,11 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     "--learner",
     "--mode",
     "learner",
-    type=click.Choice(LEARNERS + ("all",)),
-    default="all",
+    default="study",
     show_default=True,
-    help="Which SRL learner(s) to train (--mode: its older name).",
+    help=f"Which SRL learners to train, comma-separated: {', '.join(LEARNERS)}; or study (the thesis's oracle, "
+    "forgetting and csrl), baselines (ewc, si, replay, multitask: docs/cl-benchmark.md) or all. Learners "
+    "trained before over the same tasks and seeds stay in the summary (--mode: the option's older name).",
 )
 @tasks_option(
     "Task sequence, comma-separated, learnt in this order; a task may come back (its second position is "
@@ -623,6 +633,31 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     "--backbone",
     default=None,
     help="Feature set of the datasets to train on (default: the one they were recorded with).",
+)
+@click.option(
+    "--ewc-lambda",
+    type=float,
+    default=EWC_LAMBDA,
+    show_default=True,
+    help="ewc: the penalty's strength lambda (>= 0), lambda/2 sum_i F_i (theta_i - theta*_i)^2.",
+)
+@click.option(
+    "--ewc-gamma",
+    type=float,
+    default=EWC_GAMMA,
+    show_default=True,
+    help="ewc: online EWC's decay of the earlier tasks' Fisher, in (0, 1] (1: every task at full weight).",
+)
+@click.option("--si-c", type=float, default=SI_C, show_default=True, help="si: the penalty's strength c (>= 0).")
+@click.option(
+    "--si-damping", type=float, default=SI_DAMPING, show_default=True, help="si: the importance's damping xi (> 0)."
+)
+@click.option(
+    "--replay-points",
+    type=int,
+    default=REPLAY_POINTS,
+    show_default=True,
+    help="replay: stored training points of each earlier task (at most a task's training points).",
 )
 @click.option(
     "--checkpoint-minutes",
@@ -657,6 +692,11 @@ def encode(
     epochs,
     probe_steps,
     backbone,
+    ewc_lambda,
+    ewc_gamma,
+    si_c,
+    si_damping,
+    replay_points,
     checkpoint_minutes,
     force,
     rerun_sink,
@@ -665,12 +705,18 @@ def encode(
     accelerator,
     quiet,
 ) -> None:
-    """Train the SRL oracle, forgetting model and hypernetwork CSRL over the task sequence (thesis 4.2)."""
+    """Train SRL learners over the task sequence: the study's oracle, forgetting model and hypernetwork CSRL
+    (thesis 4.2), and the continual-learning baselines EWC, SI, replay and multitask."""
     from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.parallel import is_rank_zero
 
     config = EncodeConfig(
-        learners=list(LEARNERS) if learner == "all" else [learner],
+        learners=parse_learners(learner),
+        ewc_lambda=ewc_lambda,
+        ewc_gamma=ewc_gamma,
+        si_c=si_c,
+        si_damping=si_damping,
+        replay_points=replay_points,
         tasks=tasks,
         seeds=seeds,
         epochs=epochs,

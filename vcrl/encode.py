@@ -15,21 +15,22 @@ import contextlib
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from vcrl.baselines import EWC_GAMMA, EWC_LAMBDA, FISHER_BATCHES, REPLAY_POINTS, SI_C, SI_DAMPING
 from vcrl.checkpoints import CHECKPOINT_MINUTES, RunError, package_versions, save_weights, write_csv, write_json
 from vcrl.cl_metrics import forgetting_summary
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.envs.task import STUDY_TASKS, check_tasks
-from vcrl.models.learners import SRLLearner, check_loss_version, checkpoint_header, load_learner
+from vcrl.models.learners import PENALISED, SRLLearner, check_loss_version, checkpoint_header, load_learner
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
 from vcrl.models.srl import LOSS_VERSION
-from vcrl.names import LEARNERS, label_task, sequence_labels, unique_tasks
+from vcrl.names import LEARNER_GROUPS, LEARNERS, STUDY_LEARNERS, label_task, sequence_labels, unique_tasks
 from vcrl.parallel import (
     ACCELERATORS,
     STRATEGIES,
@@ -53,13 +54,14 @@ EPOCHS = 50
 PROBE_EVALS_PER_TASK = 10
 MAX_VAL_POINTS = 4096  # probe scoring uses at most this many validation points per task ...
 VAL_SAMPLE_SEED = 0  # ... drawn with this seed over all of them: the same points for every learner and seed
+FISHER_SEED = 7  # EWC's Fisher batches come from their own generator: the same on every DDP rank
 
 
 @dataclass
 class EncodeConfig:
     """Everything that decides ``vcrl encode``'s learners and where they train; stored in its manifest."""
 
-    learners: list[str] = field(default_factory=lambda: list(LEARNERS))
+    learners: list[str] = field(default_factory=lambda: list(STUDY_LEARNERS))
     tasks: list[str] = field(default_factory=lambda: list(STUDY_TASKS))
     seeds: int | list[int] = 1  # a count (seeds 0 .. seeds-1) or the seeds themselves
     epochs: int = EPOCHS  # per task
@@ -68,6 +70,11 @@ class EncodeConfig:
     strategy: str = "auto"  # auto, ddp or ddp_spawn
     accelerator: str = "cpu"  # cpu, gpu or auto
     probe_steps: int = 1  # probe updates per batch (SRLLearner); more where a short run leaves the probe unfit
+    ewc_lambda: float = EWC_LAMBDA  # online EWC's strength (vcrl.models.regularisers)
+    ewc_gamma: float = EWC_GAMMA  # online EWC's decay of the earlier tasks' Fisher, in (0, 1]
+    si_c: float = SI_C  # SI's strength
+    si_damping: float = SI_DAMPING  # SI's xi, > 0
+    replay_points: int = REPLAY_POINTS  # replay: stored training points of each earlier task
 
     @property
     def seed_list(self) -> list[int]:
@@ -75,11 +82,29 @@ class EncodeConfig:
 
     def validate(self) -> None:
         """RunError, in one line naming the option, for a value no learner can be trained with."""
+        words = ", ".join(LEARNER_GROUPS)
         for learner in self.learners:
             if learner not in LEARNERS:
-                raise RunError(f"unknown --learner {learner!r}: choose one of {', '.join(LEARNERS)} or all")
+                raise RunError(f"unknown --learner {learner!r}: choose from {', '.join(LEARNERS)} (or {words})")
         if not self.learners:
-            raise RunError(f"--learner must name at least one learner ({', '.join(LEARNERS)} or all)")
+            raise RunError(f"--learner must name at least one learner ({', '.join(LEARNERS)}, or {words})")
+        if len(set(self.learners)) != len(self.learners):
+            raise RunError(f"--learner names a learner twice: {','.join(self.learners)}")
+        for name, value, low, high, low_open in (
+            ("--ewc-lambda", self.ewc_lambda, 0.0, float("inf"), False),
+            ("--ewc-gamma", self.ewc_gamma, 0.0, 1.0, True),
+            ("--si-c", self.si_c, 0.0, float("inf"), False),
+            ("--si-damping", self.si_damping, 0.0, float("inf"), True),
+        ):
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not ((low < value if low_open else low <= value) and value <= high)
+            ):
+                span = f"{'(' if low_open else '['}{low:g}, {high:g}{']' if high < float('inf') else ')'}"
+                raise RunError(f"{name} must be a number in {span}, got {value!r}")
+        if isinstance(self.replay_points, bool) or not isinstance(self.replay_points, int) or self.replay_points < 1:
+            raise RunError(f"--replay-points must be a positive number of points per task, got {self.replay_points!r}")
         check_tasks(self.tasks)  # a task may come back (its positions are told apart by sequence_labels)
         if isinstance(self.seeds, bool) or (isinstance(self.seeds, int) and self.seeds < 1):
             raise RunError(f"--seeds must be a positive number of seeds, got {self.seeds!r}")
@@ -150,6 +175,29 @@ class TaskData:
         }
         return cls(train, val, sampler, stats, data.manifest["feature_sets"][data.backbone], val_idx)
 
+    @property
+    def points(self) -> int:
+        """The number of training points."""
+        return len(self.train["reward"])
+
+    def coreset(self, budget: int, rng: np.random.Generator) -> TaskData:
+        """``budget`` of the training points, drawn uniformly a same-action group at a time, so that every stored
+        point keeps the partners it was recorded with (a group that would overflow the budget is cut: its
+        last points are left out); the task's normalisation, validation sample and backbone stay."""
+        if budget > self.points:
+            raise RunError(f"a coreset of {budget} points is more than the {self.points} training points")
+        groups, first = np.unique(self.sampler.group, return_inverse=True)
+        members = np.argsort(first, kind="stable")
+        starts = np.searchsorted(first[members], np.arange(len(groups)))
+        sizes = np.diff(np.append(starts, len(members)))
+        order = rng.permutation(len(groups))
+        upto = int(np.searchsorted(np.cumsum(sizes[order]), budget))  # the group that reaches the budget
+        chosen = np.concatenate([members[starts[g] : starts[g] + sizes[g]] for g in order[: upto + 1]])[:budget]
+        chosen = np.sort(chosen)
+        train = {name: value[chosen] for name, value in self.train.items()}
+        sampler = PairSampler(self.sampler.group[chosen], self.sampler.reward[chosen], self.sampler.reward_tolerance)
+        return TaskData(train, self.val, sampler, self.stats, self.backbone, self.val_indices)
+
     def batches(self, rng: np.random.Generator, batch_size: int = BATCH_SIZE, count: int | None = None):
         """One epoch of batches (``count``, default one pass: points // batch_size): anchors, each
         with a same-action partner where it has one."""
@@ -193,12 +241,24 @@ class _EpochLoader:
     one pass, rounded up (what a DistributedSampler would make of a DataLoader); every rank has the
     same number of steps, as DDP needs."""
 
-    def __init__(self, data: TaskData, rng: np.random.Generator, world_size: int = 1):
-        self.data, self.rng = data, rng
+    def __init__(
+        self,
+        data: TaskData,
+        rng: np.random.Generator,
+        world_size: int = 1,
+        rehearsal: list[tuple[int, TaskData, int]] = (),
+    ):
+        """``rehearsal``: (position, its points, anchors per batch) of the earlier positions whose points come
+        with every batch (replay's coresets, multitask's datasets), under the batch's ``rehearsal`` key."""
+        self.data, self.rng, self.rehearsal = data, rng, list(rehearsal)
         self.length = -(-max(1, len(data.train["reward"]) // BATCH_SIZE) // world_size)
 
     def __iter__(self):
-        return self.data.batches(self.rng, count=self.length)
+        batches = self.data.batches(self.rng, count=self.length)
+        if not self.rehearsal:
+            return batches
+        earlier = [(j, d.batches(self.rng, size, count=self.length)) for j, d, size in self.rehearsal]
+        return (dict(batch, rehearsal=[dict(next(it), position=j) for j, it in earlier]) for batch in batches)
 
     def __len__(self) -> int:
         return self.length
@@ -229,6 +289,32 @@ def _spaced_checkpoint(dirpath: Path, every_s: float):
             pass  # Lightning would save last.ckpt here where none was: the task's own checkpoint follows
 
     return SpacedCheckpoint(dirpath=dirpath, save_last="link", save_top_k=1, every_n_epochs=1)
+
+
+def rehearsal_sources(
+    learner: str, k: int, labels: list[str], datas: dict[str, TaskData], replay_points: int, seed: int
+) -> list[tuple[int, TaskData, int]]:
+    """What comes back in every batch of position ``k``: for ``replay`` a coreset of ``replay_points`` of each
+    earlier position (drawn with the learner's seed and the position, so a resumed task draws the same), a
+    batch of BATCH_SIZE anchors split evenly over them (experience replay's batch as large as the current
+    one); for ``multitask`` every earlier position's whole training data, a full batch of each; else
+    nothing."""
+    if learner not in ("replay", "multitask") or k == 0:
+        return []
+    if learner == "multitask":
+        return [(j, datas[label_task(labels[j])], BATCH_SIZE) for j in range(k)]
+    sizes = [len(part) for part in np.array_split(np.arange(BATCH_SIZE), k)]
+    return [
+        (j, datas[label_task(labels[j])].coreset(replay_points, np.random.default_rng([seed, j])), sizes[j])
+        for j in range(k)
+    ]
+
+
+def fisher_batches(data: TaskData, seed: int, k: int, epoch_steps: int) -> list[dict]:
+    """EWC's Fisher batches of position ``k``: FISHER_BATCHES (at most an epoch's) of its training data, from a
+    generator of their own (the same on every DDP rank, and on a resumed run)."""
+    rng = np.random.default_rng([seed, k, FISHER_SEED])
+    return list(data.batches(rng, count=min(FISHER_BATCHES, epoch_steps)))
 
 
 def _batch_rng(seed: int, devices: Devices) -> np.random.Generator:
@@ -344,7 +430,7 @@ def config_for_scale(
             f"unknown device {device!r} for the SRL learners: choose one of {', '.join(ACCELERATOR_OF_DEVICE)}"
         )
     return EncodeConfig(
-        learners=list(learners or LEARNERS),
+        learners=list(learners or scale.learners),
         tasks=list(scale.tasks),
         seeds=scale.encode_seeds if seeds is None else seeds,
         epochs=scale.encode_epochs,
@@ -431,6 +517,13 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
     if len(set(backbones.values())) > 1:
         raise RunError(f"the datasets hold features of different backbones ({backbones}): pass --backbone to pick one")
     backbone_info = datas[tasks[0]].backbone
+    if "replay" in config.learners and len(tasks) > 1:
+        smallest = min(unique_tasks(tasks[:-1]), key=lambda t: datas[t].points)
+        if config.replay_points > datas[smallest].points:
+            raise RunError(
+                f"--replay-points {config.replay_points} is more than {smallest}'s {datas[smallest].points} training "
+                f"points: choose 1..{datas[smallest].points}"
+            )
     out = RunDir(run).encode
     rows: list[dict] = []
     started = time.perf_counter()
@@ -444,6 +537,10 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                 seed=seed,
                 backbone=backbone_info,  # carries LOSS_VERSION
                 probe_steps=config.probe_steps,
+                ewc_lambda=config.ewc_lambda,
+                ewc_gamma=config.ewc_gamma,
+                si_c=config.si_c,
+                si_damping=config.si_damping,
             )
             rng = _batch_rng(seed, where)
             offset = (
@@ -462,7 +559,8 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                 learner.set_normalisation(k, datas[task].stats)
                 learner.start_task(k)
                 phase_rows: list[dict] = []
-                loader = _EpochLoader(datas[task], rng, where.count)
+                rehearsal = rehearsal_sources(name, k, learner.labels, datas, config.replay_points, seed)
+                loader = _EpochLoader(datas[task], rng, where.count, rehearsal)
                 steps_per_epoch = len(loader)
                 every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
                 last = partial / "last.ckpt"
@@ -485,6 +583,9 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                     ckpt_path=last if last.is_file() else None,
                     weights_only=True,
                 )
+                if name in PENALISED:  # the task's end: EWC's Fisher, SI's importance, the anchor weights
+                    ewc = name == "ewc"
+                    learner.consolidate(fisher_batches(datas[task], seed, k, steps_per_epoch) if ewc else None)
                 save_weights(trainer, path)
                 if trainer.is_global_zero:
                     write_json(rows_path, phase_rows)
@@ -494,13 +595,26 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
     if not summary or not is_rank_zero():
         return out
     labels = sequence_labels(tasks)
+    summarised = list(config.learners)
+    for other in LEARNERS:  # learners trained here before, over the same sequence and seeds, stay in the summary
+        found = [_finished_rows(RunDir(run), other, seed, tasks) for seed in config.seed_list]
+        if other not in summarised and all(f is not None for f in found):
+            summarised.append(other)
+            rows += [row for f in found for row in f]
     reference = {label: error_columns(mean_state_error(datas[label_task(label)])) for label in labels}
     _write_probe_outputs(out, rows, labels, reference)
+    final = {
+        name: RunDir(run).encoder_checkpoint(name, config.seed_list[0], len(tasks) - 1, tasks[-1])
+        for name in summarised
+    }
     write_json(
         out / "manifest.json",
         {
             "stage": "encode",
-            "config": asdict(config),
+            "config": asdict(replace(config, learners=summarised)),
+            "kept": {
+                name: kept(final[name], name, [datas[label_task(t)] for t in labels], config) for name in summarised
+            },
             "accelerator": where.accelerator,
             "trained_on": sorted(
                 {r["device"] for r in rows if "device" in r}
@@ -517,6 +631,47 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
         },
     )
     return out
+
+
+def _finished_rows(run: RunDir, learner: str, seed: int, tasks: list[str]) -> list[dict] | None:
+    """The probe rows of a learner that finished every task of ``tasks`` with this vcrl's SRL maths; else None."""
+    rows = []
+    for k, task in enumerate(tasks):
+        path = run.encoder_checkpoint(learner, seed, k, task)
+        probe = path.with_suffix(".probe.json")
+        if not (path.is_file() and probe.is_file()):
+            return None
+        if checkpoint_header(path)["hyper_parameters"].get("loss_version", 1) != LOSS_VERSION:
+            return None
+        rows += json.loads(probe.read_text())
+    return rows
+
+
+ENCODING_PREFIXES = ("encoders.", "encoder.", "hnet.")  # what encodes: the encoders or the hypernetwork
+PROTECTION_KEYS = ("anchor", "importance")  # EWC's and SI's state kept between tasks
+
+
+def kept(checkpoint: Path, learner: str, positions: list[TaskData], config: EncodeConfig) -> dict:
+    """What a learner keeps after the sequence to go on learning: the weights that encode, what protects the
+    earlier tasks (EWC's Fisher and anchor, SI's importance and anchor, CSRL's stored hypernetwork outputs)
+    and the stored training points (replay's coresets, multitask's every point), with their bytes (float32
+    weights; a point's bytes as the datasets hold it in memory). ``positions``: each position's data."""
+    state = torch.load(checkpoint, map_location="cpu", mmap=True, weights_only=True)
+    weights = sum(v.numel() for key, v in state["state_dict"].items() if key.startswith(ENCODING_PREFIXES))
+    protection = sum(v.numel() for key, v in state["state_dict"].items() if key in PROTECTION_KEYS)
+    protection += sum(v.numel() for v in (state.get("csrl_targets") or {}).values())
+    stored = 0
+    if learner == "replay":
+        stored = sum(min(config.replay_points, d.points) for d in positions)
+    elif learner == "multitask":
+        stored = sum(d.points for d in {id(d): d for d in positions}.values())  # a task met again: its one dataset
+    point_bytes = sum(v[0].numel() * v.element_size() for v in positions[0].train.values())
+    return {
+        "parameters": int(weights),
+        "protection": int(protection),
+        "stored_points": int(stored),
+        "bytes": int(4 * (weights + protection) + stored * point_bytes),
+    }
 
 
 def _claim_learner(run: RunDir, learner: str, seed: int, tasks: list[str], force: bool) -> None:

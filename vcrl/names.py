@@ -3,7 +3,10 @@ the positions of a task sequence their labels, ``sequence_labels``)."""
 
 OBS_TYPES = ("numeric", "features", "srl", "csrl")  # what a PPO agent observes, ``--obs`` (thesis 4.1.3), in its order
 IMAGE_OBS_TYPES = OBS_TYPES[1:]  # rendered, then turned into vectors by a ``vcrl.observers.VisionObserver``
-LEARNERS = ("oracle", "forgetting", "csrl")  # the SRL learners of ``vcrl encode`` (thesis 4.2)
+STUDY_LEARNERS = ("oracle", "forgetting", "csrl")  # the SRL learners of the study (thesis 4.2)
+BASELINE_LEARNERS = ("ewc", "si", "replay", "multitask")  # the continual-learning baselines the field compares with
+LEARNERS = STUDY_LEARNERS + BASELINE_LEARNERS  # every learner of ``vcrl encode``
+LEARNER_GROUPS = {"study": STUDY_LEARNERS, "baselines": BASELINE_LEARNERS, "all": LEARNERS}  # ``--learner`` words
 ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an image-based observation comes through
 
 

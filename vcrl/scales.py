@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from vcrl.envs.task import STUDY_TASKS
+from vcrl.names import STUDY_LEARNERS
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,7 @@ class Scale:
     record_envs: int = 100
     encode_epochs: int = 50
     encode_seeds: int = 5
+    learners: tuple[str, ...] = STUDY_LEARNERS  # the SRL learners of the encode stage (vcrl.names.LEARNERS)
     probe_steps: int = 1  # ground-truth probe updates per SRL batch (EncodeConfig)
     vision_obs: tuple[str, ...] = ("features", "srl", "csrl")
     vision_steps: int = 1_000_000

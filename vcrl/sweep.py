@@ -72,7 +72,17 @@ KEYS = (
     "retries",
     "recording",
 )
-GRID_FIELDS = ("name", "description", "tasks", "seeds", "vision_seeds", "vision_obs", "hyperfit_obs", "encode_seeds")
+GRID_FIELDS = (
+    "name",
+    "description",
+    "tasks",
+    "seeds",
+    "vision_seeds",
+    "vision_obs",
+    "hyperfit_obs",
+    "encode_seeds",
+    "learners",
+)
 GROWABLE = GRID_FIELDS + ("hyperfit_seeds",)  # may change in a directory swept before: they add (or drop) jobs
 DEFAULT_RETRIES = 2
 
@@ -277,6 +287,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         vision_obs=tuple(o for o in observed if o != "numeric"),
         hyperfit_obs=tuple(fits),
         encode_seeds=encode_seeds,
+        learners=tuple(learners),
     )
     from vcrl.ppo import config_for_scale as ppo_config_for_scale
 
