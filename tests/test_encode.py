@@ -155,8 +155,8 @@ def test_bad_encode_input_is_named(encoded):
         encode(np.zeros((2, 1024), np.float32), np.zeros((2, 3), np.float32), "reaching")
     with pytest.raises(ValueError, match="knows the tasks \\['reaching', 'pushing'\\], not 'stacking'"):
         encode(np.zeros((2, 1280), np.float32), np.zeros((2, 3), np.float32), "stacking")
-    with pytest.raises(RunError, match="unknown --learner 'ewc'"):
-        train_encoders(run, EncodeConfig(learners=["ewc"], tasks=TASKS))
+    with pytest.raises(RunError, match="unknown --learner 'lwf': choose from oracle, forgetting, csrl, ewc, si, "):
+        train_encoders(run, EncodeConfig(learners=["lwf"], tasks=TASKS))
     with pytest.raises(RunError, match="no dataset for pushing"):
         train_encoders(run / "elsewhere", EncodeConfig(learners=["oracle"], tasks=["pushing"]))
     with pytest.raises(
@@ -291,6 +291,12 @@ def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path,
         ({"devices": 0}, "--devices must be a positive number of devices, got 0"),
         ({"strategy": "ring"}, "unknown --strategy 'ring': choose one of auto, ddp, ddp_spawn"),
         ({"accelerator": "tpu"}, "unknown --accelerator 'tpu': choose one of auto, cpu, gpu"),
+        ({"learners": ["ewc", "ewc"]}, "--learner names a learner twice: ewc,ewc"),
+        ({"ewc_lambda": -1.0}, "--ewc-lambda must be a number in \\[0, inf\\), got -1.0"),
+        ({"ewc_gamma": 0.0}, "--ewc-gamma must be a number in \\(0, 1\\], got 0.0"),
+        ({"si_c": -0.5}, "--si-c must be a number in \\[0, inf\\)"),
+        ({"si_damping": 0}, "--si-damping must be a number in \\(0, inf\\), got 0"),
+        ({"replay_points": 0}, "--replay-points must be a positive number of points per task, got 0"),
     ],
 )
 def test_bad_encode_config_values_are_one_line_errors(tmp_path, change, message):
@@ -410,3 +416,43 @@ def test_a_task_checkpoints_at_an_epochs_end_once_its_minutes_have_passed(encode
         clock = iter(range(0, 10_000, 10))
         train_encoders(tmp_path, config, progress=False, force=True, summary=False, checkpoint_s=spacing)
         assert saved == expected, spacing
+
+
+def test_the_baselines_train_beside_the_study_learners_and_nothing_finished_is_trained_again(encoded, tmp_path):
+    """ewc, si, replay and multitask added to a run whose encode stage holds the study's three: each leaves a
+    checkpoint per task and probe curves, the summary holds all seven, the three are not trained again, and
+    the manifest says what each keeps."""
+    import shutil
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    shutil.copytree(run / "encode", tmp_path / "encode")
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "encode").glob("*-seed0/task-*.ckpt")}
+    baselines = ["ewc", "si", "replay", "multitask"]
+    with pytest.raises(RunError, match="--replay-points 100000 is more than reaching's .* training points: choose 1.."):
+        train_encoders(tmp_path, EncodeConfig(learners=["replay"], tasks=TASKS, epochs=1, replay_points=100_000))
+    out = train_encoders(
+        tmp_path, EncodeConfig(learners=baselines, tasks=TASKS, epochs=3, replay_points=300), progress=False
+    )
+    assert {p: p.stat().st_mtime_ns for p in before} == before  # the study's learners: loaded, not trained
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["learners"] == baselines + ["oracle", "forgetting", "csrl"]
+    rows = list(csv.DictReader((out / "probe_errors.csv").open()))
+    assert {r["learner"] for r in rows} == set(manifest["config"]["learners"])
+    kept = manifest["kept"]
+    encoder = kept["forgetting"]["parameters"]
+    assert kept["oracle"]["parameters"] == 2 * encoder and kept["csrl"]["protection"] == encoder  # h*(reaching)
+    assert kept["ewc"]["protection"] == kept["si"]["protection"] == 2 * encoder  # importance and anchor
+    assert kept["replay"]["stored_points"] == 2 * 300 and kept["multitask"]["stored_points"] == sum(
+        TaskData.load(tmp_path, t).points for t in TASKS
+    )
+    for name in baselines:
+        first = load_learner(RunDir(tmp_path).encoder_checkpoint(name, 0, 0, "reaching"))
+        last = load_learner(RunDir(tmp_path).encoder_checkpoint(name, 0, 1, "pushing"))
+        assert first.hparams.learner == name
+        if name in ("ewc", "si"):  # anchored at the weights after each task, importance of the first kept
+            torch.testing.assert_close(first.anchor, torch.cat([w.detach().flatten() for w in first.encoder.weights]))
+            assert (first.importance >= 0).all() if name == "ewc" else first.importance.abs().sum() > 0
+            assert (last.importance - first.importance).abs().sum() > 0
+        own = [r for r in rows if r["learner"] == name and r["training_task"] == "pushing" == r["eval_task"]]
+        assert float(own[-1]["mean_abs_error"]) < float(own[0]["mean_abs_error"]), name
