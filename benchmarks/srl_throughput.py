@@ -1,4 +1,5 @@
-"""SRL speed and memory: vectorised priors vs a per-sample loop, CSRL with vs without look-ahead.
+"""SRL speed and memory: vectorised priors vs a per-sample loop, CSRL with vs without look-ahead, the baselines'
+steps vs forgetting's.
 
 In one run:
   1. training samples/s of the five priors (forward + backward) as vcrl computes them,
@@ -12,9 +13,16 @@ In one run:
   4. the look-ahead step of the K-th task of a sequence, K = 2, 4, 8 (K - 1 earlier tasks under the
      regulariser), as vcrl takes it (every earlier task through the hypernetwork in one batch) and
      with the regulariser summed one earlier task at a time (the baseline), side by side (goal:
-     K = 8 costs <= 1.5x K = 2).
+     K = 8 costs <= 1.5x K = 2);
+  5. one training step of each baseline learner (ewc, si, replay, multitask) vs the forgetting learner's on the
+     same batch, at the last position of a two-task sequence (the penalties and the rehearsal active), full
+     size, each run through its own ``training_step`` under a minimal Lightning Trainer (goal: ewc and si
+     <= 1.5x forgetting; replay and multitask process more points per step, so their ratio is reported beside
+     their points), and replay's and multitask's step at the last position of a K-task sequence, K = 2, 4, 8,
+     against K = 2.
 
     .venv/bin/python benchmarks/srl_throughput.py [--feature-dim 1280] [--steps 3] [--sequence-lengths 2,4,8]
+        [--learner-steps 20] [--only-learners]
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import argparse
 import json
 import math
 import resource
+import statistics
 import time
 from pathlib import Path
 
@@ -164,6 +173,184 @@ def sequence_steps(feature_dim: int, lengths: list[int], steps: int, data: dict)
     return out
 
 
+BASELINES = ("ewc", "si", "replay", "multitask")
+WARMUP_STEPS = 3  # untimed steps before the timed ones (Adam's first step creates its moments)
+
+
+class _RepeatedBatch:
+    """A re-iterable loader of ``count`` copies of one prepared batch (Lightning iterates it once per epoch)."""
+
+    def __init__(self, batch: dict, count: int):
+        self.batch, self.count = batch, count
+
+    def __iter__(self):
+        return (self.batch for _ in range(self.count))
+
+    def __len__(self) -> int:
+        return self.count
+
+
+class _Points:
+    """Stands in for a task's data in ``vcrl.encode.rehearsal_sources``, asked here only how many anchors of
+    each earlier position come with a batch."""
+
+    def coreset(self, points, rng):
+        return self
+
+
+def with_rehearsal(name: str, tasks: list[str], data: dict) -> dict:
+    """``data`` as a batch of the last position of ``tasks`` reaches ``name``'s ``training_step``: for replay and
+    multitask with the earlier positions' batches under ``rehearsal`` (as many anchors of each as
+    ``vcrl.encode.rehearsal_sources`` gives, random points, every anchor with its partner), else as it is."""
+    from vcrl.baselines import REPLAY_POINTS
+    from vcrl.encode import rehearsal_sources
+    from vcrl.names import label_task, sequence_labels
+
+    labels = sequence_labels(tasks)
+    datas = {label_task(label): _Points() for label in labels}
+    sources = rehearsal_sources(name, len(tasks) - 1, labels, datas, REPLAY_POINTS, seed=0)
+    if not sources:
+        return data
+    width = data["features"].shape[1]
+    return dict(data, rehearsal=[dict(csrl_batch(width, 2 * n), position=j) for j, _, n in sources])
+
+
+def points(batch: dict) -> int:
+    """The points a step on ``batch`` encodes: its own and its rehearsal batches'."""
+    return len(batch["features"]) + sum(len(b["features"]) for b in batch.get("rehearsal", []))
+
+
+def learner_on_last_task(name: str, feature_dim: int, tasks: list[str], fisher_batch: dict):
+    """A ``name`` learner on the last of ``tasks``, every earlier position ended as ``vcrl encode`` ends it
+    (``consolidate``: EWC's Fisher, here of ``fisher_batch``, SI's importance; both anchor at the weights), so
+    the penalties are active. SI's importance is zero here (no steps were taken on the earlier position): the
+    penalty and its gradient cost the same whatever its values."""
+    from vcrl.models.learners import SRLLearner
+
+    learner = SRLLearner(feature_dim, tasks, name)
+    for k in range(len(tasks) - 1):
+        learner.start_task(k)
+        learner.consolidate([fisher_batch] if name == "ewc" else None)
+    learner.start_task(len(tasks) - 1)
+    return learner
+
+
+def training_step_s(learner, batch: dict, steps: int) -> float:
+    """Median seconds of the learner's ``training_step`` on ``batch``, ``steps`` of them after WARMUP_STEPS,
+    under a minimal Lightning Trainer on the CPU (torch's default thread count), each step timed from the
+    Trainer's ``on_train_batch_start`` to its ``on_train_batch_end``."""
+    import lightning.pytorch as pl
+
+    class StepTimer(pl.Callback):
+        def __init__(self):
+            self.seconds: list[float] = []
+
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+            self.started = time.perf_counter()
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+            self.seconds.append(time.perf_counter() - self.started)
+
+    timer = StepTimer()
+    trainer = pl.Trainer(
+        max_steps=WARMUP_STEPS + steps,
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[timer],
+    )
+    trainer.fit(learner, train_dataloaders=_RepeatedBatch(batch, WARMUP_STEPS + steps))
+    if len(timer.seconds) != WARMUP_STEPS + steps:
+        raise RuntimeError(f"the Trainer took {len(timer.seconds)} steps, not {WARMUP_STEPS + steps}")
+    return statistics.median(timer.seconds[WARMUP_STEPS:])
+
+
+def baseline_steps(feature_dim: int, lengths: list[int], steps: int, data: dict) -> dict:
+    """Part 5: each baseline learner's training step vs forgetting's on the same batch ``data`` at the last
+    position of a two-task sequence, and replay's and multitask's at the last position of a K-task sequence for
+    each K in ``lengths``.
+
+    Every learner, forgetting's baseline included, is driven the same way in this one process: its own
+    ``training_step`` under a minimal Lightning Trainer, as ``vcrl encode`` trains it (Lightning's manual
+    optimisation, the gradient clip, the penalty's gradient, SI's path integral, the probe's step and the
+    logging all included), rather than by hand as parts 2 and 4 take the CSRL step: a copy of the step's pieces
+    would drift from ``training_step`` when it changes, and the baselines differ from forgetting only in
+    those pieces."""
+    import logging
+
+    import lightning.pytorch  # noqa: F401  (imported first: its import sets its logger's level)
+
+    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)  # the Trainer's start-up lines, per fit
+    tasks = ["reaching", "pushing"]
+    two_tasks = {}
+    for name in ("forgetting",) + BASELINES:
+        batch = with_rehearsal(name, tasks, data)
+        two_tasks[name] = {
+            "step_s": training_step_s(learner_on_last_task(name, feature_dim, tasks, data), batch, steps),
+            "points_per_step": points(batch),
+        }
+    forgetting = two_tasks["forgetting"]
+    for row in two_tasks.values():
+        row["over_forgetting"] = row["step_s"] / forgetting["step_s"]
+        row["over_forgetting_per_point"] = (
+            row["over_forgetting"] * forgetting["points_per_step"] / row["points_per_step"]
+        )
+    growth = {}
+    for name in ("replay", "multitask"):
+        growth[name] = {}
+        for k in lengths:
+            tasks = ["reaching"] * k
+            batch = with_rehearsal(name, tasks, data)
+            growth[name][k] = {
+                "step_s": training_step_s(learner_on_last_task(name, feature_dim, tasks, data), batch, steps),
+                "points_per_step": points(batch),
+            }
+        for row in growth[name].values():
+            row[f"over_K{lengths[0]}"] = row["step_s"] / growth[name][lengths[0]]["step_s"]
+    return {
+        "driven_by": "training_step under lightning.pytorch.Trainer (CPU), median of the timed steps",
+        "timed_steps": steps,
+        "warmup_steps": WARMUP_STEPS,
+        "torch_threads": torch.get_num_threads(),
+        "feature_dim": feature_dim,
+        "processor": processor(),
+        "two_tasks": two_tasks,
+        "sequence_steps": growth,
+        "goals": {"ewc_over_forgetting_max": 1.5, "si_over_forgetting_max": 1.5},
+        "note": "replay and multitask process more points per step than forgetting (points_per_step)",
+    }
+
+
+def print_baseline_steps(result: dict, lengths: list[int]) -> None:
+    """Part 5 as a table: seconds per step, the ratio to forgetting's (to K = lengths[0]'s) and the goal."""
+    print(
+        f"SRL training step at the last position of two tasks, {result['feature_dim']}-d, "
+        f"{result['torch_threads']} threads, {result['processor']}, median of {result['timed_steps']}:"
+    )
+    goals = result["goals"]
+    for name, row in result["two_tasks"].items():
+        if name == "forgetting":
+            beside = "the baseline"
+        elif f"{name}_over_forgetting_max" in goals:
+            beside = f"goal <= {goals[f'{name}_over_forgetting_max']}x (on the same batch)"
+        else:
+            beside = f"{row['over_forgetting_per_point']:.2f}x per point: more points per step"
+        print(
+            f"  {name:<11}{row['step_s']:9.4f} s/step {row['over_forgetting']:6.2f}x forgetting "
+            f"{row['points_per_step']:6d} points  {beside}"
+        )
+    print(f"replay's and multitask's step at the last position of K tasks, vs K = {lengths[0]}:")
+    for name, rows in result["sequence_steps"].items():
+        for k, row in rows.items():
+            print(
+                f"  {name:<11}K = {k:<3}{row['step_s']:9.4f} s/step {row[f'over_K{lengths[0]}']:6.2f}x "
+                f"{row['points_per_step']:6d} points"
+            )
+
+
 def time_it(fn, repeats):
     fn()
     started = time.perf_counter()
@@ -177,13 +364,27 @@ def main() -> None:
     parser.add_argument("--feature-dim", type=int, default=1280)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument(
-        "--sequence-lengths", default="2,4,8", help="task sequence lengths K of part 4, comma-separated"
+        "--sequence-lengths", default="2,4,8", help="task sequence lengths K of parts 4 and 5, comma-separated"
+    )
+    parser.add_argument("--learner-steps", type=int, default=20, help="timed training steps per learner of part 5")
+    parser.add_argument(
+        "--only-learners",
+        action="store_true",
+        help="run part 5 alone and replace its numbers in the results, keeping the other parts'",
     )
     args = parser.parse_args()
     lengths = [int(k) for k in args.sequence_lengths.split(",")]
     torch.manual_seed(0)
     batch = 512  # 256 anchors + 256 partners
     data = csrl_batch(args.feature_dim, batch)
+    if args.only_learners:
+        learners = baseline_steps(args.feature_dim, lengths, args.learner_steps, data)
+        print(json.dumps(learners, indent=2))
+        print_baseline_steps(learners, lengths)
+        report = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+        RESULTS.parent.mkdir(exist_ok=True)
+        RESULTS.write_text(json.dumps(report | {"baseline_learner_steps": learners}, indent=2) + "\n")
+        return
     pairs = data["pairs"]
     s_prev = torch.randn(batch, 128, requires_grad=True)
     s = torch.randn(batch, 128, requires_grad=True)
@@ -217,6 +418,7 @@ def main() -> None:
     optimizers.clear()  # free the two-task learner's Adam moments before part 4 builds its own learners
     sequences = sequence_steps(args.feature_dim, lengths, args.steps, data)
     first, last = sequences[lengths[0]], sequences[lengths[-1]]
+    learners = baseline_steps(args.feature_dim, lengths, args.learner_steps, data)
     report = {
         "priors_batch": batch,
         "vectorised_samples_per_s": batch / vec_s,
@@ -243,8 +445,10 @@ def main() -> None:
             "csrl_step_s_lookahead_max": 1.0,
             "K8_over_K2_max": 1.5,
         },
+        "baseline_learner_steps": learners,
     }
     print(json.dumps(report, indent=2))
+    print_baseline_steps(learners, lengths)
     assert math.isfinite(report["lookahead_over_plain"])
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(report, indent=2) + "\n")

@@ -1,16 +1,14 @@
 """Work side by side in spawned processes: results, errors, and `vcrl run`'s numeric agents trained that way."""
 
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
 
 from vcrl.checkpoints import RunError
-from vcrl.processes import interrupts_held, side_by_side, torch_threads
+from vcrl.processes import side_by_side, torch_threads
 from vcrl.run_dir import RunDir, snapshots
 
 
@@ -104,20 +102,30 @@ def test_freed_memory_is_kept_inside_the_block_and_returned_after_it():
     assert int(inside) < pages // 100  # kept: the freed block's pages are reused
 
 
+HELD_BLOCK = """
+import os, signal, time
+from vcrl.processes import interrupts_held
+reached_the_end = False
+try:
+    with interrupts_held():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # a C extension's initialisation, which an interrupt here would break
+        reached_the_end = True
+except KeyboardInterrupt:
+    print("interrupted after the block" if reached_the_end else "interrupted inside the block")
+print("handler restored", signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+with interrupts_held():  # nothing pressed: nothing raised
+    pass
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+with interrupts_held():  # a process that ignores Ctrl-C keeps ignoring it
+    os.kill(os.getpid(), signal.SIGINT)
+print("still ignored", signal.getsignal(signal.SIGINT) is signal.SIG_IGN)
+"""
+
+
 def test_ctrl_c_inside_a_held_block_is_raised_when_it_ends_and_not_before():
-    reached_the_end = False
-    with pytest.raises(KeyboardInterrupt):
-        with interrupts_held():
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)  # a C extension's initialisation, which an interrupt here would break
-            reached_the_end = True
-    assert reached_the_end and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    with interrupts_held():  # nothing pressed: nothing raised
-        pass
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:  # a process that ignores Ctrl-C keeps ignoring it
-        with interrupts_held():
-            os.kill(os.getpid(), signal.SIGINT)
-        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    # in a process of its own: a signal sent to the test process would reach the threads of every library
+    # the other tests started there
+    done = subprocess.run([sys.executable, "-c", HELD_BLOCK], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["interrupted after the block", "handler restored True", "still ignored True"]

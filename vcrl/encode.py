@@ -435,6 +435,7 @@ def config_for_scale(
         seeds=scale.encode_seeds if seeds is None else seeds,
         epochs=scale.encode_epochs,
         probe_steps=scale.probe_steps,
+        replay_points=scale.replay_points,
         accelerator=ACCELERATOR_OF_DEVICE[device],
     )
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from vcrl.baselines import REPLAY_POINTS
 from vcrl.envs.task import STUDY_TASKS
 from vcrl.names import STUDY_LEARNERS
 
@@ -29,6 +30,7 @@ class Scale:
     encode_epochs: int = 50
     encode_seeds: int = 5
     learners: tuple[str, ...] = STUDY_LEARNERS  # the SRL learners of the encode stage (vcrl.names.LEARNERS)
+    replay_points: int = REPLAY_POINTS  # replay: stored training points of each earlier task (vcrl.baselines)
     probe_steps: int = 1  # ground-truth probe updates per SRL batch (EncodeConfig)
     vision_obs: tuple[str, ...] = ("features", "srl", "csrl")
     vision_steps: int = 1_000_000
@@ -57,6 +59,7 @@ SCALES = {
         record_envs=4,
         encode_epochs=1,
         encode_seeds=1,
+        replay_points=100,  # of the ~800 training points a task
         vision_obs=("csrl",),
         vision_steps=500,
         vision_envs=2,
@@ -89,6 +92,7 @@ SCALES = {
         record_envs=16,
         encode_epochs=5,
         encode_seeds=1,
+        replay_points=200,  # 6 % of the 3,200 training points a task, as the paper scale's 1 %, about a batch
         probe_steps=30,
         vision_obs=("features", "srl", "csrl"),
         vision_steps=1_000,

@@ -164,8 +164,8 @@ class Sweep:
                 for seed in range(scale.hyperfit_seeds):  # like encode-LEARNER-seedK: one fit per job
                     fits.append(f"hyperfit-{obs}-seed{seed}")
                     add(fits[-1], "hyperfit", {"obs": obs, "seed": seed}, ["eval-agents"])
-        add("eval", "eval", {"final": True}, agents + fits)
         summary = ["encode-summary"] if self.learners else []
+        add("eval", "eval", {"final": True}, agents + fits + summary)  # its SRL matrices read the probe curves
         if self.recording:
             add("rerun", "rerun", {}, ["eval"] + summary)
         add("report", "report", {}, ["eval"] + summary + (["rerun"] if self.recording else []))
