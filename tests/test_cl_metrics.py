@@ -117,7 +117,7 @@ def test_eval_writes_the_srl_learners_matrices_metrics_heat_maps_report_and_reco
         assert (tmp_path / "eval" / name).is_file(), name
     assert "2: pressing" in (tmp_path / "eval" / "cl_srl_forgetting.csv").read_text().splitlines()[0]
     section = "\n".join(_cl_metrics_section(tmp_path))
-    assert f"| forgetting | 0.3167 | +0.4000, +0.1000, +0.0000 | +0.1667 | {0.15 / 9.3 / 3:+.4f} |" in section
+    assert f"| forgetting | 1 | 0.3167 | +0.4000, +0.1000, +0.0000 | +0.1667 | {0.15 / 9.3 / 3:+.4f} | – |" in section
     with open_recording(RerunSink("save", str(tmp_path / "run.rrd")), "test") as rec:
         _log_cl_metrics(rec, tmp_path)
     rows = rerun_rows(tmp_path / "run.rrd")
@@ -223,3 +223,24 @@ def test_the_agent_hypernetwork_reports_no_forward_transfer():
         entry = matrices[key]["numeric"]
         assert "forward_transfer" not in entry and "mean_forward_transfer" not in entry
         assert entry["reference"] == [value, value] and entry["mean_forgetting"] == 0.0
+
+
+def test_each_seeds_metrics_give_the_mean_and_standard_deviation_over_the_seeds(tmp_path):
+    from vcrl.checkpoints import write_csv
+    from vcrl.cl_metrics import run_cl_metrics
+    from vcrl.report import _cl_metrics_section
+    from vcrl.scoring import write_cl_metrics
+
+    tasks = ["reaching", "pushing"]
+    seed0, seed1 = [[0.1], [0.3, 0.2]], [[0.2], [0.6, 0.2]]  # forgetting 0.2 and 0.4; averages 0.25 and 0.4
+    rows = _probe_rows("ewc", tasks, seed0) + [dict(r, seed=1) for r in _probe_rows("ewc", tasks, seed1)]
+    write_csv(tmp_path / "encode" / "probe_errors.csv", rows)
+    over = run_cl_metrics(tmp_path)["srl"]["ewc"]["over_seeds"]
+    assert over["seeds"] == ["0", "1"]
+    assert over["average_performance"] == pytest.approx({"mean": (0.25 + 0.4) / 2, "std": 0.075})
+    assert over["mean_forgetting"] == pytest.approx({"mean": (0.1 + 0.2) / 2, "std": 0.05})
+    assert over["mean_forward_transfer"] is None  # no oracle in this run
+    write_cl_metrics(tmp_path)
+    assert "| ewc | 2 | 0.3250 ± 0.0750 | +0.3000, +0.0000 | +0.1500 ± 0.0500 | – | – |" in "\n".join(
+        _cl_metrics_section(tmp_path)
+    )

@@ -136,8 +136,25 @@ def srl_matrices(run) -> dict[str, dict]:
                 values = at_phase_end.get((k, task))
                 if values:
                     matrix[k, i] = float(np.mean(values))
-        out[learner] = {"tasks": tasks, "seeds": len(seeds), "matrix": matrix, "curves": _phase_curves(mine, tasks)}
+        out[learner] = {
+            "tasks": tasks,
+            "seeds": len(seeds),
+            "matrix": matrix,
+            "curves": _phase_curves(mine, tasks),
+            "per_seed": {seed: _seed_entry(mine, seed, tasks, last_of_phase) for seed in seeds},
+        }
     return out
+
+
+def _seed_entry(rows: list[dict], seed: str, tasks: list[str], last_of_phase: dict) -> dict:
+    """One seed's matrix (NaN where its run has no evaluation) and phase curves."""
+    mine = [r for r in rows if r["seed"] == seed]
+    matrix = np.full((len(tasks), len(tasks)), np.nan)
+    for r in mine:
+        phase = int(r["order"]) // PHASE
+        if int(r["order"]) == last_of_phase[(seed, phase)] and r["eval_task"] in tasks[: phase + 1]:
+            matrix[phase, tasks.index(r["eval_task"], 0, phase + 1)] = float(r["mean_abs_error"])
+    return {"matrix": matrix, "curves": _phase_curves(mine, tasks)}
 
 
 def _phase_curves(rows: list[dict], tasks: list[str]) -> list[list[tuple[float, float]]]:
@@ -205,6 +222,28 @@ def run_cl_metrics(run, hypernetwork: dict | None = None) -> dict:
             "seeds": entry["seeds"],
             "matrix": _listed(entry["matrix"]),
         } | metrics
+        out["srl"][learner]["over_seeds"] = _over_seeds(entry, reference, reference_curves)
+    return out
+
+
+SEED_METRICS = ("average_performance", "mean_forgetting", "mean_forward_transfer")
+
+
+def _over_seeds(entry: dict, reference, reference_curves) -> dict:
+    """Each seed's average performance, mean forgetting and mean forward transfer (against the oracle averaged
+    over its seeds, the reference), with their mean and standard deviation over the seeds."""
+    per_seed = {}
+    for seed, part in entry["per_seed"].items():
+        if np.isnan(np.diag(part["matrix"])).any() or np.isnan(part["matrix"][-1]).any():
+            continue  # a seed whose run has not reached every phase's end
+        curves = part["curves"] if reference_curves is not None and all(part["curves"]) else None
+        metrics = cl_metrics(part["matrix"], PROBE_ERROR, reference, curves, reference_curves if curves else None)
+        per_seed[seed] = {name: metrics.get(name) for name in SEED_METRICS}
+    out: dict = {"seeds": list(per_seed), "per_seed": per_seed}
+    for name in SEED_METRICS:
+        values = np.array([m[name] for m in per_seed.values() if m[name] is not None], dtype=float)
+        values = values[np.isfinite(values)]
+        out[name] = {"mean": float(values.mean()), "std": float(values.std())} if len(values) else None
     return out
 
 

@@ -20,7 +20,16 @@ from markdown.treeprocessors import Treeprocessor
 
 from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any
 from vcrl.cl_metrics import POSITION_COLUMNS, forgetting_summary
-from vcrl.run_dir import CL_METRICS, PIPELINE_MANIFEST, RECORDING, REPORT_HTML, REPORT_MD, SWEEP_MANIFEST, RunDir
+from vcrl.run_dir import (
+    CL_METRICS,
+    MANIFEST,
+    PIPELINE_MANIFEST,
+    RECORDING,
+    REPORT_HTML,
+    REPORT_MD,
+    SWEEP_MANIFEST,
+    RunDir,
+)
 from vcrl.scales import Scale
 from vcrl.stages import FINISHED, NEW, Estimate, StageContext
 
@@ -67,18 +76,35 @@ def _cl_metrics_section(run: Path) -> list[str]:
             "tasks helped). "
             "Matrices: `eval/cl_srl_LEARNER.csv`, `eval/cl_metrics.json`."
         )
+        kept = _encode_manifest(run).get("kept", {})
+
+        def spread(m, name, fmt):
+            """The metric over every seed, ± its standard deviation over the seeds where there are several."""
+            value = m.get(name)
+            if value is None or value != value:
+                return "–"
+            over = (m.get("over_seeds") or {}).get(name)
+            return fmt(value) + (f" ± {over['std']:.4f}" if over and len(m["over_seeds"]["seeds"]) > 1 else "")
+
         rows = [
             [
                 learner,
-                f"{m['average_performance']:.4f}",
+                str(m["seeds"]),
+                spread(m, "average_performance", lambda v: f"{v:.4f}"),
                 ", ".join(number(f) for f in m["forgetting"]),
-                number(m["mean_forgetting"]),
-                number(m.get("mean_forward_transfer")),
+                spread(m, "mean_forgetting", number),
+                spread(m, "mean_forward_transfer", number),
+                _kept(kept.get(learner)),
             ]
             for learner, m in sorted(metrics["srl"].items(), key=lambda item: learner_order(item[0]))
         ]
+        header = ["learner", "seeds", "average error", "forgetting per task", "mean forgetting", "forward transfer"]
+        parts.append(_table(header + ["what it keeps"], rows))
         parts.append(
-            _table(["learner", "average error", "forgetting per task", "mean forgetting", "forward transfer"], rows)
+            "Mean over the seeds' matrices, ± the standard deviation of the seeds' own metrics. What each keeps to go "
+            "on learning (`encode/manifest.json`): the weights that encode, the protection of the earlier tasks "
+            "(EWC's Fisher and anchor, SI's importance and anchor, CSRL's stored hypernetwork outputs) and stored "
+            "training points (replay, multitask)."
         )
         parts.append(_image(run, "eval/cl_srl.png", "SRL probe error after each task, on each task") or "")
     hypernetwork = metrics.get("hypernetwork") or {}
@@ -110,6 +136,23 @@ def _cl_metrics_section(run: Path) -> list[str]:
         parts.append(_table(["fit", "seeds", "average", "forgetting per task", "mean forgetting"], rows))
         parts.append(_image(run, f"eval/cl_hyperfit_{key}.png", f"regenerated agents' {key} after each task") or "")
     return parts
+
+
+def _encode_manifest(run: Path) -> dict:
+    path = RunDir(run).encode / MANIFEST
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _kept(entry: dict | None) -> str:
+    """``1.4 M weights + 0.7 M protection, 600 points: 5.8 MB``-like, from an encode manifest's ``kept``."""
+    if not entry:
+        return "–"
+    text = f"{entry['parameters'] / 1e6:.2f} M weights"
+    if entry["protection"]:
+        text += f" + {entry['protection'] / 1e6:.2f} M protection"
+    if entry["stored_points"]:
+        text += f", {entry['stored_points']:,} points"
+    return text + f": {entry['bytes'] / 1e6:.1f} MB"
 
 
 def report_markdown(run: str | Path) -> str:
