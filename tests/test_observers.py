@@ -105,3 +105,35 @@ def test_bad_image_inputs_get_one_line_errors(encoded_run, tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("error: no oracle encoder in")
     assert not RunDir(tmp_path).agent("reaching", "srl", 0).exists()  # nothing half-made is left behind
+
+
+def test_an_srl_agent_observes_the_latents_of_the_learner_it_names(encoded, tmp_path):
+    """`vcrl ppo --obs srl --encoder-learner ewc`: the agent reads the EWC baseline's encoder (its own directory,
+    manifest and rows), the oracle's srl agent keeps its name, and a learner the run lacks is one line."""
+    import json
+    import shutil
+
+    from vcrl.encode import EncodeConfig, train_encoders
+    from vcrl.scoring import EvalConfig, evaluate_run
+
+    run = tmp_path / "run"
+    shutil.copytree(encoded[0] / "data", run / "data")
+    with pytest.raises(RunError, match="no ewc encoder in .*--learner ewc"):
+        encoder_checkpoint(run, "srl", learner="ewc")
+    train_encoders(run, EncodeConfig(learners=["ewc"], tasks=["reaching", "pushing"], epochs=1), progress=False)
+    config = PPOConfig(task="pushing", obs="srl", steps=250, num_envs=1, snapshot_every=250, encoder_learner="ewc")
+    directory = train_ppo(run, config, progress=False)
+    assert directory == RunDir(run).agent("pushing", "srl-ewc", 0)
+    assert json.loads((directory / "manifest.json").read_text())["config"]["encoder_learner"] == "ewc"
+    source = ObservationSource("srl", "pushing", encoder=str(encoder_checkpoint(run, "srl", 0, "ewc")), learner="ewc")
+    assert make_observer(source).learner.name == "ewc"
+    with pytest.raises(RunError, match="is a ewc checkpoint, but --obs srl needs a oracle one"):
+        make_observer(ObservationSource("srl", "pushing", encoder=source.encoder))
+    oracle = PPOConfig(task="pushing", obs="srl")
+    assert oracle.label == "srl" and "encoder_learner" not in oracle.record()  # as the thesis's srl agents were
+    report = evaluate_run(run, EvalConfig(episodes=1, vision_final_only=True), progress=False)
+    assert [(r["task"], r["obs"]) for r in report["final"]] == [("pushing", "srl-ewc")]
+    with pytest.raises(RunError, match="--encoder-learner ewc is for --obs srl.*--obs csrl observes through csrl"):
+        PPOConfig(task="pushing", obs="csrl", encoder_learner="ewc").validate()
+    with pytest.raises(RunError, match="unknown --encoder-learner 'lwf'"):
+        PPOConfig(task="pushing", obs="srl", encoder_learner="lwf").validate()

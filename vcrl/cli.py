@@ -291,6 +291,13 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     help="srl / csrl: the seed of the `vcrl encode` learner to observe through.",
 )
 @click.option(
+    "--encoder-learner",
+    type=click.Choice(LEARNERS),
+    default=None,
+    help="srl: the SRL learner whose latents the agent observes (default: the oracle, as the thesis; e.g. ewc "
+    "for the EWC baseline's encoder). The agent is then RUN/ppo/TASK-srl-LEARNER-seedS.",
+)
+@click.option(
     "--env-workers",
     type=click.IntRange(min=0),
     default=0,
@@ -315,6 +322,7 @@ def ppo(
     backbone_weights,
     backbone_runtime,
     encoder_seed,
+    encoder_learner,
     env_workers,
     resume,
     force,
@@ -335,6 +343,7 @@ def ppo(
         backbone_weights=backbone_weights,
         backbone_runtime=backbone_runtime,
         encoder_seed=encoder_seed,
+        encoder_learner=encoder_learner,
         env_workers=env_workers,
     )
     directory = train_ppo(run_dir, config, resume=resume, force=force, progress=not quiet)

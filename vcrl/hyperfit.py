@@ -59,7 +59,7 @@ from vcrl.models.agent_hypernet import (
     weight_match,
 )
 from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
-from vcrl.names import label_task, sequence_labels
+from vcrl.names import label_task, obs_label, sequence_labels
 from vcrl.parallel import Devices, fit, is_rank_zero, resolve_devices, spawn
 from vcrl.run_dir import (
     AFTER_TASK,
@@ -128,6 +128,11 @@ def config_for_scale(scale: Scale, obs: str, seed: int, device: str = "cpu") -> 
     return config if scale.hyperfit_epochs is None else replace(config, epochs=scale.hyperfit_epochs)
 
 
+def _label(config: dict) -> str:
+    """An agent manifest's observation as its rows name it (``srl-ewc`` for an srl agent on ewc's latents)."""
+    return obs_label(config["obs"], config.get("encoder_learner"))
+
+
 def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
     """Per task, the snapshot of an agent observing ``obs`` that scored the lowest mean distance among every scored
     snapshot of every seed (thesis 5.3: best "over the whole training and over all five seeds"); ties go to the
@@ -135,7 +140,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
     run = Path(run)
     configs = {d: read_manifest(d)["config"] for d in RunDir(run).agents()}
     for task in tasks:
-        if not any(c["task"] == task and c["obs"] == obs for c in configs.values()):
+        if not any(c["task"] == task and _label(c) == obs for c in configs.values()):
             have = sorted({f"{c['task']}/{c['obs']}" for c in configs.values()}) or ["none"]
             raise RunError(
                 f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
@@ -152,7 +157,7 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
     for task in tasks:
         candidates = []
         for directory, config in configs.items():
-            if config["task"] != task or config["obs"] != obs:
+            if config["task"] != task or _label(config) != obs:
                 continue
             scored = [r for r in rows if r["agent"] == directory.name]
             taken = snapshots(directory)

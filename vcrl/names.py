@@ -10,6 +10,12 @@ LEARNER_GROUPS = {"study": STUDY_LEARNERS, "baselines": BASELINE_LEARNERS, "all"
 ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an image-based observation comes through
 
 
+def obs_label(obs: str, learner: str | None = None) -> str:
+    """How an agent's observation is named in its directory, rows and tables: its observation type, or for an
+    ``srl`` agent that observes another learner's latents than the oracle's, ``srl-LEARNER`` (``srl-ewc``)."""
+    return obs if learner is None or learner == ENCODER_OF.get(obs) else f"{obs}-{learner}"
+
+
 def obs_order(obs: str) -> tuple:
     """Sort key that lists observation types in the thesis's order (unknown names last)."""
     return (OBS_TYPES.index(obs) if obs in OBS_TYPES else len(OBS_TYPES), obs)

@@ -42,6 +42,7 @@ class ObservationSource:
     encoder: str | None = None
     device: str = "cpu"
     backbone_runtime: str = "auto"  # models/backbone.RUNTIMES
+    learner: str | None = None  # srl: the learner whose encoder it is (None: the oracle, ENCODER_OF)
 
 
 class VisionObserver:
@@ -85,7 +86,7 @@ def make_observer(source: ObservationSource) -> VisionObserver:
         if source.encoder is None:
             raise RunError(f"--obs {source.obs} needs an SRL checkpoint: train one with `vcrl encode`")
         learner = load_learner(source.encoder)
-        want = ENCODER_OF[source.obs]
+        want = source.learner or ENCODER_OF[source.obs]
         if learner.name != want:
             raise RunError(
                 f"{source.encoder} is a {learner.name} checkpoint, but --obs {source.obs} needs a {want} one"
@@ -117,10 +118,10 @@ def make_observer(source: ObservationSource) -> VisionObserver:
     return VisionObserver(source.obs, source.task, backbone, learner)
 
 
-def encoder_checkpoint(run: str | Path, obs: str, seed: int = 0) -> Path:
-    """The SRL checkpoint an ``srl`` / ``csrl`` agent observes through: the encoder learner's
-    checkpoint after the last task of its sequence (it holds every task's encoder)."""
-    learner = ENCODER_OF[obs]
+def encoder_checkpoint(run: str | Path, obs: str, seed: int = 0, learner: str | None = None) -> Path:
+    """The SRL checkpoint an ``srl`` / ``csrl`` agent observes through: the encoder learner's (``learner``, by
+    default ``ENCODER_OF[obs]``) checkpoint after the last task of its sequence (it holds every task's encoder)."""
+    learner = learner or ENCODER_OF[obs]
     done = RunDir(run).encoder_checkpoints(learner, seed)
     if not done:
         raise RunError(
@@ -134,9 +135,9 @@ def agent_source(run: str | Path, config: dict, device: str = "cpu") -> Observat
     """The ``ObservationSource`` of an agent with manifest ``config`` (None for numeric)."""
     if config["obs"] == "numeric":
         return None
-    encoder = (
-        encoder_checkpoint(run, config["obs"], config.get("encoder_seed", 0)) if config["obs"] in ENCODER_OF else None
-    )
+    learner = config.get("encoder_learner")
+    seed = config.get("encoder_seed", 0)
+    encoder = encoder_checkpoint(run, config["obs"], seed, learner) if config["obs"] in ENCODER_OF else None
     return ObservationSource(
         config["obs"],
         config["task"],
@@ -145,6 +146,7 @@ def agent_source(run: str | Path, config: dict, device: str = "cpu") -> Observat
         str(encoder) if encoder else None,
         device,
         config.get("backbone_runtime", "auto"),
+        learner,
     )
 
 

@@ -28,7 +28,7 @@ from vcrl.checkpoints import RunError, clear_partials, package_versions, read_ma
 from vcrl.devices import resolve_device
 from vcrl.envs.task import check_tasks
 from vcrl.envs.vec import make_vec_env
-from vcrl.names import OBS_TYPES, unique_tasks
+from vcrl.names import ENCODER_OF, LEARNERS, OBS_TYPES, obs_label, unique_tasks
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, NUMERIC_STEPS_PER_S_CPU, Scale
 from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext, combined_status
@@ -49,8 +49,21 @@ class PPOConfig:
     backbone_weights: str | None = None
     backbone_runtime: str = "auto"  # how frames are encoded (models/backbone.RUNTIMES); not part of what decides a run
     encoder_seed: int = 0  # srl / csrl: which `vcrl encode` seed's encoder the agent observes through
+    encoder_learner: str | None = None  # srl: the SRL learner whose latents it observes (None: the oracle's)
     env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image obs on the CPU
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
+
+    def record(self) -> dict:
+        """The config as the agent's manifest keeps it (``encoder_learner`` only where it names one)."""
+        out = asdict(self)
+        if out["encoder_learner"] is None:
+            del out["encoder_learner"]
+        return out
+
+    @property
+    def label(self) -> str:
+        """The agent's observation as its directory and rows name it (``vcrl.names.obs_label``)."""
+        return obs_label(self.obs, self.encoder_learner)
 
     @property
     def rollout_steps(self) -> int:
@@ -60,6 +73,17 @@ class PPOConfig:
         check_tasks([self.task], "--task")
         if self.obs not in OBS_TYPES:
             raise RunError(f"--obs {self.obs!r} is not available yet: choose one of {', '.join(OBS_TYPES)}")
+        if self.encoder_learner is not None:
+            if self.encoder_learner not in LEARNERS:
+                raise RunError(
+                    f"unknown --encoder-learner {self.encoder_learner!r}: choose one of {', '.join(LEARNERS)}"
+                )
+            if self.obs != "srl" and self.encoder_learner != ENCODER_OF.get(self.obs):
+                raise RunError(
+                    f"--encoder-learner {self.encoder_learner} is for --obs srl (the latents of a learner of your "
+                    f"choice); --obs {self.obs} observes "
+                    + (f"through {ENCODER_OF[self.obs]}'s encoder" if self.obs in ENCODER_OF else "no SRL encoder")
+                )
         if self.num_envs < 1:
             raise RunError(f"--num-envs must be positive, got {self.num_envs}")
         if self.steps < self.rollout_steps:
@@ -78,7 +102,7 @@ class PPOConfig:
         mine = asdict(self)
         keys = ["task", "obs", "steps", "num_envs", "seed", "snapshot_every", "hyperparameters"]
         if self.obs != "numeric":
-            keys += ["backbone", "backbone_weights", "encoder_seed"]
+            keys += ["backbone", "backbone_weights", "encoder_seed", "encoder_learner"]
         return all(mine[key] == other.get(key) for key in keys)
 
 
@@ -193,7 +217,7 @@ def train_ppo(
     # measured: the small MLP updates as fast on one thread; the caller's thread count comes back afterwards
     threads = 1 if device == "cpu" and config.obs == "numeric" else torch.get_num_threads()
     run = RunDir(run)
-    directory = run.agent(config.task, config.obs, config.seed)
+    directory = run.agent(config.task, config.label, config.seed)
     with torch_threads(threads), run.hold(directory):
         return _train_ppo(run, directory, config, device, resume, force, progress, bar_position)
 
@@ -247,7 +271,7 @@ def _train_ppo(
             model = new_model(env, seed=config.seed, device=device, hyperparameters=config.hyperparameters)
             manifest = {
                 "stage": "ppo",
-                "config": asdict(config),
+                "config": config.record(),
                 "versions": package_versions(),
                 "status": "running",
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -277,7 +301,7 @@ def _train_ppo(
 
 def agent_status(run: str | Path, config: PPOConfig) -> str:
     """FINISHED, PARTIAL (snapshots to continue from) or NEW: what ``run`` holds of the agent of ``config``."""
-    directory = RunDir(run).agent(config.task, config.obs, config.seed)
+    directory = RunDir(run).agent(config.task, config.label, config.seed)
     manifest = read_manifest_if_any(directory)
     if manifest is None or not snapshots(directory):
         return NEW
@@ -291,7 +315,7 @@ def train_agent(run: str | Path, config: PPOConfig, progress: bool = False, bar_
     status = agent_status(run, config)
     if status == FINISHED:
         return {"resumed_from": None, "skipped": True}
-    taken = snapshots(RunDir(run).agent(config.task, config.obs, config.seed))
+    taken = snapshots(RunDir(run).agent(config.task, config.label, config.seed))
     train_ppo(run, config, resume=None, progress=progress, bar_position=bar_position)
     return {"resumed_from": taken[-1][0] if status == PARTIAL else None, "skipped": False}
 

@@ -28,11 +28,12 @@ from vcrl.checkpoints import RunError, atomic_path, read_manifest, write_csv, wr
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.task import task_order
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
-from vcrl.names import label_task, obs_order
+from vcrl.names import label_task, obs_label, obs_order
 from vcrl.run_dir import CL_METRICS, PPO_EVAL, RunDir, snapshots
 from vcrl.scales import Scale
 
 EVAL_SEED = 1_000_003  # never a training seed
+OBSERVER_KEYS = ("obs", "task", "backbone", "backbone_weights", "encoder_seed", "encoder_learner")  # one observer each
 EVAL_EPISODES = 100
 MAX_INSTANCES = 100  # episodes run side by side, one per instance
 THESIS_MEAN_DISTANCE_M = {
@@ -136,7 +137,9 @@ def evaluate_model(run, config: dict, model, path, episodes: int, seed: int, obs
     from vcrl.devices import resolve_device
     from vcrl.observers import agent_observer
 
-    key = tuple(config.get(k) for k in ("obs", "task", "backbone", "backbone_weights", "encoder_seed"))
+    key = tuple(
+        config.get(k) for k in ("obs", "task", "backbone", "backbone_weights", "encoder_seed", "encoder_learner")
+    )
     observers = {} if observers is None else observers
     if key not in observers:
         observers[key] = agent_observer(run, config, resolve_device("auto"))
@@ -176,13 +179,15 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool) -> dict:
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     rows, floors = [], {}
     configs = {a: read_manifest(a)["config"] for a in agents}
+    labels = {a: obs_label(c["obs"], c.get("encoder_learner")) for a, c in configs.items()}  # srl-ewc, ...
     for wanted, key in ((config.tasks, "task"), (config.obs, "obs")):
         if wanted:
-            have = sorted({c[key] for c in configs.values()})
+            named = {a: labels[a] if key == "obs" else c[key] for a, c in configs.items()}
+            have = sorted(set(named.values()))
             missing = [w for w in wanted if w not in have]
             if missing:
                 raise RunError(f"{run} has no agents with {key} {', '.join(missing)} (it has {', '.join(have)})")
-            configs = {a: c for a, c in configs.items() if c[key] in wanted}
+            configs = {a: c for a, c in configs.items() if named[a] in wanted}
     work = [
         (a, cfg, step, path)
         for a, cfg in configs.items()
@@ -197,7 +202,7 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool) -> dict:
     for agent, cfg, step, path in tqdm(work, desc="eval snapshots", disable=not progress, unit="snapshot"):
         score = scorer.snapshot(cfg, path)
         rows.append(
-            {"agent": agent.name, "task": cfg["task"], "obs": cfg["obs"], "seed": cfg["seed"], "step": step} | score
+            {"agent": agent.name, "task": cfg["task"], "obs": labels[agent], "seed": cfg["seed"], "step": step} | score
         )
     hypernetwork_matrices = _score_hypernetwork_matrices(scorer, progress)
     regenerated = _score_regenerated(scorer, progress)
