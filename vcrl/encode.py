@@ -45,7 +45,7 @@ from vcrl.parallel import (
 from vcrl.processes import freed_memory_kept
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.run_dir import MANIFEST, PROBE_ERRORS, RunDir
-from vcrl.scales import CSRL_STEP_S, Scale
+from vcrl.scales import CSRL_STEP_S, ENCODER_STEP_S, Scale
 from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
@@ -756,11 +756,17 @@ class EncodeStage:
             )
 
     def estimate(self, config: EncodeConfig, scale: Scale, gpu: bool) -> Estimate:
-        """CSRL's step, the costliest, for every learner's every step (the scale's training points per task)."""
-        step = CSRL_STEP_S["gpu" if gpu else "cpu"]
+        """Every learner's every step (the scale's training points per task): CSRL's at its full-size step, the
+        one-encoder learners' and the oracle's at a plain encoder step, replay's at two batches, multitask's at
+        one batch per task so far."""
+        where = "gpu" if gpu else "cpu"
+        csrl, plain = CSRL_STEP_S[where], ENCODER_STEP_S[where]
         batches = scale.record_points * 0.8 / BATCH_SIZE  # training points: the validation split is a fifth
-        steps = len(config.learners) * len(config.seed_list) * len(config.tasks) * config.epochs * batches
-        return Estimate(steps * step, basis=f"{step} s a full-size CSRL step")
+        k = len(config.tasks)
+        per_task = {"csrl": csrl, "replay": plain * (2 * k - 1) / k, "multitask": plain * (k + 1) / 2}
+        step = sum(per_task.get(learner, plain) for learner in config.learners)  # one step of each, on average
+        seconds = step * len(config.seed_list) * k * config.epochs * batches
+        return Estimate(seconds, basis=f"{csrl} s a full-size CSRL step, {plain} s another learner's")
 
 
 STAGE = EncodeStage()

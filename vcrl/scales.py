@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 from vcrl.baselines import REPLAY_POINTS
 from vcrl.envs.task import STUDY_TASKS
-from vcrl.names import STUDY_LEARNERS
+from vcrl.names import LEARNERS, STUDY_LEARNERS
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,7 @@ SCALES = {
         record_envs=16,
         encode_epochs=5,
         encode_seeds=1,
+        learners=LEARNERS,  # the study's three and the baselines beside them: about 2 minutes more than the three
         replay_points=200,  # 6 % of the 3,200 training points a task, as the paper scale's 1 %, about a batch
         probe_steps=30,
         vision_obs=("features", "srl", "csrl"),
@@ -125,4 +126,9 @@ CSRL_STEP_S = {
     "cpu": 1.0,
     "gpu": 0.05,
 }  # full-size CSRL step with look-ahead (benchmarks/srl_throughput.py: 0.97-1.03 s; GPU assumed)
+ENCODER_STEP_S = {
+    "cpu": 0.05,
+    "gpu": 0.005,
+}  # a one-encoder learner's step on one batch (benchmarks/srl_throughput.py: forgetting 0.033 s, si 0.046 s on 2 AMD
+# EPYC cores; GPU assumed); replay's carries a second batch, multitask's one per task so far
 HYPERFIT_STEP_S = {"cpu": 0.45, "gpu": 0.02}  # features-size agent hypernetwork step (README; GPU assumed)

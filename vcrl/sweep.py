@@ -8,7 +8,7 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
     tasks: [reaching, pushing]
     obs: [numeric, features, srl, csrl]                    # what the PPO agents observe
     seeds: 5                     # PPO seeds per task and observation type: a count, or a list of seeds
-    learners: [oracle, forgetting, csrl]                   # SRL learners (default: those the obs need)
+    learners: [oracle, forgetting, csrl, ewc]              # SRL learners (default: those the obs need)
     encode_seeds: 1
     hyperfit: [numeric, csrl]    # observation types whose agents a hypernetwork regenerates
     resources: {ppo: {cpus: 1}, encode: {cpus: 2, gpus: 1}}  # per job kind
