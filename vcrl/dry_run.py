@@ -74,7 +74,7 @@ from vcrl.stages import Estimate, Measured, Stage, peak_bytes, pipeline_stages, 
 IMAGE_ROLLOUT_STEPS = 4  # image-based PPO steps timed (after as many to warm up): ~0.8 s each at 100 instances
 RECORD_STEPS = 3  # control steps of the recording timed, after one to warm up
 ENCODE_STEPS = {"csrl": 3}  # SRL steps timed per learner and task, after one (csrl: ~1 s each on 2 cores) ...
-OTHER_ENCODE_STEPS = 10  # ... and for the oracle and the forgetting model (tens of ms each)
+OTHER_ENCODE_STEPS = 10  # ... and for every other learner (tens of ms each)
 HYPERFIT_STEPS = 3  # hypernetwork steps timed per agent width and task, after one
 EVAL_STEPS = {"numeric": 25, "image": 3}  # scored steps timed, after one
 ANCHORS = 256  # an SRL batch's anchors (encode.BATCH_SIZE, thesis Table 4.3); each with a same-action partner
@@ -339,7 +339,7 @@ def _training_points(record) -> int:
 
 def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> Measured:
     from vcrl.models.backbone import FEATURE_DIMS
-    from vcrl.models.learners import SRLLearner
+    from vcrl.models.learners import PENALISED, REHEARSING, SRLLearner
     from vcrl.parallel import resolve_devices
     from vcrl.processes import freed_memory_kept
     from vcrl.record import STAGE as RECORD_STAGE
@@ -359,20 +359,22 @@ def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> 
             learner = SRLLearner(
                 feature_dim, list(config.tasks), name, backbone={"name": "dry-run"}, probe_steps=config.probe_steps
             )
-            for k in [0, last] if name == "csrl" and last > 0 else [0]:
+            protected = name in ("csrl",) + PENALISED + REHEARSING  # a later task's step costs more
+            for k in [0, last] if protected and last > 0 else [0]:
                 learner.start_task(k)
                 steps = ENCODE_STEPS.get(name, OTHER_ENCODE_STEPS)
-                step_s[(name, k > 0)] = _lightning_steps(learner, [batch] * (steps + 1), where, scratch)
+                some = dict(batch, rehearsal=_rehearsal(name, k, feature_dim)) if name in REHEARSING else batch
+                step_s[(name, k > 0)] = _lightning_steps(learner, [some] * (steps + 1), where, scratch)
             del learner
     projected = iterations = 0
     for name in config.learners:
         for k, task in enumerate(config.tasks):
             steps = len(config.seed_list) * config.epochs * per_epoch[task]
             iterations += steps
-            projected += steps * step_s[(name, name == "csrl" and k > 0)]
+            projected += steps * step_s[(name, k > 0 and (name, True) in step_s)]
     each = ", ".join(
         f"{name} {_short(step_s[(name, False)])}"
-        + (f" (first task), {_short(step_s[(name, True)])} (later tasks, with the look-ahead)" if later else "")
+        + (f" (first task), {_short(step_s[(name, True)])} (later tasks{LATER[name]})" if later else "")
         for name, later in [(name, (name, True) in step_s) for name in config.learners]
     )
     return Measured(
@@ -383,6 +385,26 @@ def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> 
         f"one SRL step of {ANCHORS} anchors and {ANCHORS} same-action partners ({feature_dim}-d features): {each}; "
         f"{', '.join(f'{n:,}' for n in dict.fromkeys(per_epoch.values()))} steps an epoch",
     )
+
+
+LATER = {
+    "csrl": ", with the look-ahead",
+    "ewc": ", with the penalty",
+    "si": ", with the penalty",
+    "replay": ", with the stored points",
+    "multitask": ", at the last: every task so far",
+}
+
+
+def _rehearsal(name: str, k: int, feature_dim: int) -> list[dict]:
+    """The earlier positions' batches a replay or multitask step at position ``k`` carries (as
+    ``vcrl.encode.rehearsal_sources`` sizes them: replay's anchors split over them, multitask's a batch each)."""
+    import numpy as np
+
+    if k == 0:
+        return []
+    sizes = [len(p) for p in np.array_split(np.arange(ANCHORS), k)] if name == "replay" else [ANCHORS] * k
+    return [dict(_srl_batch(feature_dim, size), position=j) for j, size in enumerate(sizes)]
 
 
 def _srl_batch(feature_dim: int, anchors: int) -> dict:
