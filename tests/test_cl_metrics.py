@@ -113,7 +113,7 @@ def test_eval_writes_the_srl_learners_matrices_metrics_heat_maps_report_and_reco
     )
     assert metrics["forgetting"]["forward_transfer_basis"] == "areas under the training curves"
     assert metrics["oracle"]["mean_forgetting"] == pytest.approx(0.0)
-    for name in ("cl_metrics.json", "cl_srl_oracle.csv", "cl_srl_forgetting.csv", "cl_srl.png"):
+    for name in ("cl_metrics.json", "cl_srl_oracle.csv", "cl_srl_forgetting.csv", "cl_srl.png", "cl_srl_curves.png"):
         assert (tmp_path / "eval" / name).is_file(), name
     assert "2: pressing" in (tmp_path / "eval" / "cl_srl_forgetting.csv").read_text().splitlines()[0]
     section = "\n".join(_cl_metrics_section(tmp_path))

@@ -62,7 +62,11 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
 
 
 def forgetting_curves(
-    rows: list[dict], tasks: list[str], path: str | os.PathLike, reference: dict[str, dict] | None = None
+    rows: list[dict],
+    tasks: list[str],
+    path: str | os.PathLike,
+    reference: dict[str, dict] | None = None,
+    whole_state: bool = False,
 ) -> None:
     """Probe error on each task's validation data through the task sequence, per learner (like thesis Figure 5.2).
 
@@ -71,7 +75,8 @@ def forgetting_curves(
     absolute error against training iterations over the whole sequence (``iteration``), a dotted line
     where the next task starts; one line per learner, the mean over seeds with a band of one std.
     ``reference``: per task, ``probe_errors.csv``-style columns of always predicting the mean state,
-    drawn as a dashed line.
+    drawn as a dashed line. ``whole_state``: one column only, the mean absolute error of the whole normalised
+    state (``mean_abs_error``, what the continual-learning matrices score).
     """
     import matplotlib
 
@@ -81,14 +86,20 @@ def forgetting_curves(
     from vcrl.names import learner_order
     from vcrl.state_layout import FIGURE_GROUPS, group_column
 
+    columns = (
+        [("mean_abs_error", "", "the whole normalised state")]
+        if whole_state
+        else [(group_column(group), unit, title) for group, (_, unit, title) in FIGURE_GROUPS.items()]
+    )
+    width = 3.3 * len(columns) if not whole_state else 7.0
     fig, axes = plt.subplots(
-        len(tasks), len(FIGURE_GROUPS), figsize=(3.3 * len(FIGURE_GROUPS), 2.9 * len(tasks)), squeeze=False, sharex=True
+        len(tasks), len(columns), figsize=(width, 2.9 * len(tasks)), squeeze=False, sharex=True
     )  # every row over the whole sequence
     learners = sorted({r["learner"] for r in rows}, key=learner_order)
     starts = sorted({int(r["iteration"]) - int(r["phase_step"]) for r in rows if r["training_task"] != tasks[0]})
     for i, eval_task in enumerate(tasks):
-        for j, (group, (_, unit, title)) in enumerate(FIGURE_GROUPS.items()):
-            ax, column = axes[i, j], group_column(group)
+        for j, (column, unit, title) in enumerate(columns):
+            ax = axes[i, j]
             for learner in learners:
                 mine = [r for r in rows if r["learner"] == learner and r["eval_task"] == eval_task]
                 if not mine:
@@ -127,14 +138,18 @@ def forgetting_curves(
                 fontsize=8,
             )
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=len(labels) or 1, fontsize=8, frameon=False)
+    ncol = min(4, len(labels)) if whole_state else len(labels)
+    fig.legend(handles, labels, loc="lower center", ncol=ncol or 1, fontsize=8, frameon=False)
     fig.suptitle(
-        "ground-truth probe error on each task's validation data (rows) through "
+        "ground-truth probe error on each task's validation data (rows)"
+        + ("\n" if whole_state else " ")
+        + "through "
         + " → ".join(tasks)
         + "; dotted: the next task starts",
-        fontsize=10,
+        fontsize=10 if not whole_state else 9,
     )
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    legend_rows = -(-len(labels) // (ncol or 1))
+    fig.tight_layout(rect=(0, 0.02 + 0.03 * legend_rows * (4 / max(len(tasks), 1)) ** 0.5, 1, 1))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)

@@ -107,6 +107,7 @@ def _cl_metrics_section(run: Path) -> list[str]:
             "training points (replay, multitask)."
         )
         parts.append(_image(run, "eval/cl_srl.png", "SRL probe error after each task, on each task") or "")
+        parts.append(_image(run, "eval/cl_srl_curves.png", "every task's probe error through the sequence") or "")
     hypernetwork = metrics.get("hypernetwork") or {}
     for key, what in (
         ("success", "success rate (higher is better)"),

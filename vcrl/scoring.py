@@ -217,9 +217,9 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool) -> dict:
 
 def write_cl_metrics(run: Path, hypernetwork: dict | None = None) -> dict:
     """The continual-learning matrices of ``run`` and their metrics (``vcrl.cl_metrics``): RUN/eval/cl_metrics.json,
-    a CSV and a heat map per kind of learner (cl_srl_LEARNER.csv, cl_srl.png; for the agent hypernetworks'
-    ``hypernetwork`` matrices cl_hyperfit_INPUT[-noreg]_SCORE.csv and cl_hyperfit_SCORE.png); returns them
-    ({} without any)."""
+    a CSV and a heat map per kind of learner (cl_srl_LEARNER.csv, cl_srl.png, and every task's probe error through
+    the sequence, one line per learner, cl_srl_curves.png; for the agent hypernetworks' ``hypernetwork`` matrices
+    cl_hyperfit_INPUT[-noreg]_SCORE.csv and cl_hyperfit_SCORE.png); returns them ({} without any)."""
     from vcrl.cl_metrics import run_cl_metrics
     from vcrl.plots import cl_heatmaps
 
@@ -234,6 +234,7 @@ def write_cl_metrics(run: Path, hypernetwork: dict | None = None) -> dict:
         cl_heatmaps(
             metrics["srl"], out / "cl_srl.png", "SRL probe error (normalised state) after each task, on each task"
         )
+        _sequence_curves(run, out / "cl_srl_curves.png")
     for score, fits in metrics["hypernetwork"].items():
         if not fits:
             continue
@@ -242,6 +243,20 @@ def write_cl_metrics(run: Path, hypernetwork: dict | None = None) -> dict:
         name = next(iter(fits.values()))["score"]
         cl_heatmaps(fits, out / f"cl_hyperfit_{score}.png", f"regenerated agents' {name} after each task, on each task")
     return metrics
+
+
+def _sequence_curves(run: Path, path: Path) -> None:
+    """Every task's probe error (the whole normalised state) through the whole sequence, one line per learner."""
+    import csv
+
+    from vcrl.plots import forgetting_curves
+
+    with open(RunDir(run).probe_errors, newline="") as f:
+        rows = list(csv.DictReader(f))
+    labels = list(dict.fromkeys(r["training_task"] for r in sorted(rows, key=lambda r: int(r["order"]))))
+    manifest = RunDir(run).encode / "manifest.json"
+    reference = json.loads(manifest.read_text()).get("probe_reference") if manifest.is_file() else None
+    forgetting_curves(rows, labels, path, reference, whole_state=True)
 
 
 def _write_matrix(path: Path, entry: dict) -> None:
