@@ -38,6 +38,27 @@ def test_the_gymnasium_env_renders_each_step_once(renders):
     env.close()
 
 
+def test_a_numeric_gymnasium_env_with_rgb_array_renders_only_when_asked(renders):
+    """SB3's make_vec_env makes every env with render_mode="rgb_array": its steps must not draw pictures."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = gym.make("vcrl/Reaching-v0", obs_mode="numeric", render_mode="rgb_array")
+    obs, _ = env.reset(seed=0)
+    for _ in range(STEPS):
+        obs, *_ = env.step(env.action_space.sample())
+    assert renders["calls"] == 0 and obs.shape == (32,)
+    frame = env.render()
+    assert frame.shape == (224, 224, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    assert renders["calls"] == 1
+    env.close()
+    venv = make_vec_env("vcrl/Reaching-v0", n_envs=1, seed=0)
+    venv.reset()
+    for _ in range(STEPS):
+        venv.step(np.zeros((1, 3), np.float32))
+    assert renders["calls"] == 1  # none more
+    venv.close()
+
+
 def test_the_gymnasium_vector_env_renders_each_step_once(renders):
     env = gym.make_vec("vcrl/Reaching-v0", num_envs=2, vectorization_mode="vector_entry_point", obs_mode="image")
     env.reset(seed=0)

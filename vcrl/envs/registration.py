@@ -27,8 +27,9 @@ class IiwaEnv(gym.Env):
             raise RunError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
         self.render_mode = render_mode
         self.observation_space = observation_space(obs_mode)
-        # rgb_array rendering needs the camera even when the agent observes numbers
-        self.batch = IiwaBatch(task, 1, "image" if render_mode == "rgb_array" else obs_mode)
+        # rgb_array rendering needs the camera even when the agent observes numbers; it draws when render() asks
+        # (SB3's make_vec_env asks for rgb_array on every env it makes, and a picture every step cost 20x the step)
+        self.batch = IiwaBatch(task, 1, obs_mode, cameras=obs_mode != "numeric" or render_mode == "rgb_array")
         self.obs_mode = obs_mode
         self.action_space = self.batch.action_space
         self._frame: np.ndarray | None = None  # the batch's picture of the current state, when it renders
@@ -51,9 +52,10 @@ class IiwaEnv(gym.Env):
         self.batch.close()
 
     def _obs(self, batch_obs, info):
-        """The observation from what the batch returned: each state is rendered once, by the batch."""
+        """The observation from what the batch returned: an image state is rendered once, by the batch; a numeric
+        one only if ``render`` asks."""
         self._frame = batch_obs[0] if self.batch.obs_mode == "image" else None
-        return info["state"][0] if self.obs_mode == "numeric" else batch_obs[0]
+        return batch_obs[0]
 
 
 class IiwaVectorEnv(gym.vector.VectorEnv):

@@ -47,9 +47,19 @@ class IiwaBatch:
     ``step`` returns batched arrays; it never resets by itself (the adapters do).
     """
 
-    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "numeric", seed: int | None = None, observer=None):
+    def __init__(
+        self,
+        task: str,
+        num_envs: int = 1,
+        obs_mode: str = "numeric",
+        seed: int | None = None,
+        observer=None,
+        cameras: bool | None = None,
+    ):
         """``observer`` (a ``vcrl.observers.VisionObserver``) turns frames and previous actions into the
-        observations of the image-based observations ``features``, ``srl`` and ``csrl``."""
+        observations of the image-based observations ``features``, ``srl`` and ``csrl``. ``cameras``: build the
+        instances' cameras (default: where the observations are images), so that ``world.render_images`` can
+        draw numeric instances on demand."""
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise RunError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.task = make_task(task)
@@ -58,7 +68,7 @@ class IiwaBatch:
         self.num_envs, self.obs_mode = int(num_envs), obs_mode
         self.observer = observer if obs_mode not in OBS_MODES else None
         self.prev_action = np.zeros((self.num_envs, ACTION_DIM), np.float32)
-        self.world = IiwaWorld(self.task, self.num_envs, render=obs_mode != "numeric")
+        self.world = IiwaWorld(self.task, self.num_envs, render=obs_mode != "numeric" if cameras is None else cameras)
         self.rng = np.random.default_rng(seed)
         self.elapsed_steps = 0
 
