@@ -190,29 +190,17 @@ class _RepeatedBatch:
         return self.count
 
 
-class _Points:
-    """Stands in for a task's data in ``vcrl.encode.rehearsal_sources``, asked here only how many anchors of
-    each earlier position come with a batch."""
-
-    def coreset(self, points, rng):
-        return self
-
-
 def with_rehearsal(name: str, tasks: list[str], data: dict) -> dict:
     """``data`` as a batch of the last position of ``tasks`` reaches ``name``'s ``training_step``: for replay and
     multitask with the earlier positions' batches under ``rehearsal`` (as many anchors of each as
-    ``vcrl.encode.rehearsal_sources`` gives, random points, every anchor with its partner), else as it is."""
-    from vcrl.baselines import REPLAY_POINTS
-    from vcrl.encode import rehearsal_sources
-    from vcrl.names import label_task, sequence_labels
+    ``vcrl.encode.rehearsal_sizes`` gives, random points, every anchor with its partner), else as it is."""
+    from vcrl.encode import rehearsal_sizes
 
-    labels = sequence_labels(tasks)
-    datas = {label_task(label): _Points() for label in labels}
-    sources = rehearsal_sources(name, len(tasks) - 1, labels, datas, REPLAY_POINTS, seed=0)
-    if not sources:
+    sizes = rehearsal_sizes(name, len(tasks) - 1)
+    if not sizes:
         return data
     width = data["features"].shape[1]
-    return dict(data, rehearsal=[dict(csrl_batch(width, 2 * n), position=j) for j, _, n in sources])
+    return dict(data, rehearsal=[dict(csrl_batch(width, 2 * n), position=j) for j, n in enumerate(sizes)])
 
 
 def points(batch: dict) -> int:

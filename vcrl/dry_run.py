@@ -397,14 +397,11 @@ LATER = {
 
 
 def _rehearsal(name: str, k: int, feature_dim: int) -> list[dict]:
-    """The earlier positions' batches a replay or multitask step at position ``k`` carries (as
-    ``vcrl.encode.rehearsal_sources`` sizes them: replay's anchors split over them, multitask's a batch each)."""
-    import numpy as np
+    """The earlier positions' batches a replay or multitask step at position ``k`` carries, as many anchors
+    of each as ``vcrl encode`` gives (``vcrl.encode.rehearsal_sizes``)."""
+    from vcrl.encode import rehearsal_sizes
 
-    if k == 0:
-        return []
-    sizes = [len(p) for p in np.array_split(np.arange(ANCHORS), k)] if name == "replay" else [ANCHORS] * k
-    return [dict(_srl_batch(feature_dim, size), position=j) for j, size in enumerate(sizes)]
+    return [dict(_srl_batch(feature_dim, size), position=j) for j, size in enumerate(rehearsal_sizes(name, k))]
 
 
 def _srl_batch(feature_dim: int, anchors: int) -> dict:

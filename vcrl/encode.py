@@ -26,7 +26,7 @@ from vcrl.checkpoints import CHECKPOINT_MINUTES, RunError, package_versions, sav
 from vcrl.cl_metrics import forgetting_summary
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.envs.task import STUDY_TASKS, check_tasks
-from vcrl.models.learners import PENALISED, SRLLearner, check_loss_version, checkpoint_header, load_learner
+from vcrl.models.learners import PENALISED, REHEARSING, SRLLearner, check_loss_version, checkpoint_header, load_learner
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
 from vcrl.models.srl import LOSS_VERSION
@@ -299,15 +299,23 @@ def rehearsal_sources(
     batch of BATCH_SIZE anchors split evenly over them (experience replay's batch as large as the current
     one); for ``multitask`` every earlier position's whole training data, a full batch of each; else
     nothing."""
-    if learner not in ("replay", "multitask") or k == 0:
+    sizes = rehearsal_sizes(learner, k)
+    if learner == "multitask":
+        return [(j, datas[label_task(labels[j])], size) for j, size in enumerate(sizes)]
+    return [
+        (j, datas[label_task(labels[j])].coreset(replay_points, np.random.default_rng([seed, j])), size)
+        for j, size in enumerate(sizes)
+    ]
+
+
+def rehearsal_sizes(learner: str, k: int) -> list[int]:
+    """Anchors per batch of each earlier position at position ``k``: replay's BATCH_SIZE split evenly over them,
+    multitask's BATCH_SIZE each; none for the other learners or at the first position."""
+    if learner not in REHEARSING or k == 0:
         return []
     if learner == "multitask":
-        return [(j, datas[label_task(labels[j])], BATCH_SIZE) for j in range(k)]
-    sizes = [len(part) for part in np.array_split(np.arange(BATCH_SIZE), k)]
-    return [
-        (j, datas[label_task(labels[j])].coreset(replay_points, np.random.default_rng([seed, j])), sizes[j])
-        for j in range(k)
-    ]
+        return [BATCH_SIZE] * k
+    return [len(part) for part in np.array_split(np.arange(BATCH_SIZE), k)]
 
 
 def fisher_batches(data: TaskData, seed: int, k: int, epoch_steps: int) -> list[dict]:

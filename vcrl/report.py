@@ -22,7 +22,6 @@ from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest
 from vcrl.cl_metrics import POSITION_COLUMNS, forgetting_summary
 from vcrl.run_dir import (
     CL_METRICS,
-    MANIFEST,
     PIPELINE_MANIFEST,
     RECORDING,
     REPORT_HTML,
@@ -76,7 +75,7 @@ def _cl_metrics_section(run: Path) -> list[str]:
             "tasks helped). "
             "Matrices: `eval/cl_srl_LEARNER.csv`, `eval/cl_metrics.json`."
         )
-        kept = _encode_manifest(run).get("kept", {})
+        kept = (read_manifest_if_any(RunDir(run).encode) or {}).get("kept", {})
 
         def spread(m, name, fmt):
             """The metric over every seed, ± its standard deviation over the seeds where there are several."""
@@ -137,11 +136,6 @@ def _cl_metrics_section(run: Path) -> list[str]:
         parts.append(_table(["fit", "seeds", "average", "forgetting per task", "mean forgetting"], rows))
         parts.append(_image(run, f"eval/cl_hyperfit_{key}.png", f"regenerated agents' {key} after each task") or "")
     return parts
-
-
-def _encode_manifest(run: Path) -> dict:
-    path = RunDir(run).encode / MANIFEST
-    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _kept(entry: dict | None) -> str:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import RunError, atomic_path, read_manifest, write_csv, write_json
+from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any, write_csv, write_json
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.task import task_order
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
@@ -254,8 +254,7 @@ def _sequence_curves(run: Path, path: Path) -> None:
     with open(RunDir(run).probe_errors, newline="") as f:
         rows = list(csv.DictReader(f))
     labels = list(dict.fromkeys(r["training_task"] for r in sorted(rows, key=lambda r: int(r["order"]))))
-    manifest = RunDir(run).encode / "manifest.json"
-    reference = json.loads(manifest.read_text()).get("probe_reference") if manifest.is_file() else None
+    reference = (read_manifest_if_any(RunDir(run).encode) or {}).get("probe_reference")
     forgetting_curves(rows, labels, path, reference, whole_state=True)
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 import torch
+from lightning.pytorch.utilities import move_data_to_device
 from torch import nn
 from torch.nn import functional as F
 
@@ -183,11 +184,12 @@ class SRLLearner(pl.LightningModule):
     def start_task(self, k: int) -> None:
         """Move to task ``k``: freeze what belongs to earlier tasks, take h* for csrl."""
         self.current = k
+        trained = self.trained_positions()
         for j in range(len(self.tasks)):
             train = j == k
             self.probes[j].requires_grad_(train)
             for module in (self.inverse[j], self.reward_models[j]):
-                module.requires_grad_(j in self.trained_positions())
+                module.requires_grad_(j in trained)
             if self.name == "oracle":
                 self.encoders[j].requires_grad_(train)
         if self.name == "si":
@@ -212,7 +214,7 @@ class SRLLearner(pl.LightningModule):
         if self.name == "ewc":
             if not batches:
                 raise ValueError("EWC's Fisher needs the task's training batches")
-            moved = [_to(batch, self.device) for batch in batches]
+            moved = [move_data_to_device(batch, self.device) for batch in batches]
             losses = [lambda b=b: self.srl_task_loss(b, self.current)[0] for b in moved]
             fisher = diagonal_fisher(params, losses)
             self.importance.copy_(online_fisher(self.importance, fisher, self.hparams.ewc_gamma))
@@ -368,17 +370,6 @@ class SRLLearner(pl.LightningModule):
 
     def on_train_epoch_end(self) -> None:
         self.lr_schedulers().step()
-
-
-def _to(batch, device: torch.device):
-    """A batch (nested dicts, tuples and lists of tensors) on ``device``."""
-    if isinstance(batch, torch.Tensor):
-        return batch.to(device)
-    if isinstance(batch, dict):
-        return {key: _to(value, device) for key, value in batch.items()}
-    if isinstance(batch, (list, tuple)):
-        return type(batch)(_to(value, device) for value in batch)
-    return batch
 
 
 def checkpoint_header(path: Path) -> dict:
