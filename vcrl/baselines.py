@@ -1,7 +1,8 @@
 """The continual-learning baselines' hyperparameters, each with the paper its default comes from.
 
 Torch-free, so that the command line reads its defaults without importing torch. The mechanisms are in
-``vcrl.models.regularisers`` (EWC, SI) and ``vcrl.encode`` (replay's coresets, multitask's batches).
+``vcrl.models.regularisers`` (EWC, SI) and ``vcrl.encode`` (replay's coresets, multitask's batches) for the SRL
+learners, and in ``vcrl.models.continual_rl`` for one PPO agent through a task sequence.
 """
 
 # online EWC (Kirkpatrick et al. 2017; online form Schwarz et al. 2018, "Progress & Compress"): gamma = 1 keeps
@@ -18,3 +19,12 @@ SI_C, SI_DAMPING = 1.0, 1e-3
 # 8 batches of 256, with their same-action partners); a scale with smaller datasets sets its own
 # (vcrl.scales.Scale.replay_points)
 REPLAY_POINTS = 2000
+
+# --- one PPO agent through a task sequence (vcrl ppo --sequence; mechanisms in vcrl.models.continual_rl) ---------
+# Continual World's coefficients (Wolczyk et al. 2021, their paper's experiment scripts): L2 10^5, EWC 10^4, on the
+# actor only; its penalty is coef * sum_i w_i (theta_i - theta*_i)^2 (no 1/2)
+L2_COEF, EWC_RL_COEF = 1e5, 1e4
+FISHER_STATES = 2560  # states the policy's Fisher is averaged over: Continual World's 10 batches of 256
+# PackNet (Mallya & Lazebnik 2018) retrains after pruning; Continual World retrains 100k of its 1M steps a task.
+# Here the retraining is the last tenth of the task's own steps, so that every method takes the same steps
+PACKNET_RETRAIN_FRACTION = 0.1

@@ -229,22 +229,201 @@ def run_cl_metrics(run, hypernetwork: dict | None = None) -> dict:
 SEED_METRICS = ("average_performance", "mean_forgetting", "mean_forward_transfer")
 
 
-def _over_seeds(entry: dict, reference, reference_curves) -> dict:
-    """Each seed's average performance, mean forgetting and mean forward transfer (against the oracle averaged
-    over its seeds, the reference), with their mean and standard deviation over the seeds."""
+def _over_seeds(entry: dict, reference, reference_curves, score: Metric = PROBE_ERROR) -> dict:
+    """Each seed's average performance, mean forgetting and mean forward transfer (against the reference, averaged
+    over its seeds), with their mean and standard deviation over the seeds."""
     per_seed = {}
     for seed, part in entry["per_seed"].items():
         if np.isnan(np.diag(part["matrix"])).any() or np.isnan(part["matrix"][-1]).any():
             continue  # a seed whose run has not reached every phase's end
         curves = part["curves"] if reference_curves is not None and all(part["curves"]) else None
-        metrics = cl_metrics(part["matrix"], PROBE_ERROR, reference, curves, reference_curves if curves else None)
+        metrics = cl_metrics(part["matrix"], score, reference, curves, reference_curves if curves else None)
         per_seed[seed] = {name: metrics.get(name) for name in SEED_METRICS}
+    return _mean_and_std(per_seed)
+
+
+def _mean_and_std(per_seed: dict[str, dict]) -> dict:
     out: dict = {"seeds": list(per_seed), "per_seed": per_seed}
     for name in SEED_METRICS:
-        values = np.array([m[name] for m in per_seed.values() if m[name] is not None], dtype=float)
+        values = np.array([m.get(name) for m in per_seed.values() if m.get(name) is not None], dtype=float)
         values = values[np.isfinite(values)]
         out[name] = {"mean": float(values.mean()), "std": float(values.std())} if len(values) else None
     return out
+
+
+# --- one agent through a sequence (vcrl ppo --sequence) ----------------------------------------------------------
+SEQUENCE_SCORES = (("success", "success_rate", SUCCESS), ("distance", "mean_distance_m", DISTANCE))
+
+
+def sequence_metrics(sequences: dict, single_rows: list[dict]) -> dict[str, dict[str, dict]]:
+    """The agents trained through a sequence (``evaluate``'s scores of every snapshot on every position), per score
+    (success, distance) and per method and observation type (``METHOD-OBS``), over their seeds:
+
+    - ``matrix``: the K x K matrix at the end of each position's training, averaged over seeds (multitask: none;
+      its ``final`` row is every position's score at its end);
+    - Continual World's metrics from it; forward transfer from the areas under each position's training curve
+      (its score on its own position at every snapshot of its phase) against the single-task agents of that task
+      and observation type (``single_rows``: ``evaluate``'s rows of every snapshot), averaged over their seeds;
+    - ``over_seeds``: each seed's average performance, forgetting and forward transfer, mean and std;
+    - ``through``: per position, (fraction of the whole run, mean score over seeds) at every snapshot: each task's
+      score through the whole sequence."""
+    groups: dict[str, list[dict]] = {}
+    for agent in sequences.values():
+        cfg = agent["config"]
+        groups.setdefault(f"{cfg['method']}-{cfg['obs']}", []).append(agent)
+    out: dict[str, dict[str, dict]] = {"success": {}, "distance": {}}
+    for name, members in groups.items():
+        tasks = members[0]["config"]["tasks"]
+        members = [m for m in members if m["config"]["tasks"] == tasks]
+        for key, column, score in SEQUENCE_SCORES:
+            out[key][name] = _sequence_entry(members, column, score, single_rows)
+    return out
+
+
+def _sequence_entry(members: list[dict], column: str, score: Metric, single_rows: list[dict]) -> dict:
+    cfg = members[0]["config"]
+    tasks, labels, k = cfg["tasks"], members[0]["labels"], len(cfg["tasks"])
+    total = cfg["steps_per_task"] * k
+    entry: dict = {"tasks": labels, "method": cfg["method"], "obs": cfg["obs"], "score": score.name}
+    per_seed, finals, through = {}, [], {}
+    for member in members:
+        scores, seed = member["scores"], str(member["config"]["seed"])
+        steps = sorted({step for step, _ in scores})
+        for step in steps:
+            for j in range(k):
+                if (step, j) in scores:
+                    through.setdefault(j, {}).setdefault(step, []).append(scores[(step, j)][column])
+        if cfg["method"] == "multitask":
+            if steps and steps[-1] == total:
+                finals.append([scores[(total, j)][column] for j in range(k)])
+                per_seed[seed] = {"average_performance": float(np.mean(finals[-1]))}
+            continue
+        matrix = np.full((k, k), np.nan)
+        curves = []
+        for i, phase in enumerate(member["phases"]):
+            if (phase["end"], 0) in scores:
+                matrix[i] = [scores[(phase["end"], j)][column] for j in range(k)]
+            span = phase["end"] - phase["start"]
+            curves.append(
+                [
+                    ((s - phase["start"]) / span, scores[(s, i)][column])
+                    for s in steps
+                    if phase["start"] <= s <= phase["end"]
+                ]
+            )
+        per_seed[seed] = {"matrix": matrix, "curves": curves}
+    entry["through"] = [
+        [(step / total, float(np.mean(v)), float(np.std(v))) for step, v in sorted(through.get(j, {}).items())]
+        for j in range(k)
+    ]
+    reference, reference_curves = _single_task_reference(tasks, cfg["obs"], column, single_rows)
+    if cfg["method"] == "multitask":
+        final = np.mean(finals, axis=0) if finals else None
+        entry |= {
+            "seeds": len(finals),
+            "matrix": None,
+            "final": None if final is None else [float(v) for v in final],
+            "average_performance": None if final is None else float(final.mean()),
+            "over_seeds": _mean_and_std(per_seed),
+        }
+        return entry
+    complete = {s: p for s, p in per_seed.items() if not np.isnan(p["matrix"]).any()}
+    entry["seeds"] = len(complete)
+    if not complete:
+        return entry | {"matrix": None}
+    matrix = np.mean([p["matrix"] for p in complete.values()], axis=0)
+    curves = [_mean_curve([p["curves"][i] for p in complete.values()]) for i in range(k)]
+    have_reference = reference is not None and all(reference_curves)
+    metrics = cl_metrics(
+        matrix,
+        score,
+        reference if have_reference else None,
+        curves if have_reference else None,
+        reference_curves if have_reference else None,
+    )
+    entry |= {"matrix": _listed(matrix), "reference": None if reference is None else [float(v) for v in reference]}
+    entry |= metrics
+    entry["over_seeds"] = _over_seeds(
+        {"per_seed": complete},
+        reference if have_reference else None,
+        reference_curves if have_reference else None,
+        score,
+    )
+    return entry
+
+
+def _mean_curve(curves: list[list[tuple[float, float]]]) -> list[tuple[float, float]]:
+    """Curves at the same progress points, averaged (points not in every curve are dropped)."""
+    common = set.intersection(*(set(x for x, _ in c) for c in curves)) if curves else set()
+    return [(x, float(np.mean([dict(c)[x] for c in curves]))) for x in sorted(common)]
+
+
+def _single_task_reference(tasks: list[str], obs: str, column: str, rows: list[dict]):
+    """Per position, the single-task agents' final score and training curve (step / last step, score averaged over
+    their seeds) for its task and observation type; (None, None) where a task has none."""
+    finals, curves = [], []
+    for task in tasks:
+        mine = [r for r in rows if r["task"] == task and r["obs"] == obs]
+        if not mine:
+            return None, None
+        by_step: dict[int, list[float]] = {}
+        for r in mine:
+            by_step.setdefault(int(r["step"]), []).append(float(r[column]))
+        last = max(by_step) or 1
+        curve = [(step / last, float(np.mean(v))) for step, v in sorted(by_step.items())]
+        curves.append(curve)
+        finals.append(curve[-1][1])
+    return np.array(finals), curves
+
+
+def _cell(value: dict | float | None, digits: int = 3) -> str:
+    """A table cell: a number, a mean ± std over seeds, or a dash where there is none."""
+    if isinstance(value, dict):
+        return f"{_cell(value['mean'], digits)} ± {value['std']:.{digits}f}"
+    if value is None or not np.isfinite(value):
+        return "–"
+    return f"{0.0 if round(value, digits) == 0 else value:.{digits}f}"  # no "-0.000"
+
+
+def sequence_table(metrics: dict) -> str:
+    """Markdown: every method's average performance, forgetting and forward transfer on success (mean ± std over
+    seeds where there are several), one agent through the sequence (Continual World's setting) and, beside them,
+    the study's agent hypernetworks (``metrics["hypernetwork"]``: no forward transfer, see the module docstring)."""
+    lines = [
+        "| setting | method | obs | seeds | success: average | forgetting | forward transfer "
+        "| distance (m): average | forgetting | forward transfer |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def cells(entry: dict) -> str:
+        spread = entry.get("over_seeds") or {}
+        several = entry.get("seeds", 0) > 1
+        values = [spread.get(m) if several and spread.get(m) else entry.get(m) for m in SEED_METRICS]
+        return " | ".join(_cell(v) for v in values)
+
+    sequence = metrics.get("sequence", {})
+    success, distance = sequence.get("success", {}), sequence.get("distance", {})
+    for name in sorted(success, key=lambda n: _method_order(success[n])):
+        entry = success[name]
+        lines.append(
+            f"| one agent | {entry['method']} | {entry['obs']} | {entry.get('seeds', 0)} | {cells(entry)} "
+            f"| {cells(distance.get(name, {}))} |"
+        )
+    hyper = metrics.get("hypernetwork", {})
+    for name, entry in hyper.get("success", {}).items():
+        method = "hypernetwork, no regulariser" if name.endswith("-noreg") else "hypernetwork"
+        lines.append(
+            f"| one agent per task, regenerated | {method} | {name.removesuffix('-noreg')} | {entry['seeds']} "
+            f"| {cells(entry)} | {cells(hyper.get('distance', {}).get(name, {}))} |"
+        )
+    return "\n".join(lines)
+
+
+def _method_order(entry: dict) -> tuple:
+    from vcrl.names import CL_METHODS
+
+    method = entry["method"]
+    return (CL_METHODS.index(method) if method in CL_METHODS else len(CL_METHODS), method, entry["obs"])
 
 
 POSITION_COLUMNS = {"ee_pos_mean_m": "end effector", "target_pos_mean_m": "target", "object_pos_mean_m": "object"}

@@ -10,9 +10,18 @@ from pathlib import Path
 
 import click
 
-from vcrl.baselines import EWC_GAMMA, EWC_LAMBDA, REPLAY_POINTS, SI_C, SI_DAMPING
+from vcrl.baselines import (
+    EWC_GAMMA,
+    EWC_LAMBDA,
+    EWC_RL_COEF,
+    L2_COEF,
+    PACKNET_RETRAIN_FRACTION,
+    REPLAY_POINTS,
+    SI_C,
+    SI_DAMPING,
+)
 from vcrl.checkpoints import CHECKPOINT_MINUTES, write_json
-from vcrl.names import LEARNER_GROUPS, LEARNERS, OBS_TYPES
+from vcrl.names import CL_METHODS, LEARNER_GROUPS, LEARNERS, OBS_TYPES
 from vcrl.rerun_io import SINK_HELP, parse_sink
 from vcrl.run_dir import DEFAULT_RUNS_DIR, RECORDING, REPORT_HTML, REPORT_MD, RunDir
 
@@ -79,8 +88,8 @@ def run_option(help: str, default: Path = DEFAULT_RUNS_DIR / "main") -> Decorato
     )
 
 
-def task_option(help: str) -> Decorator:
-    return click.option("--task", type=TaskChoice(), required=True, help=help)
+def task_option(help: str, required: bool = True) -> Decorator:
+    return click.option("--task", type=TaskChoice(), required=required, help=help)
 
 
 def tasks_option(help: str, default: str | None = STUDY_SEQUENCE) -> Decorator:
@@ -254,7 +263,23 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 
 
 @main.command()
-@task_option("Task to learn.")
+@task_option("Task to learn (or --sequence).", required=False)
+@click.option(
+    "--sequence",
+    type=TaskSequence(),
+    metavar="T1,T2,...",
+    default=None,
+    help="Train one agent through these tasks in turn (Continual World's setting), the task's position given as a "
+    "one-hot input; --steps per task. The agent goes to RUN/sequence/METHOD-OBS-seedS.",
+)
+@click.option(
+    "--method",
+    type=click.Choice(CL_METHODS),
+    default="finetune",
+    show_default=True,
+    help="--sequence: finetune (no protection), l2 (towards the weights at each task's end), ewc (the policy's "
+    "Fisher), packnet (prune, retrain, freeze), multitask (every task at once, the reference).",
+)
 @obs_option(
     "What the agent observes: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
     "the SRL oracle (srl) or CSRL hypernetwork (csrl) encoder from RUN/encode."
@@ -264,7 +289,7 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     type=click.IntRange(min=1),
     default=1_000_000,
     show_default=True,
-    help="Environment steps in all (the study: 1,000,000).",
+    help="Environment steps in all, or per task of a --sequence (the study: 1,000,000).",
 )
 @num_envs_option("Instances simulated in lockstep (the study: 100).", default=100)
 @seed_option("Seed of the network, PPO and the spawns.")
@@ -306,11 +331,34 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     "0: one single-threaded worker per torch thread for image-based observations of at least 16 instances on the CPU, "
     "else 1.",
 )
+@click.option(
+    "--l2-coef",
+    type=click.FloatRange(min=0),
+    default=L2_COEF,
+    show_default=True,
+    help="--method l2: the penalty's coefficient (Continual World's).",
+)
+@click.option(
+    "--ewc-coef",
+    type=click.FloatRange(min=0),
+    default=EWC_RL_COEF,
+    show_default=True,
+    help="--method ewc: the penalty's coefficient (Continual World's).",
+)
+@click.option(
+    "--packnet-retrain",
+    type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
+    default=PACKNET_RETRAIN_FRACTION,
+    show_default=True,
+    help="--method packnet: the fraction of each task's steps spent retraining after its pruning.",
+)
 @resume_option("Continue an interrupted agent from its last snapshot.")
 @force_option("Delete an existing agent of the same task, obs and seed and start over.")
 @quiet_option()
 def ppo(
     task,
+    sequence,
+    method,
     obs,
     steps,
     num_envs,
@@ -324,12 +372,44 @@ def ppo(
     encoder_seed,
     encoder_learner,
     env_workers,
+    l2_coef,
+    ewc_coef,
+    packnet_retrain,
     resume,
     force,
     quiet,
 ) -> None:
-    """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5)."""
+    """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5), on one task or through
+    a task sequence."""
     from vcrl.ppo import PPOConfig, train_ppo
+
+    if (task is None) == (sequence is None):
+        raise click.UsageError("give either --task (one agent per task) or --sequence (one agent through tasks)")
+    if sequence is not None:
+        from vcrl.continual_ppo import SequenceConfig, train_sequence
+
+        if encoder_learner is not None or env_workers > 1:
+            raise click.UsageError("--encoder-learner and --env-workers are for --task agents, not --sequence")
+        config = SequenceConfig(
+            tasks=sequence,
+            method=method,
+            obs=obs,
+            steps_per_task=steps,
+            num_envs=num_envs,
+            seed=seed,
+            snapshot_every=snapshot_every,
+            device=device,
+            l2_coef=l2_coef,
+            ewc_coef=ewc_coef,
+            packnet_retrain_fraction=packnet_retrain,
+            backbone=backbone,
+            backbone_weights=backbone_weights,
+            backbone_runtime=backbone_runtime,
+            encoder_seed=encoder_seed,
+        )
+        directory = train_sequence(run_dir, config, resume=resume, force=force, progress=not quiet)
+        click.echo(f"sequence agent: {directory}  (snapshots in {directory / 'snapshots'})")
+        return
 
     config = PPOConfig(
         task=task,

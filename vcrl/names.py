@@ -7,6 +7,7 @@ STUDY_LEARNERS = ("oracle", "forgetting", "csrl")  # the SRL learners of the stu
 BASELINE_LEARNERS = ("ewc", "si", "replay", "multitask")  # the continual-learning baselines the field compares with
 LEARNERS = STUDY_LEARNERS + BASELINE_LEARNERS  # every learner of ``vcrl encode``
 LEARNER_GROUPS = {"study": STUDY_LEARNERS, "baselines": BASELINE_LEARNERS, "all": LEARNERS}  # ``--learner`` words
+CL_METHODS = ("finetune", "l2", "ewc", "packnet", "multitask")  # ``vcrl ppo --sequence --method``
 ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an image-based observation comes through
 
 

@@ -288,3 +288,36 @@ def cl_heatmaps(matrices: dict[str, dict], path: str | os.PathLike, title: str) 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
     plt.close(fig)
+
+
+def sequence_curves(groups: dict[str, dict], path: str | os.PathLike) -> None:
+    """Each position's success rate through the whole run of one agent per method (``vcrl ppo --sequence``), one
+    panel per position, a line per method (mean over seeds, a band of one std), a dotted line where a position's
+    training starts; multitask, trained on every position at once for as many steps, on the same axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = next(iter(groups.values()))["tasks"]
+    k = len(labels)
+    fig, axes = plt.subplots(1, k, figsize=(4.2 * k, 3.6), squeeze=False, sharey=True)
+    for j, (ax, label) in enumerate(zip(axes[0], labels)):
+        for name, entry in groups.items():
+            if entry["tasks"] != labels or not entry["through"][j]:
+                continue
+            x, mean, std = (np.array(v) for v in zip(*entry["through"][j]))
+            line = ax.plot(x, mean, lw=1.5, label=f"{name} ({entry.get('seeds', 0)} seeds)")[0]
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+        for boundary in range(1, k):
+            ax.axvline(boundary / k, color="grey", ls=":", lw=1)
+        ax.axvspan(j / k, (j + 1) / k, color="grey", alpha=0.08)
+        ax.set(title=f"{j}: {label}", xlabel="fraction of the whole run", ylim=(-0.02, 1.02))
+        if j == 0:
+            ax.set_ylabel("success rate")
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.suptitle("each task's success through the sequence (shaded: while it is trained)", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)

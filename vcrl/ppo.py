@@ -159,9 +159,16 @@ def training_env(run: str | Path, config: PPOConfig, device: str):
     return ShardedVecEnv(config.task, config.num_envs, config.obs, config.seed, factory, space, workers, threads)
 
 
-def _callbacks(directory: Path, config: PPOConfig, progress: bool, bar_position: int = 0):
+def _callbacks(
+    directory: Path, config: PPOConfig, progress: bool, bar_position: int = 0, desc: str | None = None, save=None
+):
+    """Snapshots every ``config.snapshot_every`` steps (``save(model)``, default ``save_snapshot`` into
+    ``directory``), a progress bar to ``config.steps`` (``desc`` its label), and the rollout's mean distance."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
+
+    save = save or (lambda model: save_snapshot(model, directory))
+    desc = desc or f"ppo {config.task}/{config.obs} seed {config.seed}"
 
     class SnapshotsAndProgress(BaseCallback):
         """Snapshots every ``snapshot_every`` steps, a progress bar, and the rollout's mean distance."""
@@ -171,7 +178,7 @@ def _callbacks(directory: Path, config: PPOConfig, progress: bool, bar_position:
                 total=config.steps,
                 initial=self.model.num_timesteps,
                 unit="step",
-                desc=f"ppo {config.task}/{config.obs} seed {config.seed}",
+                desc=desc,
                 disable=not progress,
                 mininterval=2.0,
                 position=bar_position,
@@ -187,7 +194,7 @@ def _callbacks(directory: Path, config: PPOConfig, progress: bool, bar_position:
             self.logger.record("rollout/mean_distance_m", float(np.mean(self.distances)))
             self.distances = []
             if self.model.num_timesteps % config.snapshot_every == 0:
-                save_snapshot(self.model, directory)
+                save(self.model)
 
         def _on_training_end(self) -> None:
             self.bar.close()

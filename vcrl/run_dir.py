@@ -7,6 +7,8 @@ outputs through a ``RunDir``; nothing else builds a path inside a run. Its layou
     RUN/
       pipeline.json | sweep.json      what `vcrl run` / `vcrl sweep` ran: its numbers and every stage's or job's status
       ppo/TASK-OBS-seedS/             one PPO agent: manifest.json, snapshots/step_*.zip (and .pt), logs/
+      sequence/METHOD-OBS-seedS/      one PPO agent through a task sequence (vcrl ppo --sequence): the same, and
+                                      beside each snapshot its method's state (step_*.method.pt)
       data/TASK/                      one task's SRL dataset (vcrl.dataset)
       encode/LEARNER-seedS/task-K-TASK.ckpt   an SRL learner after the K-th task (its probe rows beside it);
                                       encode/manifest.json, probe_errors.csv, forgetting.png
@@ -108,6 +110,14 @@ class RunDir:
     def agents(self) -> list[Path]:
         """Every PPO agent directory (those with a manifest), sorted."""
         return sorted(p.parent for p in (self.path / "ppo").glob(f"*/{MANIFEST}"))
+
+    def sequence_agent(self, method: str, obs: str, seed: int) -> Path:
+        """One agent trained through a task sequence by a continual-learning method: RUN/sequence/METHOD-OBS-seedS."""
+        return self.path / "sequence" / f"{method}-{obs}-seed{seed}"
+
+    def sequence_agents(self) -> list[Path]:
+        """Every sequence agent directory (those with a manifest), sorted."""
+        return sorted(p.parent for p in (self.path / "sequence").glob(f"*/{MANIFEST}"))
 
     def final_snapshot(self, task: str, obs: str, seed: int) -> Path:
         """The last snapshot of one agent; RunError naming the agent when it has none."""

@@ -134,23 +134,39 @@ def evaluate_snapshot(
 
 def evaluate_model(run, config: dict, model, path, episodes: int, seed: int, observers: dict | None = None) -> Result:
     """Score an SB3 ``model`` as ``evaluate_snapshot`` scores a snapshot (``path`` names it in errors)."""
+    return evaluate_actor(run, config, snapshot_actor(model), model, path, episodes, seed, observers)
+
+
+def evaluate_actor(
+    run, config: dict, act, model, path, episodes, seed, observers: dict | None, extra: int = 0
+) -> Result:
+    """Score ``act``, an actor of ``model`` whose input has ``extra`` entries after the observation (a task input),
+    on ``config["task"]`` with the observations of ``config`` (an agent manifest's config); ``observers``: a cache
+    of loaded observers (backbone + encoder) shared between calls."""
     from vcrl.devices import resolve_device
     from vcrl.observers import agent_observer
 
-    key = tuple(
-        config.get(k) for k in ("obs", "task", "backbone", "backbone_weights", "encoder_seed", "encoder_learner")
-    )
+    key = tuple(config.get(k) for k in OBSERVER_KEYS)
     observers = {} if observers is None else observers
     if key not in observers:
         observers[key] = agent_observer(run, config, resolve_device("auto"))
     observer = observers[key]
     expected = IiwaBatch.observation_shape(config["obs"], observer)
-    if tuple(model.observation_space.shape) != expected:
+    wanted = (expected[0] + extra,) if extra else expected
+    if tuple(model.observation_space.shape) != wanted:
+        told = f" with a {extra}-entry task input" if extra else ""
         raise RunError(
             f"{path} expects observations of shape {model.observation_space.shape}, "
-            f"but {config['obs']} observations have shape {expected}: the snapshot belongs to another agent"
+            f"but {config['obs']} observations{told} have shape {wanted}: the snapshot belongs to another agent"
         )
-    return evaluate_policy(config["task"], config["obs"], snapshot_actor(model), episodes, seed, observer)
+    if config["obs"] != "numeric":
+        return evaluate_policy(config["task"], config["obs"], act, episodes, seed, observer)
+    from vcrl.processes import torch_threads
+
+    # the numeric agents' small MLP on at most 100 states a step: one thread, as in training (measured: several
+    # threads made each layer 5-7x slower where another process held a core)
+    with torch_threads(1):
+        return evaluate_policy(config["task"], config["obs"], act, episodes, seed, observer)
 
 
 def evaluate_run(run: str | Path, config: EvalConfig | None = None, progress: bool = True) -> dict:
@@ -170,9 +186,10 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool) -> dict:
 
     episodes, seed = config.episodes, config.seed
     agents = RunDir(run).agents()
-    if not agents:
+    if not agents and not RunDir(run).sequence_agents():
         raise RunError(
-            f"{run} holds no PPO agents (no {run}/ppo/*/manifest.json): train one with `vcrl ppo --run {run}`"
+            f"{run} holds no PPO agents (no {run}/ppo/*/manifest.json nor {run}/sequence/*/manifest.json): train one "
+            f"with `vcrl ppo --run {run}`"
         )
     out_dir = RunDir(run).ppo_eval_dir
     cache_path = out_dir / "cache.json"
@@ -206,28 +223,37 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool) -> dict:
         )
     hypernetwork_matrices = _score_hypernetwork_matrices(scorer, progress)
     regenerated = _score_regenerated(scorer, progress)
+    sequences = _score_sequences(scorer, progress)
     write_json(cache_path, cache)
     report = {"config": asdict(config)} | _aggregate(rows, floors, episodes, seed)
     report |= comparison(report, regenerated)
-    _write_outputs(out_dir, rows, report)
-    _write_comparison(RunDir(run).eval, report)
-    write_cl_metrics(run, hypernetwork_matrices)
+    if rows:
+        _write_outputs(out_dir, rows, report)
+        _write_comparison(RunDir(run).eval, report)
+    write_cl_metrics(run, hypernetwork_matrices, sequences, rows)
     return report
 
 
-def write_cl_metrics(run: Path, hypernetwork: dict | None = None) -> dict:
+def write_cl_metrics(
+    run: Path, hypernetwork: dict | None = None, sequences: dict | None = None, single_rows: list[dict] | None = None
+) -> dict:
     """The continual-learning matrices of ``run`` and their metrics (``vcrl.cl_metrics``): RUN/eval/cl_metrics.json,
     a CSV and a heat map per kind of learner (cl_srl_LEARNER.csv, cl_srl.png, and every task's probe error through
     the sequence, one line per learner, cl_srl_curves.png; for the agent hypernetworks' ``hypernetwork`` matrices
-    cl_hyperfit_INPUT[-noreg]_SCORE.csv and cl_hyperfit_SCORE.png); returns them ({} without any)."""
-    from vcrl.cl_metrics import run_cl_metrics
+    cl_hyperfit_INPUT[-noreg]_SCORE.csv and cl_hyperfit_SCORE.png; for the agents trained through a sequence,
+    ``sequences``, cl_sequence_METHOD-OBS_SCORE.csv, cl_sequence_SCORE.png, cl_sequence_curves.png and the table
+    cl_sequence.md, their forward transfer against the single-task agents' ``single_rows``); returns them ({}
+    without any)."""
+    from vcrl.cl_metrics import run_cl_metrics, sequence_metrics
     from vcrl.plots import cl_heatmaps
 
     metrics = run_cl_metrics(run, hypernetwork or {})
-    if not metrics["srl"] and not any(metrics["hypernetwork"].values()):
+    metrics["sequence"] = sequence_metrics(sequences or {}, single_rows or [])
+    if not metrics["srl"] and not any(metrics["hypernetwork"].values()) and not any(metrics["sequence"].values()):
         return {}
     out = RunDir(run).eval
     write_json(out / CL_METRICS, metrics)
+    _write_sequence_outputs(out, metrics)
     for learner, entry in metrics["srl"].items():
         _write_matrix(out / f"cl_srl_{learner}.csv", entry)
     if metrics["srl"]:
@@ -243,6 +269,26 @@ def write_cl_metrics(run: Path, hypernetwork: dict | None = None) -> dict:
         name = next(iter(fits.values()))["score"]
         cl_heatmaps(fits, out / f"cl_hyperfit_{score}.png", f"regenerated agents' {name} after each task, on each task")
     return metrics
+
+
+def _write_sequence_outputs(out: Path, metrics: dict) -> None:
+    """The sequence agents' matrices (CSV, heat maps), the table of every continual-RL method (beside the agent
+    hypernetworks) and every task's score through the sequence."""
+    from vcrl.cl_metrics import sequence_table
+    from vcrl.plots import cl_heatmaps, sequence_curves
+
+    sequence = metrics["sequence"]
+    for score, groups in sequence.items():
+        matrices = {name: entry for name, entry in groups.items() if entry.get("matrix") is not None}
+        for name, entry in matrices.items():
+            _write_matrix(out / f"cl_sequence_{name}_{score}.csv", entry)
+        if matrices:
+            what = next(iter(matrices.values()))["score"]
+            cl_heatmaps(matrices, out / f"cl_sequence_{score}.png", f"one agent through the sequence: {what}")
+    if sequence.get("success"):
+        with atomic_path(out / "cl_sequence.md") as tmp:
+            tmp.write_text(sequence_table(metrics) + "\n")
+        sequence_curves(sequence["success"], out / "cl_sequence_curves.png")
 
 
 def _sequence_curves(run: Path, path: Path) -> None:
@@ -319,6 +365,61 @@ def _score_hypernetwork_matrices(scorer: _Scorer, progress: bool) -> dict:
         entry["scores"][(k, t)] = scorer.cached(path, config, score, t)
         # the baseline: the agent the fit regenerates, scored as it is (cached with the snapshots)
         entry.setdefault("reference", {})[t] = scorer.snapshot(config, source)
+    return out
+
+
+def evaluate_sequence_model(
+    run, cfg: dict, model, protection, position: int, path, episodes: int, seed: int, observers
+):
+    """Score a sequence agent (``model`` and its method's ``protection``) on position ``position`` of its sequence:
+    that position's one-hot after each observation, the weights ``protection.view`` gives it."""
+    from vcrl.continual_ppo import SequenceConfig
+
+    config = SequenceConfig(**cfg)
+    single = asdict(config.position_config(position))
+    code = np.eye(len(config.tasks), dtype=np.float32)[position]
+
+    def act(obs):
+        coded = np.concatenate([obs, np.broadcast_to(code, (len(obs), len(code)))], axis=1)
+        return model.predict(coded, deterministic=True)[0]
+
+    with protection.view(position):
+        return evaluate_actor(run, single, act, model, path, episodes, seed, observers, extra=len(code))
+
+
+def _score_sequences(scorer: _Scorer, progress: bool) -> dict:
+    """Every snapshot of every agent trained through a sequence (RUN/sequence/*), scored on every position of its
+    sequence: {agent: {"config", "labels", "phases", "scores": {(step, position): Result as a dict}}}."""
+    from tqdm import tqdm
+
+    from vcrl.continual_ppo import load_sequence_snapshot
+
+    out, work = {}, []
+    for directory in RunDir(scorer.run).sequence_agents():
+        manifest = read_manifest(directory)
+        cfg = manifest["config"]
+        if scorer.config.obs and cfg["obs"] not in scorer.config.obs:
+            continue
+        if scorer.config.tasks and not set(cfg["tasks"]) <= set(scorer.config.tasks):
+            continue
+        out[directory.name] = {"config": cfg, "labels": manifest["labels"], "phases": manifest["phases"], "scores": {}}
+        work += [(directory, step, path) for step, path in snapshots(directory)]
+    for directory, step, path in tqdm(work, desc="eval sequence snapshots", disable=not progress, unit="snapshot"):
+        entry = out[directory.name]
+        cfg, loaded = entry["config"], []
+
+        def score(n, position, cfg=cfg, path=path, loaded=loaded):
+            if not loaded:  # one load per snapshot, for all of its positions
+                loaded.append(load_sequence_snapshot(path, cfg["method"], len(cfg["tasks"])))
+            model, protection = loaded[0]
+            return evaluate_sequence_model(
+                scorer.run, cfg, model, protection, position, path, n, scorer.config.seed, scorer.observers
+            )
+
+        for position in range(len(cfg["tasks"])):
+            entry["scores"][(step, position)] = scorer.cached(
+                path, cfg, functools.partial(score, position=position), "position", position
+            )
     return out
 
 

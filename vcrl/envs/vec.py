@@ -210,3 +210,63 @@ def make_vec_env(
     """``num_envs`` instances of ``task`` as one SB3 ``VecEnv`` (the study uses 100); image-based
     observations (features, srl, csrl) need ``observer`` (``vcrl.observers.make_observer``)."""
     return IiwaVecEnv(task, num_envs, obs_mode, seed, observer)
+
+
+class TaskInputVecEnv(BatchVecEnv):
+    """Instances of one or several tasks as one SB3 ``VecEnv``, each observation followed by the one-hot of its
+    position in a task sequence (Continual World's task input): one position's instances while an agent learns
+    that position, every position's at once for multitask training.
+
+    ``parts``: (a ``VecEnv`` of vector observations, its position in ``0 .. num_positions - 1``), stepped one
+    after another; the terminal observations SB3 bootstraps from carry the one-hot too.
+    """
+
+    def __init__(self, parts: list[tuple[VecEnv, int]], num_positions: int):
+        first = parts[0][0].observation_space
+        if len(first.shape) != 1 or any(env.observation_space.shape != first.shape for env, _ in parts):
+            raise RunError("a task input follows vector observations of one width in every part")
+        self.parts = parts
+        self.codes = [np.eye(num_positions, dtype=np.float32)[k] for _, k in parts]
+        width = first.shape[0] + num_positions
+        space = gym.spaces.Box(
+            np.concatenate([np.broadcast_to(first.low, first.shape), np.zeros(num_positions)]).astype(np.float32),
+            np.concatenate([np.broadcast_to(first.high, first.shape), np.ones(num_positions)]).astype(np.float32),
+            (width,),
+            np.float32,
+        )
+        self.render_mode = None
+        super().__init__(sum(env.num_envs for env, _ in parts), space, ACTION_SPACE)
+        self._actions: np.ndarray | None = None
+
+    def _with_code(self, obs: np.ndarray, code: np.ndarray) -> np.ndarray:
+        return np.concatenate([obs, np.broadcast_to(code, (len(obs), len(code)))], axis=1)
+
+    def reset(self) -> np.ndarray:
+        return np.concatenate([self._with_code(env.reset(), code) for (env, _), code in zip(self.parts, self.codes)])
+
+    def seed(self, seed: int | None = None) -> list:
+        """Seed every part (part i with ``seed + 7919 i``), applied at the next reset."""
+        for i, (env, _) in enumerate(self.parts):
+            env.seed(None if seed is None else seed + 7919 * i)
+        return [seed] * self.num_envs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self):
+        out_obs, out_rewards, out_dones, out_infos, start = [], [], [], [], 0
+        for (env, _), code in zip(self.parts, self.codes):
+            obs, rewards, dones, infos = env.step(self._actions[start : start + env.num_envs])
+            start += env.num_envs
+            for info in infos:
+                if "terminal_observation" in info:
+                    info["terminal_observation"] = np.concatenate([info["terminal_observation"], code])
+            out_obs.append(self._with_code(obs, code))
+            out_rewards.append(rewards)
+            out_dones.append(dones)
+            out_infos.extend(infos)
+        return np.concatenate(out_obs), np.concatenate(out_rewards), np.concatenate(out_dones), out_infos
+
+    def close(self) -> None:
+        for env, _ in self.parts:
+            env.close()

@@ -1,0 +1,290 @@
+"""One PPO agent through a task sequence (``vcrl ppo --sequence``): the L2 and EWC penalties and the policy's
+Fisher against their formulas, PackNet's frozen outputs, the task input, resuming, the one-line errors, and the
+continual-learning metrics ``vcrl eval`` computes from the scores of every snapshot on every position."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from vcrl.agents import _stub_vec_env, new_model
+from vcrl.checkpoints import RunError
+from vcrl.cl_metrics import sequence_metrics, sequence_table
+from vcrl.continual_ppo import PhaseDecay, SequenceConfig, load_sequence_snapshot, split_instances, train_sequence
+from vcrl.models.continual_rl import EWC, L2, action_means, actor_parameters, gaussian_fisher
+from vcrl.models.regularisers import flat
+from vcrl.run_dir import snapshots
+
+WIDTH = 34  # the numeric state and a two-position task input
+
+
+def _policy(log_std: float = math.log(0.5)):
+    torch.manual_seed(0)
+    policy = new_model(_stub_vec_env(WIDTH), seed=0).policy
+    with torch.no_grad():
+        policy.log_std.fill_(log_std)
+    return policy
+
+
+def _offset(policy, name: str) -> int:
+    """Where parameter ``name`` starts in the flat vector over ``actor_parameters``."""
+    offset = 0
+    for n, p in actor_parameters(policy):
+        if n == name:
+            return offset
+        offset += p.numel()
+    raise KeyError(name)
+
+
+def test_the_actor_is_trunk_policy_head_action_layer_and_log_std_and_not_the_value_head():
+    names = [n for n, _ in actor_parameters(_policy())]
+    assert "log_std" in names and "action_net.weight" in names and "mlp_extractor.shared.0.weight" in names
+    assert not any("value" in n for n in names)
+
+
+def test_the_gaussian_policys_fisher_in_closed_form_for_the_action_layer_and_the_log_std():
+    """mu = W h + b: d mu_a / d b_a = 1 and d mu_a / d W_ai = h_i, so F(b_a) = 1 / sigma_a^2 and F(W_ai) is the mean
+    of h_i^2 / sigma_a^2 over the states; d sigma_a / d log_std_a = sigma_a, so F(log_std_a) = 2."""
+    policy = _policy(math.log(0.5))  # sigma^2 = 0.25
+    states = torch.rand(12, WIDTH) * 2 - 1
+    fisher = gaussian_fisher(policy, states, chunk=5)
+    with torch.no_grad():
+        latent = policy.mlp_extractor.forward_actor(states)  # (12, 64): h
+    bias, weight, log_std = (_offset(policy, n) for n in ("action_net.bias", "action_net.weight", "log_std"))
+    torch.testing.assert_close(fisher[bias : bias + 3], torch.full((3,), 4.0))
+    by_hand = (latent**2).mean(0) / 0.25  # the same for every action a
+    torch.testing.assert_close(
+        fisher[weight : weight + 3 * 64].view(3, 64), by_hand.expand(3, 64), rtol=1e-5, atol=1e-5
+    )
+    torch.testing.assert_close(fisher[log_std : log_std + 3], torch.full((3,), 2.0))
+    assert fisher.min() >= 1e-5  # clipped from below, as Continual World does
+
+
+def test_the_fisher_of_the_trunk_is_the_mean_over_states_of_the_squared_jacobian_over_sigma_squared():
+    policy = _policy(math.log(0.8))
+    states = torch.rand(4, WIDTH) * 2 - 1
+    params = [p for _, p in actor_parameters(policy)]
+    total = 0.0
+    for state in states:
+        mu = action_means(policy, state[None])[0]
+        for a in range(3):
+            grads = torch.autograd.grad(mu[a], params, allow_unused=True, retain_graph=True)
+            total = total + flat(torch.zeros_like(p) if g is None else g for p, g in zip(params, grads)) ** 2 / 0.64
+    expected = (total / len(states)).clamp_min(1e-5)
+    start = _offset(policy, "log_std")
+    expected[start : start + 3] = 2.0
+    torch.testing.assert_close(gaussian_fisher(policy, states, chunk=3), expected, rtol=1e-4, atol=1e-7)
+
+
+def _moved(policy, name: str, index: tuple, by: float) -> None:
+    with torch.no_grad():
+        dict(policy.named_parameters())[name][index] += by
+
+
+def test_l2_pays_coef_times_tasks_so_far_times_the_squared_move_since_the_last_task_and_adds_its_gradient():
+    policy = _policy()
+    l2 = L2(3, coef=10.0)
+    l2.attach(policy)
+    l2.end_task(0, None)
+    _moved(policy, "action_net.bias", (1,), 0.5)
+    _moved(policy, "mlp_extractor.shared.0.weight", (3, 7), -0.2)
+    assert l2.penalty().item() == pytest.approx(10.0 * (0.25 + 0.04), rel=1e-5)
+    l2.end_task(1, None)  # anchored again, every weight's importance now 2
+    _moved(policy, "action_net.bias", (1,), 0.5)
+    assert l2.penalty().item() == pytest.approx(10.0 * 2 * 0.25, rel=1e-5)
+    for p in policy.parameters():
+        p.grad = torch.zeros_like(p)
+    l2.before_step()  # the gradient 2 coef w (theta - theta*) goes onto PPO's
+    grads = dict(policy.named_parameters())
+    assert grads["action_net.bias"].grad[1].item() == pytest.approx(2 * 10.0 * 2 * 0.5, rel=1e-5)
+    assert grads["action_net.bias"].grad[0].item() == 0.0 and not grads["value_net.weight"].grad.any()
+
+
+def test_ewc_pays_coef_times_the_summed_fishers_times_the_squared_move():
+    policy = _policy(math.log(0.5))
+    ewc = EWC(2, coef=3.0)
+    ewc.attach(policy)
+    states = torch.rand(8, WIDTH) * 2 - 1
+    ewc.end_task(0, states)
+    _moved(policy, "action_net.bias", (2,), 0.1)  # F(b) = 1 / sigma^2 = 4
+    _moved(policy, "log_std", (0,), -0.3)  # F(log_std) = 2
+    assert ewc.penalty().item() == pytest.approx(3.0 * (4 * 0.01 + 2 * 0.09), rel=1e-4)
+
+
+def test_the_learning_rate_decays_over_each_phase_as_over_a_single_task():
+    """SB3 passes progress_remaining = 1 - num_timesteps / learn_end; a phase from 1000 to 3000 learnt in two
+    calls (to 2500, then to 3000) sees the fraction of the phase done, whichever call it is in."""
+    first, second = PhaseDecay(1000, 3000, 2500, 1e-3, 5.0), PhaseDecay(1000, 3000, 3000, 1e-3, 5.0)
+    assert first(1 - 1000 / 2500) == pytest.approx(1e-3)
+    assert first(1 - 2000 / 2500) == pytest.approx(1e-3 * math.exp(-2.5))
+    assert second(1 - 2500 / 3000) == pytest.approx(1e-3 * math.exp(-3.75))
+    assert split_instances(10, 4) == [3, 3, 2, 2]
+
+
+@pytest.fixture(scope="module")
+def packnet_run(tmp_path_factory):
+    """PackNet over three positions of two tasks, 2,000 steps each on 2 instances: pruning after the first and
+    the second, 500 retraining steps each."""
+    run = tmp_path_factory.mktemp("packnet")
+    config = SequenceConfig(
+        tasks=["reaching", "pressing", "reaching"],
+        method="packnet",
+        steps_per_task=2000,
+        num_envs=2,
+        snapshot_every=500,
+        device="cpu",
+        packnet_retrain_fraction=0.25,
+    )
+    return run, config, train_sequence(run, config, progress=False)
+
+
+def test_packnet_leaves_an_earlier_tasks_actions_bitwise_unchanged_and_gives_each_task_an_equal_share(packnet_run):
+    _, config, directory = packnet_run
+    taken = dict(snapshots(directory))
+    assert sorted(taken) == list(range(0, 6001, 500))
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert [p.get("prune_at") for p in manifest["phases"]] == [1500, 3500, None]
+    states = torch.rand(64, 32) * 2 - 1
+    final, final_protection = load_sequence_snapshot(taken[6000], "packnet", 3)
+    for k, end in ((0, 2000), (1, 4000)):
+        observed = torch.cat([states, torch.eye(3)[k].expand(64, 3)], dim=1)
+        model, protection = load_sequence_snapshot(taken[end], "packnet", 3)
+        with torch.no_grad(), protection.view(k):
+            then = action_means(model.policy, observed)
+        with torch.no_grad(), final_protection.view(k):
+            now = action_means(final.policy, observed)
+        assert torch.equal(then, now), f"task {k}'s actions changed after it was frozen"
+        with torch.no_grad():
+            assert not torch.equal(action_means(final.policy, observed), now)  # the later tasks' weights do act
+    owners = final_protection.owners["mlp_extractor.shared.2.weight"]  # 256 x 256
+    shares = [int((owners == k).sum()) for k in range(3)]
+    assert sum(shares) == 256 * 256 and max(shares) - min(shares) <= 2
+
+
+def test_a_sequence_resumes_from_its_last_snapshot_and_keeps_its_pruning(packnet_run, tmp_path):
+    import shutil
+
+    _, config, directory = packnet_run
+    copy = tmp_path / "sequence" / directory.name
+    shutil.copytree(directory, copy)
+    for step, path in snapshots(copy):
+        if step > 2500:  # killed during the second position, after the first's pruning and freezing
+            for suffix in (".zip", ".pt", ".method.pt"):
+                path.with_suffix(suffix).unlink()
+    manifest = json.loads((copy / "manifest.json").read_text())
+    (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
+    train_sequence(tmp_path, config, resume=True, progress=False)
+    taken = dict(snapshots(copy))
+    assert sorted(taken) == list(range(0, 6001, 500))
+    model, protection = load_sequence_snapshot(taken[6000], "packnet", 3)
+    assert protection.pruned_tasks == 2 and protection.finished == 3
+    first, first_protection = load_sequence_snapshot(taken[2000], "packnet", 3)
+    observed = torch.cat([torch.rand(16, 32), torch.eye(3)[0].expand(16, 3)], dim=1)
+    with torch.no_grad(), first_protection.view(0):
+        then = action_means(first.policy, observed)
+    with torch.no_grad(), protection.view(0):
+        assert torch.equal(then, action_means(model.policy, observed))
+
+
+def test_the_task_input_is_the_positions_one_hot_and_multitask_spreads_the_instances():
+    from vcrl.envs.vec import TaskInputVecEnv, make_vec_env
+
+    env = TaskInputVecEnv([(make_vec_env("reaching", 3, seed=0), 0), (make_vec_env("pressing", 2, seed=1), 2)], 3)
+    obs = env.reset()
+    assert obs.shape == (5, 35) and env.observation_space.shape == (35,)
+    np.testing.assert_array_equal(obs[:, 32:], [[1, 0, 0]] * 3 + [[0, 0, 1]] * 2)
+    for _ in range(250):
+        obs, _, dones, infos = env.step(np.zeros((5, 3)))
+    assert dones.all() and infos[4]["terminal_observation"][32:].tolist() == [0, 0, 1]
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"method": "pruning"}, "unknown --method 'pruning': choose one of finetune, l2, ewc, packnet, multitask"),
+        ({"tasks": ["reaching", "lifting"]}, "unknown task 'lifting' in --sequence"),
+        ({"method": "multitask", "num_envs": 1}, "--num-envs must be at least 2"),
+        ({"steps_per_task": 700}, "must be a positive multiple of one rollout"),
+    ],
+)
+def test_bad_sequence_options_are_one_line(changes, message, tmp_path):
+    config = SequenceConfig(tasks=["reaching", "pressing"], num_envs=2, steps_per_task=1000, snapshot_every=500)
+    for key, value in changes.items():
+        setattr(config, key, value)
+    with pytest.raises(RunError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        train_sequence(tmp_path, config, progress=False)
+
+
+def test_resuming_with_another_sequence_or_method_names_it_and_deletes_nothing(packnet_run):
+    run, config, directory = packnet_run
+    before = sorted(p.name for p in (directory / "snapshots").iterdir())
+    other = SequenceConfig(**{**config.record(), "tasks": ["reaching", "pressing"]})
+    with pytest.raises(RunError, match=r"was trained with tasks \['reaching', 'pressing', 'reaching'\]"):
+        train_sequence(run, other, resume=True, progress=False)
+    with pytest.raises(RunError, match="nothing to resume: .*l2-numeric-seed0 holds no sequence agent"):
+        train_sequence(run, SequenceConfig(**{**config.record(), "method": "l2"}), resume=True, progress=False)
+    assert sorted(p.name for p in (directory / "snapshots").iterdir()) == before
+
+
+def _result(success: float, distance: float = 0.5) -> dict:
+    return {"success_rate": success, "mean_distance_m": distance, "mean_return": 0.0}
+
+
+def test_the_sequence_matrix_and_continual_worlds_metrics_from_hand_made_scores():
+    """Two positions of 100 steps, snapshots every 50: rows at steps 100 and 200; forgetting of task 0 is
+    R[0,0] - R[1,0] = 0.8 - 0.3; each position's transfer compares the area under its curve on its own phase with
+    the single-task agent's (0, 0.5, 1.0 at progress 0, 0.5, 1: area 0.5): position 0's (0, 0.5, 0.8) has 0.45,
+    position 1's (0.2, 0.4, 0.9) 0.475."""
+    success = {
+        (0, 0): 0.0, (0, 1): 0.1, (50, 0): 0.5, (50, 1): 0.1, (100, 0): 0.8, (100, 1): 0.2,
+        (150, 0): 0.5, (150, 1): 0.4, (200, 0): 0.3, (200, 1): 0.9,
+    }  # fmt: skip
+    agent = {
+        "config": {"tasks": ["reaching", "pressing"], "method": "finetune", "obs": "numeric", "seed": 0,
+                   "steps_per_task": 100},
+        "labels": ["reaching", "pressing"],
+        "phases": [{"positions": [0], "start": 0, "end": 100}, {"positions": [1], "start": 100, "end": 200}],
+        "scores": {key: _result(value) for key, value in success.items()},
+    }  # fmt: skip
+    single = [
+        {"task": task, "obs": "numeric", "seed": 0, "step": step, "success_rate": value, "mean_distance_m": 0.5}
+        for task in ("reaching", "pressing")
+        for step, value in ((0, 0.0), (50, 0.5), (100, 1.0))
+    ]
+    entry = sequence_metrics({"finetune-numeric-seed0": agent}, single)["success"]["finetune-numeric"]
+    assert entry["matrix"] == [[0.8, 0.2], [0.3, 0.9]]
+    assert entry["average_performance"] == pytest.approx(0.6)
+    assert entry["forgetting"] == pytest.approx([0.5, 0.0])
+    # (AUC - AUC_b) / (1 - AUC_b): (0.45 - 0.5) / 0.5 and (0.475 - 0.5) / 0.5
+    assert entry["forward_transfer"] == pytest.approx([-0.1, -0.05])
+    assert entry["forward_transfer_basis"] == "areas under the training curves"
+    assert entry["through"][1][-1] == (1.0, 0.9, 0.0)
+    table = sequence_table({"sequence": {"success": {"finetune-numeric": entry}}})
+    assert "| one agent | finetune | numeric | 1 | 0.600 | 0.250 | -0.075 |" in table
+
+
+def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matrix_table_and_curves(tmp_path):
+    """EWC through reaching -> pressing beside each task's single-task agent (the forward-transfer reference)."""
+    from vcrl.ppo import PPOConfig, train_ppo
+    from vcrl.scoring import EvalConfig, evaluate_run
+
+    small = {"num_envs": 2, "snapshot_every": 500, "device": "cpu"}
+    for task in ("reaching", "pressing"):
+        train_ppo(tmp_path, PPOConfig(task=task, steps=1000, **small), progress=False)
+    train_sequence(
+        tmp_path, SequenceConfig(["reaching", "pressing"], "ewc", steps_per_task=1000, **small), progress=False
+    )
+    evaluate_run(tmp_path, EvalConfig(episodes=2), progress=False)
+    metrics = json.loads((tmp_path / "eval" / "cl_metrics.json").read_text())
+    entry = metrics["sequence"]["distance"]["ewc-numeric"]
+    assert entry["tasks"] == ["reaching", "pressing"] and entry["seeds"] == 1
+    assert np.shape(entry["matrix"]) == (2, 2) and len(entry["forward_transfer"]) == 2
+    assert [len(curve) for curve in entry["through"]] == [5, 5]  # every snapshot on every position
+    assert entry["forward_transfer_basis"] == "areas under the training curves"
+    table = (tmp_path / "eval" / "cl_sequence.md").read_text()
+    assert "| one agent | ewc | numeric | 1 |" in table
+    for name in ("cl_sequence_curves.png", "cl_sequence_success.png", "cl_sequence_ewc-numeric_distance.csv"):
+        assert (tmp_path / "eval" / name).stat().st_size > 0

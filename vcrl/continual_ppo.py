@@ -1,0 +1,408 @@
+"""One PPO agent through a task sequence, Continual World's setting: ``vcrl ppo --sequence A,B,... --method M``.
+
+The study's actor-critic and PPO (thesis Table 4.5) learn the positions of the sequence one after the other,
+each for the steps a single task takes, its learning rate decaying over each position as over a single task's
+run and Adam's state cleared at every change (Continual World's ``reset_optimizer_on_task_change``). The
+position is the agent's input as a one-hot after the observation (Continual World's), and there is one output
+head: the study's network has one, and with a head per task the fine-tuning baseline would already keep part of
+each task apart, so that what a method adds would not show. ``multitask`` is the reference: one agent on every
+position at once, the instances spread over them, for as many steps as the whole sequence. What protects an
+earlier position (L2, EWC, PackNet) is ``vcrl.models.continual_rl``; its defaults, and their sources, are in
+``vcrl.baselines``.
+
+    RUN/sequence/METHOD-OBS-seedS/
+        manifest.json            config (the sequence among it), the positions' step ranges, status
+        snapshots/step_N.zip     SB3 snapshots (and .pt weights), every snapshot_every steps and at each
+                                 position's end; step_N.method.pt: the method's state there (tensors only)
+        logs/                    SB3's progress.csv
+
+A run resumes from its newest snapshot: the method's state beside it says which positions were already
+consolidated (EWC's Fisher, PackNet's pruning), so the result is that of an uninterrupted run up to PPO's
+sampling.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vcrl.agents import (
+    NUM_ENVS,
+    SNAPSHOT_EVERY,
+    STUDY_HYPERPARAMETERS,
+    TOTAL_STEPS,
+    load_snapshot,
+    new_model,
+    save_snapshot,
+)
+from vcrl.baselines import EWC_RL_COEF, FISHER_STATES, L2_COEF, PACKNET_RETRAIN_FRACTION
+from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, write_json
+from vcrl.devices import resolve_device
+from vcrl.envs.robot import EPISODE_STEPS
+from vcrl.envs.task import check_tasks
+from vcrl.names import CL_METHODS, OBS_TYPES, sequence_labels
+from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
+
+METHOD_STATE = ".method.pt"  # beside step_N.zip: step_N.method.pt
+
+
+@dataclass
+class SequenceConfig:
+    """Everything that decides a sequence run; stored in its manifest."""
+
+    tasks: list[str]
+    method: str = "finetune"
+    obs: str = "numeric"
+    steps_per_task: int = TOTAL_STEPS
+    num_envs: int = NUM_ENVS
+    seed: int = 0
+    snapshot_every: int = SNAPSHOT_EVERY
+    device: str = "auto"
+    l2_coef: float = L2_COEF
+    ewc_coef: float = EWC_RL_COEF
+    packnet_retrain_fraction: float = PACKNET_RETRAIN_FRACTION
+    fisher_states: int = FISHER_STATES
+    backbone: str | None = None
+    backbone_weights: str | None = None
+    backbone_runtime: str = "auto"
+    encoder_seed: int = 0
+    hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
+
+    @property
+    def labels(self) -> list[str]:
+        return sequence_labels(self.tasks)
+
+    @property
+    def steps(self) -> int:
+        """Steps in all: every position's (multitask: as many, over every position at once)."""
+        return self.steps_per_task * len(self.tasks)
+
+    @property
+    def rollout_steps(self) -> int:
+        return self.num_envs * self.hyperparameters["n_steps"]
+
+    @property
+    def retrain_steps(self) -> int:
+        """PackNet: the steps of a position after its pruning (a whole number of rollouts, at least one)."""
+        rollouts = self.steps_per_task // self.rollout_steps
+        return self.rollout_steps * max(1, round(rollouts * self.packnet_retrain_fraction))
+
+    def phases(self) -> list[dict]:
+        """Each training phase: the position(s) it trains, its step range and, for PackNet, where it prunes."""
+        if self.method == "multitask":
+            return [{"positions": list(range(len(self.tasks))), "start": 0, "end": self.steps}]
+        out = []
+        for k in range(len(self.tasks)):
+            phase = {"positions": [k], "start": k * self.steps_per_task, "end": (k + 1) * self.steps_per_task}
+            if self.method == "packnet" and k < len(self.tasks) - 1:
+                phase["prune_at"] = phase["end"] - self.retrain_steps
+            out.append(phase)
+        return out
+
+    def record(self) -> dict:
+        return asdict(self)
+
+    def validate(self) -> None:
+        check_tasks(self.tasks, "--sequence")
+        if self.method not in CL_METHODS:
+            raise RunError(f"unknown --method {self.method!r}: choose one of {', '.join(CL_METHODS)}")
+        if self.obs not in OBS_TYPES:
+            raise RunError(f"--obs {self.obs!r} is not available: choose one of {', '.join(OBS_TYPES)}")
+        if self.method == "multitask" and self.num_envs < len(self.tasks):
+            raise RunError(
+                f"multitask spreads its instances over the {len(self.tasks)} positions: --num-envs must be at "
+                f"least {len(self.tasks)}, got {self.num_envs}"
+            )
+        if self.steps_per_task < self.rollout_steps or self.steps_per_task % self.rollout_steps:
+            raise RunError(
+                f"--steps {self.steps_per_task} (per task) must be a positive multiple of one rollout "
+                f"({self.num_envs} instances x {self.hyperparameters['n_steps']} steps = {self.rollout_steps})"
+            )
+        if self.snapshot_every < 1 or self.snapshot_every % self.rollout_steps:
+            raise RunError(
+                f"--snapshot-every {self.snapshot_every} must be a positive multiple of one rollout "
+                f"({self.rollout_steps} steps)"
+            )
+        if self.method == "packnet" and self.retrain_steps >= self.steps_per_task:
+            raise RunError(
+                f"packnet retrains {self.retrain_steps} steps after pruning, all of a task's {self.steps_per_task}: "
+                "give each task more --steps"
+            )
+        for name in ("l2_coef", "ewc_coef"):
+            if not getattr(self, name) >= 0:
+                raise RunError(f"--{name.replace('_', '-')} must be at least 0, got {getattr(self, name)}")
+        if not 0 < self.packnet_retrain_fraction < 1:
+            raise RunError(f"--packnet-retrain must lie in (0, 1), got {self.packnet_retrain_fraction}")
+
+    def same_run_as(self, other: dict) -> str | None:
+        """Why a run made with ``other`` (a manifest's config) is not this one (None where it is)."""
+        for key in ("tasks", "method", "obs", "steps_per_task", "num_envs", "seed", "snapshot_every"):
+            if other.get(key) != getattr(self, key):
+                return (
+                    f"was trained with {key} {other.get(key)!r}, not {getattr(self, key)!r}: resume it with the same "
+                    "options, or use --force to start over"
+                )
+        keys = ["l2_coef", "ewc_coef", "packnet_retrain_fraction", "fisher_states", "hyperparameters"]
+        if self.obs != "numeric":
+            keys += ["backbone", "backbone_weights", "encoder_seed"]
+        for key in keys:
+            if other.get(key) != getattr(self, key):
+                return f"was trained with another {key} ({other.get(key)!r}); use --force to start over"
+        return None
+
+    def position_config(self, k: int):
+        """The single-task ``PPOConfig`` whose environment and observer position ``k`` uses."""
+        from vcrl.ppo import PPOConfig
+
+        return PPOConfig(
+            task=self.tasks[k],
+            obs=self.obs,
+            num_envs=self.num_envs,
+            seed=self.seed,
+            device=self.device,
+            backbone=self.backbone,
+            backbone_weights=self.backbone_weights,
+            backbone_runtime=self.backbone_runtime,
+            encoder_seed=self.encoder_seed,
+            env_workers=1,
+        )
+
+
+class PhaseDecay:
+    """The study's learning rate ``lr0 * exp(-factor * f)``, ``f`` the fraction of the phase done, for one SB3
+    ``learn`` call that ends at step ``learn_end`` (SB3 passes ``1 - num_timesteps / learn_end``)."""
+
+    def __init__(self, start: int, end: int, learn_end: int, initial: float, factor: float):
+        self.start, self.end, self.learn_end, self.initial, self.factor = start, end, learn_end, initial, factor
+
+    def __call__(self, progress_remaining: float) -> float:
+        done = (1.0 - progress_remaining) * self.learn_end
+        return self.initial * math.exp(-self.factor * (done - self.start) / (self.end - self.start))
+
+
+def split_instances(num_envs: int, parts: int) -> list[int]:
+    """``num_envs`` instances over ``parts`` positions, as evenly as they go (the first ones get the rest)."""
+    return [num_envs // parts + (i < num_envs % parts) for i in range(parts)]
+
+
+def sequence_env(run: Path, config: SequenceConfig, positions: list[int], device: str):
+    """The ``TaskInputVecEnv`` of ``positions`` (one, or every one for multitask), under SB3's ``VecMonitor``."""
+    from dataclasses import replace
+
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from vcrl.envs.vec import TaskInputVecEnv
+    from vcrl.ppo import training_env
+
+    counts = split_instances(config.num_envs, len(positions))
+    parts = []
+    for k, count in zip(positions, counts):
+        single = replace(config.position_config(k), num_envs=count, seed=config.seed + 1009 * k)
+        parts.append((training_env(run, single, device), k))
+    return VecMonitor(TaskInputVecEnv(parts, len(config.tasks)))
+
+
+def method_state_path(snapshot: Path) -> Path:
+    return snapshot.with_suffix(METHOD_STATE)
+
+
+def train_sequence(
+    run: str | Path, config: SequenceConfig, resume: bool | None = False, force: bool = False, progress: bool = True
+) -> Path:
+    """Train (or resume) one agent through ``config.tasks`` with ``config.method``; returns its directory.
+    ``resume`` and ``force`` as for ``vcrl.ppo.train_ppo``."""
+    from vcrl.processes import torch_threads
+
+    config.validate()
+    device = resolve_device(config.device)
+    threads = 1 if device == "cpu" and config.obs == "numeric" else torch.get_num_threads()
+    run = RunDir(run)
+    directory = run.sequence_agent(config.method, config.obs, config.seed)
+    with torch_threads(threads), run.hold(directory):
+        return _train(run, directory, config, device, resume, force, progress)
+
+
+def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, resume, force, progress) -> Path:
+    from stable_baselines3.common.logger import configure
+
+    from vcrl.models.continual_rl import make_protection
+
+    def problem(manifest: dict) -> str | None:
+        return config.same_run_as(manifest.get("config", {}))
+
+    manifest = run.claim(directory, "sequence agent", problem, resume, force, made_by="vcrl ppo --sequence")
+    if manifest is not None and not snapshots(directory):
+        if resume:
+            raise RunError(f"{directory} has no snapshot to resume from; use --force to start over")
+        run.clear(directory)
+        manifest = None
+    if manifest is not None and manifest.get("status") == "finished" and resume is None:
+        return directory
+    phases = config.phases()
+    protection = make_protection(config.method, len(config.tasks), config.l2_coef, config.ewc_coef)
+    first = _phase_at(phases, 0 if manifest is None else snapshots(directory)[-1][0])
+    env = sequence_env(run.path, config, phases[first]["positions"], device)
+    try:
+        if manifest is None:
+            directory.mkdir(parents=True, exist_ok=True)
+            model = new_model(env, seed=config.seed, device=device, hyperparameters=config.hyperparameters)
+            protection.attach(model.policy)
+            manifest = {
+                "stage": "ppo-sequence",
+                "config": config.record(),
+                "labels": config.labels,
+                "phases": phases,
+                "versions": package_versions(),
+                "status": "running",
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            }
+            write_json(directory / MANIFEST, manifest)
+            _save(model, protection, directory)
+        else:
+            clear_partials(directory / SNAPSHOT_DIR)
+            model, protection = _newest_readable(directory, env, device, config, protection)
+            env.venv.seed(config.seed + model.num_timesteps)
+        model.set_logger(configure(str(directory / "logs"), ["csv"]))
+        started = time.perf_counter()
+        for index in range(first, len(phases)):
+            if index != first:
+                env.close()
+                env = sequence_env(run.path, config, phases[index]["positions"], device)
+                model.set_env(env)
+            _train_phase(model, env, protection, config, phases[index], directory, progress)
+        manifest.update(
+            status="finished",
+            finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+            train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
+            num_timesteps=model.num_timesteps,
+        )
+        write_json(directory / MANIFEST, manifest)
+    finally:
+        env.close()
+    return directory
+
+
+def _phase_at(phases: list[dict], step: int) -> int:
+    """The phase a run at ``step`` is in (a phase's last step still belongs to it: its consolidation may be due)."""
+    for index, phase in enumerate(phases):
+        if step <= phase["end"]:
+            return index
+    return len(phases) - 1
+
+
+def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, directory: Path, progress) -> None:
+    """Train one phase from wherever the model is in it, with its consolidations (each at most once)."""
+    from vcrl.ppo import _callbacks
+
+    k = phase["positions"][0]
+    sequential = config.method != "multitask"
+    if sequential and protection.task < k:
+        protection.start_task(k)
+    labels = "+".join(config.labels[p] for p in phase["positions"])
+
+    def learn_until(end: int) -> None:
+        if model.num_timesteps >= end:
+            return
+        model.lr_schedule = PhaseDecay(
+            phase["start"],
+            phase["end"],
+            end,
+            config.hyperparameters["learning_rate"],
+            config.hyperparameters["lr_decay_factor"],
+        )
+        callback = _callbacks(
+            directory,
+            config,
+            progress,
+            desc=f"{config.method} {labels} seed {config.seed}",
+            save=lambda m: _save(m, protection, directory),
+        )
+        model.learn(end - model.num_timesteps, callback=callback, reset_num_timesteps=False)
+
+    prune_at = phase.get("prune_at")
+    if prune_at is not None:
+        learn_until(prune_at)
+        if not protection.pruned(k):
+            protection.end_task(k, None)
+            _save(model, protection, directory)
+    learn_until(phase["end"])
+    if sequential and protection.finished <= k:
+        if prune_at is None:
+            protection.end_task(k, _task_states(model, env, config) if config.method == "ewc" else None)
+        else:
+            protection.end_retrain(k)
+        protection.finished = k + 1
+        _save(model, protection, directory)
+    elif not sequential and snapshots(directory)[-1][0] != model.num_timesteps:
+        _save(model, protection, directory)
+
+
+def _task_states(model, env, config: SequenceConfig) -> torch.Tensor:
+    """``config.fisher_states`` observations of one fresh episode of every instance under the current policy
+    (sampled actions, as in training), drawn uniformly: the states EWC's Fisher averages over."""
+    observations = []
+    obs = env.reset()
+    for _ in range(EPISODE_STEPS):
+        observations.append(obs)
+        actions, _ = model.predict(obs, deterministic=False)
+        obs, _, _, _ = env.step(actions)
+    states = np.concatenate(observations)
+    rng = np.random.default_rng(config.seed)
+    chosen = rng.choice(len(states), min(config.fisher_states, len(states)), replace=False)
+    model._last_obs = None  # the next learn call starts fresh episodes
+    return torch.as_tensor(states[np.sort(chosen)], dtype=torch.float32, device=model.device)
+
+
+def _save(model, protection, directory: Path) -> Path:
+    """The method's state, then the snapshot (whose zip marks it taken)."""
+    path = snapshot_path(directory, model.num_timesteps)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(method_state_path(path)) as tmp:
+        torch.save(protection.state_dict(), tmp)
+    return save_snapshot(model, directory)
+
+
+def load_method_state(snapshot: Path) -> dict[str, torch.Tensor]:
+    """A snapshot's method state, read weights-only; RunError naming it when missing or unreadable."""
+    path = method_state_path(snapshot)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise RunError(f"{path} is missing: the snapshot {snapshot.name} cannot be resumed or scored") from None
+    except Exception as err:
+        raise RunError(f"{path} is not readable ({type(err).__name__}); delete the snapshot beside it") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise RunError(f"{path} is not a method state (a dict of tensors)")
+    return state
+
+
+def load_sequence_snapshot(snapshot: Path, method: str, num_tasks: int, device: str = "cpu", env=None, config=None):
+    """(model, protection) of one snapshot of a sequence agent: its weights and its method's state."""
+    from vcrl.models.continual_rl import make_protection
+
+    hyper = None if config is None else config.hyperparameters
+    model = load_snapshot(snapshot, env=env, device=device, hyperparameters=hyper)
+    l2, ewc = (L2_COEF, EWC_RL_COEF) if config is None else (config.l2_coef, config.ewc_coef)
+    protection = make_protection(method, num_tasks, l2, ewc)
+    protection.attach(model.policy)
+    try:
+        protection.load_state_dict(load_method_state(snapshot))
+    except (KeyError, RuntimeError) as err:
+        raise RunError(f"{method_state_path(snapshot)} is not a {method} state ({err})") from None
+    return model, protection
+
+
+def _newest_readable(directory: Path, env, device: str, config: SequenceConfig, protection):
+    import sys
+
+    for _, path in reversed(snapshots(directory)):
+        try:
+            return load_sequence_snapshot(path, config.method, len(config.tasks), device, env, config)
+        except RunError as err:
+            print(f"skipped: {err} (resuming from the snapshot before it)", file=sys.stderr)
+    raise RunError(f"no snapshot of {directory} reads; use --force to start over")
