@@ -213,6 +213,49 @@ def test_a_task_that_comes_back_is_one_agent_and_dataset_and_a_position_of_every
         parse_sweep({"directory": "x", "obs": ["numeric", "numeric"]})
 
 
+def test_methods_train_one_agent_through_the_tasks_per_method_and_seed_and_only_the_final_eval_waits():
+    from vcrl.continual_ppo import config_for_scale
+
+    sweep = parse_sweep(
+        {
+            "directory": "x",
+            "tasks": ["reaching", "pressing"],
+            "seeds": 2,
+            "hyperfit": ["numeric"],
+            "methods": ["finetune", "packnet"],
+            "overrides": {"numeric_envs": 2, "numeric_steps": 1000, "numeric_snapshot_every": 500},
+        }
+    )
+    jobs = sweep.jobs()
+    sequences = [j for j in jobs if j.startswith("sequence-")]
+    assert sequences == [
+        "sequence-finetune-seed0",
+        "sequence-finetune-seed1",
+        "sequence-packnet-seed0",
+        "sequence-packnet-seed1",
+    ]
+    assert set(sequences) <= set(jobs["eval"].deps) and not set(sequences) & set(jobs["eval-agents"].deps)
+    config = config_for_scale(sweep.scale, "packnet", 1)
+    assert (config.tasks, config.steps_per_task, config.num_envs, config.seed) == (["reaching", "pressing"], 1000, 2, 1)
+
+
+def test_a_sequence_job_trains_its_agent_once(tmp_path):
+    from vcrl.sweep import _run_kind
+
+    sweep = parse_sweep(
+        {
+            "directory": str(tmp_path),
+            "tasks": ["reaching", "pressing"],
+            "methods": ["l2"],
+            "overrides": {"numeric_envs": 2, "numeric_steps": 500, "numeric_snapshot_every": 500},
+        }
+    )
+    job = sweep.jobs()["sequence-l2-seed0"]
+    assert _run_kind(tmp_path, sweep.scale, [], job, "cpu") == {"resumed_from": None, "skipped": False}
+    assert [step for step, _ in snapshots(tmp_path / "sequence" / "l2-numeric-seed0")] == [0, 500, 1000]
+    assert _run_kind(tmp_path, sweep.scale, [], job, "cpu")["skipped"]
+
+
 def test_a_sweep_file_of_an_older_vcrl_with_inputs_for_obs_makes_the_same_jobs():
     source = {"directory": "x", "obs": ["numeric", "features"], "hyperfit": ["numeric"]}
     old = {("inputs" if k == "obs" else k): v for k, v in source.items()}
@@ -265,6 +308,16 @@ def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
             "a positive multiple of one rollout (2000 steps)",
         ),
         ({"overrides": {"numeric_steps": 100}}, "numeric agents cannot train"),
+        ({"methods": ["finetune", "si"]}, "sweep key 'methods': unknown 'si'; choose from finetune, l2, ewc"),
+        ({"obs": ["features"], "methods": ["l2"]}, "'methods' trains numeric agents"),
+        (
+            {
+                "tasks": ["reaching", "pressing", "pushing"],
+                "methods": ["multitask"],
+                "overrides": {"numeric_envs": 2, "numeric_steps": 1000, "numeric_snapshot_every": 500},
+            },
+            "multitask agents cannot train through the tasks (numeric_steps, numeric_envs): multitask spreads",
+        ),
     ],
 )
 def test_bad_sweep_files_are_named(source, message):

@@ -173,6 +173,32 @@ class SequenceConfig:
         )
 
 
+def config_for_scale(scale, method: str, seed: int, device: str = "cpu") -> SequenceConfig:
+    """The ``SequenceConfig`` of a scale's numeric agent through its task sequence (a single task's numbers)."""
+    return SequenceConfig(
+        tasks=list(scale.tasks),
+        method=method,
+        steps_per_task=scale.numeric_steps,
+        num_envs=scale.numeric_envs,
+        seed=seed,
+        snapshot_every=scale.numeric_snapshot_every,
+        device=device,
+    )
+
+
+def sequence_status(run: str | Path, config: SequenceConfig) -> str:
+    """FINISHED, PARTIAL or NEW: what ``run`` holds of the sequence agent of ``config``."""
+    from vcrl.checkpoints import read_manifest_if_any
+    from vcrl.stages import FINISHED, NEW, PARTIAL
+
+    directory = RunDir(run).sequence_agent(config.method, config.obs, config.seed)
+    manifest = read_manifest_if_any(directory)
+    if manifest is None or not snapshots(directory):
+        return NEW
+    same = config.same_run_as(manifest.get("config", {})) is None
+    return FINISHED if same and manifest.get("status") == "finished" else PARTIAL
+
+
 class PhaseDecay:
     """The study's learning rate ``lr0 * exp(-factor * f)``, ``f`` the fraction of the phase done, for one SB3
     ``learn`` call that ends at step ``learn_end`` (SB3 passes ``1 - num_timesteps / learn_end``)."""
@@ -225,6 +251,19 @@ def train_sequence(
     directory = run.sequence_agent(config.method, config.obs, config.seed)
     with torch_threads(threads), run.hold(directory):
         return _train(run, directory, config, device, resume, force, progress)
+
+
+def train_sequence_agent(run: str | Path, config: SequenceConfig, progress: bool = False) -> dict:
+    """The sequence agent of ``config``, trained, continued from its last snapshot, or left as it is when finished
+    (how sweeps train them). Returns ``{"resumed_from": steps or None, "skipped": bool}``."""
+    from vcrl.stages import FINISHED, PARTIAL
+
+    status = sequence_status(run, config)
+    if status == FINISHED:
+        return {"resumed_from": None, "skipped": True}
+    taken = snapshots(RunDir(run).sequence_agent(config.method, config.obs, config.seed))
+    train_sequence(run, config, resume=None, progress=progress)
+    return {"resumed_from": taken[-1][0] if status == PARTIAL else None, "skipped": False}
 
 
 def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, resume, force, progress) -> Path:

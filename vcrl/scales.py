@@ -39,6 +39,7 @@ class Scale:
     hyperfit_obs: tuple[str, ...] = ("numeric", "features", "srl", "csrl")
     hyperfit_epochs: int | None = None  # per task; None: the hyperfit stage's default
     hyperfit_seeds: int = 5  # hypernetwork seeds per observation type (thesis Figure 5.3: "over 5 training seeds")
+    sequence_methods: tuple[str, ...] = ()  # one numeric agent through the task sequence per method and seed
     eval_episodes: int = 100
     vision_eval_episodes: int = 100
     vision_eval_final_only: bool = False  # image-based agents: score only the final snapshot

@@ -9,6 +9,7 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
     obs: [numeric, features, srl, csrl]                    # what the PPO agents observe
     seeds: 5                     # PPO seeds per task and observation type: a count, or a list of seeds
     learners: [oracle, forgetting, csrl, ewc]              # SRL learners (default: those the obs need)
+    methods: [finetune, l2, ewc, packnet, multitask]       # one numeric agent through the tasks per method and seed
     encode_seeds: 1
     hyperfit: [numeric, csrl]    # observation types whose agents a hypernetwork regenerates
     resources: {ppo: {cpus: 1}, encode: {cpus: 2, gpus: 1}}  # per job kind
@@ -20,7 +21,8 @@ Jobs and their dependencies: one PPO agent per (task, obs, seed); a dataset per 
 seed) over the task sequence (needs every dataset), then the probe summary; an ``srl`` agent
 needs the oracle of its encoder seed, a ``csrl`` agent the CSRL learner; one ``hyperfit`` per (obs,
 hypernetwork seed: the ``hyperfit_seeds`` override) needs an evaluation of every agent (it fits the best
-one per task); the final ``eval``, the Rerun recording and ``report`` come last. Every job writes into the
+one per task); one numeric agent per (method, seed) through the task sequence (``vcrl ppo --sequence``); the final
+``eval``, the Rerun recording and ``report`` come last. Every job writes into the
 one run directory the stages of ``vcrl run`` use, so ``vcrl eval`` and ``vcrl report`` read the sweep as a whole.
 
 Executors: ``local`` runs each job in its own process (spawned; at most ``--cpus`` cores' worth
@@ -45,7 +47,7 @@ from pathlib import Path
 
 from vcrl.checkpoints import RunError, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
-from vcrl.names import ENCODER_OF, LEARNERS, OBS_TYPES, unique_tasks
+from vcrl.names import CL_METHODS, ENCODER_OF, LEARNERS, OBS_TYPES, unique_tasks
 from vcrl.run_dir import SWEEP_MANIFEST, RunDir
 from vcrl.scales import SCALES, Scale
 from vcrl.stages import pipeline_stages
@@ -68,6 +70,7 @@ KEYS = (
     "learners",
     "encode_seeds",
     "hyperfit",
+    "methods",
     "resources",
     "retries",
     "recording",
@@ -82,6 +85,7 @@ GRID_FIELDS = (
     "hyperfit_obs",
     "encode_seeds",
     "learners",
+    "sequence_methods",
 )
 GROWABLE = GRID_FIELDS + ("hyperfit_seeds",)  # may change in a directory swept before: they add (or drop) jobs
 DEFAULT_RETRIES = 2
@@ -157,6 +161,11 @@ class Sweep:
                     deps = [encode_id(ENCODER_OF[obs], seed % scale.encode_seeds)] if obs in ENCODER_OF else []
                     add(ppo_id(task, obs, seed), PPO_JOB, {"task": task, "obs": obs, "seed": seed}, deps)
         agents = [j for j in jobs if jobs[j].kind == PPO_JOB]
+        sequences = []  # one agent through the whole task sequence per method and seed; only the final eval waits
+        for method in scale.sequence_methods:
+            for seed in self.seeds:
+                sequences.append(f"sequence-{method}-seed{seed}")
+                add(sequences[-1], PPO_JOB, {"sequence": True, "method": method, "seed": seed})
         fits = []
         if scale.hyperfit_obs:
             add("eval-agents", "eval", {"final": False}, agents)
@@ -165,7 +174,7 @@ class Sweep:
                     fits.append(f"hyperfit-{obs}-seed{seed}")
                     add(fits[-1], "hyperfit", {"obs": obs, "seed": seed}, ["eval-agents"])
         summary = ["encode-summary"] if self.learners else []
-        add("eval", "eval", {"final": True}, agents + fits + summary)  # its SRL matrices read the probe curves
+        add("eval", "eval", {"final": True}, agents + sequences + fits + summary)  # its SRL matrices read the probe curves
         if self.recording:
             add("rerun", "rerun", {}, ["eval"] + summary)
         add("report", "report", {}, ["eval"] + summary + (["rerun"] if self.recording else []))
@@ -259,6 +268,10 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         if obs not in observed:
             _fail(f"hyperfit of {obs!r} needs {obs!r} agents, which 'obs' leaves out: add it to obs")
 
+    methods = _names(source["methods"], "methods", CL_METHODS) if source.get("methods") else []
+    if methods and "numeric" not in observed:
+        _fail("'methods' trains numeric agents through the tasks beside the single-task ones: add numeric to obs")
+
     resources = source.get("resources") or {}
     if not isinstance(resources, dict):
         _fail(f"sweep key 'resources' must map job kinds to {{cpus, gpus}}, got {resources!r}")
@@ -288,8 +301,16 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         hyperfit_obs=tuple(fits),
         encode_seeds=encode_seeds,
         learners=tuple(learners),
+        sequence_methods=tuple(methods),
     )
+    from vcrl.continual_ppo import config_for_scale as sequence_config_for_scale
     from vcrl.ppo import config_for_scale as ppo_config_for_scale
+
+    for method in methods:
+        try:
+            sequence_config_for_scale(scale, method, seeds[0]).validate()
+        except RunError as err:
+            _fail(f"the sweep's {method} agents cannot train through the tasks (numeric_steps, numeric_envs): {err}")
 
     for obs in observed:  # numbers PPO refuses (a snapshot interval that is no whole rollout, ...) fail here, not later
         try:
@@ -390,6 +411,10 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
     from vcrl.stages import StageContext
 
     a, ctx = job.args, StageContext(device=device, echo=lambda line: print(line, flush=True))
+    if job.kind == PPO_JOB and a.get("sequence"):
+        from vcrl.continual_ppo import config_for_scale, train_sequence_agent
+
+        return train_sequence_agent(run, config_for_scale(scale, a["method"], a["seed"], device))
     if job.kind == PPO_JOB:
         from vcrl.ppo import config_for_scale, train_agent
 
