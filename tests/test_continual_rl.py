@@ -288,3 +288,10 @@ def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matr
     assert "| one agent | ewc | numeric | 1 |" in table
     for name in ("cl_sequence_curves.png", "cl_sequence_success.png", "cl_sequence_ewc-numeric_distance.csv"):
         assert (tmp_path / "eval" / name).stat().st_size > 0
+    from tests.conftest import rerun_rows
+    from vcrl.rerun_io import RerunSink
+    from vcrl.run_recording import write_run_recording
+
+    write_run_recording(tmp_path, RerunSink("save", str(tmp_path / "run.rrd")))
+    rows = rerun_rows(tmp_path / "run.rrd")
+    assert rows["/cl/sequence/ewc-numeric/success/1-pressing"] == 5 and rows["/cl/sequence/ewc-numeric/success/matrix"]

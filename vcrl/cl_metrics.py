@@ -284,7 +284,13 @@ def _sequence_entry(members: list[dict], column: str, score: Metric, single_rows
     cfg = members[0]["config"]
     tasks, labels, k = cfg["tasks"], members[0]["labels"], len(cfg["tasks"])
     total = cfg["steps_per_task"] * k
-    entry: dict = {"tasks": labels, "method": cfg["method"], "obs": cfg["obs"], "score": score.name}
+    entry: dict = {
+        "tasks": labels,
+        "method": cfg["method"],
+        "obs": cfg["obs"],
+        "score": score.name,
+        "total_steps": total,
+    }
     per_seed, finals, through = {}, [], {}
     for member in members:
         scores, seed = member["scores"], str(member["config"]["seed"])

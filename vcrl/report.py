@@ -135,7 +135,33 @@ def _cl_metrics_section(run: Path) -> list[str]:
         ]
         parts.append(_table(["fit", "seeds", "average", "forgetting per task", "mean forgetting"], rows))
         parts.append(_image(run, f"eval/cl_hyperfit_{key}.png", f"regenerated agents' {key} after each task") or "")
+    parts += _sequence_section(run, metrics)
     return parts
+
+
+def _sequence_section(run: Path, metrics: dict) -> list[str]:
+    """One agent through the sequence per method (``vcrl ppo --sequence``) beside the agent hypernetworks."""
+    from vcrl.cl_metrics import sequence_table
+
+    success = (metrics.get("sequence") or {}).get("success") or {}
+    if not success:
+        return []
+    first = next(iter(success.values()))
+    return [
+        "### Continual RL: one agent through the sequence, beside the agent hypernetworks",
+        f"One PPO agent learns {' → '.join(first['tasks'])} in turn, the task's position given as a one-hot input "
+        "(Continual World's setting), protected by each method (finetune: nothing; l2 and ewc: a penalty towards "
+        "the weights at each task's end; packnet: pruned, retrained and frozen weights; multitask: every task at "
+        "once, the reference). Every snapshot is scored on every task (100 episodes by default): the average over "
+        "every task after the last, the forgetting (at the end of the task's own training minus at the end; "
+        "positive: forgotten; for distances the other way round) and the forward transfer from the areas under "
+        "each task's own training curve against the single-task agents of `ppo/` (positive: the earlier tasks "
+        "helped). Mean ± std over the seeds. The hypernetwork rows regenerate one agent per task (the study's "
+        "setting, no forward transfer). Table: `eval/cl_sequence.md`; matrices: `eval/cl_sequence_*.csv`.",
+        sequence_table(metrics),
+        _image(run, "eval/cl_sequence_curves.png", "each task's success through the sequence, per method") or "",
+        _image(run, "eval/cl_sequence_success.png", "success after each task, on each task") or "",
+    ]
 
 
 def _kept(entry: dict | None) -> str:

@@ -124,6 +124,16 @@ def _log_cl_metrics(rec, run: Path) -> None:
             for i, value in enumerate(row):
                 if value is not None:
                     rec.log(f"cl/srl/{learner}/probe_error/{i}-{entry['tasks'][i]}", rr.Scalars(value))
+    for key, groups in (metrics.get("sequence") or {}).items():  # one agent through the sequence, per method
+        for name, entry in groups.items():
+            if entry.get("matrix") is not None:
+                matrix = np.array([[np.nan if v is None else v for v in row] for row in entry["matrix"]], np.float32)
+                tensor = rr.Tensor(matrix, dim_names=["after task", "scored on"])
+                rec.log(f"cl/sequence/{name}/{key}/matrix", tensor, static=True)
+            for i, curve in enumerate(entry.get("through") or []):  # each task's score through the whole run
+                for fraction, mean, _ in curve:
+                    rec.set_time("sequence_env_step", sequence=round(fraction * entry["total_steps"]))
+                    rec.log(f"cl/sequence/{name}/{key}/{i}-{entry['tasks'][i]}", rr.Scalars(mean))
 
 
 def _tasks(run: Path) -> list[str]:

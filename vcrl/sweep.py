@@ -174,7 +174,9 @@ class Sweep:
                     fits.append(f"hyperfit-{obs}-seed{seed}")
                     add(fits[-1], "hyperfit", {"obs": obs, "seed": seed}, ["eval-agents"])
         summary = ["encode-summary"] if self.learners else []
-        add("eval", "eval", {"final": True}, agents + sequences + fits + summary)  # its SRL matrices read the probe curves
+        add(
+            "eval", "eval", {"final": True}, agents + sequences + fits + summary
+        )  # its SRL matrices read the probe curves
         if self.recording:
             add("rerun", "rerun", {}, ["eval"] + summary)
         add("report", "report", {}, ["eval"] + summary + (["rerun"] if self.recording else []))
