@@ -200,3 +200,44 @@ def after_task_weights(directory: str | Path) -> list[tuple[int, list[str], list
             raise RunError(f"{path} is not readable ({type(err).__name__}): fit again with --force") from None
         out.append((int(path.stem), list(data["tasks"]), list(data["weights"])))
     return out
+
+
+def snapshots_and_progress(
+    directory: Path, total: int, snapshot_every: int, desc: str, progress: bool, bar_position: int = 0, save=None
+):
+    """The SB3 callback of every PPO training: a snapshot every ``snapshot_every`` steps (``save(model)``, by default
+    ``save_snapshot`` into ``directory``), a progress bar to ``total`` steps labelled ``desc``, and each rollout's
+    mean distance in the logger."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    save = save or (lambda model: save_snapshot(model, directory))
+
+    class SnapshotsAndProgress(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(
+                total=total,
+                initial=self.model.num_timesteps,
+                unit="step",
+                desc=desc,
+                disable=not progress,
+                mininterval=2.0,
+                position=bar_position,
+            )
+            self.distances: list[float] = []
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            self.distances.append(float(np.mean([info["distance_m"] for info in self.locals["infos"]])))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            self.logger.record("rollout/mean_distance_m", float(np.mean(self.distances)))
+            self.distances = []
+            if self.model.num_timesteps % snapshot_every == 0:
+                save(self.model)
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return SnapshotsAndProgress()

@@ -155,22 +155,19 @@ class SequenceConfig:
                 return f"was trained with another {key} ({other.get(key)!r}); use --force to start over"
         return None
 
-    def position_config(self, k: int):
-        """The single-task ``PPOConfig`` whose environment and observer position ``k`` uses."""
-        from vcrl.ppo import PPOConfig
-
-        return PPOConfig(
-            task=self.tasks[k],
-            obs=self.obs,
-            num_envs=self.num_envs,
-            seed=self.seed,
-            device=self.device,
-            backbone=self.backbone,
-            backbone_weights=self.backbone_weights,
-            backbone_runtime=self.backbone_runtime,
-            encoder_seed=self.encoder_seed,
-            env_workers=1,
-        )
+    def position_config(self, k: int) -> dict:
+        """A single-task agent's config (``vcrl.ppo.PPOConfig``'s fields that say what it observes) for position
+        ``k``: what its environment and observer are built from, and what scoring reads."""
+        return {
+            "task": self.tasks[k],
+            "obs": self.obs,
+            "seed": self.seed,
+            "backbone": self.backbone,
+            "backbone_weights": self.backbone_weights,
+            "backbone_runtime": self.backbone_runtime,
+            "encoder_seed": self.encoder_seed,
+            "encoder_learner": None,
+        }
 
 
 def config_for_scale(scale, method: str, seed: int, device: str = "cpu") -> SequenceConfig:
@@ -218,18 +215,17 @@ def split_instances(num_envs: int, parts: int) -> list[int]:
 
 def sequence_env(run: Path, config: SequenceConfig, positions: list[int], device: str):
     """The ``TaskInputVecEnv`` of ``positions`` (one, or every one for multitask), under SB3's ``VecMonitor``."""
-    from dataclasses import replace
-
     from stable_baselines3.common.vec_env import VecMonitor
 
-    from vcrl.envs.vec import TaskInputVecEnv
-    from vcrl.ppo import training_env
+    from vcrl.envs.vec import TaskInputVecEnv, make_vec_env
+    from vcrl.observers import agent_source, make_observer
 
-    counts = split_instances(config.num_envs, len(positions))
     parts = []
-    for k, count in zip(positions, counts):
-        single = replace(config.position_config(k), num_envs=count, seed=config.seed + 1009 * k)
-        parts.append((training_env(run, single, device), k))
+    for k, count in zip(positions, split_instances(config.num_envs, len(positions))):
+        source = agent_source(run, config.position_config(k), device)
+        observer = None if source is None else make_observer(source)
+        env = make_vec_env(config.tasks[k], count, config.obs, seed=config.seed + 1009 * k, observer=observer)
+        parts.append((env, k))
     return VecMonitor(TaskInputVecEnv(parts, len(config.tasks)))
 
 
@@ -336,7 +332,7 @@ def _phase_at(phases: list[dict], step: int) -> int:
 
 def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, directory: Path, progress) -> None:
     """Train one phase from wherever the model is in it, with its consolidations (each at most once)."""
-    from vcrl.ppo import _callbacks
+    from vcrl.agents import snapshots_and_progress
 
     k = phase["positions"][0]
     sequential = config.method != "multitask"
@@ -354,11 +350,12 @@ def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, di
             config.hyperparameters["learning_rate"],
             config.hyperparameters["lr_decay_factor"],
         )
-        callback = _callbacks(
+        callback = snapshots_and_progress(
             directory,
-            config,
+            config.steps,
+            config.snapshot_every,
+            f"{config.method} {labels} seed {config.seed}",
             progress,
-            desc=f"{config.method} {labels} seed {config.seed}",
             save=lambda m: _save(m, protection, directory),
         )
         model.learn(end - model.num_timesteps, callback=callback, reset_num_timesteps=False)

@@ -11,7 +11,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from vcrl.agents import (
@@ -23,6 +22,7 @@ from vcrl.agents import (
     new_model,
     save_policy_weights,
     save_snapshot,
+    snapshots_and_progress,
 )
 from vcrl.checkpoints import RunError, clear_partials, package_versions, read_manifest_if_any, write_json
 from vcrl.devices import resolve_device
@@ -159,49 +159,6 @@ def training_env(run: str | Path, config: PPOConfig, device: str):
     return ShardedVecEnv(config.task, config.num_envs, config.obs, config.seed, factory, space, workers, threads)
 
 
-def _callbacks(
-    directory: Path, config: PPOConfig, progress: bool, bar_position: int = 0, desc: str | None = None, save=None
-):
-    """Snapshots every ``config.snapshot_every`` steps (``save(model)``, default ``save_snapshot`` into
-    ``directory``), a progress bar to ``config.steps`` (``desc`` its label), and the rollout's mean distance."""
-    from stable_baselines3.common.callbacks import BaseCallback
-    from tqdm import tqdm
-
-    save = save or (lambda model: save_snapshot(model, directory))
-    desc = desc or f"ppo {config.task}/{config.obs} seed {config.seed}"
-
-    class SnapshotsAndProgress(BaseCallback):
-        """Snapshots every ``snapshot_every`` steps, a progress bar, and the rollout's mean distance."""
-
-        def _on_training_start(self) -> None:
-            self.bar = tqdm(
-                total=config.steps,
-                initial=self.model.num_timesteps,
-                unit="step",
-                desc=desc,
-                disable=not progress,
-                mininterval=2.0,
-                position=bar_position,
-            )
-            self.distances: list[float] = []
-
-        def _on_step(self) -> bool:
-            self.bar.update(self.training_env.num_envs)
-            self.distances.append(float(np.mean([info["distance_m"] for info in self.locals["infos"]])))
-            return True
-
-        def _on_rollout_end(self) -> None:
-            self.logger.record("rollout/mean_distance_m", float(np.mean(self.distances)))
-            self.distances = []
-            if self.model.num_timesteps % config.snapshot_every == 0:
-                save(self.model)
-
-        def _on_training_end(self) -> None:
-            self.bar.close()
-
-    return SnapshotsAndProgress()
-
-
 def train_ppo(
     run: str | Path,
     config: PPOConfig,
@@ -290,7 +247,14 @@ def _train_ppo(
         remaining = config.steps - model.num_timesteps
         started = time.perf_counter()
         if remaining > 0:
-            callback = _callbacks(directory, config, progress, bar_position)
+            callback = snapshots_and_progress(
+                directory,
+                config.steps,
+                config.snapshot_every,
+                f"ppo {config.task}/{config.obs} seed {config.seed}",
+                progress,
+                bar_position,
+            )
             model.learn(remaining, callback=callback, reset_num_timesteps=False)
         if snapshots(directory)[-1][0] != model.num_timesteps:
             save_snapshot(model, directory)  # the final agent, where steps is not a multiple of snapshot_every

@@ -376,7 +376,7 @@ def evaluate_sequence_model(
     from vcrl.continual_ppo import SequenceConfig
 
     config = SequenceConfig(**cfg)
-    single = asdict(config.position_config(position))
+    single = config.position_config(position)
     code = np.eye(len(config.tasks), dtype=np.float32)[position]
 
     def act(obs):
