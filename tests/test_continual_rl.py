@@ -295,3 +295,17 @@ def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matr
     write_run_recording(tmp_path, RerunSink("save", str(tmp_path / "run.rrd")))
     rows = rerun_rows(tmp_path / "run.rrd")
     assert rows["/cl/sequence/ewc-numeric/success/1-pressing"] == 5 and rows["/cl/sequence/ewc-numeric/success/matrix"]
+
+
+@pytest.mark.slow  # 1-3 min: every step renders and runs the backbone
+def test_an_agent_on_image_features_goes_through_a_sequence_and_is_scored_on_every_task(tmp_path):
+    from vcrl.scoring import EvalConfig, evaluate_run
+
+    config = SequenceConfig(
+        ["reaching", "pressing"], "ewc", obs="features", steps_per_task=250, num_envs=1, snapshot_every=250
+    )
+    directory = train_sequence(tmp_path, config, progress=False)
+    assert [step for step, _ in snapshots(directory)] == [0, 250, 500]
+    evaluate_run(tmp_path, EvalConfig(episodes=1, vision_final_only=True), progress=False)
+    entry = json.loads((tmp_path / "eval" / "cl_metrics.json").read_text())["sequence"]["distance"]["ewc-features"]
+    assert np.isfinite(np.array(entry["matrix"], dtype=float)).all() and entry["obs"] == "features"

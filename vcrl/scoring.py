@@ -403,7 +403,9 @@ def _score_sequences(scorer: _Scorer, progress: bool) -> dict:
         if scorer.config.tasks and not set(cfg["tasks"]) <= set(scorer.config.tasks):
             continue
         out[directory.name] = {"config": cfg, "labels": manifest["labels"], "phases": manifest["phases"], "scores": {}}
-        work += [(directory, step, path) for step, path in snapshots(directory)]
+        ends = {phase["end"] for phase in manifest["phases"]}
+        only_ends = scorer.config.vision_final_only and cfg["obs"] != "numeric"  # the matrix, not the curves
+        work += [(directory, step, path) for step, path in snapshots(directory) if not only_ends or step in ends]
     for directory, step, path in tqdm(work, desc="eval sequence snapshots", disable=not progress, unit="snapshot"):
         entry = out[directory.name]
         cfg, loaded = entry["config"], []
