@@ -85,7 +85,7 @@ def _moved(policy, name: str, index: tuple, by: float) -> None:
 
 def test_l2_pays_coef_times_tasks_so_far_times_the_squared_move_since_the_last_task_and_adds_its_gradient():
     policy = _policy()
-    l2 = L2(3, coef=10.0)
+    l2 = L2(4, coef=10.0)
     l2.attach(policy)
     l2.end_task(0, None)
     _moved(policy, "action_net.bias", (1,), 0.5)
@@ -104,7 +104,7 @@ def test_l2_pays_coef_times_tasks_so_far_times_the_squared_move_since_the_last_t
 
 def test_ewc_pays_coef_times_the_summed_fishers_times_the_squared_move():
     policy = _policy(math.log(0.5))
-    ewc = EWC(2, coef=3.0)
+    ewc = EWC(3, coef=3.0)
     ewc.attach(policy)
     states = torch.rand(8, WIDTH) * 2 - 1
     ewc.end_task(0, states)

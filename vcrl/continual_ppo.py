@@ -369,7 +369,8 @@ def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, di
     learn_until(phase["end"])
     if sequential and protection.finished <= k:
         if prune_at is None:
-            protection.end_task(k, _task_states(model, env, config) if config.method == "ewc" else None)
+            needs_states = config.method == "ewc" and k < len(config.tasks) - 1  # the Fisher of every task but the last
+            protection.end_task(k, _task_states(model, env, config) if needs_states else None)
         else:
             protection.end_retrain(k)
         protection.finished = k + 1

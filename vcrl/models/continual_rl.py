@@ -168,6 +168,8 @@ class Quadratic(Protection):
         raise NotImplementedError
 
     def end_task(self, k: int, observations: torch.Tensor | None) -> None:
+        if k >= self.num_tasks - 1:
+            return  # no task comes after the last one to protect it from
         fresh = self.task_importance(observations)
         self.importance = fresh if self.importance is None else self.importance + fresh
         self.anchor = flat(_params(self.policy))
