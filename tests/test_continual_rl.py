@@ -170,9 +170,12 @@ def test_a_sequence_resumes_from_its_last_snapshot_and_keeps_its_pruning(packnet
     copy = tmp_path / "sequence" / directory.name
     shutil.copytree(directory, copy)
     for step, path in snapshots(copy):
-        if step > 2500:  # killed during the second position, after the first's pruning and freezing
+        if step > 2500:  # killed early in the second position, after the first's pruning and freezing
             for suffix in (".zip", ".pt", ".method.pt"):
                 path.with_suffix(suffix).unlink()
+    for step in (2000, 2500):  # cut (a disk that filled up): the newest that reads is 1500, in the first position
+        cut = dict(snapshots(copy))[step]
+        cut.write_bytes(cut.read_bytes()[:100])
     manifest = json.loads((copy / "manifest.json").read_text())
     (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
     train_sequence(tmp_path, config, resume=True, progress=False)

@@ -300,7 +300,12 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
             _save(model, protection, directory)
         else:
             clear_partials(directory / SNAPSHOT_DIR)
-            model, protection = _newest_readable(directory, env, device, config, protection)
+            model, protection = _newest_readable(directory, env, device, config)
+            if _phase_at(phases, model.num_timesteps) != first:  # the newest snapshot did not read: an earlier one
+                first = _phase_at(phases, model.num_timesteps)
+                env.close()
+                env = sequence_env(run.path, config, phases[first]["positions"], device)
+                model.set_env(env)
             env.venv.seed(config.seed + model.num_timesteps)
         model.set_logger(configure(str(directory / "logs"), ["csv"]))
         started = time.perf_counter()
@@ -434,7 +439,8 @@ def load_sequence_snapshot(snapshot: Path, method: str, num_tasks: int, device: 
     return model, protection
 
 
-def _newest_readable(directory: Path, env, device: str, config: SequenceConfig, protection):
+def _newest_readable(directory: Path, env, device: str, config: SequenceConfig):
+    """(model, protection) of the newest snapshot that reads; a cut one is skipped with a line on stderr."""
     import sys
 
     for _, path in reversed(snapshots(directory)):
