@@ -184,6 +184,7 @@ def test_a_sequence_resumes_from_its_last_snapshot_and_keeps_its_pruning(packnet
     model, protection = load_sequence_snapshot(taken[6000], "packnet", 3)
     assert protection.pruned_tasks == 2 and protection.finished == 3
     first, first_protection = load_sequence_snapshot(taken[2000], "packnet", 3)
+    assert (first_protection.task, first_protection.finished) == (0, 1)  # the first position retrained to its end
     observed = torch.cat([torch.rand(16, 32), torch.eye(3)[0].expand(16, 3)], dim=1)
     with torch.no_grad(), first_protection.view(0):
         then = action_means(first.policy, observed)
