@@ -1,5 +1,5 @@
-"""The study's PPO agent on disk: its hyperparameters (thesis Table 4.5), building one, and its snapshots and
-generated weights read as data and written atomically.
+"""The study's PPO agent on disk: its hyperparameters (thesis Table 4.5), building one, its snapshots and
+generated weights read as data and written atomically, and the best snapshot of each task by its evaluation.
 
 Every stage that trains, scores, records with or regenerates an agent goes through here; nothing in a
 snapshot is unpickled (``read_snapshot``).
@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, atomic_path
+from vcrl.checkpoints import RunError, atomic_path, read_manifest
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.vec import ACTION_DIM
-from vcrl.run_dir import AFTER_TASK, snapshot_path
+from vcrl.names import obs_label
+from vcrl.run_dir import AFTER_TASK, RunDir, snapshot_path, snapshots
 
 # --- thesis Table 4.5 ------------------------------------------------------------------
 LEARNING_RATE = 1e-3
@@ -241,3 +243,63 @@ def snapshots_and_progress(
             self.bar.close()
 
     return SnapshotsAndProgress()
+
+
+# --- the best agent of each task, by its evaluation (what the study's continual RL learns from) ------------------
+@dataclass
+class Target:
+    """The agent whose weights the hypernetwork learns for one task."""
+
+    task: str
+    agent: str
+    seed: int
+    step: int
+    snapshot: str  # relative to the run directory
+    mean_distance_m: float
+
+
+def _label(config: dict) -> str:
+    """An agent manifest's observation as its rows name it (``srl-ewc`` for an srl agent on ewc's latents)."""
+    return obs_label(config["obs"], config.get("encoder_learner"))
+
+
+def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
+    """Per task, the snapshot of an agent observing ``obs`` that scored the lowest mean distance among every scored
+    snapshot of every seed (thesis 5.3: best "over the whole training and over all five seeds"); ties go to the
+    lower seed, then the earlier step. Every agent's last snapshot must be scored (an evaluation that finished)."""
+    run = Path(run)
+    configs = {d: read_manifest(d)["config"] for d in RunDir(run).agents()}
+    for task in tasks:
+        if not any(c["task"] == task and _label(c) == obs for c in configs.values()):
+            have = sorted({f"{c['task']}/{c['obs']}" for c in configs.values()}) or ["none"]
+            raise RunError(
+                f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
+                f"train one with `vcrl ppo --task {task} --obs {obs} --run {run}`"
+            )
+    eval_path = RunDir(run).ppo_eval
+    if not eval_path.is_file():
+        raise RunError(f"{run} has no evaluation ({eval_path} is missing): run `vcrl eval --run {run}` first")
+    try:
+        rows = json.loads(eval_path.read_text())["snapshots"]
+    except (json.JSONDecodeError, KeyError) as err:
+        raise RunError(f"{eval_path} is not a vcrl evaluation ({err}): run `vcrl eval --run {run}` again") from err
+    targets = []
+    for task in tasks:
+        candidates = []
+        for directory, config in configs.items():
+            if config["task"] != task or _label(config) != obs:
+                continue
+            scored = [r for r in rows if r["agent"] == directory.name]
+            taken = snapshots(directory)
+            if not scored or not taken or max(r["step"] for r in scored) != taken[-1][0]:
+                raise RunError(
+                    f"{eval_path} has no score for the last snapshot of {directory.name}: "
+                    f"run `vcrl eval --run {run}` first"
+                )
+            candidates += scored
+        best = min(candidates, key=lambda r: (r["mean_distance_m"], r["seed"], r["step"]))
+        path = snapshot_path(RunDir(run).agent(task, obs, best["seed"]), best["step"])
+        targets.append(
+            Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"])
+        )
+    return targets

@@ -178,7 +178,13 @@ def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
     and the metrics without forward transfer (see the module docstring)."""
     groups: dict[str, list[dict]] = {}
     for fit in fits.values():
-        groups.setdefault(fit["obs"] + ("" if fit["regulariser"] else "-noreg"), []).append(fit)
+        learner = fit.get("learner", "hypernetwork")
+        name = (
+            fit["obs"] + ("" if fit["regulariser"] else "-noreg")
+            if learner == "hypernetwork"
+            else f"{fit['obs']}-{learner}"
+        )
+        groups.setdefault(name, []).append(fit)
     out: dict[str, dict[str, dict]] = {"success": {}, "distance": {}}
     for name, members in groups.items():
         tasks = members[0]["tasks"]
@@ -191,6 +197,7 @@ def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
             reference = [float(np.mean([m["reference"][t][column] for m in members])) for t in range(len(tasks))]
             out[key][name] = {
                 "tasks": tasks,
+                "learner": members[0].get("learner", "hypernetwork"),
                 "seeds": len(members),
                 "reference": reference,
                 "matrix": _listed(matrix),
@@ -416,10 +423,23 @@ def sequence_table(metrics: dict) -> str:
             f"| {cells(distance.get(name, {}))} |"
         )
     hyper = metrics.get("hypernetwork", {})
-    for name, entry in hyper.get("success", {}).items():
-        method = "hypernetwork, no regulariser" if name.endswith("-noreg") else "hypernetwork"
+    from vcrl.names import HYPERFIT_LEARNERS
+
+    def fit_order(name: str) -> tuple:
+        learner = hyper["success"][name].get("learner", "hypernetwork")
+        return (HYPERFIT_LEARNERS.index(learner) if learner in HYPERFIT_LEARNERS else 99, name.endswith("-noreg"), name)
+
+    for name in sorted(hyper.get("success", {}), key=fit_order):
+        entry = hyper["success"][name]
+        learner = entry.get("learner", "hypernetwork")
+        if learner == "hypernetwork":
+            method = "hypernetwork, no regulariser" if name.endswith("-noreg") else "hypernetwork"
+            setting = "one agent per task, regenerated"
+        else:
+            method, setting = learner, "one agent per task, distilled"
+        obs = name.removesuffix("-noreg").removesuffix(f"-{learner}")
         lines.append(
-            f"| one agent per task, regenerated | {method} | {name.removesuffix('-noreg')} | {entry['seeds']} "
+            f"| {setting} | {method} | {obs} | {entry['seeds']} "
             f"| {cells(entry)} | {cells(hyper.get('distance', {}).get(name, {}))} |"
         )
     return "\n".join(lines)

@@ -21,7 +21,7 @@ from vcrl.baselines import (
     SI_DAMPING,
 )
 from vcrl.checkpoints import CHECKPOINT_MINUTES, write_json
-from vcrl.names import CL_METHODS, LEARNER_GROUPS, LEARNERS, OBS_TYPES
+from vcrl.names import CL_METHODS, HYPERFIT_LEARNERS, LEARNER_GROUPS, LEARNERS, OBS_TYPES
 from vcrl.rerun_io import SINK_HELP, parse_sink
 from vcrl.run_dir import DEFAULT_RUNS_DIR, RECORDING, REPORT_HTML, REPORT_MD, RunDir
 
@@ -490,6 +490,16 @@ def _widths(ctx, param, value: str) -> tuple[int, ...]:
 )
 @seed_option("Seed of the hypernetwork's initialisation and task embeddings (the study: 5 seeds).")
 @click.option(
+    "--learner",
+    type=click.Choice(HYPERFIT_LEARNERS),
+    default="hypernetwork",
+    show_default=True,
+    help="hypernetwork (the study's); or one policy network distilled from the agents task after task, with the "
+    "task as a one-hot input: plainly (distill), with EWC, with replay of earlier tasks' states and actions, or on "
+    "every task so far at once (distill-joint, the reference). Same inputs and epochs; goes to "
+    "RUN/hyperfit/OBS-LEARNER-seedS.",
+)
+@click.option(
     "--no-regulariser",
     is_flag=True,
     help="Fit each task without protecting the earlier ones (the drift comparison); goes to "
@@ -529,6 +539,7 @@ def hyperfit(
     obs,
     tasks,
     seed,
+    learner,
     no_regulariser,
     epochs,
     steps_per_epoch,
@@ -546,6 +557,11 @@ def hyperfit(
     from vcrl.hyperfit import regenerate as run_regenerate
     from vcrl.parallel import is_rank_zero
 
+    if learner != "hypernetwork" and (regenerate or no_regulariser):
+        raise click.UsageError(
+            f"--regenerate and --no-regulariser are for the hypernetwork: --learner {learner} is one network for every "
+            "task, which `vcrl eval` scores as it is"
+        )
     if regenerate:
         agents = run_regenerate(run_dir, obs, seed, regulariser=not no_regulariser)
         for agent in agents:
@@ -565,9 +581,13 @@ def hyperfit(
         steps_per_epoch=steps_per_epoch,
         hidden=hidden,
         device=device,
+        learner=learner,
     )
     directory = fit_hypernetwork(run_dir, config, force=force, progress=not quiet, devices=devices, strategy=strategy)
     if not is_rank_zero():  # under ddp every rank runs this command
+        return
+    if learner != "hypernetwork":
+        click.echo(f"{learner}: {directory} (score it with `vcrl eval --run {run_dir}`)")
         return
     click.echo(fit_summary(directory))
     click.echo(

@@ -25,7 +25,6 @@ done, and each task starts a fresh optimizer, so the result equals an uninterrup
 from __future__ import annotations
 
 import csv
-import json
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -34,6 +33,7 @@ from pathlib import Path
 import lightning.pytorch as pl
 import torch
 
+from vcrl.agents import Target, best_agents
 from vcrl.checkpoints import (
     RunError,
     atomic_path,
@@ -59,7 +59,7 @@ from vcrl.models.agent_hypernet import (
     weight_match,
 )
 from vcrl.models.hypernet import EMBEDDING_DIM, HIDDEN
-from vcrl.names import label_task, obs_label, sequence_labels
+from vcrl.names import HYPERFIT_LEARNERS, label_task, sequence_labels
 from vcrl.parallel import Devices, fit, is_rank_zero, resolve_devices, spawn
 from vcrl.run_dir import (
     AFTER_TASK,
@@ -68,8 +68,6 @@ from vcrl.run_dir import (
     MANIFEST,
     SNAPSHOT_DIR,
     RunDir,
-    snapshot_path,
-    snapshots,
 )
 from vcrl.scales import HYPERFIT_STEP_S, Scale
 from vcrl.scoring import EvalConfig, evaluate_run
@@ -92,9 +90,13 @@ class HyperfitConfig:
     hidden: tuple[int, ...] = HIDDEN
     embedding_dim: int = EMBEDDING_DIM
     device: str = "cpu"
+    learner: str = "hypernetwork"  # or a policy distilled from the agents (vcrl.distill, names.DISTILL_LEARNERS)
+    teacher_instances: int = 100  # a distilled student: instances of the episode each agent shows it (vcrl.distill)
 
     def validate(self) -> None:
         check_tasks(self.tasks)  # a task may come back: each position gets its own embedding and agent
+        if self.learner not in HYPERFIT_LEARNERS:
+            raise RunError(f"unknown --learner {self.learner!r}: choose one of {', '.join(HYPERFIT_LEARNERS)}")
         if self.epochs < 1 or self.steps_per_epoch < 1:
             raise RunError(
                 f"--epochs and --steps-per-epoch must be positive, got {self.epochs} and {self.steps_per_epoch}"
@@ -106,73 +108,31 @@ class HyperfitConfig:
         """The fields that make two fits the same (the device does not)."""
         mine = asdict(self)
         mine.pop("device")
+        if mine["learner"] == "hypernetwork":  # as fits were written before there were other learners
+            mine.pop("learner")
+            mine.pop("teacher_instances")
         mine["hidden"] = list(mine["hidden"])
         return mine
 
+    def distill_config(self):
+        """The ``vcrl.distill.DistillConfig`` of a distilled student with this fit's inputs, tasks and epochs."""
+        from vcrl.distill import DistillConfig
 
-@dataclass
-class Target:
-    """The agent whose weights the hypernetwork learns for one task."""
-
-    task: str
-    agent: str
-    seed: int
-    step: int
-    snapshot: str  # relative to the run directory
-    mean_distance_m: float
+        return DistillConfig(
+            self.obs,
+            list(self.tasks),
+            self.seed,
+            self.learner,
+            self.epochs,
+            self.steps_per_epoch,
+            teacher_instances=self.teacher_instances,
+        )
 
 
 def config_for_scale(scale: Scale, obs: str, seed: int, device: str = "cpu") -> HyperfitConfig:
     """The ``HyperfitConfig`` of a scale's hypernetwork over ``obs`` agents, seed ``seed``."""
     config = HyperfitConfig(obs=obs, tasks=list(scale.tasks), seed=seed, device=device)
     return config if scale.hyperfit_epochs is None else replace(config, epochs=scale.hyperfit_epochs)
-
-
-def _label(config: dict) -> str:
-    """An agent manifest's observation as its rows name it (``srl-ewc`` for an srl agent on ewc's latents)."""
-    return obs_label(config["obs"], config.get("encoder_learner"))
-
-
-def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
-    """Per task, the snapshot of an agent observing ``obs`` that scored the lowest mean distance among every scored
-    snapshot of every seed (thesis 5.3: best "over the whole training and over all five seeds"); ties go to the
-    lower seed, then the earlier step. Every agent's last snapshot must be scored (an evaluation that finished)."""
-    run = Path(run)
-    configs = {d: read_manifest(d)["config"] for d in RunDir(run).agents()}
-    for task in tasks:
-        if not any(c["task"] == task and _label(c) == obs for c in configs.values()):
-            have = sorted({f"{c['task']}/{c['obs']}" for c in configs.values()}) or ["none"]
-            raise RunError(
-                f"{run} has no PPO agent for task {task} with --obs {obs} (it has {', '.join(have)}): "
-                f"train one with `vcrl ppo --task {task} --obs {obs} --run {run}`"
-            )
-    eval_path = RunDir(run).ppo_eval
-    if not eval_path.is_file():
-        raise RunError(f"{run} has no evaluation ({eval_path} is missing): run `vcrl eval --run {run}` first")
-    try:
-        rows = json.loads(eval_path.read_text())["snapshots"]
-    except (json.JSONDecodeError, KeyError) as err:
-        raise RunError(f"{eval_path} is not a vcrl evaluation ({err}): run `vcrl eval --run {run}` again") from err
-    targets = []
-    for task in tasks:
-        candidates = []
-        for directory, config in configs.items():
-            if config["task"] != task or _label(config) != obs:
-                continue
-            scored = [r for r in rows if r["agent"] == directory.name]
-            taken = snapshots(directory)
-            if not scored or not taken or max(r["step"] for r in scored) != taken[-1][0]:
-                raise RunError(
-                    f"{eval_path} has no score for the last snapshot of {directory.name}: "
-                    f"run `vcrl eval --run {run}` first"
-                )
-            candidates += scored
-        best = min(candidates, key=lambda r: (r["mean_distance_m"], r["seed"], r["step"]))
-        path = snapshot_path(RunDir(run).agent(task, obs, best["seed"]), best["step"])
-        targets.append(
-            Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"])
-        )
-    return targets
 
 
 def agent_weights(path: str | Path) -> dict[str, torch.Tensor]:
@@ -227,8 +187,16 @@ def fit_hypernetwork(
     where = resolve_devices(devices, strategy, accelerator)
     targets = best_agents(run, config.obs, config.tasks)
     run_dir = RunDir(run)
-    directory = run_dir.hyperfit(config.obs, config.seed, config.regulariser)
-    wanted = {"config": config.fingerprint(), "targets": [asdict(t) for t in targets]}
+    directory = run_dir.hyperfit(config.obs, config.seed, config.regulariser, config.learner)
+    distilled = config.learner != "hypernetwork"
+    if distilled:
+        from dataclasses import asdict as fields_of
+
+        distill = config.distill_config()
+        fingerprint = {k: v for k, v in fields_of(distill).items() if k != "device"}
+    else:
+        fingerprint = config.fingerprint()
+    wanted = {"config": fingerprint, "targets": [asdict(t) for t in targets]}
 
     def problem(manifest: dict) -> str | None:
         if manifest.get("config") == wanted["config"] and manifest.get("targets") == wanted["targets"]:
@@ -243,6 +211,10 @@ def fit_hypernetwork(
             manifest = read_manifest_if_any(directory)
         if manifest is not None and manifest.get("status") == "finished":
             return directory
+        if distilled:
+            from vcrl.distill import fit_distilled
+
+            return fit_distilled(run, distill, targets, directory, progress)
         weights = [agent_weights(run / t.snapshot) for t in targets]
         _check_shapes(run, targets, weights, config.obs)
         args = (config, weights, wanted, directory, progress, where)
@@ -553,7 +525,8 @@ def fit_and_regenerate(run: str | Path, config: HyperfitConfig, progress: bool =
     """The fit of ``config`` (continued where it was interrupted between tasks) and its regenerated agents
     (RUN/hyperfit/FIT/agents/TASK); returns the fit's directory. The run must be evaluated (``vcrl.scoring``)."""
     directory = fit_hypernetwork(run, config, progress=progress)
-    regenerate(run, config.obs, config.seed, config.regulariser)
+    if config.learner == "hypernetwork":  # a distilled student is one network for every task: nothing to regenerate
+        regenerate(run, config.obs, config.seed, config.regulariser)
     return directory
 
 

@@ -8,6 +8,8 @@ BASELINE_LEARNERS = ("ewc", "si", "replay", "multitask")  # the continual-learni
 LEARNERS = STUDY_LEARNERS + BASELINE_LEARNERS  # every learner of ``vcrl encode``
 LEARNER_GROUPS = {"study": STUDY_LEARNERS, "baselines": BASELINE_LEARNERS, "all": LEARNERS}  # ``--learner`` words
 CL_METHODS = ("finetune", "l2", "ewc", "packnet", "multitask")  # ``vcrl ppo --sequence --method``
+DISTILL_LEARNERS = ("distill", "distill-ewc", "distill-replay", "distill-joint")  # beside the agent hypernetwork
+HYPERFIT_LEARNERS = ("hypernetwork",) + DISTILL_LEARNERS  # ``vcrl hyperfit --learner``: the study's setting
 ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an image-based observation comes through
 
 

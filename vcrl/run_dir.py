@@ -159,8 +159,11 @@ class RunDir:
         return sorted(found, key=lambda p: int(p.name.split("-")[1]))
 
     # --- agent hypernetworks ---------------------------------------------------------------------
-    def hyperfit(self, obs: str, seed: int, regulariser: bool = True) -> Path:
-        """One hypernetwork fit: RUN/hyperfit/OBS-seedS (OBS-noreg-seedS without the regulariser)."""
+    def hyperfit(self, obs: str, seed: int, regulariser: bool = True, learner: str = "hypernetwork") -> Path:
+        """One hypernetwork fit: RUN/hyperfit/OBS-seedS (OBS-noreg-seedS without the regulariser); a distilled
+        student (vcrl.distill): RUN/hyperfit/OBS-LEARNER-seedS."""
+        if learner != "hypernetwork":
+            return self.path / "hyperfit" / f"{obs}-{learner}-seed{seed}"
         return self.path / "hyperfit" / f"{obs}-{'' if regulariser else 'noreg-'}seed{seed}"
 
     def hyperfits(self) -> list[Path]:

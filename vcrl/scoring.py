@@ -29,7 +29,7 @@ from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.task import task_order
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
 from vcrl.names import label_task, obs_label, obs_order
-from vcrl.run_dir import CL_METRICS, PPO_EVAL, RunDir, snapshots
+from vcrl.run_dir import AFTER_TASK, CL_METRICS, PPO_EVAL, RunDir, snapshots
 from vcrl.scales import Scale
 
 EVAL_SEED = 1_000_003  # never a training seed
@@ -285,9 +285,13 @@ def _write_sequence_outputs(out: Path, metrics: dict) -> None:
         if matrices:
             what = next(iter(matrices.values()))["score"]
             cl_heatmaps(matrices, out / f"cl_sequence_{score}.png", f"one agent through the sequence: {what}")
-    if sequence.get("success"):
+    distilled = any(
+        e.get("learner", "hypernetwork") != "hypernetwork" for e in metrics["hypernetwork"].get("success", {}).values()
+    )
+    if sequence.get("success") or distilled:  # the field's baselines in either setting, beside the hypernetwork
         with atomic_path(out / "cl_sequence.md") as tmp:
             tmp.write_text(sequence_table(metrics) + "\n")
+    if sequence.get("success"):
         sequence_curves(sequence["success"], out / "cl_sequence_curves.png")
 
 
@@ -334,7 +338,7 @@ def _score_hypernetwork_matrices(scorer: _Scorer, progress: bool) -> dict:
     from vcrl.run_dir import AFTER_TASK, RunDir
 
     run, tasks, obs = scorer.run, scorer.config.tasks, scorer.config.obs
-    fits = {}
+    fits, out = {}, {}
     for directory in RunDir(run).hyperfits():
         manifest = read_manifest(directory)
         fit = manifest.get("config", {})
@@ -342,9 +346,11 @@ def _score_hypernetwork_matrices(scorer: _Scorer, progress: bool) -> dict:
             continue
         if tasks and not set(fit["tasks"]) <= set(tasks):
             continue
+        if fit.get("learner", "hypernetwork") != "hypernetwork":
+            out[directory.name] = _score_distilled(scorer, directory, manifest)
+            continue
         fits[directory] = (manifest, {k: weights for k, _, weights in after_task_weights(directory)})
     work = [(d, k, t) for d, (_, rows) in fits.items() for k, weights in rows.items() for t in range(len(weights))]
-    out = {}
     for directory, k, t in tqdm(work, desc="eval hypernetwork after each task", disable=not progress, unit="agent"):
         manifest, rows = fits[directory]
         fit, target = manifest["config"], manifest["targets"][t]
@@ -423,6 +429,39 @@ def _score_sequences(scorer: _Scorer, progress: bool) -> dict:
                 path, cfg, functools.partial(score, position=position), "position", position
             )
     return out
+
+
+def _score_distilled(scorer: _Scorer, directory: Path, manifest: dict) -> dict:
+    """A distilled student (``vcrl.distill``) right after each task k of its fit, scored on every task t <= k with
+    t's one-hot, and the agents it learnt from (the reference): an entry as for a hypernetwork fit."""
+    from vcrl.distill import load_student
+
+    fit, num = manifest["config"], len(manifest["config"]["tasks"])
+    entry = {"tasks": fit["tasks"], "obs": fit["obs"], "regulariser": False, "learner": fit["learner"]}
+    entry |= {"seed": fit["seed"], "scores": {}, "reference": {}}
+    for k in range(num):
+        path = directory / AFTER_TASK / f"{k}.pt"
+        loaded = []
+        for t in range(k + 1):
+            target = manifest["targets"][t]
+            config = read_manifest(RunDir(scorer.run).agent(target["task"], fit["obs"], target["seed"]))["config"]
+
+            def score(n, t=t, config=config, path=path, loaded=loaded):
+                if not loaded:
+                    loaded.append(load_student(path)[0])
+                code = np.eye(num, dtype=np.float32)[t]
+
+                def act(obs, model=loaded[0]):
+                    coded = np.concatenate([obs, np.broadcast_to(code, (len(obs), num))], axis=1)
+                    return model.predict(coded, deterministic=True)[0]
+
+                return evaluate_actor(
+                    scorer.run, config, act, loaded[0], path, n, scorer.config.seed, scorer.observers, num
+                )
+
+            entry["scores"][(k, t)] = scorer.cached(path, config, score, t)
+            entry["reference"][t] = scorer.snapshot(config, scorer.run / target["snapshot"])
+    return entry
 
 
 @dataclass
