@@ -223,10 +223,18 @@ def test_methods_train_one_agent_through_the_tasks_per_method_and_seed_and_only_
             "seeds": 2,
             "hyperfit": ["numeric"],
             "methods": ["finetune", "packnet"],
+            "distill": ["distill-replay"],
             "overrides": {"numeric_envs": 2, "numeric_steps": 1000, "numeric_snapshot_every": 500},
         }
     )
     jobs = sweep.jobs()
+    assert jobs["hyperfit-numeric-distill-replay-seed0"].args == {
+        "obs": "numeric",
+        "seed": 0,
+        "learner": "distill-replay",
+    }
+    assert jobs["hyperfit-numeric-distill-replay-seed0"].deps == ("eval-agents",)
+    assert "hyperfit-numeric-distill-replay-seed0" in jobs["eval"].deps
     sequences = [j for j in jobs if j.startswith("sequence-")]
     assert sequences == [
         "sequence-finetune-seed0",
@@ -310,6 +318,8 @@ def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
         ({"overrides": {"numeric_steps": 100}}, "numeric agents cannot train"),
         ({"methods": ["finetune", "si"]}, "sweep key 'methods': unknown 'si'; choose from finetune, l2, ewc"),
         ({"obs": ["features"], "methods": ["l2"]}, "'methods' trains numeric agents"),
+        ({"distill": ["distill"]}, "'distill' trains students beside each hypernetwork fit"),
+        ({"hyperfit": ["numeric"], "distill": ["distil"]}, "sweep key 'distill': unknown 'distil'"),
         (
             {
                 "tasks": ["reaching", "pressing", "pushing"],

@@ -101,9 +101,7 @@ def teacher_data(
 
     teacher = load_snapshot(run / target.snapshot, device="cpu")
     observer = agent_observer(run, agent_config, resolve_device("auto"))
-    batch = IiwaBatch(
-        target.task, instances, agent_config["obs"], seed=TEACHER_SEED + position, observer=observer
-    )
+    batch = IiwaBatch(target.task, instances, agent_config["obs"], seed=TEACHER_SEED + position, observer=observer)
     obs, _ = batch.reset()
     seen = []
     for _ in range(EPISODE_STEPS):

@@ -40,6 +40,7 @@ class Scale:
     hyperfit_epochs: int | None = None  # per task; None: the hyperfit stage's default
     hyperfit_seeds: int = 5  # hypernetwork seeds per observation type (thesis Figure 5.3: "over 5 training seeds")
     sequence_methods: tuple[str, ...] = ()  # one numeric agent through the task sequence per method and seed
+    distill_learners: tuple[str, ...] = ()  # students distilled from the agents beside each hypernetwork fit
     eval_episodes: int = 100
     vision_eval_episodes: int = 100
     vision_eval_final_only: bool = False  # image-based agents: score only the final snapshot

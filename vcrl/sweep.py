@@ -10,6 +10,7 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
     seeds: 5                     # PPO seeds per task and observation type: a count, or a list of seeds
     learners: [oracle, forgetting, csrl, ewc]              # SRL learners (default: those the obs need)
     methods: [finetune, l2, ewc, packnet, multitask]       # one numeric agent through the tasks per method and seed
+    distill: [distill, distill-ewc, distill-replay, distill-joint]   # students distilled beside each hyperfit
     encode_seeds: 1
     hyperfit: [numeric, csrl]    # observation types whose agents a hypernetwork regenerates
     resources: {ppo: {cpus: 1}, encode: {cpus: 2, gpus: 1}}  # per job kind
@@ -47,7 +48,7 @@ from pathlib import Path
 
 from vcrl.checkpoints import RunError, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
-from vcrl.names import CL_METHODS, ENCODER_OF, LEARNERS, OBS_TYPES, unique_tasks
+from vcrl.names import CL_METHODS, DISTILL_LEARNERS, ENCODER_OF, LEARNERS, OBS_TYPES, unique_tasks
 from vcrl.run_dir import SWEEP_MANIFEST, RunDir
 from vcrl.scales import SCALES, Scale
 from vcrl.stages import pipeline_stages
@@ -71,6 +72,7 @@ KEYS = (
     "encode_seeds",
     "hyperfit",
     "methods",
+    "distill",
     "resources",
     "retries",
     "recording",
@@ -86,6 +88,7 @@ GRID_FIELDS = (
     "encode_seeds",
     "learners",
     "sequence_methods",
+    "distill_learners",
 )
 GROWABLE = GRID_FIELDS + ("hyperfit_seeds",)  # may change in a directory swept before: they add (or drop) jobs
 DEFAULT_RETRIES = 2
@@ -173,6 +176,9 @@ class Sweep:
                 for seed in range(scale.hyperfit_seeds):  # like encode-LEARNER-seedK: one fit per job
                     fits.append(f"hyperfit-{obs}-seed{seed}")
                     add(fits[-1], "hyperfit", {"obs": obs, "seed": seed}, ["eval-agents"])
+                    for learner in scale.distill_learners:  # the field's baselines beside it, on the same agents
+                        fits.append(f"hyperfit-{obs}-{learner}-seed{seed}")
+                        add(fits[-1], "hyperfit", {"obs": obs, "seed": seed, "learner": learner}, ["eval-agents"])
         summary = ["encode-summary"] if self.learners else []
         add(
             "eval", "eval", {"final": True}, agents + sequences + fits + summary
@@ -271,6 +277,9 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             _fail(f"hyperfit of {obs!r} needs {obs!r} agents, which 'obs' leaves out: add it to obs")
 
     methods = _names(source["methods"], "methods", CL_METHODS) if source.get("methods") else []
+    distill = _names(source["distill"], "distill", DISTILL_LEARNERS) if source.get("distill") else []
+    if distill and not fits:
+        _fail("'distill' trains students beside each hypernetwork fit, on its agents: name their obs in 'hyperfit'")
     if methods and "numeric" not in observed:
         _fail("'methods' trains numeric agents through the tasks beside the single-task ones: add numeric to obs")
 
@@ -304,6 +313,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         encode_seeds=encode_seeds,
         learners=tuple(learners),
         sequence_methods=tuple(methods),
+        distill_learners=tuple(distill),
     )
     from vcrl.continual_ppo import config_for_scale as sequence_config_for_scale
     from vcrl.ppo import config_for_scale as ppo_config_for_scale
@@ -436,7 +446,8 @@ def _run_kind(run: Path, scale: Scale, learners: list[str], job: Job, device: st
     elif job.kind == "hyperfit":
         from vcrl.hyperfit import config_for_scale, fit_and_regenerate
 
-        fit_and_regenerate(run, config_for_scale(scale, a["obs"], a["seed"], device))
+        config = config_for_scale(scale, a["obs"], a["seed"], device)
+        fit_and_regenerate(run, replace(config, learner=a.get("learner", "hypernetwork")))
     elif job.kind in ("eval", "rerun", "report"):
         stage = next(s for s in pipeline_stages() if s.name == job.kind)
         stage.run(RunDir(run), stage.config(scale, device), ctx)
