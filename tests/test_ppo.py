@@ -217,3 +217,18 @@ def test_numeric_reaching_agent_beats_the_random_agent_by_far(tmp_path):
     final, floor = report["final"][0], report["random"]["reaching"]["mean_distance_m"]
     print(f"reaching after 300k steps: {final['mean_distance_m']:.3f} m vs random {floor:.3f} m")
     assert final["mean_distance_m"] < 0.5 * floor
+
+
+def test_the_initial_log_std_is_an_option_recorded_only_when_given(tmp_path):
+    import torch
+
+    from vcrl.agents import load_snapshot
+
+    config = PPOConfig(task="reaching", steps=250, num_envs=1, snapshot_every=250, device="cpu", log_std_init=-1.0)
+    directory = train_ppo(tmp_path, config, progress=False)
+    manifest = json.loads((directory / "manifest.json").read_text())
+    assert manifest["config"]["log_std_init"] == -1.0
+    first = load_snapshot(snapshots(directory)[0][1])
+    assert torch.allclose(first.policy.log_std, torch.full((3,), -1.0))
+    assert "log_std_init" not in PPOConfig(task="reaching").record()  # the default: manifests as before
+    assert not PPOConfig(task="reaching").same_run_as(manifest["config"])

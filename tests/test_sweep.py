@@ -285,6 +285,11 @@ def test_more_hypernetwork_seeds_grow_a_swept_directory_other_numbers_do_not():
     assert (
         _mismatch(before, config(eval_episodes=3), vcrl.__version__) == "was swept with other numbers (eval_episodes)"
     )
+    older = {**before, "config": {k: v for k, v in before["config"].items() if k != "ppo_log_std_init"}}
+    assert _mismatch(older, config(), vcrl.__version__) is None  # a number added since, at its empty default
+    assert _mismatch(older, config(ppo_log_std_init=-1.0), vcrl.__version__) == (
+        "was swept with other numbers (ppo_log_std_init)"
+    )
 
 
 @pytest.mark.parametrize(

@@ -51,9 +51,16 @@ class ExponentialDecay:
         return self.initial * math.exp(-self.factor * (1.0 - progress_remaining))
 
 
-def new_model(env, seed: int | None = None, device: str = "cpu", hyperparameters: dict | None = None):
+def new_model(
+    env,
+    seed: int | None = None,
+    device: str = "cpu",
+    hyperparameters: dict | None = None,
+    log_std_init: float | None = None,
+):
     """The study's PPO (thesis Table 4.5) on ``env``, built from ``hyperparameters`` (a
-    ``PPOConfig.hyperparameters`` dict; default: the study's)."""
+    ``PPOConfig.hyperparameters`` dict; default: the study's). ``log_std_init``: the actions' initial log standard
+    deviation (the thesis leaves it open; None: SB3's 0, a standard deviation of 1 in the [-1, 1] action range)."""
     from stable_baselines3 import PPO
 
     from vcrl.models.policy import StudyActorCritic
@@ -70,6 +77,7 @@ def new_model(env, seed: int | None = None, device: str = "cpu", hyperparameters
         seed=seed,
         device=device,
         verbose=0,
+        policy_kwargs=None if log_std_init is None else {"log_std_init": float(log_std_init)},
     )
 
 

@@ -139,6 +139,17 @@ def jsonable(value):
     return json.loads(json.dumps(value))
 
 
+def changed_numbers(stored: dict, now: dict) -> list[str]:
+    """The keys whose values differ between a stored config and ``now`` (both as JSON reads them). A key the stored
+    one lacks counts as unchanged where its value now is empty (None, [], {}): a number added to vcrl since, at
+    the default that keeps what it adds off."""
+    return sorted(
+        k
+        for k in set(stored) | set(now)
+        if stored.get(k) != now.get(k) and (k in stored or now.get(k) not in (None, [], {}))
+    )
+
+
 def load_module(module_class, path: str | os.PathLike, kind: str, train_with: str, unreadable_hint: str = ""):
     """``module_class.load_from_checkpoint(path)`` on the CPU, in eval mode; a RunError naming the
     file if it is missing (``train_with`` says which command makes it) or unreadable."""

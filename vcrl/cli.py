@@ -332,6 +332,13 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     "else 1.",
 )
 @click.option(
+    "--log-std-init",
+    type=float,
+    default=None,
+    help="The initial log standard deviation of the policy's actions (the thesis leaves it open; default: SB3's 0, "
+    "a standard deviation of 1 in the [-1, 1] action range); recorded in the manifest only when given.",
+)
+@click.option(
     "--l2-coef",
     type=click.FloatRange(min=0),
     default=L2_COEF,
@@ -372,6 +379,7 @@ def ppo(
     encoder_seed,
     encoder_learner,
     env_workers,
+    log_std_init,
     l2_coef,
     ewc_coef,
     packnet_retrain,
@@ -406,6 +414,7 @@ def ppo(
             backbone_weights=backbone_weights,
             backbone_runtime=backbone_runtime,
             encoder_seed=encoder_seed,
+            log_std_init=log_std_init,
         )
         directory = train_sequence(run_dir, config, resume=resume, force=force, progress=not quiet)
         click.echo(f"sequence agent: {directory}  (snapshots in {directory / 'snapshots'})")
@@ -425,6 +434,7 @@ def ppo(
         encoder_seed=encoder_seed,
         encoder_learner=encoder_learner,
         env_workers=env_workers,
+        log_std_init=log_std_init,
     )
     directory = train_ppo(run_dir, config, resume=resume, force=force, progress=not quiet)
     click.echo(f"agent: {directory}  (snapshots in {directory / 'snapshots'}, logs in {directory / 'logs'})")

@@ -72,6 +72,7 @@ class SequenceConfig:
     backbone_runtime: str = "auto"
     encoder_seed: int = 0
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
+    log_std_init: float | None = None  # the actions' initial log-std (None: SB3's 0; vcrl.agents.new_model)
 
     @property
     def labels(self) -> list[str]:
@@ -147,7 +148,7 @@ class SequenceConfig:
                     f"was trained with {key} {other.get(key)!r}, not {getattr(self, key)!r}: resume it with the same "
                     "options, or use --force to start over"
                 )
-        keys = ["l2_coef", "ewc_coef", "packnet_retrain_fraction", "fisher_states", "hyperparameters"]
+        keys = ["l2_coef", "ewc_coef", "packnet_retrain_fraction", "fisher_states", "hyperparameters", "log_std_init"]
         if self.obs != "numeric":
             keys += ["backbone", "backbone_weights", "encoder_seed"]
         for key in keys:
@@ -180,6 +181,7 @@ def config_for_scale(scale, method: str, seed: int, device: str = "cpu") -> Sequ
         seed=seed,
         snapshot_every=scale.numeric_snapshot_every,
         device=device,
+        log_std_init=scale.ppo_log_std_init,
     )
 
 
@@ -285,7 +287,13 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
     try:
         if manifest is None:
             directory.mkdir(parents=True, exist_ok=True)
-            model = new_model(env, seed=config.seed, device=device, hyperparameters=config.hyperparameters)
+            model = new_model(
+                env,
+                seed=config.seed,
+                device=device,
+                hyperparameters=config.hyperparameters,
+                log_std_init=config.log_std_init,
+            )
             protection.attach(model.policy)
             manifest = {
                 "stage": "ppo-sequence",

@@ -20,7 +20,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from vcrl.checkpoints import RunError, jsonable, package_versions, write_json
+from vcrl.checkpoints import RunError, changed_numbers, jsonable, package_versions, write_json
 from vcrl.envs.task import check_tasks
 from vcrl.parallel import quiet_lightning
 from vcrl.rerun_io import RerunSink
@@ -150,6 +150,6 @@ def _mismatch(manifest: dict, scale: Scale, version: str) -> str | None:
         return f"was made by vcrl {manifest.get('vcrl_version')}, this is vcrl {version}"
     if manifest.get("scale") != scale.name:
         return f"holds a {manifest.get('scale')}-scale run, not {scale.name}"
-    if manifest.get("config") != jsonable(asdict(scale)):
+    if changed_numbers(manifest.get("config") or {}, jsonable(asdict(scale))):
         return f"was run with other {scale.name}-scale numbers ({manifest.get('config')})"
     return None

@@ -52,12 +52,14 @@ class PPOConfig:
     encoder_learner: str | None = None  # srl: the SRL learner whose latents it observes (None: the oracle's)
     env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image obs on the CPU
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
+    log_std_init: float | None = None  # the actions' initial log-std (None: SB3's 0; vcrl.agents.new_model)
 
     def record(self) -> dict:
-        """The config as the agent's manifest keeps it (``encoder_learner`` only where it names one)."""
+        """The config as the agent's manifest keeps it (``encoder_learner`` and ``log_std_init`` only where set)."""
         out = asdict(self)
-        if out["encoder_learner"] is None:
-            del out["encoder_learner"]
+        for key in ("encoder_learner", "log_std_init"):
+            if out[key] is None:
+                del out[key]
         return out
 
     @property
@@ -100,7 +102,7 @@ class PPOConfig:
 
     def same_run_as(self, other: dict) -> bool:
         mine = asdict(self)
-        keys = ["task", "obs", "steps", "num_envs", "seed", "snapshot_every", "hyperparameters"]
+        keys = ["task", "obs", "steps", "num_envs", "seed", "snapshot_every", "hyperparameters", "log_std_init"]
         if self.obs != "numeric":
             keys += ["backbone", "backbone_weights", "encoder_seed", "encoder_learner"]
         return all(mine[key] == other.get(key) for key in keys)
@@ -118,6 +120,7 @@ def config_for_scale(scale: Scale, task: str, obs: str, seed: int, device: str =
         snapshot_every=scale.vision_snapshot_every if vision else scale.numeric_snapshot_every,
         device=device,
         encoder_seed=seed % scale.encode_seeds,
+        log_std_init=scale.ppo_log_std_init,
     )
 
 
@@ -232,7 +235,13 @@ def _train_ppo(
             env.venv.seed(config.seed + model.num_timesteps)  # fresh spawns, not a replay of the first episodes
         else:
             directory.mkdir(parents=True, exist_ok=True)
-            model = new_model(env, seed=config.seed, device=device, hyperparameters=config.hyperparameters)
+            model = new_model(
+                env,
+                seed=config.seed,
+                device=device,
+                hyperparameters=config.hyperparameters,
+                log_std_init=config.log_std_init,
+            )
             manifest = {
                 "stage": "ppo",
                 "config": config.record(),

@@ -46,7 +46,7 @@ import traceback
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from vcrl.checkpoints import RunError, jsonable, package_versions, write_json
+from vcrl.checkpoints import RunError, changed_numbers, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
 from vcrl.names import CL_METHODS, DISTILL_LEARNERS, ENCODER_OF, LEARNERS, OBS_TYPES, unique_tasks
 from vcrl.run_dir import SWEEP_MANIFEST, RunDir
@@ -238,7 +238,10 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         if key not in numbers:
             _fail(f"unknown override {key!r}: the scale's numbers are {', '.join(numbers)}")
         default = getattr(SCALES[base], key)
-        if isinstance(default, bool):
+        if key == "ppo_log_std_init":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                _fail(f"override 'ppo_log_std_init' must be a number (a log standard deviation), got {value!r}")
+        elif isinstance(default, bool):
             if not isinstance(value, bool):
                 _fail(f"override {key!r} must be true or false, got {value!r}")
         elif isinstance(default, int) or default is None:
@@ -771,7 +774,7 @@ def _mismatch(manifest: dict, config: dict, version: str) -> str | None:
         return f"was made by vcrl {manifest.get('vcrl_version')}, this is vcrl {version}"
     numbers = {k: v for k, v in config.items() if k not in GROWABLE}
     before = {k: v for k, v in manifest.get("config", {}).items() if k not in GROWABLE}
-    if numbers != before:
-        changed = sorted(k for k in numbers if numbers.get(k) != before.get(k))
+    changed = changed_numbers(before, numbers)
+    if changed:
         return f"was swept with other numbers ({', '.join(changed)})"
     return None
