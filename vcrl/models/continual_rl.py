@@ -99,8 +99,6 @@ def clear_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
 class Protection:
     """No protection (``finetune``); the base of the others. Its state is tensors only (``state_dict``)."""
 
-    name = "finetune"
-
     def __init__(self, num_tasks: int):
         self.num_tasks = num_tasks
         self.task = 0  # the task being learnt
@@ -112,16 +110,10 @@ class Protection:
         for hook in self._hooks:
             hook.remove()
         self.policy = policy
-        self._hooks = [
-            policy.optimizer.register_step_pre_hook(lambda *_: self.before_step()),
-            policy.optimizer.register_step_post_hook(lambda *_: self.after_step()),
-        ]
+        self._hooks = [policy.optimizer.register_step_pre_hook(lambda *_: self.before_step())]
 
     def before_step(self) -> None:
         """Called after PPO's gradient is clipped, before Adam steps."""
-
-    def after_step(self) -> None:
-        """Called after Adam stepped."""
 
     def start_task(self, k: int) -> None:
         """Task ``k`` begins: a fresh optimiser state."""
@@ -203,14 +195,14 @@ class Quadratic(Protection):
 
 
 class L2(Quadratic):
-    name = "l2"
+    """Every weight equally important: 1 per earlier task."""
 
     def task_importance(self, observations: torch.Tensor) -> torch.Tensor:
         return torch.ones_like(flat(_params(self.policy)))
 
 
 class EWC(Quadratic):
-    name = "ewc"
+    """Each weight as important as the policy's Fisher on the earlier tasks' states says."""
 
     def task_importance(self, observations: torch.Tensor) -> torch.Tensor:
         return gaussian_fisher(self.policy, observations)
@@ -218,8 +210,6 @@ class EWC(Quadratic):
 
 class PackNet(Protection):
     """Mallya & Lazebnik's PackNet over the actor's weight matrices (see the module's docstring)."""
-
-    name = "packnet"
 
     def attach(self, policy: nn.Module) -> None:
         super().attach(policy)
