@@ -470,13 +470,18 @@ def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_
         vision_final_only=vision_final_only,
     )
     report = evaluate_run(run_dir, config, progress=not quiet)
-    click.echo(final_table(report))
     run = RunDir(run_dir)
-    click.echo(f"written: {run.ppo_eval_dir}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
-    click.echo(
-        f"         {run.eval}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
-        "(baselines beside hypernetwork agents, mean ± std over seeds)"
-    )
+    if report["final"]:
+        click.echo(final_table(report))
+        click.echo(f"written: {run.ppo_eval_dir}/ppo_eval.json, ppo_eval.csv, table.md, learning_curves.png")
+        click.echo(
+            f"         {run.eval}/comparison.png, comparison.md, comparison.csv, ratios.md, ratios_TASK.csv "
+            "(baselines beside hypernetwork agents, mean ± std over seeds)"
+        )
+    table = run.eval / "cl_sequence.md"
+    if table.is_file():  # the continual-RL methods, both settings
+        click.echo(table.read_text().rstrip())
+        click.echo(f"written: {table}, cl_sequence_*.csv, cl_sequence_curves.png, cl_metrics.json in {run.eval}")
 
 
 def _widths(ctx, param, value: str) -> tuple[int, ...]:
