@@ -313,3 +313,16 @@ def test_an_agent_on_image_features_goes_through_a_sequence_and_is_scored_on_eve
     evaluate_run(tmp_path, EvalConfig(episodes=1, vision_final_only=True), progress=False)
     entry = json.loads((tmp_path / "eval" / "cl_metrics.json").read_text())["sequence"]["distance"]["ewc-features"]
     assert np.isfinite(np.array(entry["matrix"], dtype=float)).all() and entry["obs"] == "features"
+
+
+def test_a_run_with_only_a_sequence_agent_is_evaluated_without_single_task_agents(tmp_path):
+    from click.testing import CliRunner
+
+    from vcrl.cli import main
+
+    config = SequenceConfig(["pressing"], "l2", steps_per_task=250, num_envs=1, snapshot_every=250, device="cpu")
+    train_sequence(tmp_path, config, progress=False)
+    result = CliRunner().invoke(main, ["eval", "--run", str(tmp_path), "--episodes", "1", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "| one agent | l2 | numeric | 1 |" in result.output and "ppo_eval.json" not in result.output
+    assert not (tmp_path / "eval" / "ppo" / "ppo_eval.json").exists()  # only the cache of scores is there
