@@ -243,6 +243,11 @@ def test_methods_train_one_agent_through_the_tasks_per_method_and_seed_and_only_
         "sequence-packnet-seed1",
     ]
     assert set(sequences) <= set(jobs["eval"].deps) and not set(sequences) & set(jobs["eval-agents"].deps)
+    from vcrl.sweep import _sum_stages
+
+    manifest = {"jobs": {j: {"status": "finished", "seconds": 2.0} for j in jobs}}
+    _sum_stages(manifest, jobs)  # the timings table of the report: sequence agents on a line of their own
+    assert manifest["stages"]["ppo-sequence"]["seconds"] == 8.0 and manifest["stages"]["ppo-numeric"]["seconds"] == 8.0
     config = config_for_scale(sweep.scale, "packnet", 1)
     assert (config.tasks, config.steps_per_task, config.num_envs, config.seed) == (["reaching", "pressing"], 1000, 2, 1)
 

@@ -304,7 +304,9 @@ def report_markdown(run: str | Path) -> str:
     # the report stage itself is still running while it writes this
     from vcrl.stages import stage_names
 
-    stages = {name: pipeline["stages"][name] for name in stage_names()[:-1] if name in pipeline.get("stages", {})}
+    recorded = pipeline.get("stages", {})
+    order = [n for n in stage_names()[:-1] if n in recorded] + [n for n in recorded if n not in stage_names()]
+    stages = {name: recorded[name] for name in order}  # a sweep's jobs beyond the stages (ppo-sequence) at the end
     parts.append(
         _table(
             ["stage", "status", "seconds"],

@@ -618,7 +618,12 @@ def make_executor(name: str, address: str | None = None, cpus: int | None = None
 
 
 # --- the driver ---------------------------------------------------------------------------
+SEQUENCE_STAGE = "ppo-sequence"  # the agents trained through the task sequence (no stage of vcrl run)
+
+
 def _stage_name(job: Job) -> str:
+    if job.kind == PPO_JOB and job.args.get("sequence"):
+        return SEQUENCE_STAGE
     if job.kind == PPO_JOB:
         from vcrl.ppo import NUMERIC_STAGE, VISION_STAGE
 
