@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -210,6 +211,61 @@ def after_task_weights(directory: str | Path) -> list[tuple[int, list[str], list
             raise RunError(f"{path} is not readable ({type(err).__name__}): fit again with --force") from None
         out.append((int(path.stem), list(data["tasks"]), list(data["weights"])))
     return out
+
+
+def trained_status(directory: Path, same_run: Callable[[dict], bool]) -> str:
+    """FINISHED, PARTIAL (snapshots to continue from) or NEW: what ``directory`` holds of an agent whose manifest
+    config ``same_run`` accepts (an agent of another configuration is PARTIAL: its training would replace it)."""
+    from vcrl.checkpoints import read_manifest_if_any
+    from vcrl.stages import FINISHED, NEW, PARTIAL
+
+    manifest = read_manifest_if_any(directory)
+    if manifest is None or not snapshots(directory):
+        return NEW
+    same = same_run(manifest.get("config", {}))
+    return FINISHED if same and manifest.get("status") == "finished" else PARTIAL
+
+
+def train_unless_finished(directory: Path, status: str, train: Callable[[], object]) -> dict:
+    """``train()`` unless ``status`` (``trained_status``) says the agent in ``directory`` is finished: how ``vcrl run``
+    and sweeps train agents. Returns ``{"resumed_from": steps or None, "skipped": bool}``."""
+    from vcrl.stages import FINISHED, PARTIAL
+
+    if status == FINISHED:
+        return {"resumed_from": None, "skipped": True}
+    taken = snapshots(directory)
+    train()
+    return {"resumed_from": taken[-1][0] if status == PARTIAL else None, "skipped": False}
+
+
+def newest_readable(taken: list[tuple[int, Path]], load: Callable[[Path], object]):
+    """``load`` of the newest snapshot of ``taken`` that reads; a cut one (a crash while it was written) is skipped
+    with a line on stderr, and the next snapshot at its step replaces it."""
+    import sys
+
+    for _, path in reversed(taken):
+        try:
+            return load(path)
+        except RunError as err:
+            print(f"skipped: {err} (resuming from the snapshot before it)", file=sys.stderr)
+    raise RunError(f"no snapshot of {taken[-1][1].parent.parent} reads; use --force to start over")
+
+
+def record_finished(directory: Path, manifest: dict, started: float, num_timesteps: int) -> None:
+    """Mark a trained agent's manifest finished, with its training seconds (summed over resumes since ``started``,
+    a ``time.perf_counter`` reading) and its steps."""
+    import time
+
+    from vcrl.checkpoints import write_json
+    from vcrl.run_dir import MANIFEST
+
+    manifest.update(
+        status="finished",
+        finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+        train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
+        num_timesteps=num_timesteps,
+    )
+    write_json(directory / MANIFEST, manifest)
 
 
 def snapshots_and_progress(

@@ -38,7 +38,11 @@ from vcrl.agents import (
     TOTAL_STEPS,
     load_snapshot,
     new_model,
+    newest_readable,
+    record_finished,
     save_snapshot,
+    train_unless_finished,
+    trained_status,
 )
 from vcrl.baselines import EWC_RL_COEF, FISHER_STATES, L2_COEF, PACKNET_RETRAIN_FRACTION
 from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, write_json
@@ -187,15 +191,8 @@ def config_for_scale(scale, method: str, seed: int, device: str = "cpu") -> Sequ
 
 def sequence_status(run: str | Path, config: SequenceConfig) -> str:
     """FINISHED, PARTIAL or NEW: what ``run`` holds of the sequence agent of ``config``."""
-    from vcrl.checkpoints import read_manifest_if_any
-    from vcrl.stages import FINISHED, NEW, PARTIAL
-
     directory = RunDir(run).sequence_agent(config.method, config.obs, config.seed)
-    manifest = read_manifest_if_any(directory)
-    if manifest is None or not snapshots(directory):
-        return NEW
-    same = config.same_run_as(manifest.get("config", {})) is None
-    return FINISHED if same and manifest.get("status") == "finished" else PARTIAL
+    return trained_status(directory, lambda other: config.same_run_as(other) is None)
 
 
 class PhaseDecay:
@@ -254,14 +251,10 @@ def train_sequence(
 def train_sequence_agent(run: str | Path, config: SequenceConfig, progress: bool = False) -> dict:
     """The sequence agent of ``config``, trained, continued from its last snapshot, or left as it is when finished
     (how sweeps train them). Returns ``{"resumed_from": steps or None, "skipped": bool}``."""
-    from vcrl.stages import FINISHED, PARTIAL
-
-    status = sequence_status(run, config)
-    if status == FINISHED:
-        return {"resumed_from": None, "skipped": True}
-    taken = snapshots(RunDir(run).sequence_agent(config.method, config.obs, config.seed))
-    train_sequence(run, config, resume=None, progress=progress)
-    return {"resumed_from": taken[-1][0] if status == PARTIAL else None, "skipped": False}
+    directory = RunDir(run).sequence_agent(config.method, config.obs, config.seed)
+    return train_unless_finished(
+        directory, sequence_status(run, config), lambda: train_sequence(run, config, resume=None, progress=progress)
+    )
 
 
 def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, resume, force, progress) -> Path:
@@ -323,13 +316,7 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
                 env = sequence_env(run.path, config, phases[index]["positions"], device)
                 model.set_env(env)
             _train_phase(model, env, protection, config, phases[index], directory, progress)
-        manifest.update(
-            status="finished",
-            finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
-            train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
-            num_timesteps=model.num_timesteps,
-        )
-        write_json(directory / MANIFEST, manifest)
+        record_finished(directory, manifest, started, model.num_timesteps)
     finally:
         env.close()
     return directory
@@ -448,12 +435,8 @@ def load_sequence_snapshot(snapshot: Path, method: str, num_tasks: int, device: 
 
 
 def _newest_readable(directory: Path, env, device: str, config: SequenceConfig):
-    """(model, protection) of the newest snapshot that reads; a cut one is skipped with a line on stderr."""
-    import sys
-
-    for _, path in reversed(snapshots(directory)):
-        try:
-            return load_sequence_snapshot(path, config.method, len(config.tasks), device, env, config)
-        except RunError as err:
-            print(f"skipped: {err} (resuming from the snapshot before it)", file=sys.stderr)
-    raise RunError(f"no snapshot of {directory} reads; use --force to start over")
+    """(model, protection) of the newest snapshot that reads (``vcrl.agents.newest_readable``)."""
+    return newest_readable(
+        snapshots(directory),
+        lambda path: load_sequence_snapshot(path, config.method, len(config.tasks), device, env, config),
+    )

@@ -34,11 +34,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.agents import Target, load_snapshot, new_model
+from vcrl.agents import Target, _stub_vec_env, load_snapshot, new_model
 from vcrl.baselines import EWC_RL_COEF, FISHER_STATES, REPLAY_POINTS
 from vcrl.checkpoints import RunError, atomic_path, package_versions, read_manifest, write_json
 from vcrl.envs.robot import EPISODE_STEPS
-from vcrl.envs.vec import IiwaBatch
+from vcrl.envs.vec import IiwaBatch, with_task_input
 from vcrl.models.agent_hypernet import EPOCHS, GRADIENT_CLIP, LEARNING_RATE, STEP_EPOCHS, STEP_GAMMA, STEPS_PER_EPOCH
 from vcrl.models.continual_rl import EWC, Protection, action_means
 from vcrl.names import DISTILL_LEARNERS, sequence_labels
@@ -63,6 +63,10 @@ class DistillConfig:
     replay_points: int = REPLAY_POINTS
     teacher_instances: int = TEACHER_INSTANCES  # one episode of each: the states of each task
     device: str = "cpu"
+
+    def fingerprint(self) -> dict:
+        """The fields that make two fits the same (the device does not)."""
+        return {k: v for k, v in asdict(self).items() if k != "device"}
 
     def validate(self) -> None:
         if self.learner not in DISTILL_LEARNERS:
@@ -109,12 +113,10 @@ def teacher_data(
         action, _ = teacher.predict(obs, deterministic=False)
         obs, _, _, _ = batch.step(action)
     batch.close()
-    states = torch.as_tensor(np.concatenate(seen), dtype=torch.float32)
+    states = np.concatenate(seen)
     with torch.no_grad():
-        labels = action_means(teacher.policy, states)
-    code = torch.zeros(len(states), num_positions)
-    code[:, position] = 1.0
-    return torch.cat([states, code], dim=1), labels
+        labels = action_means(teacher.policy, torch.as_tensor(states, dtype=torch.float32))
+    return torch.as_tensor(with_task_input(states, position, num_positions), dtype=torch.float32), labels
 
 
 def fit_distilled(run: Path, config: DistillConfig, targets: list[Target], directory: Path, progress: bool) -> Path:
@@ -138,7 +140,7 @@ def _fit(run: Path, config: DistillConfig, targets: list[Target], directory: Pat
         for k, (t, c) in enumerate(zip(targets, agent_configs))
     ]
     torch.manual_seed(config.seed)
-    student = new_model(_spaces(data[0][0].shape[1]), seed=config.seed).policy
+    student = new_model(_stub_vec_env(data[0][0].shape[1]), seed=config.seed).policy
     student.optimizer = torch.optim.Adam(student.parameters(), lr=LEARNING_RATE)
     protection = EWC(k_all, config.ewc_coef) if config.learner == "distill-ewc" else Protection(k_all)
     protection.attach(student)
@@ -169,7 +171,7 @@ def _fit(run: Path, config: DistillConfig, targets: list[Target], directory: Pat
             student.optimizer.step()  # EWC's hook adds its penalty's gradient first
             scheduler.step()
             last = float(losses[-1].detach())
-        if config.learner == "distill-ewc":
+        if config.learner == "distill-ewc" and k < k_all - 1:  # the Fisher of every task but the last
             x, _ = data[k]
             protection.end_task(k, x[torch.as_tensor(rng.choice(len(x), min(FISHER_STATES, len(x)), replace=False))])
         protection.finished = k + 1
@@ -212,12 +214,6 @@ def _agent_config(run: Path, target: Target, obs: str) -> dict:
     return read_manifest(RunDir(run).agent(target.task, obs, target.seed))["config"]
 
 
-def _spaces(width: int):
-    from vcrl.agents import _stub_vec_env
-
-    return _stub_vec_env(width)
-
-
 def _manifest(directory: Path, config: DistillConfig, targets: list[Target]) -> dict:
     """The fit's manifest: an interrupted one's (with its finished tasks), or a new one."""
     path = directory / MANIFEST
@@ -230,7 +226,7 @@ def _manifest(directory: Path, config: DistillConfig, targets: list[Target]) -> 
     directory.mkdir(parents=True, exist_ok=True)
     manifest = {
         "stage": "hyperfit",
-        "config": {k: v for k, v in asdict(config).items() if k != "device"},
+        "config": config.fingerprint(),
         "targets": [asdict(t) for t in targets],
         "status": "running",
         "tasks_done": 0,
@@ -258,6 +254,6 @@ def load_student(path: Path):
         width = int(state["mlp_extractor.shared.0.weight"].shape[1])
     except Exception as err:
         raise RunError(f"{path} is not a distilled student ({type(err).__name__}): fit again with --force") from None
-    model = new_model(_spaces(width), device="cpu")
+    model = new_model(_stub_vec_env(width), device="cpu")
     model.policy.load_state_dict(state)
     return model, saved["tasks"]

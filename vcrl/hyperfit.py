@@ -189,13 +189,8 @@ def fit_hypernetwork(
     run_dir = RunDir(run)
     directory = run_dir.hyperfit(config.obs, config.seed, config.regulariser, config.learner)
     distilled = config.learner != "hypernetwork"
-    if distilled:
-        from dataclasses import asdict as fields_of
-
-        distill = config.distill_config()
-        fingerprint = {k: v for k, v in fields_of(distill).items() if k != "device"}
-    else:
-        fingerprint = config.fingerprint()
+    distill = config.distill_config() if distilled else None
+    fingerprint = distill.fingerprint() if distilled else config.fingerprint()
     wanted = {"config": fingerprint, "targets": [asdict(t) for t in targets]}
 
     def problem(manifest: dict) -> str | None:

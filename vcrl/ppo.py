@@ -20,18 +20,22 @@ from vcrl.agents import (
     TOTAL_STEPS,
     load_snapshot,
     new_model,
+    newest_readable,
+    record_finished,
     save_policy_weights,
     save_snapshot,
     snapshots_and_progress,
+    train_unless_finished,
+    trained_status,
 )
-from vcrl.checkpoints import RunError, clear_partials, package_versions, read_manifest_if_any, write_json
+from vcrl.checkpoints import RunError, clear_partials, package_versions, write_json
 from vcrl.devices import resolve_device
 from vcrl.envs.task import check_tasks
 from vcrl.envs.vec import make_vec_env
 from vcrl.names import ENCODER_OF, LEARNERS, OBS_TYPES, obs_label, unique_tasks
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, NUMERIC_STEPS_PER_S_CPU, Scale
-from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext, combined_status
+from vcrl.stages import Estimate, StageContext, combined_status
 
 
 @dataclass
@@ -228,7 +232,10 @@ def _train_ppo(
             manifest = claim(force=True)
         if manifest is not None:
             clear_partials(directory / SNAPSHOT_DIR)  # a killed run's half-written files
-            model = _newest_readable(snapshots(directory), env, device, config)
+            model = newest_readable(
+                snapshots(directory),
+                lambda path: load_snapshot(path, env=env, device=device, hyperparameters=config.hyperparameters),
+            )
             weights = snapshot_path(directory, model.num_timesteps).with_suffix(".pt")
             if not weights.exists():  # a zip without its .pt (left by a writer that saved the zip first)
                 save_policy_weights(model, weights)
@@ -267,13 +274,7 @@ def _train_ppo(
             model.learn(remaining, callback=callback, reset_num_timesteps=False)
         if snapshots(directory)[-1][0] != model.num_timesteps:
             save_snapshot(model, directory)  # the final agent, where steps is not a multiple of snapshot_every
-        manifest.update(
-            status="finished",
-            finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
-            train_seconds=manifest.get("train_seconds", 0.0) + time.perf_counter() - started,
-            num_timesteps=model.num_timesteps,
-        )
-        write_json(directory / MANIFEST, manifest)
+        record_finished(directory, manifest, started, model.num_timesteps)
     finally:
         env.close()  # a sharded environment's workers too
     return directory
@@ -281,36 +282,18 @@ def _train_ppo(
 
 def agent_status(run: str | Path, config: PPOConfig) -> str:
     """FINISHED, PARTIAL (snapshots to continue from) or NEW: what ``run`` holds of the agent of ``config``."""
-    directory = RunDir(run).agent(config.task, config.label, config.seed)
-    manifest = read_manifest_if_any(directory)
-    if manifest is None or not snapshots(directory):
-        return NEW
-    same = config.same_run_as(manifest.get("config", {}))
-    return FINISHED if same and manifest.get("status") == "finished" else PARTIAL
+    return trained_status(RunDir(run).agent(config.task, config.label, config.seed), config.same_run_as)
 
 
 def train_agent(run: str | Path, config: PPOConfig, progress: bool = False, bar_position: int = 0) -> dict:
     """The agent of ``config``, trained, continued from its last snapshot, or left as it is when finished
     (how ``vcrl run`` and sweeps train agents). Returns ``{"resumed_from": steps or None, "skipped": bool}``."""
-    status = agent_status(run, config)
-    if status == FINISHED:
-        return {"resumed_from": None, "skipped": True}
-    taken = snapshots(RunDir(run).agent(config.task, config.label, config.seed))
-    train_ppo(run, config, resume=None, progress=progress, bar_position=bar_position)
-    return {"resumed_from": taken[-1][0] if status == PARTIAL else None, "skipped": False}
-
-
-def _newest_readable(taken: list[tuple[int, Path]], env, device: str, config: PPOConfig):
-    """The model of the newest snapshot that reads; a cut one (a crash while it was written) is skipped
-    with a line on stderr, and the next snapshot at its step replaces it."""
-    import sys
-
-    for _, path in reversed(taken):
-        try:
-            return load_snapshot(path, env=env, device=device, hyperparameters=config.hyperparameters)
-        except RunError as err:
-            print(f"skipped: {err} (resuming from the snapshot before it)", file=sys.stderr)
-    raise RunError(f"no snapshot of {taken[-1][1].parent.parent} reads; use --force to start over")
+    directory = RunDir(run).agent(config.task, config.label, config.seed)
+    return train_unless_finished(
+        directory,
+        agent_status(run, config),
+        lambda: train_ppo(run, config, resume=None, progress=progress, bar_position=bar_position),
+    )
 
 
 def _has_tensorboard() -> bool:

@@ -382,15 +382,17 @@ def evaluate_sequence_model(
     from vcrl.continual_ppo import SequenceConfig
 
     config = SequenceConfig(**cfg)
-    single = config.position_config(position)
-    code = np.eye(len(config.tasks), dtype=np.float32)[position]
-
-    def act(obs):
-        coded = np.concatenate([obs, np.broadcast_to(code, (len(obs), len(code)))], axis=1)
-        return model.predict(coded, deterministic=True)[0]
-
+    single, num = config.position_config(position), len(config.tasks)
     with protection.view(position):
-        return evaluate_actor(run, single, act, model, path, episodes, seed, observers, extra=len(code))
+        act = task_input_actor(model, position, num)
+        return evaluate_actor(run, single, act, model, path, episodes, seed, observers, extra=num)
+
+
+def task_input_actor(model, position: int, num_positions: int):
+    """The deterministic actor of a ``model`` whose input is the observation and a position's one-hot."""
+    from vcrl.envs.vec import with_task_input
+
+    return lambda obs: model.predict(with_task_input(obs, position, num_positions), deterministic=True)[0]
 
 
 def _score_sequences(scorer: _Scorer, progress: bool) -> dict:
@@ -449,12 +451,7 @@ def _score_distilled(scorer: _Scorer, directory: Path, manifest: dict) -> dict:
             def score(n, t=t, config=config, path=path, loaded=loaded):
                 if not loaded:
                     loaded.append(load_student(path)[0])
-                code = np.eye(num, dtype=np.float32)[t]
-
-                def act(obs, model=loaded[0]):
-                    coded = np.concatenate([obs, np.broadcast_to(code, (len(obs), num))], axis=1)
-                    return model.predict(coded, deterministic=True)[0]
-
+                act = task_input_actor(loaded[0], t, num)
                 return evaluate_actor(
                     scorer.run, config, act, loaded[0], path, n, scorer.config.seed, scorer.observers, num
                 )

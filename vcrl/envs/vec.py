@@ -212,6 +212,13 @@ def make_vec_env(
     return IiwaVecEnv(task, num_envs, obs_mode, seed, observer)
 
 
+def with_task_input(obs: np.ndarray, position: int, num_positions: int) -> np.ndarray:
+    """(N, D) observations followed by the one-hot of ``position`` among ``num_positions``: (N, D + num_positions)."""
+    code = np.zeros((len(obs), num_positions), np.float32)
+    code[:, position] = 1.0
+    return np.concatenate([obs, code], axis=1)
+
+
 class TaskInputVecEnv(BatchVecEnv):
     """Instances of one or several tasks as one SB3 ``VecEnv``, each observation followed by the one-hot of its
     position in a task sequence (Continual World's task input): one position's instances while an agent learns
@@ -225,8 +232,7 @@ class TaskInputVecEnv(BatchVecEnv):
         first = parts[0][0].observation_space
         if len(first.shape) != 1 or any(env.observation_space.shape != first.shape for env, _ in parts):
             raise RunError("a task input follows vector observations of one width in every part")
-        self.parts = parts
-        self.codes = [np.eye(num_positions, dtype=np.float32)[k] for _, k in parts]
+        self.parts, self.num_positions = parts, num_positions
         width = first.shape[0] + num_positions
         space = gym.spaces.Box(
             np.concatenate([np.broadcast_to(first.low, first.shape), np.zeros(num_positions)]).astype(np.float32),
@@ -238,11 +244,8 @@ class TaskInputVecEnv(BatchVecEnv):
         super().__init__(sum(env.num_envs for env, _ in parts), space, ACTION_SPACE)
         self._actions: np.ndarray | None = None
 
-    def _with_code(self, obs: np.ndarray, code: np.ndarray) -> np.ndarray:
-        return np.concatenate([obs, np.broadcast_to(code, (len(obs), len(code)))], axis=1)
-
     def reset(self) -> np.ndarray:
-        return np.concatenate([self._with_code(env.reset(), code) for (env, _), code in zip(self.parts, self.codes)])
+        return np.concatenate([with_task_input(env.reset(), k, self.num_positions) for env, k in self.parts])
 
     def seed(self, seed: int | None = None) -> list:
         """Seed every part (part i with ``seed + 7919 i``), applied at the next reset."""
@@ -255,13 +258,15 @@ class TaskInputVecEnv(BatchVecEnv):
 
     def step_wait(self):
         out_obs, out_rewards, out_dones, out_infos, start = [], [], [], [], 0
-        for (env, _), code in zip(self.parts, self.codes):
+        for env, k in self.parts:
             obs, rewards, dones, infos = env.step(self._actions[start : start + env.num_envs])
             start += env.num_envs
             for info in infos:
                 if "terminal_observation" in info:
-                    info["terminal_observation"] = np.concatenate([info["terminal_observation"], code])
-            out_obs.append(self._with_code(obs, code))
+                    info["terminal_observation"] = with_task_input(
+                        info["terminal_observation"][None], k, self.num_positions
+                    )[0]
+            out_obs.append(with_task_input(obs, k, self.num_positions))
             out_rewards.append(rewards)
             out_dones.append(dones)
             out_infos.extend(infos)
