@@ -6,6 +6,9 @@ For 1, 16 and 100 instances, in one run:
 - ``vcrl``, one worker per core: the same split over single-threaded processes
   (``envs/sharded.py``, what ``vcrl ppo`` uses on the CPU), so one renders while another
   runs its backbone;
+- ``sequential``: vcrl in one process with its image step as it was before render and backbone
+  overlapped: every frame drawn, then the backbone over all of them (vcrl draws a batch of 16 and
+  starts its backbone pass asynchronously, on OpenVINO's threads, while it draws the next);
 - ``before``: the same workers on the legacy image path (``legacy_image_path.py``): the torch
   backbone runtime (bf16 channels-last) and the renderer's float picture converted to 8 bits in
   numpy (``VCRL_PICTURE_FORMAT``, which the spawned workers inherit);
@@ -29,7 +32,8 @@ every core busy, the physical limit of a machine that must do both.
 
 The CSRL encoder is a freshly initialised full-size hypernetwork (speed does not depend on
 its training). Goals (2 cores, the ``goals`` of the results): vcrl >= 8x naive, >= 80 % of the backbone
-alone, >= 2x the legacy path, >= 90 % of the slower of backbone alone and env alone.
+alone, >= 2x the legacy path, >= 90 % of the slower of backbone alone and env alone, >= 90 % of
+``all cores/s``.
 
     .venv/bin/python benchmarks/vision_env_throughput.py [--quick]
 """
@@ -76,8 +80,29 @@ def save_learner(learner, path: Path) -> Path:
     return path
 
 
+class Sequential:
+    """An observer whose backbone starts only once every frame is drawn (the image step before render and backbone
+    overlapped): ``observe`` as ``VisionObserver.__call__`` on ``world.render_images()``."""
+
+    def __init__(self, observer):
+        self.observer = observer
+
+    def __getattr__(self, name):
+        return getattr(self.observer, name)
+
+    def observe(self, world, prev_action):
+        return self.observer(world.render_images(), prev_action)
+
+
 def vcrl_steps_per_s(
-    obs: str, n: int, steps: int, learner, workers: int = 1, encoder: Path | None = None, before: bool = False
+    obs: str,
+    n: int,
+    steps: int,
+    learner,
+    workers: int = 1,
+    encoder: Path | None = None,
+    before: bool = False,
+    overlap: bool = True,
 ) -> float:
     from legacy_image_path import backbone_runtime, picture_format
 
@@ -89,6 +114,8 @@ def vcrl_steps_per_s(
     runtime = backbone_runtime(before)
     with picture_format(before):  # read when the worlds are built, here and in the spawned workers
         observer = VisionObserver(obs, "reaching", Backbone(runtime=runtime), learner if obs == "csrl" else None)
+        if not overlap:
+            observer = Sequential(observer)
         if workers == 1:
             env = make_vec_env("reaching", n, obs, seed=0, observer=observer)
         else:  # what `vcrl ppo` does on the CPU: one single-threaded worker per core
@@ -192,6 +219,7 @@ def main() -> None:
             naive = naive_steps_per_s(obs, n, max(2, steps // 3), learner)
             best_step_s = (backbone_cpu + env_cpu) / cores  # every core busy, nothing else to do
             before = vcrl_steps_per_s(obs, n, steps, learner, min(n, workers), encoder, before=True)
+            sequential = vcrl_steps_per_s(obs, n, steps, learner, 1, overlap=False)
             for shards in sorted({1, min(n, workers)}):
                 ours = vcrl_steps_per_s(obs, n, steps, learner, shards, encoder)
                 results.append(
@@ -201,6 +229,8 @@ def main() -> None:
                         "workers": shards,
                         "vcrl_steps_per_s": ours,
                         "before_steps_per_s": before,
+                        "sequential_steps_per_s": sequential,
+                        "speedup_vs_sequential": ours / sequential,
                         "speedup_vs_before": ours / before,
                         "ceiling_slower_alone": min(limit, env_rate),
                         "fraction_of_slower_alone": ours / min(limit, env_rate),
@@ -226,17 +256,20 @@ def main() -> None:
             "fraction_of_backbone_min": 0.8,
             "speedup_vs_before_min": 2.0,
             "fraction_of_slower_alone_min": 0.9,
+            "fraction_of_all_cores_busy_min": 0.9,
         },
     }
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(json.dumps(report, indent=2) + "\n")
     print(
-        f"\n{'obs':9} {'instances':>9} {'workers':>7} {'vcrl/s':>8} {'before/s':>8} {'x before':>8} {'naive/s':>8} "
+        f"\n{'obs':9} {'instances':>9} {'workers':>7} {'vcrl/s':>8} {'seq/s':>7} {'x seq':>6} {'before/s':>8} "
+        f"{'x before':>8} {'naive/s':>8} "
         f"{'x naive':>8} {'backbone/s':>10} {'env/s':>7} {'of slower':>9} {'all cores/s':>11} {'of it':>6}"
     )
     for r in results:
         print(
             f"{r['obs']:9} {r['instances']:9d} {r['workers']:7d} {r['vcrl_steps_per_s']:8.1f} "
+            f"{r['sequential_steps_per_s']:7.1f} {r['speedup_vs_sequential']:6.2f} "
             f"{r['before_steps_per_s']:8.1f} "
             f"{r['speedup_vs_before']:8.2f} {r['naive_steps_per_s']:8.1f} {r['speedup_vs_naive']:8.2f} "
             f"{r['backbone_images_per_s']:10.1f} {r['env_alone_steps_per_s']:7.1f} "

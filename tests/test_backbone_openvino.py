@@ -115,3 +115,35 @@ def test_openvino_on_cuda_is_refused():
         from vcrl.models.backbone import resolve_runtime
 
         resolve_runtime("openvino", torch.device("cuda"), True)
+
+
+@pytest.mark.parametrize("runtime", ["openvino", "torch"])
+def test_frames_streamed_a_batch_at_a_time_get_the_backbones_features_bitwise(runtime):
+    """The image step starts each batch's backbone pass while it draws the next (``Backbone.stream``): the
+    observations are those of the backbone on all the frames at once, whatever the instance count."""
+    from vcrl.envs import IiwaBatch
+    from vcrl.observers import VisionObserver
+
+    backbone = Backbone(runtime=runtime, batch_size=4)
+    observer = VisionObserver("features", "reaching", backbone)
+    rng = np.random.default_rng(1)
+    for n in (1, 4, 11):  # less than a batch, one whole batch, two whole and a short last one
+        batch = IiwaBatch("reaching", n, "features", seed=n, observer=observer)
+        batch.reset()
+        obs, *_ = batch.step(rng.uniform(-1, 1, (n, 3)))
+        frames = batch.world.render_images()  # the same frames: nothing moved since
+        batch.close()
+        np.testing.assert_array_equal(obs, backbone(frames))
+        assert obs.shape == (n, 1280) and np.abs(obs).sum(axis=1).min() > 0
+
+
+def test_a_stream_refuses_frames_that_are_not_one_batch():
+    stream = Backbone(runtime="torch", batch_size=4).stream(6)
+    frames = np.zeros((5, 224, 224, 3), np.uint8)
+    with pytest.raises(ValueError, match="not one whole batch of 4"):
+        stream.add(frames)
+    stream.add(frames[:4])
+    with pytest.raises(ValueError, match="4 of 6 frames added"):
+        stream.result()
+    stream.add(frames[:2])
+    assert stream.result().shape == (6, 1280)

@@ -57,7 +57,16 @@ class VisionObserver:
                 self.weights = [w.detach() for w in learner.encoder_weights(self.task_index)]
 
     def __call__(self, frames: np.ndarray, prev_action: np.ndarray) -> np.ndarray:
-        features = self.backbone(frames)
+        return self._encode(self.backbone(frames), prev_action)
+
+    def observe(self, world, prev_action: np.ndarray) -> np.ndarray:
+        """``self(world.render_images(), prev_action)``, the backbone's pass over each batch of frames started as soon
+        as they are drawn, while the next are drawn (``Backbone.stream``): the same numbers, in less time."""
+        stream = self.backbone.stream(world.num_envs)
+        world.render_images(stream.add, self.backbone.batch_size)
+        return self._encode(stream.result(), prev_action)
+
+    def _encode(self, features: np.ndarray, prev_action: np.ndarray) -> np.ndarray:
         if self.learner is None:
             return features
         with torch.no_grad():

@@ -14,6 +14,7 @@ the pushing pose is +y, the thesis's ``alpha = 0`` axis (the spawn formulas of t
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -364,19 +365,27 @@ class IiwaWorld:
                     touching[owner] = True
         return touching
 
-    def render_images(self) -> np.ndarray:
-        """(N, 224, 224, 3) uint8 camera frames of every instance."""
+    def render_images(self, on_drawn: Callable[[np.ndarray], None] | None = None, every: int = 0) -> np.ndarray:
+        """(N, 224, 224, 3) uint8 camera frames of every instance.
+
+        ``on_drawn(frames)``, if given, is called with each run of ``every`` instances' frames (the last run may be
+        shorter) as soon as they are drawn, so that work started on them (an asynchronous backbone pass) runs while
+        the next ones are drawn."""
         if not self.render:
             raise RuntimeError("this world was built without cameras (obs_mode='numeric')")
         frames = np.empty((self.num_envs, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
         for scene in self.scenes:
             scene.update_render()
+        every, start = every or self.num_envs, 0
         for k, inst in enumerate(self.instances):
             inst.camera.take_picture()
             rgba = inst.camera.get_picture("Color")
             # a float picture (FLOAT_PICTURE_FORMAT, the benchmarks' legacy image path): the shader clamps colours
             # to [0, 1], so x * 255 + 0.5, in float32, truncates to round(x * 255)
             frames[k] = rgba[..., :3] if rgba.dtype == np.uint8 else rgba[..., :3] * np.float32(255) + np.float32(0.5)
+            if on_drawn is not None and (k + 1 - start == every or k + 1 == self.num_envs):
+                on_drawn(frames[start : k + 1])
+                start = k + 1
         return frames
 
     def close(self) -> None:

@@ -114,7 +114,7 @@ class IiwaBatch:
         elif self.observer is None:
             obs = self.world.render_images()
         else:
-            obs = self.observer(self.world.render_images(), self.prev_action)
+            obs = self.observer.observe(self.world, self.prev_action)
         return obs, reward.astype(np.float32), info
 
     def _check_actions(self, actions) -> np.ndarray:

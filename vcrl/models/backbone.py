@@ -193,7 +193,8 @@ class _OpenVINONet:
                     "PERFORMANCE_HINT": "LATENCY",
                 },
             )
-            self.request = compiled.create_infer_request()
+            # two requests: one runs asynchronously (``FeatureStream``) while the caller prepares the next batch
+            self.requests = [compiled.create_infer_request() for _ in range(2)]
         except BackboneError:
             raise
         except Exception as err:  # a broken install, a model it cannot convert
@@ -205,7 +206,7 @@ class _OpenVINONet:
 
     def __call__(self, x: torch.Tensor) -> np.ndarray:
         """The request's own output buffer: valid until the next call (``Backbone`` copies it out at once)."""
-        return self.request.infer([x.numpy()])[0]
+        return self.requests[0].infer([x.numpy()])[0]
 
 
 def resolve_runtime(runtime: str, device: torch.device, pretrained: bool) -> str:
@@ -275,22 +276,89 @@ class Backbone:
     @torch.inference_mode()
     def __call__(self, images: np.ndarray | torch.Tensor) -> np.ndarray:
         """(B, H, W, 3) uint8 frames -> (B, feature_dim) float32 features, in batches."""
-        images = torch.as_tensor(images)
-        if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
-            raise RunError(
-                f"backbone input must be uint8 images (B, H, W, 3), got {images.dtype} {tuple(images.shape)}"
-            )
+        images = _checked(images)
         out = np.empty((len(images), self.feature_dim), dtype=np.float32)
         for start in range(0, len(images), self.batch_size):
-            x = preprocess(images[start : start + self.batch_size].to(self.device))
             if self._openvino is not None:
-                out[start : start + len(x)] = self._openvino(x)
-                continue
-            if self.precision == "fp16":
-                x = x.half()
-            if self.device.type == "cpu" and self.precision != "fp32":
-                x = x.contiguous(memory_format=torch.channels_last)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16-autocast"):
-                features = self.net(x)
-            out[start : start + len(x)] = features.float().cpu().numpy()
+                out[start : start + self.batch_size] = self._openvino(
+                    preprocess(images[start : start + self.batch_size])
+                )
+            else:
+                out[start : start + self.batch_size] = self._torch_batch(images[start : start + self.batch_size])
         return out
+
+    def stream(self, count: int) -> FeatureStream:
+        """A ``FeatureStream`` for ``count`` frames that arrive a batch at a time."""
+        return FeatureStream(self, count)
+
+    @torch.inference_mode()
+    def _torch_batch(self, images: torch.Tensor) -> np.ndarray:
+        """(B, feature_dim) features of at most one batch of uint8 frames, on the torch runtime."""
+        x = preprocess(images.to(self.device))
+        if self.precision == "fp16":
+            x = x.half()
+        if self.device.type == "cpu" and self.precision != "fp32":
+            x = x.contiguous(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16-autocast"):
+            features = self.net(x)
+        return features.float().cpu().numpy()
+
+
+def _checked(images: np.ndarray | torch.Tensor) -> torch.Tensor:
+    images = torch.as_tensor(images)
+    if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise RunError(f"backbone input must be uint8 images (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
+    return images
+
+
+class FeatureStream:
+    """The features of ``count`` frames handed over a batch at a time (``add``), as ``Backbone.__call__`` would give
+    them for all the frames at once (the same batches, so the same numbers).
+
+    On OpenVINO each batch's pass starts asynchronously in ``add`` and runs on OpenVINO's threads while the caller
+    draws the next batch (two requests, so at most one pass waits); on the torch runtime ``add`` computes at once.
+    """
+
+    def __init__(self, backbone: Backbone, count: int):
+        self.backbone, self.count = backbone, count
+        self.out = np.empty((count, backbone.feature_dim), dtype=np.float32)
+        self._added, self._turn = 0, 0
+        self._pending: list[tuple[int, int, object]] = []  # (start, stop, OpenVINO request) still running
+
+    @torch.inference_mode()
+    def add(self, frames: np.ndarray) -> None:
+        """Start the features of the next frames: one backbone batch (fewer only for the last frames)."""
+        backbone, start = self.backbone, self._added
+        stop = start + len(frames)
+        if (
+            len(frames) > backbone.batch_size
+            or stop > self.count
+            or (len(frames) < backbone.batch_size and stop < self.count)
+        ):
+            raise ValueError(f"frames {start}:{stop} of {self.count} are not one whole batch of {backbone.batch_size}")
+        self._added = stop
+        images = _checked(frames)
+        if backbone._openvino is None:
+            self.out[start:stop] = backbone._torch_batch(images)
+            return
+        x = preprocess(images).numpy()  # before any wait: this overlaps with the pass still running
+        requests = backbone._openvino.requests
+        if len(self._pending) == len(requests):  # every request busy: the oldest is the next in turn
+            self._collect_oldest()
+        request = requests[self._turn]
+        self._turn = (self._turn + 1) % len(requests)
+        request.start_async([x])
+        self._pending.append((start, stop, request))
+
+    def result(self) -> np.ndarray:
+        """(count, feature_dim) float32 features, once every frame has been added."""
+        if self._added != self.count:
+            raise ValueError(f"{self._added} of {self.count} frames added")
+        while self._pending:
+            self._collect_oldest()
+        return self.out
+
+    def _collect_oldest(self) -> None:
+        start, stop, request = self._pending.pop(0)
+        request.wait()
+        self.out[start:stop] = request.get_output_tensor(0).data
