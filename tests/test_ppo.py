@@ -19,6 +19,7 @@ from tests.conftest import WideEnv
 from vcrl.agents import ExponentialDecay
 from vcrl.checkpoints import RunError
 from vcrl.cli import main
+from vcrl.continual_ppo import SequenceConfig
 from vcrl.models.policy import StudyActorCritic, parameter_count
 from vcrl.ppo import PPOConfig, train_ppo
 from vcrl.run_dir import RunDir, snapshots
@@ -219,7 +220,7 @@ def test_numeric_reaching_agent_beats_the_random_agent_by_far(tmp_path):
     assert final["mean_distance_m"] < 0.5 * floor
 
 
-def test_the_initial_log_std_is_an_option_recorded_only_when_given(tmp_path):
+def test_the_initial_log_std_is_the_tasks_own_unless_given_and_recorded_where_not_sb3s(tmp_path):
     import torch
 
     from vcrl.agents import load_snapshot
@@ -230,5 +231,11 @@ def test_the_initial_log_std_is_an_option_recorded_only_when_given(tmp_path):
     assert manifest["config"]["log_std_init"] == -1.0
     first = load_snapshot(snapshots(directory)[0][1])
     assert torch.allclose(first.policy.log_std, torch.full((3,), -1.0))
-    assert "log_std_init" not in PPOConfig(task="reaching").record()  # the default: manifests as before
+    assert "log_std_init" not in PPOConfig(task="reaching").record()  # reaching has none of its own: SB3's 0
+    box = train_ppo(tmp_path, PPOConfig(task="pushing_out", steps=250, num_envs=1, snapshot_every=250), progress=False)
+    assert json.loads((box / "manifest.json").read_text())["config"]["log_std_init"] == -1.0  # the task's own
+    assert torch.allclose(load_snapshot(snapshots(box)[0][1]).policy.log_std, torch.full((3,), -1.0))
+    assert PPOConfig(task="pushing_out", log_std_init=0.0).record()["log_std_init"] == 0.0  # given: it wins
+    assert SequenceConfig(tasks=["pulling_in", "reaching"]).log_std_init == -1.0  # a sequence: its first task's
+    assert SequenceConfig(tasks=["reaching", "pulling_in"]).log_std_init is None
     assert not PPOConfig(task="reaching").same_run_as(manifest["config"])

@@ -48,7 +48,7 @@ from vcrl.baselines import EWC_RL_COEF, FISHER_STATES, L2_COEF, PACKNET_RETRAIN_
 from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, write_json
 from vcrl.devices import resolve_device
 from vcrl.envs.robot import EPISODE_STEPS
-from vcrl.envs.task import check_tasks
+from vcrl.envs.task import check_tasks, initial_log_std
 from vcrl.names import CL_METHODS, OBS_TYPES, sequence_labels
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 
@@ -76,7 +76,11 @@ class SequenceConfig:
     backbone_runtime: str = "auto"
     encoder_seed: int = 0
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
-    log_std_init: float | None = None  # the actions' initial log-std (None: SB3's 0; vcrl.agents.new_model)
+    log_std_init: float | None = None  # the actions' initial log-std; None: the first task's (Task.ppo_log_std_init)
+
+    def __post_init__(self):
+        if self.log_std_init is None and self.tasks:  # one agent, one log-std: where the sequence starts
+            self.log_std_init = initial_log_std(self.tasks[0])
 
     @property
     def labels(self) -> list[str]:

@@ -30,7 +30,7 @@ from vcrl.agents import (
 )
 from vcrl.checkpoints import RunError, clear_partials, package_versions, write_json
 from vcrl.devices import resolve_device
-from vcrl.envs.task import check_tasks
+from vcrl.envs.task import check_tasks, initial_log_std
 from vcrl.envs.vec import make_vec_env
 from vcrl.names import ENCODER_OF, LEARNERS, OBS_TYPES, obs_label, unique_tasks
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
@@ -56,7 +56,11 @@ class PPOConfig:
     encoder_learner: str | None = None  # srl: the SRL learner whose latents it observes (None: the oracle's)
     env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image obs on the CPU
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
-    log_std_init: float | None = None  # the actions' initial log-std (None: SB3's 0; vcrl.agents.new_model)
+    log_std_init: float | None = None  # the actions' initial log-std; None: the task's (Task.ppo_log_std_init)
+
+    def __post_init__(self):
+        if self.log_std_init is None:  # the task's own, and where it has none SB3's 0 (vcrl.agents.new_model)
+            self.log_std_init = initial_log_std(self.task)
 
     def record(self) -> dict:
         """The config as the agent's manifest keeps it (``encoder_learner`` and ``log_std_init`` only where set)."""

@@ -25,7 +25,7 @@ class Scale:
     numeric_steps: int = 1_000_000
     numeric_envs: int = 100
     numeric_snapshot_every: int = 100_000
-    ppo_log_std_init: float | None = None  # every PPO agent's initial action log-std (None: SB3's 0)
+    ppo_log_std_init: float | None = None  # every PPO agent's initial action log-std (None: each task's own)
     record_points: int = 250_000  # per task (train + validation)
     record_envs: int = 100
     encode_epochs: int = 50

@@ -57,7 +57,17 @@ def test_a_task_class_that_lacks_a_hook_or_reuses_a_name_is_refused():
 
     with pytest.raises(TypeError, match="two tasks are named 'reaching'"):
         register_task(type("Reaching2", (Impostor,), {}))
+    with pytest.raises(TypeError, match="ppo_log_std_init must be a number or None"):
+        register_task(type("Noisy", (NoReward,), {"reward": lambda *a: None, "ppo_log_std_init": "-1"}))
     assert "broken" not in task_names()
+
+
+def test_a_tasks_initial_log_std_is_its_own_and_none_where_its_file_sets_none():
+    from vcrl.envs.task import initial_log_std
+
+    assert initial_log_std("pushing_out") == initial_log_std("pulling_in") == -1.0  # the box tasks along a ray
+    assert initial_log_std("reaching") is None and initial_log_std("pushing") is None  # the study's: SB3's
+    assert make_task("pressing").ppo_log_std_init is None  # a file without the attribute gets None
 
 
 @pytest.fixture(scope="module")

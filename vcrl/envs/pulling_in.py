@@ -7,9 +7,10 @@ Task sheet (ours: a task beside the study's two, for longer continual-learning s
   joints: pushing out's {0, 1, 3} (base yaw, shoulder, elbow).
 - Spawn: azimuth ``a ~ U(-0.1 pi, 0.1 pi)`` (pushing out's 0.25 pi sweeps the forearm through the box:
   see AZIMUTH_HALF_RANGE_RAD); pushing's green box at ``r_box ~ U(0.65, 0.72)`` m, pushing's red square
-  at ``r_box - 0.25`` m on the same ray.
-- Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.06]`` less half the tool's distance
-  to where a push starts, here beyond the box; ``d < 0.06`` m at the end).
+  at ``r_box - 0.15`` m on the same ray.
+- Reward and success: pushing out's (``max(1 - 2 d, -1) + 1[d < 0.1]`` less half the tool's distance
+  to where a push starts, here beyond the box; ``d < 0.1`` m at the end), and its initial standard
+  deviation of the PPO agent's actions, 0.37.
 
 What it asks that the others do not: the same arm, box and ray as pushing out, the opposite
 motion: the tool must pass over the box and pull it back, so that what pushing out learnt
@@ -34,8 +35,12 @@ CONTROLLED_JOINTS = (0, 1, 3)  # pushing out's, the joints ``push_along_ray`` dr
 # the box, 0.250 m); within 18 deg the same straight move drags the box in (0.090 m)
 AZIMUTH_HALF_RANGE_RAD = 0.1 * np.pi
 BOX_RADIUS_RANGE_M = (0.65, 0.72)  # farther, the tool cannot get beyond the box
-TARGET_OFFSET_M = -0.25  # target radius minus box radius: 25 cm nearer the base
-SUCCESS_DISTANCE_M = 0.06
+# 15 cm nearer the base: at 20 cm a 1M-step agent dragged every box 9-12 cm and stopped, the nearer boxes
+# (r < 0.67 m) short of the target's 10 cm (success 0.07 against 0.93 beyond), 0.34 in all; at 25 cm with a
+# 6 cm tolerance and SB3's initial standard deviation, 0.00
+TARGET_OFFSET_M = -0.15  # target radius minus box radius
+SUCCESS_DISTANCE_M = 0.1  # pushing's
+PPO_LOG_STD_INIT = -1.0  # pushing out's, for the same reason
 
 
 @register_task
@@ -47,6 +52,7 @@ class PullingIn:
     controlled_joints = CONTROLLED_JOINTS
     has_object = True
     penalises_floor_contact = False
+    ppo_log_std_init = PPO_LOG_STD_INIT
 
     def build_props(self, sapien, scene):
         """Pushing's red target square (visual, drawn on the floor) and green box (``robot.py``'s props)."""

@@ -7,14 +7,16 @@ Task sheet (ours: a task beside the study's two, for longer continual-learning s
 - Controlled joints: {0, 1, 3} (base yaw, shoulder, elbow): reaching's, not pushing's wrist.
 - Spawn: azimuth ``a ~ U(-0.25 pi, 0.25 pi)`` from +y, within 45 deg of where the arm starts (as
   pushing's box lies within 55 deg of its tool); pushing's green box (10 cm, 0.5 kg) on the floor
-  at ``r_box ~ U(0.55, 0.6)`` m, pushing's red square at ``r_box + 0.25`` m on the same azimuth.
-- Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.06]``, ``d = |p_box - p_target|``, less
+  at ``r_box ~ U(0.55, 0.6)`` m, pushing's red square at ``r_box + 0.2`` m on the same azimuth.
+- Reward: pushing's ``max(1 - 2 d, -1) + 1[d < 0.1]``, ``d = |p_box - p_target|``, less
   ``0.5 min(|p_tip - p_start|, 2)`` where ``p_start`` is where a push starts (the box's far side from
   the target, 12 cm from its centre, 4 cm up); no floor-contact penalty. (Without that term a 1M-step
   PPO agent never touched the box: 0.250 m, the initial distance, like the random agent; with it but
   reaching's upright start, 1.3 m above the base, it nudged the box 6 mm.) The tool starts on the side
   of the box it pushes from, as pushing's does.
-- Success: ``d < 0.06`` m at the episode's end. Episodes last 250 steps.
+- Success: pushing's ``d < 0.1`` m at the episode's end. Episodes last 250 steps.
+- PPO: the actions' initial standard deviation 0.37 (log-std -1; Stable-Baselines3's 1 pushes the box by
+  its noise: a 1M-step agent's sampled actions succeeded 0.79, its mean actions 0.06).
 
 What it asks that the others do not: pushing turns the box about the base with the wrist;
 here the tool must come down behind the box and extend the arm outward, and reaching's and
@@ -37,8 +39,12 @@ CONTROLLED_JOINTS = (0, 1, 3)  # reaching's, the joints ``push_along_ray`` drive
 # turning toward the box and moved it 4 cm of 25 on average
 AZIMUTH_HALF_RANGE_RAD = 0.25 * np.pi
 BOX_RADIUS_RANGE_M = (0.55, 0.6)  # nearer, the tool cannot get behind the box: the elbow stops at 120 deg
-TARGET_OFFSET_M = 0.25  # target radius minus box radius: 25 cm farther out
-SUCCESS_DISTANCE_M = 0.06
+# 20 cm farther out, and pushing's tolerance: at 25 cm and 6 cm a 1M-step agent reached success 0.01 (0.154 m)
+TARGET_OFFSET_M = 0.2  # target radius minus box radius
+SUCCESS_DISTANCE_M = 0.1
+# SB3's initial standard deviation 1 kept at ~0.9 all run: the box moved by the noise (sampled actions 0.79,
+# the mean action 0.06); at 0.37 the mean action succeeds 0.97 (docs/environments.md)
+PPO_LOG_STD_INIT = -1.0
 
 
 @register_task
@@ -50,6 +56,7 @@ class PushingOut:
     controlled_joints = CONTROLLED_JOINTS
     has_object = True
     penalises_floor_contact = False
+    ppo_log_std_init = PPO_LOG_STD_INIT
 
     def build_props(self, sapien, scene):
         """Pushing's red target square (visual, drawn on the floor) and green box (``robot.py``'s props)."""

@@ -40,6 +40,10 @@ class Task(Protocol):
     controlled_joints: tuple[int, int, int]  # the joints the 3-d action drives (velocity targets)
     has_object: bool  # a dynamic object fills the state's object entries; without one they stay zero
     penalises_floor_contact: bool  # the world reports robot-floor contact to ``reward`` (else all False)
+    # optional (None where a task file does not set it): the initial log standard deviation of a PPO agent's actions
+    # on this task, as RL Baselines3 Zoo tunes it per environment; None: Stable-Baselines3's 0 (a standard deviation
+    # of 1 in the [-1, 1] action range). ``vcrl ppo --log-std-init`` overrides it
+    ppo_log_std_init: float | None
 
     def build_props(self, sapien, scene) -> tuple:
         """(target, object or None): the task's actors in ``scene``; the camera must see the target."""
@@ -59,6 +63,10 @@ class Task(Protocol):
 
 def register_task(cls: type) -> type:
     """Class decorator: add a task to the registry (and so to gymnasium, the CLI and the pipeline)."""
+    if not hasattr(cls, "ppo_log_std_init"):
+        cls.ppo_log_std_init = None
+    elif cls.ppo_log_std_init is not None and not isinstance(cls.ppo_log_std_init, (int, float)):
+        raise TypeError(f"task class {cls.__name__}'s ppo_log_std_init must be a number or None")
     missing = [name for name in Task.__annotations__ if not hasattr(cls, name)]
     missing += [
         name
@@ -118,6 +126,13 @@ def check_tasks(tasks, option: str = "--tasks") -> list[str]:
     if not tasks:
         raise RunError(f"{option} names no task: choose from {', '.join(names)}")
     return tasks
+
+
+def initial_log_std(name: str) -> float | None:
+    """Task ``name``'s ``ppo_log_std_init`` (None also for an unknown task, which the caller reports)."""
+    _load()
+    task = _TASKS.get(name)
+    return None if task is None or task.ppo_log_std_init is None else float(task.ppo_log_std_init)
 
 
 def make_task(name: str) -> Task:
