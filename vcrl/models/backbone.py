@@ -184,17 +184,19 @@ class _OpenVINONet:
                 os.replace(staging.with_suffix(".bin"), xml.with_suffix(".bin"))
                 os.replace(staging, xml)  # the .xml last: its presence says the pair is complete
             self.precision = "bf16" if bf16 else "fp32"
-            compiled = core.compile_model(
-                core.read_model(xml),
-                "CPU",
-                {
-                    "INFERENCE_PRECISION_HINT": "bf16" if bf16 else "f32",
-                    "INFERENCE_NUM_THREADS": max(1, torch.get_num_threads()),
-                    "PERFORMANCE_HINT": "LATENCY",
-                },
-            )
-            # two requests: one runs asynchronously (``FeatureStream``) while the caller prepares the next batch
-            self.requests = [compiled.create_infer_request() for _ in range(2)]
+            ir, threads = core.read_model(xml), max(1, torch.get_num_threads())
+
+            def compiled(num_threads: int):
+                settings = {"INFERENCE_PRECISION_HINT": "bf16" if bf16 else "f32", "PERFORMANCE_HINT": "LATENCY"}
+                return core.compile_model(ir, "CPU", {**settings, "INFERENCE_NUM_THREADS": num_threads})
+
+            every_thread = compiled(threads)
+            self.request = every_thread.create_infer_request()
+            # ``FeatureStream``'s: two requests on one thread, one running while the caller draws the next batch
+            # on another core (measured on 2 AMD EPYC cores, 100 frames: 9.2 ms a frame against 9.9 with
+            # both threads each, which contend with the drawing; 10.9 drawn first, then the backbone)
+            one_thread = every_thread if threads == 1 else compiled(1)
+            self.stream_requests = [one_thread.create_infer_request() for _ in range(2)]
         except BackboneError:
             raise
         except Exception as err:  # a broken install, a model it cannot convert
@@ -206,7 +208,7 @@ class _OpenVINONet:
 
     def __call__(self, x: torch.Tensor) -> np.ndarray:
         """The request's own output buffer: valid until the next call (``Backbone`` copies it out at once)."""
-        return self.requests[0].infer([x.numpy()])[0]
+        return self.request.infer([x.numpy()])[0]
 
 
 def resolve_runtime(runtime: str, device: torch.device, pretrained: bool) -> str:
@@ -315,8 +317,9 @@ class FeatureStream:
     """The features of ``count`` frames handed over a batch at a time (``add``), as ``Backbone.__call__`` would give
     them for all the frames at once (the same batches, so the same numbers).
 
-    On OpenVINO each batch's pass starts asynchronously in ``add`` and runs on OpenVINO's threads while the caller
-    draws the next batch (two requests, so at most one pass waits); on the torch runtime ``add`` computes at once.
+    On OpenVINO each batch's pass but the last starts asynchronously in ``add`` and runs on one OpenVINO thread
+    while the caller draws the next batch on another core (two requests, so at most one pass waits); the last runs
+    at once on every thread. On the torch runtime ``add`` computes at once.
     """
 
     def __init__(self, backbone: Backbone, count: int):
@@ -342,7 +345,10 @@ class FeatureStream:
             self.out[start:stop] = backbone._torch_batch(images)
             return
         x = preprocess(images).numpy()  # before any wait: this overlaps with the pass still running
-        requests = backbone._openvino.requests
+        if stop == self.count:  # the last batch: nothing left to draw, so on every thread, beside what still runs
+            self.out[start:stop] = backbone._openvino(torch.from_numpy(x))
+            return
+        requests = backbone._openvino.stream_requests
         if len(self._pending) == len(requests):  # every request busy: the oldest is the next in turn
             self._collect_oldest()
         request = requests[self._turn]
