@@ -151,9 +151,10 @@ class _KeepFrames:
     def __init__(self, inner):
         self.inner, self.dim, self.frames = inner, inner.dim, None
 
-    def __call__(self, frames, prev_action):
-        self.frames = frames
-        return self.inner(frames, prev_action)
+    def observe(self, world, prev_action):
+        """``VisionObserver.observe``, the frames drawn first and kept (one episode: no need to overlap)."""
+        self.frames = world.render_images()
+        return self.inner(self.frames, prev_action)
 
 
 def _log_episode(rec, run: Path, task: str) -> None:
