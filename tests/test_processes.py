@@ -105,6 +105,7 @@ def test_freed_memory_is_kept_inside_the_block_and_returned_after_it():
 HELD_BLOCK = """
 import os, signal, time
 from vcrl.processes import interrupts_held
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal, also where the suite runs under nohup
 reached_the_end = False
 try:
     with interrupts_held():
