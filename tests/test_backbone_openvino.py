@@ -118,7 +118,7 @@ def test_openvino_on_cuda_is_refused():
 
 
 @pytest.mark.parametrize("runtime", ["openvino", "torch"])
-def test_frames_streamed_a_batch_at_a_time_get_the_backbones_features_bitwise(runtime):
+def test_frames_streamed_a_batch_at_a_time_get_the_backbones_features(runtime):
     """The image step starts each batch's backbone pass while it draws the next (``Backbone.stream``): the
     observations are those of the backbone on all the frames at once, whatever the instance count."""
     from vcrl.envs import IiwaBatch
@@ -133,7 +133,10 @@ def test_frames_streamed_a_batch_at_a_time_get_the_backbones_features_bitwise(ru
         obs, *_ = batch.step(rng.uniform(-1, 1, (n, 3)))
         frames = batch.world.render_images()  # the same frames: nothing moved since
         batch.close()
-        np.testing.assert_array_equal(obs, backbone(frames))
+        if runtime == "torch":
+            np.testing.assert_array_equal(obs, backbone(frames))
+        else:  # bitwise on the machines measured; one OpenVINO thread and two may round apart on another processor
+            np.testing.assert_allclose(obs, backbone(frames), rtol=1e-5, atol=1e-5)
         assert obs.shape == (n, 1280) and np.abs(obs).sum(axis=1).min() > 0
 
 

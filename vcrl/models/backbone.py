@@ -315,7 +315,7 @@ def _checked(images: np.ndarray | torch.Tensor) -> torch.Tensor:
 
 class FeatureStream:
     """The features of ``count`` frames handed over a batch at a time (``add``), as ``Backbone.__call__`` would give
-    them for all the frames at once (the same batches, so the same numbers).
+    them for all the frames at once (the same batches, so the same numbers: bitwise on the machines measured).
 
     On OpenVINO each batch's pass but the last starts asynchronously in ``add`` and runs on one OpenVINO thread
     while the caller draws the next batch on another core (two requests, so at most one pass waits); the last runs
