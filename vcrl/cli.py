@@ -336,9 +336,9 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     type=float,
     default=None,
     help="The initial log standard deviation of the policy's actions (the thesis leaves it open). Default: the "
-    "task's own (the box tasks pushing, pushing_out, pulling_in: -1, a standard deviation of 0.37), else SB3's 0 (a "
+    "task's own (pushing_out and pulling_in: -1, a standard deviation of 0.37), else SB3's 0 (a "
     "standard deviation of 1 in the [-1, 1] action range); --sequence: the first task's. Recorded in the manifest "
-    "where it is not 0's default.",
+    "unless it is SB3's default.",
 )
 @click.option(
     "--l2-coef",
