@@ -36,8 +36,8 @@ CONTROLLED_JOINTS = (0, 1, 3)  # pushing out's, the joints ``push_along_ray`` dr
 AZIMUTH_HALF_RANGE_RAD = 0.1 * np.pi
 BOX_RADIUS_RANGE_M = (0.65, 0.72)  # farther, the tool cannot get beyond the box
 # 15 cm nearer the base: at 20 cm a 1M-step agent dragged every box 9-12 cm and stopped, the nearer boxes
-# (r < 0.67 m) short of the target's 10 cm (success 0.07 against 0.93 beyond), 0.34 in all; at 25 cm with a
-# 6 cm tolerance and SB3's initial standard deviation, 0.00
+# (r < 0.67 m) short of the target's 10 cm (after 400k steps 0.07 against 0.93 beyond), 0.34 in all at 1M;
+# at 25 cm with a 6 cm tolerance and SB3's initial standard deviation, 0.00
 TARGET_OFFSET_M = -0.15  # target radius minus box radius
 SUCCESS_DISTANCE_M = 0.1  # pushing's
 PPO_LOG_STD_INIT = -1.0  # pushing out's, for the same reason
