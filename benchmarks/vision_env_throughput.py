@@ -8,7 +8,7 @@ For 1, 16 and 100 instances, in one run:
   runs its backbone;
 - ``sequential``: vcrl in one process with its image step as it was before render and backbone
   overlapped: every frame drawn, then the backbone over all of them (vcrl draws a batch of 16 and
-  starts its backbone pass asynchronously, on OpenVINO's threads, while it draws the next);
+  starts its backbone pass asynchronously, on one OpenVINO thread, while it draws the next);
 - ``before``: the same workers on the legacy image path (``legacy_image_path.py``): the torch
   backbone runtime (bf16 channels-last) and the renderer's float picture converted to 8 bits in
   numpy (``VCRL_PICTURE_FORMAT``, which the spawned workers inherit);

@@ -281,12 +281,11 @@ class Backbone:
         images = _checked(images)
         out = np.empty((len(images), self.feature_dim), dtype=np.float32)
         for start in range(0, len(images), self.batch_size):
+            batch = images[start : start + self.batch_size]
             if self._openvino is not None:
-                out[start : start + self.batch_size] = self._openvino(
-                    preprocess(images[start : start + self.batch_size])
-                )
+                out[start : start + len(batch)] = self._openvino(preprocess(batch))
             else:
-                out[start : start + self.batch_size] = self._torch_batch(images[start : start + self.batch_size])
+                out[start : start + len(batch)] = self._torch_batch(batch)
         return out
 
     def stream(self, count: int) -> FeatureStream:
@@ -344,16 +343,16 @@ class FeatureStream:
         if backbone._openvino is None:
             self.out[start:stop] = backbone._torch_batch(images)
             return
-        x = preprocess(images).numpy()  # before any wait: this overlaps with the pass still running
+        x = preprocess(images)  # before any wait: this overlaps with the pass still running
         if stop == self.count:  # the last batch: nothing left to draw, so on every thread, beside what still runs
-            self.out[start:stop] = backbone._openvino(torch.from_numpy(x))
+            self.out[start:stop] = backbone._openvino(x)
             return
         requests = backbone._openvino.stream_requests
         if len(self._pending) == len(requests):  # every request busy: the oldest is the next in turn
             self._collect_oldest()
         request = requests[self._turn]
         self._turn = (self._turn + 1) % len(requests)
-        request.start_async([x])
+        request.start_async([x.numpy()])
         self._pending.append((start, stop, request))
 
     def result(self) -> np.ndarray:
