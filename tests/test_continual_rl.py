@@ -113,6 +113,59 @@ def test_ewc_pays_coef_times_the_summed_fishers_times_the_squared_move():
     assert ewc.penalty().item() == pytest.approx(3.0 * (4 * 0.01 + 2 * 0.09), rel=1e-4)
 
 
+def _position_policy(rows=(math.log(0.5), math.log(2.0))):
+    """A two-position sequence agent: its rows' standard deviations 0.5 and 2."""
+    torch.manual_seed(0)
+    return new_model(_stub_vec_env(WIDTH), seed=0, position_log_stds=list(rows)).policy
+
+
+def _at(position: int, count: int) -> torch.Tensor:
+    """``count`` random numeric states followed by the one-hot of ``position`` (of two)."""
+    return torch.cat([torch.rand(count, WIDTH - 2) * 2 - 1, torch.eye(2)[position].expand(count, 2)], dim=1)
+
+
+def test_a_sequence_agent_samples_each_state_with_its_positions_log_std_and_keeps_the_studys_weights():
+    policy, plain = _position_policy(), _policy()
+    assert policy.log_std.shape == (2, 3)
+    for (name, p), (other, q) in zip(policy.named_parameters(), plain.named_parameters()):
+        assert name == other  # the same parameters in the same order: the table takes the single log-std's place
+        if name != "log_std":
+            assert torch.equal(p, q), f"{name} differs from the study's network of the same seed"
+    states = torch.cat([_at(0, 3), _at(1, 2)])
+    with torch.no_grad():
+        stds = policy.get_distribution(states).distribution.stddev
+        torch.testing.assert_close(stds, torch.tensor([[0.5] * 3] * 3 + [[2.0] * 3] * 2))
+        actions = torch.rand(5, 3) * 2 - 1
+        _, log_prob, entropy = policy.evaluate_actions(states, actions)
+        mean = action_means(policy, states)
+        by_hand = (-((actions - mean) ** 2) / (2 * stds**2) - torch.log(stds) - 0.5 * math.log(2 * math.pi)).sum(1)
+        torch.testing.assert_close(log_prob, by_hand)
+        torch.testing.assert_close(entropy, (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(stds)).sum(1))
+
+
+def test_the_fisher_of_a_per_position_log_std_is_twice_the_share_of_its_states_and_sigma_is_each_states():
+    """8 states at position 0 (sigma 0.5) and 4 at position 1 (sigma 2): F(l_0a) = 2 * 8/12, F(l_1a) = 2 * 4/12,
+    and the action layer's bias F(b_a) = mean over states of 1 / sigma_a(s)^2 = (8 * 4 + 4 * 0.25) / 12."""
+    policy = _position_policy()
+    fisher = gaussian_fisher(policy, torch.cat([_at(0, 8), _at(1, 4)]), chunk=5)
+    bias, log_std = _offset(policy, "action_net.bias"), _offset(policy, "log_std")
+    torch.testing.assert_close(fisher[bias : bias + 3], torch.full((3,), (8 * 4 + 4 * 0.25) / 12))
+    torch.testing.assert_close(fisher[log_std : log_std + 6].view(2, 3), torch.tensor([[16 / 12] * 3, [8 / 12] * 3]))
+    only_first = gaussian_fisher(policy, _at(0, 6))  # a task's own states: the other row has the floor
+    torch.testing.assert_close(only_first[log_std + 3 : log_std + 6], torch.full((3,), 1e-5))
+
+
+def test_l2_protects_an_earlier_tasks_log_std_row_and_leaves_the_next_tasks_free():
+    policy = _position_policy()
+    l2 = L2(2, coef=10.0)
+    l2.attach(policy)
+    l2.end_task(0, None)
+    _moved(policy, "log_std", (1, 2), 0.5)  # the next task's row: no earlier task acts through it
+    assert l2.penalty().item() == 0.0
+    _moved(policy, "log_std", (0, 1), 0.5)
+    assert l2.penalty().item() == pytest.approx(10.0 * 0.25, rel=1e-5)
+
+
 def test_the_learning_rate_decays_over_each_phase_as_over_a_single_task():
     """SB3 passes progress_remaining = 1 - num_timesteps / learn_end; a phase from 1000 to 3000 learnt in two
     calls (to 2500, then to 3000) sees the fraction of the phase done, whichever call it is in."""
@@ -158,6 +211,10 @@ def test_packnet_leaves_an_earlier_tasks_actions_bitwise_unchanged_and_gives_eac
         assert torch.equal(then, now), f"task {k}'s actions changed after it was frozen"
         with torch.no_grad():
             assert not torch.equal(action_means(final.policy, observed), now)  # the later tasks' weights do act
+    rows = [load_sequence_snapshot(taken[end], "packnet", 3)[0].policy.log_std.detach() for end in (2000, 4000)]
+    torch.testing.assert_close(final.policy.log_std[:2].detach(), torch.stack([rows[0][0], rows[1][1]]), rtol=0, atol=0)
+    assert not torch.equal(final.policy.log_std[2], rows[1][2])  # the last position's row learnt in its own task
+    assert manifest["position_log_stds"] == [0.0, 0.0, 0.0]
     owners = final_protection.owners["mlp_extractor.shared.2.weight"]  # 256 x 256
     shares = [int((owners == k).sum()) for k in range(3)]
     assert sum(shares) == 256 * 256 and max(shares) - min(shares) <= 2
@@ -190,6 +247,28 @@ def test_a_sequence_resumes_from_its_last_snapshot_and_keeps_its_pruning(packnet
         then = action_means(first.policy, observed)
     with torch.no_grad(), protection.view(0):
         assert torch.equal(then, action_means(model.policy, observed))
+
+
+def test_resuming_a_sequence_trained_with_one_log_std_for_all_positions_asks_for_force(packnet_run, tmp_path):
+    import shutil
+
+    from vcrl.agents import save_snapshot
+
+    _, config, directory = packnet_run
+    copy = tmp_path / "sequence" / directory.name
+    shutil.copytree(directory, copy)
+    for step, path in snapshots(copy):
+        if step > 1000:
+            for suffix in (".zip", ".pt", ".method.pt"):
+                path.with_suffix(suffix).unlink()
+    manifest = json.loads((copy / "manifest.json").read_text())
+    (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
+    old = new_model(_stub_vec_env(35), seed=0)  # an earlier vcrl's agent: a log-std of 3 for every position
+    old.num_timesteps = 1000
+    save_snapshot(old, copy)
+    with pytest.raises(RunError, match="one log-std for the whole sequence .*use --force"):
+        train_sequence(tmp_path, config, resume=True, progress=False)
+    assert [step for step, _ in snapshots(copy)] == [0, 500, 1000]
 
 
 def test_the_task_input_is_the_positions_one_hot_and_multitask_spreads_the_instances():

@@ -236,6 +236,7 @@ def test_the_initial_log_std_is_the_tasks_own_unless_given_and_recorded_where_no
     assert json.loads((box / "manifest.json").read_text())["config"]["log_std_init"] == -1.0  # the task's own
     assert torch.allclose(load_snapshot(snapshots(box)[0][1]).policy.log_std, torch.full((3,), -1.0))
     assert PPOConfig(task="pushing_out", log_std_init=0.0).record()["log_std_init"] == 0.0  # given: it wins
-    assert SequenceConfig(tasks=["pulling_in", "reaching"]).log_std_init == -1.0  # a sequence: its first task's
-    assert SequenceConfig(tasks=["reaching", "pulling_in"]).log_std_init is None
+    # a sequence: a log-std per position, each its task's own (SB3's 0 where it has none), or every one given
+    assert SequenceConfig(tasks=["pulling_in", "reaching", "pushing_out"]).position_log_stds == [-1.0, 0.0, -1.0]
+    assert SequenceConfig(tasks=["reaching", "pulling_in"], log_std_init=-0.5).position_log_stds == [-0.5, -0.5]
     assert not PPOConfig(task="reaching").same_run_as(manifest["config"])

@@ -58,17 +58,22 @@ def new_model(
     device: str = "cpu",
     hyperparameters: dict | None = None,
     log_std_init: float | None = None,
+    position_log_stds: list[float] | None = None,
 ):
     """The study's PPO (thesis Table 4.5) on ``env``, built from ``hyperparameters`` (a
     ``PPOConfig.hyperparameters`` dict; default: the study's). ``log_std_init``: the actions' initial log standard
-    deviation (the thesis leaves it open; None: SB3's 0, a standard deviation of 1 in the [-1, 1] action range)."""
+    deviation (the thesis leaves it open; None: SB3's 0, a standard deviation of 1 in the [-1, 1] action range).
+    ``position_log_stds``: a sequence agent's, one per position (``vcrl.models.policy.PositionStdActorCritic``)."""
     from stable_baselines3 import PPO
 
-    from vcrl.models.policy import StudyActorCritic
+    from vcrl.models.policy import PositionStdActorCritic, StudyActorCritic
 
     h = STUDY_HYPERPARAMETERS if hyperparameters is None else hyperparameters
+    kwargs = {} if log_std_init is None else {"log_std_init": float(log_std_init)}
+    if position_log_stds is not None:
+        kwargs["position_log_stds"] = [float(v) for v in position_log_stds]
     return PPO(
-        StudyActorCritic,
+        StudyActorCritic if position_log_stds is None else PositionStdActorCritic,
         env,
         learning_rate=ExponentialDecay(h["learning_rate"], h["lr_decay_factor"]),
         n_steps=h["n_steps"],
@@ -78,7 +83,7 @@ def new_model(
         seed=seed,
         device=device,
         verbose=0,
-        policy_kwargs=None if log_std_init is None else {"log_std_init": float(log_std_init)},
+        policy_kwargs=kwargs or None,
     )
 
 
@@ -132,7 +137,8 @@ def load_snapshot(
     """The study's PPO model with a snapshot's weights (and optimiser state and step count), read
     as data (``read_snapshot``): a crafted snapshot runs no code here.
 
-    The architecture is vcrl's actor-critic, its input width taken from the weights: a snapshot of
+    The architecture is vcrl's actor-critic, its input width taken from the weights (and a sequence agent's
+    log-std per position from its ``(positions, actions)`` table): a snapshot of
     another architecture is refused in one line, as is one whose width is not ``obs_dim`` (or
     ``env``'s). ``env``: the environment to continue training on (None: evaluation only).
     ``stable_baselines3.PPO.load`` still reads vcrl's snapshots, for users who trust them.
@@ -153,7 +159,14 @@ def load_snapshot(
             f"{path} holds an agent of {width}-entry observations, not {wanted}: it belongs to another "
             "task or observation type"
         )
-    model = new_model(env if env is not None else _stub_vec_env(width), device=device, hyperparameters=hyperparameters)
+    log_std = policy_state.get("log_std")
+    rows = [0.0] * int(log_std.shape[0]) if isinstance(log_std, torch.Tensor) and log_std.ndim == 2 else None
+    model = new_model(
+        env if env is not None else _stub_vec_env(width),
+        device=device,
+        hyperparameters=hyperparameters,
+        position_log_stds=rows,
+    )
     try:
         model.policy.load_state_dict(policy_state)
         if optimizer_state is not None:

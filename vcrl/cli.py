@@ -337,8 +337,8 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     default=None,
     help="The initial log standard deviation of the policy's actions (the thesis leaves it open). Default: the "
     "task's own (pushing_out and pulling_in: -1, a standard deviation of 0.37), else SB3's 0 (a "
-    "standard deviation of 1 in the [-1, 1] action range); --sequence: the first task's. Recorded in the manifest "
-    "unless it is SB3's default.",
+    "standard deviation of 1 in the [-1, 1] action range); --sequence: each position's task's own, a log-std per "
+    "position (given: every position's). Recorded in the manifest unless it is SB3's default.",
 )
 @click.option(
     "--l2-coef",

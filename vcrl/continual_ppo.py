@@ -76,11 +76,15 @@ class SequenceConfig:
     backbone_runtime: str = "auto"
     encoder_seed: int = 0
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
-    log_std_init: float | None = None  # the actions' initial log-std; None: the first task's (Task.ppo_log_std_init)
+    log_std_init: float | None = None  # every position's initial action log-std; None: each position's task's own
 
-    def __post_init__(self):
-        if self.log_std_init is None and self.tasks:  # one agent, one log-std: where the sequence starts
-            self.log_std_init = initial_log_std(self.tasks[0])
+    @property
+    def position_log_stds(self) -> list[float]:
+        """Each position's initial log-std (``vcrl.models.policy.PositionStdActorCritic``'s rows): ``log_std_init``
+        where given, else the position's task's ``ppo_log_std_init`` (SB3's 0 where it has none)."""
+        if self.log_std_init is not None:
+            return [float(self.log_std_init)] * len(self.tasks)
+        return [initial_log_std(task) or 0.0 for task in self.tasks]
 
     @property
     def labels(self) -> list[str]:
@@ -289,13 +293,14 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
                 seed=config.seed,
                 device=device,
                 hyperparameters=config.hyperparameters,
-                log_std_init=config.log_std_init,
+                position_log_stds=config.position_log_stds,
             )
             protection.attach(model.policy)
             manifest = {
                 "stage": "ppo-sequence",
                 "config": config.record(),
                 "labels": config.labels,
+                "position_log_stds": config.position_log_stds,
                 "phases": phases,
                 "versions": package_versions(),
                 "status": "running",
@@ -306,6 +311,11 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
         else:
             clear_partials(directory / SNAPSHOT_DIR)
             model, protection = _newest_readable(directory, env, device, config)
+            if tuple(model.policy.log_std.shape) != (len(config.tasks), env.action_space.shape[0]):
+                raise RunError(
+                    f"{directory} was trained by an earlier vcrl with one log-std for the whole sequence (a log-std "
+                    "per position now): use --force to train it again"
+                )
             if _phase_at(phases, model.num_timesteps) != first:  # the newest snapshot did not read: an earlier one
                 first = _phase_at(phases, model.num_timesteps)
                 env.close()

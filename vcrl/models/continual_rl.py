@@ -5,20 +5,25 @@ other, the task given as a one-hot input (Continual World's setting, Wołczyk et
 a ``Protection`` that the trainer calls at three moments: ``attach`` (hooks on the optimiser's step),
 ``end_task`` (after a task's training) and ``view`` (the weights a task is scored with). Only the actor is
 protected, as Continual World protects it: the shared trunk, the policy head, the action layer and the
-log-stds; the value head learns freely (it only serves training).
+log-stds; the value head learns freely (it only serves training). A sequence agent has a log-std row per position
+(``vcrl.models.policy.PositionStdActorCritic``): row ``k`` acts only on task ``k``'s states, so only task ``k``
+makes it important.
 
 - ``finetune``: nothing.
 - ``l2``: ``coef * sum_i w_i (theta_i - theta*_i)^2`` towards the weights at the end of the last task, every
-  earlier task adding 1 to ``w`` (Continual World's L2, coefficient 1e5).
+  earlier task adding 1 to the ``w`` of each weight it acts through (every one but the other positions' log-std
+  rows; Continual World's L2, coefficient 1e5).
 - ``ewc``: the same penalty with ``w`` the sum of the earlier tasks' diagonal Fishers of the Gaussian policy,
   ``F_i = E_s sum_a [(d mu_a / d theta_i)^2 + 2 (d sigma_a / d theta_i)^2] / sigma_a^2`` clipped below at
   1e-5 (Continual World's closed form; coefficient 1e4). With the state-independent log-std ``l_a`` of this
-  actor, ``d sigma_a / d l_a = sigma_a``: a log-std's Fisher is 2.
+  actor, ``d sigma_a / d l_a = sigma_a``: a log-std's Fisher is 2; a per-position row's, ``l_{k,a}``, is 2 times
+  the share of the states at position ``k`` (``d sigma_a / d l_{k,a} = onehot_k sigma_a``).
 - ``packnet`` (Mallya & Lazebnik 2018): every weight matrix entry has an owner task. After task k (not the last)
   the smallest ``(K-k-1)/(K-k)`` of task k's entries are set to 0 and handed to task k+1 (an equal share for
-  every task left); task k retrains on the rest, then its entries are frozen. Biases and log-stds are frozen
-  after the first task. Task j is scored with the entries owned by tasks ``<= j`` and the others at 0, so its
-  actions are bitwise those it had when it was frozen.
+  every task left); task k retrains on the rest, then its entries are frozen. Biases (and a single log-std) are
+  frozen after the first task; a per-position log-std row learns only during its own task. Task j is scored with
+  the entries owned by tasks ``<= j`` and the others at 0, so its actions are bitwise those it had when it was
+  frozen.
 
 Penalty gradients are added after PPO's gradient is clipped (as the SRL baselines' are,
 ``vcrl.models.regularisers``); frozen entries get no gradient, and Adam's state is cleared at every task change
@@ -75,7 +80,8 @@ def gaussian_fisher(policy: nn.Module, observations: torch.Tensor, chunk: int = 
 
     named = actor_parameters(policy)
     means = {f"policy.{n}": p.detach() for n, p in named if n != "log_std"}
-    sigma2 = torch.exp(2 * policy.log_std.detach())  # (3,)
+    log_std = policy.log_std.detach()
+    per_position = log_std.ndim == 2  # PositionStdActorCritic: a row per position, chosen by the one-hot
     module = _ActionMeans(policy)
 
     def mu(weights: dict, obs: torch.Tensor) -> torch.Tensor:
@@ -84,10 +90,16 @@ def gaussian_fisher(policy: nn.Module, observations: torch.Tensor, chunk: int = 
     total = {n: torch.zeros_like(p) for n, p in means.items()}
     for batch in observations.split(chunk):
         jac = vmap(jacrev(mu), in_dims=(None, 0))(means, batch)  # name -> (B, 3, *shape)
+        with torch.no_grad():  # (B, 3): each state's sigma_a^2
+            sigma2 = torch.exp(2 * (policy.position_log_std(batch) if per_position else log_std.expand(len(batch), -1)))
         for n, g in jac.items():
-            total[n] += (g**2 / sigma2.reshape((1, -1) + (1,) * (g.ndim - 2))).sum(dim=(0, 1))
+            total[n] += (g**2 / sigma2.reshape(sigma2.shape + (1,) * (g.ndim - 2))).sum(dim=(0, 1))
     per_name = {n: t / len(observations) for n, t in total.items()}
-    per_name["policy.log_std"] = torch.full_like(policy.log_std, 2.0)
+    if per_position:
+        share = (observations[:, -len(log_std) :] ** 2).mean(0)  # E_s onehot_k(s)^2
+        per_name["policy.log_std"] = 2.0 * share[:, None].expand_as(log_std).to(log_std.dtype)
+    else:
+        per_name["policy.log_std"] = torch.full_like(log_std, 2.0)
     return flat(per_name[f"policy.{n}"] for n, _ in named).clamp_min(FISHER_FLOOR)
 
 
@@ -156,13 +168,13 @@ class Quadratic(Protection):
         self.anchor: torch.Tensor | None = None
         self.importance: torch.Tensor | None = None
 
-    def task_importance(self, observations: torch.Tensor) -> torch.Tensor:
+    def task_importance(self, k: int, observations: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
     def end_task(self, k: int, observations: torch.Tensor | None) -> None:
         if k >= self.num_tasks - 1:
             return  # no task comes after the last one to protect it from
-        fresh = self.task_importance(observations)
+        fresh = self.task_importance(k, observations)
         self.importance = fresh if self.importance is None else self.importance + fresh
         self.anchor = flat(_params(self.policy))
 
@@ -195,16 +207,22 @@ class Quadratic(Protection):
 
 
 class L2(Quadratic):
-    """Every weight equally important: 1 per earlier task."""
+    """Every weight equally important: 1 per earlier task that acts through it."""
 
-    def task_importance(self, observations: torch.Tensor) -> torch.Tensor:
-        return torch.ones_like(flat(_params(self.policy)))
+    def task_importance(self, k: int, observations: torch.Tensor) -> torch.Tensor:
+        ones = []
+        for name, p in actor_parameters(self.policy):
+            one = torch.ones_like(p.detach())
+            if name == "log_std" and p.ndim == 2:  # a row per position: task k acts through row k only
+                one[torch.arange(len(p)) != k] = 0.0
+            ones.append(one)
+        return flat(ones)
 
 
 class EWC(Quadratic):
     """Each weight as important as the policy's Fisher on the earlier tasks' states says."""
 
-    def task_importance(self, observations: torch.Tensor) -> torch.Tensor:
+    def task_importance(self, k: int, observations: torch.Tensor) -> torch.Tensor:
         return gaussian_fisher(self.policy, observations)
 
 
@@ -226,11 +244,14 @@ class PackNet(Protection):
                 continue
             if name in self.owners:
                 p.grad.mul_((self.owners[name] == self.task).to(p.grad.dtype))
+            elif name == "log_std" and p.ndim == 2:  # a row per position: only the current task's learns
+                p.grad[torch.arange(len(p)) != self.task] = 0.0
             elif self.frozen_rest:
                 p.grad.zero_()
 
     def end_task(self, k: int, observations: torch.Tensor | None) -> None:
-        """Freeze biases and log-stds; before the last task, prune task ``k``'s weight entries (then it retrains)."""
+        """Freeze biases (a single log-std too); before the last task, prune task ``k``'s weight entries (then it
+        retrains)."""
         self.frozen_rest = True
         if k >= self.num_tasks - 1:
             return
