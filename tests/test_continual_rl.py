@@ -349,18 +349,24 @@ def test_the_sequence_matrix_and_continual_worlds_metrics_from_hand_made_scores(
     assert "| one agent | finetune | numeric | 1 | 0.600 | 0.250 | -0.075 |" in table
 
 
-def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matrix_table_and_curves(tmp_path):
-    """EWC through reaching -> pressing beside each task's single-task agent (the forward-transfer reference)."""
+@pytest.fixture(scope="module")
+def ewc_scored_run(tmp_path_factory):
+    """EWC through reaching -> pressing beside each task's single-task agent (the forward-transfer reference),
+    scored by ``vcrl eval`` on 2 episodes."""
     from vcrl.ppo import PPOConfig, train_ppo
     from vcrl.scoring import EvalConfig, evaluate_run
 
+    run = tmp_path_factory.mktemp("ewc-scored")
     small = {"num_envs": 2, "snapshot_every": 500, "device": "cpu"}
     for task in ("reaching", "pressing"):
-        train_ppo(tmp_path, PPOConfig(task=task, steps=1000, **small), progress=False)
-    train_sequence(
-        tmp_path, SequenceConfig(["reaching", "pressing"], "ewc", steps_per_task=1000, **small), progress=False
-    )
-    evaluate_run(tmp_path, EvalConfig(episodes=2), progress=False)
+        train_ppo(run, PPOConfig(task=task, steps=1000, **small), progress=False)
+    train_sequence(run, SequenceConfig(["reaching", "pressing"], "ewc", steps_per_task=1000, **small), progress=False)
+    evaluate_run(run, EvalConfig(episodes=2), progress=False)
+    return run
+
+
+def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matrix_table_and_curves(ewc_scored_run):
+    tmp_path = ewc_scored_run
     metrics = json.loads((tmp_path / "eval" / "cl_metrics.json").read_text())
     entry = metrics["sequence"]["distance"]["ewc-numeric"]
     assert entry["tasks"] == ["reaching", "pressing"] and entry["seeds"] == 1
@@ -378,6 +384,56 @@ def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matr
     write_run_recording(tmp_path, RerunSink("save", str(tmp_path / "run.rrd")))
     rows = rerun_rows(tmp_path / "run.rrd")
     assert rows["/cl/sequence/ewc-numeric/success/1-pressing"] == 5 and rows["/cl/sequence/ewc-numeric/success/matrix"]
+
+
+def _as_another_seed(scores: dict, distance_factor: float) -> dict:
+    """A run's scores file as another seed's run would write it, every distance ``distance_factor`` times as long."""
+    text = json.dumps(scores).replace("seed0", "seed1")
+    out = json.loads(text)
+    for entry in out["sequences"].values():
+        entry["config"]["seed"] = 1
+        for row in entry["scores"]:
+            row["mean_distance_m"] *= distance_factor
+    for row in out["single_rows"]:
+        row["seed"], row["mean_distance_m"] = 1, row["mean_distance_m"] * distance_factor
+    return out
+
+
+def test_vcrl_combine_makes_one_table_over_the_seeds_of_runs_scored_apart(ewc_scored_run, tmp_path):
+    """Two runs, the second one's distances all twice the first's: the combined matrix is 1.5 times the first's
+    and the average performance over the seeds is the mean of the two seeds' averages."""
+    from click.testing import CliRunner
+
+    from vcrl.cli import main
+
+    scores = json.loads((ewc_scored_run / "eval" / "cl_scores.json").read_text())
+    other = tmp_path / "seed1.json"
+    other.write_text(json.dumps(_as_another_seed(scores, 2.0)))
+    out = tmp_path / "combined"
+    result = CliRunner().invoke(main, ["combine", str(ewc_scored_run), str(other), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "| one agent | ewc | numeric | 2 |" in result.output
+    alone = json.loads((ewc_scored_run / "eval" / "cl_metrics.json").read_text())["sequence"]["distance"]["ewc-numeric"]
+    both = json.loads((out / "cl_metrics.json").read_text())["sequence"]["distance"]["ewc-numeric"]
+    np.testing.assert_allclose(np.array(both["matrix"]), 1.5 * np.array(alone["matrix"]), rtol=1e-12)
+    per_seed = both["over_seeds"]["per_seed"]
+    assert per_seed["1"]["average_performance"] == pytest.approx(2 * per_seed["0"]["average_performance"])
+    assert both["over_seeds"]["average_performance"]["mean"] == pytest.approx(1.5 * alone["average_performance"])
+    assert (out / "cl_sequence_curves.png").stat().st_size > 0
+
+    def refused(*sources) -> str:  # vcrl's own error (`vcrl` prints it as one line)
+        result = CliRunner().invoke(main, ["combine", *map(str, sources), "--out", str(out)])
+        assert isinstance(result.exception, RunError), result.output
+        assert "\n" not in str(result.exception)
+        return str(result.exception)
+
+    same = refused(ewc_scored_run, ewc_scored_run / "eval" / "cl_scores.json")
+    assert "both hold the sequence agent ewc-numeric-seed0: combine runs of different seeds" in same
+    other.write_text(json.dumps(json.loads(other.read_text()) | {"episodes": 1}))
+    assert "different numbers of episodes ([1, 2])" in refused(ewc_scored_run, other)
+    other.write_text("{not json")
+    assert "is not a vcrl scores file" in refused(other)
+    assert "does not exist: run `vcrl eval` on the run first" in refused(tmp_path)
 
 
 @pytest.mark.slow  # 1-3 min: every step renders and runs the backbone

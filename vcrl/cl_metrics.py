@@ -35,6 +35,8 @@ import numpy as np
 from vcrl.checkpoints import RunError
 from vcrl.run_dir import RunDir
 
+SCORES_FILE = "cl_scores.json"  # RUN/eval/: the scores the continual-RL metrics come from (``portable_scores``)
+
 
 @dataclass(frozen=True)
 class Metric:
@@ -495,3 +497,112 @@ def forgetting_summary(run: Path) -> list[dict]:
                 }
             )
     return out
+
+
+# --- the scores the metrics come from, as a file: several runs' combined into one table ---------------------------
+SCORES_FORMAT = 1  # cl_scores.json's layout
+
+
+def portable_scores(hypernetwork: dict, sequences: dict, single_rows: list[dict], episodes: int, seed: int) -> dict:
+    """What the continual-RL metrics of a run are computed from (``vcrl eval``'s scores of its sequence agents, its
+    single-task agents' snapshots and its hypernetwork fits and distilled students), as JSON: RUN/eval/cl_scores.json.
+    Runs made apart (one seed a machine) are combined from these files (``merged_scores``)."""
+    return {
+        "format": SCORES_FORMAT,
+        "episodes": episodes,
+        "eval_seed": seed,
+        "sequences": {
+            name: {k: v for k, v in entry.items() if k != "scores"}
+            | {"scores": [{"step": s, "position": p} | r for (s, p), r in sorted(entry["scores"].items())]}
+            for name, entry in sequences.items()
+        },
+        "single_rows": single_rows,
+        "hypernetwork": {
+            name: {k: v for k, v in entry.items() if k not in ("scores", "reference")}
+            | {
+                "scores": [{"after": k, "task": t} | r for (k, t), r in sorted(entry["scores"].items())],
+                "reference": [{"task": t} | r for t, r in sorted(entry.get("reference", {}).items())],
+            }
+            for name, entry in hypernetwork.items()
+        },
+    }
+
+
+def _result(row: dict, *keys: str) -> dict:
+    return {k: v for k, v in row.items() if k not in keys}
+
+
+def read_scores(source: str | Path) -> dict:
+    """A run's scores file (``source``: the file, or a run directory holding eval/cl_scores.json), in the form
+    ``portable_scores`` was given it. RunError naming the problem for anything else."""
+    import json
+
+    path = Path(source)
+    if path.is_dir():
+        path = RunDir(path).eval / SCORES_FILE
+    if not path.is_file():
+        raise RunError(f"{path} does not exist: run `vcrl eval` on the run first (it writes eval/{SCORES_FILE})")
+    try:
+        data = json.loads(path.read_text())
+        if not isinstance(data, dict) or data.get("format") != SCORES_FORMAT:
+            raise ValueError(f"not a scores file of format {SCORES_FORMAT}")
+        sequences = {
+            name: _result(e, "scores")
+            | {"scores": {(r["step"], r["position"]): _result(r, "step", "position") for r in e["scores"]}}
+            for name, e in data["sequences"].items()
+        }
+        hypernetwork = {
+            name: _result(e, "scores", "reference")
+            | {
+                "scores": {(r["after"], r["task"]): _result(r, "after", "task") for r in e["scores"]},
+                "reference": {r["task"]: _result(r, "task") for r in e["reference"]},
+            }
+            for name, e in data["hypernetwork"].items()
+        }
+        rows = list(data["single_rows"])
+        episodes, seed = int(data["episodes"]), int(data["eval_seed"])
+    except (ValueError, KeyError, TypeError, AttributeError) as err:
+        raise RunError(
+            f"{path} is not a vcrl scores file ({type(err).__name__}: {err}); write it again with `vcrl eval`"
+        ) from None
+    return {
+        "path": path,
+        "episodes": episodes,
+        "eval_seed": seed,
+        "sequences": sequences,
+        "hypernetwork": hypernetwork,
+        "single_rows": rows,
+    }
+
+
+def merged_scores(sources: list[str | Path]) -> tuple[dict, dict, list[dict]]:
+    """(hypernetwork, sequences, single_rows) of several runs' scores files, for one table over all their seeds.
+    The runs must have been scored alike (the same episodes) and must not hold the same agent twice (a seed run
+    on two machines); each run's hypernetwork fits count as seeds of their own."""
+    parts = [read_scores(s) for s in sources]
+    if not parts:
+        raise RunError("give at least one run (or scores file) to combine")
+    episodes = {p["episodes"] for p in parts}
+    if len(episodes) > 1:
+        raise RunError(f"the runs were scored on different numbers of episodes ({sorted(episodes)}): score them alike")
+    hypernetwork, sequences, rows, owner = {}, {}, [], {}
+    for index, part in enumerate(parts):
+        for name, entry in part["sequences"].items():
+            if name in sequences:
+                raise RunError(
+                    f"{owner[name]} and {part['path']} both hold the sequence agent {name}: combine runs of "
+                    "different seeds"
+                )
+            sequences[name], owner[name] = entry, part["path"]
+        for row in part["single_rows"]:
+            key = (row["agent"], row["step"])
+            if key in owner:
+                raise RunError(
+                    f"{owner[key]} and {part['path']} both hold the agent {row['agent']}: combine runs of different "
+                    "seeds"
+                )
+            owner[key] = part["path"]
+            rows.append(row)
+        for name, entry in part["hypernetwork"].items():
+            hypernetwork[f"{index}:{name}"] = entry
+    return hypernetwork, sequences, rows

@@ -486,6 +486,32 @@ def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_
         click.echo(f"written: {table}, cl_sequence_*.csv, cl_sequence_curves.png, cl_metrics.json in {run.eval}")
 
 
+@main.command()
+@click.argument("sources", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Directory the combined table, matrices and figures are written to (created where missing).",
+)
+def combine(sources, out_dir) -> None:
+    """Combine the continual-RL scores of several runs into one table, e.g. seeds trained on different machines.
+
+    SOURCES: run directories that `vcrl eval` scored (their eval/cl_scores.json) or such files themselves. The
+    runs must be scored on the same number of episodes and hold different agents (another seed each); every
+    method's metrics are then mean ± std over all their seeds. Writes cl_sequence.md, cl_metrics.json, the
+    matrices (cl_sequence_*.csv, cl_hyperfit_*.csv, heat maps) and cl_sequence_curves.png to --out.
+    """
+    from vcrl.scoring import combine_runs
+
+    combine_runs(list(sources), out_dir)
+    table = out_dir / "cl_sequence.md"
+    if table.is_file():
+        click.echo(table.read_text().rstrip())
+    click.echo(f"written: {out_dir}/cl_metrics.json, cl_sequence.md, cl_sequence_*.csv, cl_sequence_curves.png")
+
+
 def _widths(ctx, param, value: str) -> tuple[int, ...]:
     try:
         widths = tuple(int(w) for w in value.split(","))

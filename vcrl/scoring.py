@@ -231,6 +231,12 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool) -> dict:
         _write_outputs(out_dir, rows, report)
         _write_comparison(RunDir(run).eval, report)
     write_cl_metrics(run, hypernetwork_matrices, sequences, rows)
+    if sequences or hypernetwork_matrices:  # what the continual-RL table comes from, for combining runs made apart
+        from vcrl.cl_metrics import SCORES_FILE, portable_scores
+
+        write_json(
+            RunDir(run).eval / SCORES_FILE, portable_scores(hypernetwork_matrices, sequences, rows, episodes, seed)
+        )
     return report
 
 
@@ -245,13 +251,39 @@ def write_cl_metrics(
     cl_sequence.md, their forward transfer against the single-task agents' ``single_rows``); returns them ({}
     without any)."""
     from vcrl.cl_metrics import run_cl_metrics, sequence_metrics
-    from vcrl.plots import cl_heatmaps
 
     metrics = run_cl_metrics(run, hypernetwork or {})
     metrics["sequence"] = sequence_metrics(sequences or {}, single_rows or [])
+    return _write_cl_outputs(RunDir(run).eval, metrics, run)
+
+
+def combine_runs(sources: list[str | Path], out: str | Path) -> dict:
+    """The continual-RL table, matrices and figures of several runs together (``sources``: run directories or their
+    eval/cl_scores.json, e.g. one seed a machine), written to ``out`` as ``vcrl eval`` writes them to RUN/eval;
+    returns the metrics. RunError where the runs cannot be combined or hold no continual-RL scores."""
+    from vcrl.cl_metrics import hypernetwork_matrices, merged_scores, sequence_metrics
+
+    hypernetwork, sequences, rows = merged_scores(sources)
+    metrics = {
+        "srl": {},
+        "hypernetwork": hypernetwork_matrices(hypernetwork) if hypernetwork else {},
+        "sequence": sequence_metrics(sequences, rows),
+    }
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = _write_cl_outputs(out, metrics)
+    if not written:
+        raise RunError("the runs hold no continual-RL scores (no sequence agents, hypernetwork fits or students)")
+    return written
+
+
+def _write_cl_outputs(out: Path, metrics: dict, run: Path | None = None) -> dict:
+    """Write ``metrics`` (cl_metrics.json, the matrices' CSVs and heat maps, the table and the curves) into ``out``;
+    the SRL learners' probe curves come from ``run``'s probe errors. Returns ``metrics`` ({} when they are empty)."""
+    from vcrl.plots import cl_heatmaps
+
     if not metrics["srl"] and not any(metrics["hypernetwork"].values()) and not any(metrics["sequence"].values()):
         return {}
-    out = RunDir(run).eval
     write_json(out / CL_METRICS, metrics)
     _write_sequence_outputs(out, metrics)
     for learner, entry in metrics["srl"].items():
