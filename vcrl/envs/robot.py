@@ -208,12 +208,12 @@ class IiwaWorld:
             _SHADER_KEEPER.append(scenes[0])
         self.scenes = scenes
         self._physx = [scene.physx_system for scene in scenes]  # looked up once: stepped 5x per control step
-        urdf = str(iiwa_urdf_path())
+        robot = self._robot_builder(scenes[0])
         self.instances: list[Instance] = []
         for i in range(num_envs):
             scene = scenes[i] if render else scenes[0]
             origin = np.zeros(3) if render else np.array([INSTANCE_SPACING_M * i, 0.0, 0.0])
-            self.instances.append(self._build_instance(sapien, scene, origin, urdf))
+            self.instances.append(self._build_instance(sapien, scene, origin, robot))
         self.origins = np.stack([inst.origin for inst in self.instances])
         # contact filtering by entity id (Python wrappers are new objects on every call):
         # robot link -> its instance, minus the base, which stands on the floor by design
@@ -250,10 +250,21 @@ class IiwaWorld:
         self._origin_offsets = offsets if offsets.any() else None  # None: every base at the world origin
 
     # --- building ------------------------------------------------------------------------
-    def _build_instance(self, sapien, scene, origin: np.ndarray, urdf: str) -> Instance:
+    def _robot_builder(self, scene):
+        """The iiwa's articulation builder, parsed from its URDF once for every instance (parsing took ~55 % of a
+        numeric world's build); a world that draws nothing builds its links without their visual meshes (most
+        of the rest), which only a camera would see."""
         loader = scene.create_urdf_loader()
         loader.fix_root_link = True
-        robot = loader.load(urdf)
+        builder = loader.load_file_as_articulation_builder(str(iiwa_urdf_path()))
+        if not self.render:
+            for link in builder.link_builders:
+                link.visual_records = []
+        return builder
+
+    def _build_instance(self, sapien, scene, origin: np.ndarray, builder) -> Instance:
+        builder.set_scene(scene)
+        robot = builder.build()
         robot.set_root_pose(sapien.Pose(origin, _rotation_quat(_yaw_matrix(BASE_YAW_RAD))))
         robot.set_solver_position_iterations(SOLVER_POSITION_ITERATIONS)
         for link in robot.get_links():
