@@ -361,8 +361,21 @@ def ewc_scored_run(tmp_path_factory):
     for task in ("reaching", "pressing"):
         train_ppo(run, PPOConfig(task=task, steps=1000, **small), progress=False)
     train_sequence(run, SequenceConfig(["reaching", "pressing"], "ewc", steps_per_task=1000, **small), progress=False)
-    evaluate_run(run, EvalConfig(episodes=2), progress=False)
+    evaluate_run(run, EvalConfig(episodes=2), progress=False, workers=2)
     return run
+
+
+def test_the_scores_are_the_same_whichever_number_of_workers_took_them(ewc_scored_run, tmp_path):
+    """Two scoring processes (the fixture) and one (here), on copies of the same agents: the same numbers."""
+    import shutil
+
+    from vcrl.scoring import EvalConfig, evaluate_run
+
+    for part in ("ppo", "sequence"):
+        shutil.copytree(ewc_scored_run / part, tmp_path / part)
+    evaluate_run(tmp_path, EvalConfig(episodes=2), progress=False, workers=1)
+    for name in ("cl_scores.json", "ppo/ppo_eval.csv", "ppo/ppo_eval.json"):
+        assert (tmp_path / "eval" / name).read_text() == (ewc_scored_run / "eval" / name).read_text(), name
 
 
 def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matrix_table_and_curves(ewc_scored_run):

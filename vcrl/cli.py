@@ -458,8 +458,15 @@ def ppo(
     "the backbone.",
 )
 @click.option("--vision-final-only", is_flag=True, help="Score only the final snapshot of image-based agents.")
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Processes that score numeric snapshots side by side, one core each (their evaluation is the physics "
+    "engine's stepping). Default: one per core this process may use. The scores are the same for any number.",
+)
 @quiet_option()
-def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, quiet) -> None:
+def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, workers, quiet) -> None:
     """Score every snapshot of every agent: mean distance, success, return; random agent as the floor."""
     from vcrl.scoring import EVAL_SEED, EvalConfig, evaluate_run, final_table
 
@@ -471,7 +478,7 @@ def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_
         vision_episodes=vision_episodes,
         vision_final_only=vision_final_only,
     )
-    report = evaluate_run(run_dir, config, progress=not quiet)
+    report = evaluate_run(run_dir, config, progress=not quiet, workers=workers)
     run = RunDir(run_dir)
     if report["final"]:
         click.echo(final_table(report))
