@@ -240,3 +240,23 @@ def test_the_initial_log_std_is_the_tasks_own_unless_given_and_recorded_where_no
     assert SequenceConfig(tasks=["pulling_in", "reaching", "pushing_out"]).position_log_stds == [-1.0, 0.0, -1.0]
     assert SequenceConfig(tasks=["reaching", "pulling_in"], log_std_init=-0.5).position_log_stds == [-0.5, -0.5]
     assert not PPOConfig(task="reaching").same_run_as(manifest["config"])
+    from vcrl.ppo import agent_status
+    from vcrl.stages import PARTIAL
+
+    # the box tasks' definitions changed (Task.version 2): their manifests say which version they were made with,
+    # the study's tasks' manifests stay as they were (version 1)
+    box_manifest = json.loads((box / "manifest.json").read_text())
+    assert box_manifest["config"]["task_version"] == 2 and "task_version" not in manifest["config"]
+    stale = box_manifest | {"config": {k: v for k, v in box_manifest["config"].items() if k != "task_version"}}
+    stale["status"] = "running"
+    (box / "manifest.json").write_text(json.dumps(stale))  # an agent made before pushing out's version 2
+    before = sorted(p.name for p in (box / "snapshots").iterdir())
+    config = PPOConfig(task="pushing_out", steps=500, num_envs=1, snapshot_every=250)
+    assert agent_status(tmp_path, config) == PARTIAL  # a sweep or vcrl run trains it again
+    with pytest.raises(RunError, match="was made with version 1 of the pushing_out task, which is at version 2 now"):
+        train_ppo(tmp_path, config, resume=True, progress=False)
+    assert sorted(p.name for p in (box / "snapshots").iterdir()) == before
+    sequence = SequenceConfig(tasks=["reaching", "pulling_in"])
+    assert sequence.task_versions == [1, 2] and sequence.same_run_as(sequence.record()) is None
+    older = {k: v for k, v in sequence.record().items() if k != "task_versions"}  # made before tasks had versions
+    assert "was made with version 1 of the pulling_in task" in sequence.same_run_as(older)

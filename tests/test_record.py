@@ -155,6 +155,21 @@ def test_a_dataset_of_an_older_pairing_is_refused_with_what_to_do(recorded, tmp_
         assert path.is_file() and json.loads(path.read_text())["shards"] == [0, 1]  # nothing deleted
 
 
+def test_a_dataset_of_another_version_of_its_task_is_refused_for_training_and_resuming(recorded, tmp_path):
+    import shutil
+
+    run, _ = recorded
+    shutil.copytree(run / "data", tmp_path / "data")
+    path = tmp_path / "data" / "reaching" / "manifest.json"
+    path.write_text(json.dumps(json.loads(path.read_text()) | {"task_version": 3}))  # reaching is at version 1
+    stale = "was made with version 3 of the reaching task, which is at version 1 now"
+    with pytest.raises(DatasetError, match=rf"{stale} .*vcrl record --task reaching --force"):
+        Dataset(tmp_path, "reaching")
+    with pytest.raises(RunError, match=rf"{stale}.*record it again with --force"):
+        record(tmp_path, RecordConfig(**SMALL), resume=True, progress=False)
+    assert json.loads(path.read_text())["shards"] == [0, 1]  # nothing deleted
+
+
 def test_previous_fields_line_up_within_each_episode(recorded):
     _, data = recorded
     idx = np.arange(len(data))

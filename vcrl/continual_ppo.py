@@ -48,7 +48,7 @@ from vcrl.baselines import EWC_RL_COEF, FISHER_STATES, L2_COEF, PACKNET_RETRAIN_
 from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, write_json
 from vcrl.devices import resolve_device
 from vcrl.envs.robot import EPISODE_STEPS
-from vcrl.envs.task import check_tasks, initial_log_std
+from vcrl.envs.task import check_tasks, initial_log_std, stale_task, task_version
 from vcrl.names import CL_METHODS, OBS_TYPES, sequence_labels
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 
@@ -77,6 +77,11 @@ class SequenceConfig:
     encoder_seed: int = 0
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
     log_std_init: float | None = None  # every position's initial action log-std; None: each position's task's own
+    task_versions: list[int] | None = None  # each position's task definition (Task.version); None: the registered
+
+    def __post_init__(self):
+        if self.task_versions is None:
+            self.task_versions = [task_version(task) for task in self.tasks]
 
     @property
     def position_log_stds(self) -> list[float]:
@@ -160,6 +165,9 @@ class SequenceConfig:
                     f"was trained with {key} {other.get(key)!r}, not {getattr(self, key)!r}: resume it with the same "
                     "options, or use --force to start over"
                 )
+        for task, recorded in zip(self.tasks, other.get("task_versions") or [1] * len(self.tasks)):
+            if stale_task(task, recorded):
+                return f"{stale_task(task, recorded)}; use --force to train it again"
         keys = ["l2_coef", "ewc_coef", "packnet_retrain_fraction", "fisher_states", "hyperparameters", "log_std_init"]
         if self.obs != "numeric":
             keys += ["backbone", "backbone_weights", "encoder_seed"]

@@ -174,6 +174,11 @@ class Dataset:
         self.manifest = json.loads(path.read_text())
         if self.manifest.get("task") != task:
             raise DatasetError(f"{path} holds a {self.manifest.get('task')} dataset, not {task}")
+        from vcrl.envs.task import stale_task
+
+        stale = stale_task(task, self.manifest.get("task_version"))
+        if stale:
+            raise DatasetError(f"{self.directory} {stale}: record it again with `vcrl record --task {task} --force`")
         self.task = task
         self.backbone = backbone or self.manifest["backbone"]["name"]
         if self.backbone not in self.manifest["feature_sets"]:

@@ -30,7 +30,7 @@ from vcrl.agents import (
 )
 from vcrl.checkpoints import RunError, clear_partials, package_versions, write_json
 from vcrl.devices import resolve_device
-from vcrl.envs.task import check_tasks, initial_log_std
+from vcrl.envs.task import check_tasks, initial_log_std, stale_task, task_version
 from vcrl.envs.vec import make_vec_env
 from vcrl.names import ENCODER_OF, LEARNERS, OBS_TYPES, obs_label, unique_tasks
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
@@ -57,17 +57,23 @@ class PPOConfig:
     env_workers: int = 0  # processes the instances are split over; 0: one per torch thread for image obs on the CPU
     hyperparameters: dict = field(default_factory=lambda: dict(STUDY_HYPERPARAMETERS))
     log_std_init: float | None = None  # the actions' initial log-std; None: the task's (Task.ppo_log_std_init)
+    task_version: int | None = None  # the task's definition (Task.version); None: the registered task's
 
     def __post_init__(self):
         if self.log_std_init is None:  # the task's own, and where it has none SB3's 0 (vcrl.agents.new_model)
             self.log_std_init = initial_log_std(self.task)
+        if self.task_version is None:
+            self.task_version = task_version(self.task)
 
     def record(self) -> dict:
-        """The config as the agent's manifest keeps it (``encoder_learner`` and ``log_std_init`` only where set)."""
+        """The config as the agent's manifest keeps it (``encoder_learner`` and ``log_std_init`` only where set,
+        ``task_version`` where it is not 1)."""
         out = asdict(self)
         for key in ("encoder_learner", "log_std_init"):
             if out[key] is None:
                 del out[key]
+        if out["task_version"] == 1:
+            del out["task_version"]
         return out
 
     @property
@@ -113,7 +119,7 @@ class PPOConfig:
         keys = ["task", "obs", "steps", "num_envs", "seed", "snapshot_every", "hyperparameters", "log_std_init"]
         if self.obs != "numeric":
             keys += ["backbone", "backbone_weights", "encoder_seed", "encoder_learner"]
-        return all(mine[key] == other.get(key) for key in keys)
+        return all(mine[key] == other.get(key) for key in keys) and other.get("task_version", 1) == self.task_version
 
 
 def config_for_scale(scale: Scale, task: str, obs: str, seed: int, device: str = "cpu") -> PPOConfig:
@@ -199,8 +205,11 @@ def train_ppo(
 
 def _other_run(config: PPOConfig):
     def problem(manifest: dict) -> str | None:
-        same = config.same_run_as(manifest.get("config", {}))
-        return None if same else f"was trained with another configuration ({manifest.get('config')})"
+        other = manifest.get("config", {})
+        if stale_task(config.task, other.get("task_version")):
+            return stale_task(config.task, other.get("task_version"))
+        same = config.same_run_as(other)
+        return None if same else f"was trained with another configuration ({other})"
 
     return problem
 

@@ -45,7 +45,7 @@ from vcrl.dataset import (
     write_shard,
 )
 from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
-from vcrl.envs.task import check_tasks
+from vcrl.envs.task import check_tasks, stale_task, task_version
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
 from vcrl.names import unique_tasks
 from vcrl.rerun_io import RerunSink, open_recording
@@ -207,6 +207,7 @@ def record(
             manifest = {
                 "stage": "record",
                 "task": config.task,
+                **({"task_version": task_version(config.task)} if task_version(config.task) != 1 else {}),
                 "config": asdict(config),
                 "schema_version": SCHEMA_VERSION,
                 "schema": SCHEMA,
@@ -242,6 +243,8 @@ def _claim(run: RunDir, directory: Path, config: RecordConfig, resume: bool | No
             return f"was recorded with an older same-action pairing ({pairing_of(manifest)})"
         if manifest.get("task") != config.task:
             return f"holds a {manifest.get('task')} dataset, not {config.task}"
+        if stale_task(config.task, manifest.get("task_version")):
+            return stale_task(config.task, manifest.get("task_version"))
         if not config.same_recording_as(manifest.get("config", {})):
             return f"was recorded with another configuration ({manifest.get('config')})"
         return None

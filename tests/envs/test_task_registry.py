@@ -59,6 +59,8 @@ def test_a_task_class_that_lacks_a_hook_or_reuses_a_name_is_refused():
         register_task(type("Reaching2", (Impostor,), {}))
     with pytest.raises(TypeError, match="ppo_log_std_init must be a number or None"):
         register_task(type("Noisy", (NoReward,), {"reward": lambda *a: None, "ppo_log_std_init": "-1"}))
+    with pytest.raises(TypeError, match="version must be a positive integer"):
+        register_task(type("Versioned", (NoReward,), {"reward": lambda *a: None, "version": 0}))
     assert "broken" not in task_names()
 
 
@@ -68,6 +70,17 @@ def test_a_tasks_initial_log_std_is_its_own_and_none_where_its_file_sets_none():
     assert initial_log_std("pushing_out") == initial_log_std("pulling_in") == -1.0  # the box tasks along a ray
     assert initial_log_std("reaching") is None and initial_log_std("pushing") is None  # the study's: SB3's
     assert make_task("pressing").ppo_log_std_init is None  # a file without the attribute gets None
+
+
+def test_a_task_changed_since_an_agent_was_made_is_named_stale_and_one_without_a_version_is_at_1():
+    from vcrl.envs.task import stale_task, task_version
+
+    assert task_version("reaching") == task_version("pressing") == 1  # files that set none
+    assert task_version("pushing_out") == task_version("pulling_in") == 2  # the box moved, the success radius grew
+    assert stale_task("reaching", None) is None and stale_task("pushing_out", 2) is None
+    assert stale_task("pulling_in", None) == (
+        "was made with version 1 of the pulling_in task, which is at version 2 now (its definition changed)"
+    )
 
 
 @pytest.fixture(scope="module")

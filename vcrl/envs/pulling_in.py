@@ -53,6 +53,7 @@ class PullingIn:
     has_object = True
     penalises_floor_contact = False
     ppo_log_std_init = PPO_LOG_STD_INIT
+    version = 2  # 2: the box 15 cm in and success within 10 cm (1: 25 cm in, 6 cm)
 
     def build_props(self, sapien, scene):
         """Pushing's red target square (visual, drawn on the floor) and green box (``robot.py``'s props)."""

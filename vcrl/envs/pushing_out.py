@@ -57,6 +57,7 @@ class PushingOut:
     has_object = True
     penalises_floor_contact = False
     ppo_log_std_init = PPO_LOG_STD_INIT
+    version = 2  # 2: the box 20 cm out and success within 10 cm (1: 25 cm out, 6 cm)
 
     def build_props(self, sapien, scene):
         """Pushing's red target square (visual, drawn on the floor) and green box (``robot.py``'s props)."""

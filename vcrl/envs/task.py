@@ -44,6 +44,10 @@ class Task(Protocol):
     # on this task, as RL Baselines3 Zoo tunes it per environment; None: Stable-Baselines3's 0 (a standard deviation
     # of 1 in the [-1, 1] action range). ``vcrl ppo --log-std-init`` overrides it
     ppo_log_std_init: float | None
+    # optional (1 where a task file does not set it): raised when a change to the task (its spawn, reward or success)
+    # makes the agents and datasets made before stale; manifests record it where it is not 1, and a run made with
+    # another version is refused (retrain with --force)
+    version: int
 
     def build_props(self, sapien, scene) -> tuple:
         """(target, object or None): the task's actors in ``scene``; the camera must see the target."""
@@ -67,6 +71,10 @@ def register_task(cls: type) -> type:
         cls.ppo_log_std_init = None
     elif cls.ppo_log_std_init is not None and not isinstance(cls.ppo_log_std_init, (int, float)):
         raise TypeError(f"task class {cls.__name__}'s ppo_log_std_init must be a number or None")
+    if not hasattr(cls, "version"):
+        cls.version = 1
+    elif isinstance(cls.version, bool) or not isinstance(cls.version, int) or cls.version < 1:
+        raise TypeError(f"task class {cls.__name__}'s version must be a positive integer")
     missing = [name for name in Task.__annotations__ if not hasattr(cls, name)]
     missing += [
         name
@@ -133,6 +141,22 @@ def initial_log_std(name: str) -> float | None:
     _load()
     task = _TASKS.get(name)
     return None if task is None or task.ppo_log_std_init is None else float(task.ppo_log_std_init)
+
+
+def task_version(name: str) -> int:
+    """Task ``name``'s ``version`` (1 also for an unknown task, which the caller reports)."""
+    _load()
+    task = _TASKS.get(name)
+    return 1 if task is None else task.version
+
+
+def stale_task(name: str, recorded: int | None) -> str | None:
+    """Why something made with version ``recorded`` of task ``name`` (None: made before tasks had versions, 1) is
+    stale now, or None where it is current."""
+    now, then = task_version(name), 1 if recorded is None else recorded
+    if then == now:
+        return None
+    return f"was made with version {then} of the {name} task, which is at version {now} now (its definition changed)"
 
 
 def make_task(name: str) -> Task:
