@@ -52,8 +52,8 @@ def main() -> None:
     args = parser.parse_args()
     steps, episodes = (1000, 20) if args.quick else (2500, 100)
 
+    from vcrl.parallel import cpu_cores
     from vcrl.ppo import PPOConfig, train_ppo
-    from vcrl.scoring import default_workers
 
     source = Path(tempfile.mkdtemp())
     for task in ("reaching", "pushing"):
@@ -61,7 +61,7 @@ def main() -> None:
         train_ppo(source, config, progress=False)
     snapshots = sum(1 for _ in source.glob("ppo/*/snapshots/*.zip"))
     ways = {"before": (1, True), "one process": (1, False), "vcrl": (None, False)}
-    results = {"processor": processor(), "snapshots": snapshots, "episodes": episodes, "workers": default_workers()}
+    results = {"processor": processor(), "snapshots": snapshots, "episodes": episodes, "workers": cpu_cores()}
     tables = {}
     for name, (workers, before) in ways.items():
         results[f"{name}_s"], tables[name] = _evaluate(source / "ppo", episodes, workers, before)

@@ -463,7 +463,8 @@ def ppo(
     type=click.IntRange(min=1),
     default=None,
     help="Processes that score numeric snapshots side by side, one core each (their evaluation is the physics "
-    "engine's stepping). Default: one per core this process may use. The scores are the same for any number.",
+    "engine's stepping). Default: one per core this process may use, once there are 300 episodes to score (a pool "
+    "takes seconds to start). The scores are the same for any number.",
 )
 @quiet_option()
 def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_only, workers, quiet) -> None:

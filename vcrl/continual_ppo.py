@@ -166,8 +166,9 @@ class SequenceConfig:
                     "options, or use --force to start over"
                 )
         for task, recorded in zip(self.tasks, other.get("task_versions") or [1] * len(self.tasks)):
-            if stale_task(task, recorded):
-                return f"{stale_task(task, recorded)}; use --force to train it again"
+            stale = stale_task(task, recorded)
+            if stale:
+                return f"{stale}; use --force to train it again"
         keys = ["l2_coef", "ewc_coef", "packnet_retrain_fraction", "fisher_states", "hyperparameters", "log_std_init"]
         if self.obs != "numeric":
             keys += ["backbone", "backbone_weights", "encoder_seed"]

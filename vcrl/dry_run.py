@@ -701,7 +701,9 @@ def machine(device: str) -> str:
             if line.startswith("model name")
         ]
     processor = names[0] if names else platform.processor() or "unknown processor"
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    from vcrl.parallel import cpu_cores
+
+    cores = cpu_cores()
     gpu = f", GPU {torch.cuda.get_device_name()}" if device == "cuda" else ""
     return (
         f"Measured {time.strftime('%Y-%m-%d')} on {processor} ({cores} cores, {_memory_bytes() / 1e9:.0f} GB of "

@@ -68,7 +68,8 @@ def quiet_lightning() -> None:
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")  # Lightning's, not ours
 
 
-def _cpu_cores() -> int:
+def cpu_cores() -> int:
+    """The cores this process may use (its affinity where the system reports one)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
@@ -98,10 +99,10 @@ def resolve_devices(devices: int = 1, strategy: str = "auto", accelerator: str =
             raise RunError(
                 f"--devices {devices} asks for more GPUs than the {gpus} torch sees here: use --devices {gpus} or fewer"
             )
-    elif devices > _cpu_cores():
+    elif devices > cpu_cores():
         raise RunError(
-            f"--devices {devices} asks for more CPU processes than the {_cpu_cores()} cores here: "
-            f"use --devices {_cpu_cores()} or fewer, or --accelerator gpu on a machine with GPUs"
+            f"--devices {devices} asks for more CPU processes than the {cpu_cores()} cores here: "
+            f"use --devices {cpu_cores()} or fewer, or --accelerator gpu on a machine with GPUs"
         )
     if strategy == "auto":
         strategy = "ddp" if devices > 1 else "auto"

@@ -206,8 +206,9 @@ def train_ppo(
 def _other_run(config: PPOConfig):
     def problem(manifest: dict) -> str | None:
         other = manifest.get("config", {})
-        if stale_task(config.task, other.get("task_version")):
-            return stale_task(config.task, other.get("task_version"))
+        stale = stale_task(config.task, other.get("task_version"))
+        if stale:
+            return stale
         same = config.same_run_as(other)
         return None if same else f"was trained with another configuration ({other})"
 

@@ -243,8 +243,9 @@ def _claim(run: RunDir, directory: Path, config: RecordConfig, resume: bool | No
             return f"was recorded with an older same-action pairing ({pairing_of(manifest)})"
         if manifest.get("task") != config.task:
             return f"holds a {manifest.get('task')} dataset, not {config.task}"
-        if stale_task(config.task, manifest.get("task_version")):
-            return stale_task(config.task, manifest.get("task_version"))
+        stale = stale_task(config.task, manifest.get("task_version"))
+        if stale:
+            return stale
         if not config.same_recording_as(manifest.get("config", {})):
             return f"was recorded with another configuration ({manifest.get('config')})"
         return None

@@ -190,13 +190,6 @@ def evaluate_run(
 POOL_MIN_EPISODES = 300  # by default numeric scores go to worker processes from this many episodes in all
 
 
-def default_workers() -> int:
-    """The cores this process may use: how many numeric snapshots ``vcrl eval`` scores at once by default."""
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 def _evaluate_run(run: Path, config: EvalConfig, progress: bool, workers: int | None = 1) -> dict:
     from tqdm import tqdm
 
@@ -232,7 +225,7 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool, workers: int | 
     for task in floor_tasks:
         key = _floor_key(task, episodes, seed)
         if key not in cache:
-            cache[key] = asdict(evaluate_policy(task, "numeric", random_actor(seed), episodes, seed))
+            cache[key] = _floor(task, episodes, seed)
         floors[task] = cache[key]
     for agent, cfg, step, path in tqdm(work, desc="eval snapshots", disable=not progress, unit="snapshot"):
         score = scorer.snapshot(cfg, path)
@@ -569,7 +562,9 @@ class _Scorer:
         workers = self.workers
         if workers is None:  # a pool pays where its start (~3 s) is small beside the scoring it shares
             enough = sum(len(keys) for _, _, keys, _ in todo) * self.config.episodes >= POOL_MIN_EPISODES
-            workers = default_workers() if enough else 1
+            from vcrl.parallel import cpu_cores
+
+            workers = cpu_cores() if enough else 1
         if workers < 2 or len(todo) < 2:
             return
         import multiprocessing
@@ -620,13 +615,18 @@ def _floor_key(task: str, episodes: int, seed: int) -> str:
     return f"random|{task}|{episodes}|{seed}"
 
 
+def _floor(task: str, episodes: int, seed: int) -> dict:
+    """The random agent's score on ``task``: the floor every agent of the task is set against."""
+    return asdict(evaluate_policy(task, "numeric", random_actor(seed), episodes, seed))
+
+
 def _score_numeric(
     run: str, cfg: dict, path: str | None, positions: list[int] | None, episodes: int, seed: int
 ) -> list:
     """A worker's scores of one numeric snapshot: the single-task agent's, or the sequence agent's on ``positions``
     (one load for all of them), each as a ``Result`` dict; without a snapshot, the random agent's on the task."""
     if path is None:
-        return [asdict(evaluate_policy(cfg["task"], "numeric", random_actor(seed), episodes, seed))]
+        return [_floor(cfg["task"], episodes, seed)]
     if positions is None:
         return [asdict(evaluate_snapshot(run, cfg, path, episodes, seed))]
     from vcrl.continual_ppo import load_sequence_snapshot
