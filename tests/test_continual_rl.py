@@ -179,7 +179,8 @@ def test_the_learning_rate_decays_over_each_phase_as_over_a_single_task():
 @pytest.fixture(scope="module")
 def packnet_run(tmp_path_factory):
     """PackNet over three positions of two tasks, 2,000 steps each on 2 instances: pruning after the first and
-    the second, 500 retraining steps each."""
+    the second, 500 retraining steps each; every position's log-std starts at -0.5 (not 0, which pruning
+    would leave as it is)."""
     run = tmp_path_factory.mktemp("packnet")
     config = SequenceConfig(
         tasks=["reaching", "pressing", "reaching"],
@@ -189,6 +190,7 @@ def packnet_run(tmp_path_factory):
         snapshot_every=500,
         device="cpu",
         packnet_retrain_fraction=0.25,
+        log_std_init=-0.5,
     )
     return run, config, train_sequence(run, config, progress=False)
 
@@ -213,8 +215,17 @@ def test_packnet_leaves_an_earlier_tasks_actions_bitwise_unchanged_and_gives_eac
             assert not torch.equal(action_means(final.policy, observed), now)  # the later tasks' weights do act
     rows = [load_sequence_snapshot(taken[end], "packnet", 3)[0].policy.log_std.detach() for end in (2000, 4000)]
     torch.testing.assert_close(final.policy.log_std[:2].detach(), torch.stack([rows[0][0], rows[1][1]]), rtol=0, atol=0)
+    # a row is not pruned with the weights: a later position's waits for its task at its initial value
+    assert torch.equal(rows[0][1:], torch.full((2, 3), -0.5)) and torch.equal(rows[1][2], torch.full((3,), -0.5))
+    assert not torch.equal(rows[0][0], torch.full((3,), -0.5))  # the first position's row learnt in its task
     assert not torch.equal(final.policy.log_std[2], rows[1][2])  # the last position's row learnt in its own task
-    assert manifest["position_log_stds"] == [0.0, 0.0, 0.0]
+    assert manifest["position_log_stds"] == [-0.5, -0.5, -0.5]
+    assert set(final_protection.owners) == {n for n, p in final.policy.named_parameters() if p.ndim == 2} - {
+        "log_std",
+        "mlp_extractor.value_net.0.weight",
+        "mlp_extractor.value_net.2.weight",
+        "value_net.weight",
+    }
     owners = final_protection.owners["mlp_extractor.shared.2.weight"]  # 256 x 256
     shares = [int((owners == k).sum()) for k in range(3)]
     assert sum(shares) == 256 * 256 and max(shares) - min(shares) <= 2
@@ -269,6 +280,28 @@ def test_resuming_a_sequence_trained_with_one_log_std_for_all_positions_asks_for
     with pytest.raises(RunError, match="one log-std for the whole sequence .*use --force"):
         train_sequence(tmp_path, config, resume=True, progress=False)
     assert [step for step, _ in snapshots(copy)] == [0, 500, 1000]
+
+
+def test_resuming_a_packnet_sequence_whose_log_stds_were_pruned_as_weights_asks_for_force(packnet_run, tmp_path):
+    import shutil
+
+    from vcrl.continual_ppo import method_state_path
+
+    _, config, directory = packnet_run
+    copy = tmp_path / "sequence" / directory.name
+    shutil.copytree(directory, copy)
+    for step, path in snapshots(copy):
+        if step > 2000:
+            for suffix in (".zip", ".pt", ".method.pt"):
+                path.with_suffix(suffix).unlink()
+    manifest = json.loads((copy / "manifest.json").read_text())
+    (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
+    newest = snapshots(copy)[-1][1]
+    state = torch.load(method_state_path(newest), weights_only=True)  # as an earlier vcrl kept it
+    torch.save(state | {"owner.log_std": torch.zeros(3, 3, dtype=torch.int16)}, method_state_path(newest))
+    with pytest.raises(RunError, match="pruned the action log-stds as weights .*use --force"):
+        train_sequence(tmp_path, config, resume=True, progress=False)
+    assert [step for step, _ in snapshots(copy)] == list(range(0, 2001, 500))
 
 
 def test_the_task_input_is_the_positions_one_hot_and_multitask_spreads_the_instances():

@@ -325,6 +325,11 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
                     f"{directory} was trained by an earlier vcrl with one log-std for the whole sequence (a log-std "
                     "per position now): use --force to train it again"
                 )
+            if getattr(protection, "pruned_log_stds", False):
+                raise RunError(
+                    f"{directory} was trained by an earlier vcrl whose PackNet pruned the action log-stds as weights "
+                    "(reset to 1 at each pruning): use --force to train it again"
+                )
             if _phase_at(phases, model.num_timesteps) != first:  # the newest snapshot did not read: an earlier one
                 first = _phase_at(phases, model.num_timesteps)
                 env.close()

@@ -232,11 +232,14 @@ class PackNet(Protection):
     def attach(self, policy: nn.Module) -> None:
         super().attach(policy)
         if not hasattr(self, "owners"):
-            self.owners = {
-                n: torch.zeros(p.shape, dtype=torch.int16) for n, p in actor_parameters(policy) if p.ndim == 2
+            self.owners = {  # the weight matrices (not a per-position log-std table: its row k is task k's)
+                n: torch.zeros(p.shape, dtype=torch.int16)
+                for n, p in actor_parameters(policy)
+                if p.ndim == 2 and n != "log_std"
             }
             self.frozen_rest = False  # biases and log-stds, after the first task
             self.pruned_tasks = 0  # tasks 0 .. pruned_tasks - 1 were pruned
+            self.pruned_log_stds = False
 
     def before_step(self) -> None:
         for name, p in actor_parameters(self.policy):
@@ -305,6 +308,8 @@ class PackNet(Protection):
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         super().load_state_dict(state)
         self.frozen_rest, self.pruned_tasks = bool(state["frozen_rest"]), int(state["pruned_tasks"])
+        # an earlier vcrl pruned a per-position log-std table as a weight matrix: scored as it was, not resumed
+        self.pruned_log_stds = "owner.log_std" in state
         self.owners = {n[len("owner.") :]: o.to(torch.int16) for n, o in state.items() if n.startswith("owner.")}
 
 
