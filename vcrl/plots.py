@@ -47,7 +47,8 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
             steps = np.array([p["step"] for p in curve])
             mean = np.array([p["mean_distance_m"] for p in curve])
             std = np.array([p["std_distance_m"] for p in curve])
-            line = ax.plot(steps, mean, marker="o", ms=3, label=f"{key.split('|')[1]} ({curve[-1]['seeds']} seeds)")[0]
+            label = f"{key.split('|')[1]} ({_seeds(curve[-1]['seeds'])})"
+            line = ax.plot(steps, mean, marker="o", ms=3, label=label)[0]
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.axhline(report["random"][task]["mean_distance_m"], color="grey", ls="--", label="random agent")
         for row in report["final"]:
@@ -239,6 +240,11 @@ def _seed_counts(counts: list[int]) -> str:
     return f", {low} seed{'s' if high > 1 else ''}" if low == high else f", {low}–{high} seeds"
 
 
+def _seeds(count: int) -> str:
+    """A legend's "1 seed", "3 seeds"."""
+    return f"{count} seed{'' if count == 1 else 's'}"
+
+
 def cl_heatmaps(matrices: dict[str, dict], path: str | os.PathLike, title: str) -> None:
     """One heat map per learner of its K x K continual-learning matrix (rows: after training on the k-th
     task; columns: scored on the i-th), each cell written in; empty where a task was not learnt yet."""
@@ -307,7 +313,7 @@ def sequence_curves(groups: dict[str, dict], path: str | os.PathLike) -> None:
             if entry["tasks"] != labels or not entry["through"][j]:
                 continue
             x, mean, std = (np.array(v) for v in zip(*entry["through"][j]))
-            line = ax.plot(x, mean, lw=1.5, label=f"{name} ({entry.get('seeds', 0)} seeds)")[0]
+            line = ax.plot(x, mean, lw=1.5, label=f"{name} ({_seeds(entry.get('seeds', 0))})")[0]
             ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.15)
         for boundary in range(1, k):
             ax.axvline(boundary / k, color="grey", ls=":", lw=1)
