@@ -231,21 +231,29 @@ def test_packnet_leaves_an_earlier_tasks_actions_bitwise_unchanged_and_gives_eac
     assert sum(shares) == 256 * 256 and max(shares) - min(shares) <= 2
 
 
-def test_a_sequence_resumes_from_its_last_snapshot_and_keeps_its_pruning(packnet_run, tmp_path):
+def _interrupted_copy(directory, tmp_path, after: int):
+    """A copy of a sequence agent's directory under ``tmp_path`` as a run killed after step ``after`` left it: the
+    later snapshots gone, the manifest still running."""
     import shutil
 
-    _, config, directory = packnet_run
     copy = tmp_path / "sequence" / directory.name
     shutil.copytree(directory, copy)
     for step, path in snapshots(copy):
-        if step > 2500:  # killed early in the second position, after the first's pruning and freezing
+        if step > after:
             for suffix in (".zip", ".pt", ".method.pt"):
                 path.with_suffix(suffix).unlink()
+    manifest = json.loads((copy / "manifest.json").read_text())
+    (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
+    return copy
+
+
+def test_a_sequence_resumes_from_its_last_snapshot_and_keeps_its_pruning(packnet_run, tmp_path):
+    _, config, directory = packnet_run
+    # killed early in the second position, after the first's pruning and freezing
+    copy = _interrupted_copy(directory, tmp_path, after=2500)
     for step in (2000, 2500):  # cut (a disk that filled up): the newest that reads is 1500, in the first position
         cut = dict(snapshots(copy))[step]
         cut.write_bytes(cut.read_bytes()[:100])
-    manifest = json.loads((copy / "manifest.json").read_text())
-    (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
     train_sequence(tmp_path, config, resume=True, progress=False)
     taken = dict(snapshots(copy))
     assert sorted(taken) == list(range(0, 6001, 500))
@@ -261,19 +269,10 @@ def test_a_sequence_resumes_from_its_last_snapshot_and_keeps_its_pruning(packnet
 
 
 def test_resuming_a_sequence_trained_with_one_log_std_for_all_positions_asks_for_force(packnet_run, tmp_path):
-    import shutil
-
     from vcrl.agents import save_snapshot
 
     _, config, directory = packnet_run
-    copy = tmp_path / "sequence" / directory.name
-    shutil.copytree(directory, copy)
-    for step, path in snapshots(copy):
-        if step > 1000:
-            for suffix in (".zip", ".pt", ".method.pt"):
-                path.with_suffix(suffix).unlink()
-    manifest = json.loads((copy / "manifest.json").read_text())
-    (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
+    copy = _interrupted_copy(directory, tmp_path, after=1000)
     old = new_model(_stub_vec_env(35), seed=0)  # an earlier vcrl's agent: a log-std of 3 for every position
     old.num_timesteps = 1000
     save_snapshot(old, copy)
@@ -283,19 +282,10 @@ def test_resuming_a_sequence_trained_with_one_log_std_for_all_positions_asks_for
 
 
 def test_resuming_a_packnet_sequence_whose_log_stds_were_pruned_as_weights_asks_for_force(packnet_run, tmp_path):
-    import shutil
-
     from vcrl.continual_ppo import method_state_path
 
     _, config, directory = packnet_run
-    copy = tmp_path / "sequence" / directory.name
-    shutil.copytree(directory, copy)
-    for step, path in snapshots(copy):
-        if step > 2000:
-            for suffix in (".zip", ".pt", ".method.pt"):
-                path.with_suffix(suffix).unlink()
-    manifest = json.loads((copy / "manifest.json").read_text())
-    (copy / "manifest.json").write_text(json.dumps(manifest | {"status": "running"}))
+    copy = _interrupted_copy(directory, tmp_path, after=2000)
     newest = snapshots(copy)[-1][1]
     state = torch.load(method_state_path(newest), weights_only=True)  # as an earlier vcrl kept it
     torch.save(state | {"owner.log_std": torch.zeros(3, 3, dtype=torch.int16)}, method_state_path(newest))
