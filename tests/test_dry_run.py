@@ -27,6 +27,7 @@ def smoke_iterations() -> dict[str, int]:
     }
 
 
+@pytest.mark.slow
 def test_a_dry_run_measures_the_asked_stages_at_their_sizes_and_writes_nothing(tmp_path, monkeypatch):
     cwd, scratch = tmp_path / "cwd", tmp_path / "tmp"
     cwd.mkdir(), scratch.mkdir()

@@ -347,6 +347,7 @@ def test_a_checkpoint_of_an_older_loss_version_is_refused_until_force(encoded, t
     assert retrained["hyper_parameters"]["loss_version"] == LOSS_VERSION and load_learner(old).tasks == ["reaching"]
 
 
+@pytest.mark.slow
 def test_a_task_that_comes_back_gets_its_own_position_probe_and_matrix_column(encoded, tmp_path):
     """Reaching -> pushing -> reaching (as Continual World's CW20 repeats its tasks). The second reaching is a
     position of its own (label reaching@2): its own checkpoint, encoder and probe, scored on reaching's validation

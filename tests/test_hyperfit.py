@@ -222,7 +222,9 @@ def test_bad_input_is_named_in_one_line(fitted, tmp_path):
     assert not (copy / "hyperfit").exists()
 
 
-def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
+def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path, monkeypatch, capsys):
+    from vcrl import cli
+
     run = fitted
     shutil.copytree(run / "ppo", tmp_path / "ppo")
     shutil.copytree(run / "eval" / "ppo", tmp_path / "eval" / "ppo")
@@ -242,9 +244,12 @@ def test_killed_fit_resumes_at_its_task_with_the_same_results(fitted, tmp_path):
     proc.wait()
     manifest = json.loads((directory / "manifest.json").read_text())
     assert manifest["status"] == "running" and manifest["tasks_done"] == 1  # killed inside pushing
-    refused = subprocess.run([*args, "--regenerate"], check=False, capture_output=True, text=True, env=env)
-    assert refused.returncode == 2 and refused.stderr.strip().count("\n") == 0
-    assert refused.stderr.startswith("error: ") and "is not finished (1 of 2 tasks)" in refused.stderr
+    monkeypatch.setattr(sys, "argv", ["vcrl", *args[3:], "--regenerate"])  # refused before anything loads
+    with pytest.raises(SystemExit) as refused:
+        cli.run(hard_exit=False)
+    err = capsys.readouterr().err
+    assert refused.value.code == 2 and err.strip().count("\n") == 0
+    assert err.startswith("error: ") and "is not finished (1 of 2 tasks)" in err
 
     done = subprocess.run(args, check=False, capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr

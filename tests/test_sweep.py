@@ -406,6 +406,7 @@ def test_a_sweep_with_srl_agents_records_and_encodes_first(tmp_path):
     assert (run / "run.rrd").stat().st_size > 100_000 and "## Rerun recording" in report
 
 
+@pytest.mark.slow
 def test_a_killed_driver_takes_its_jobs_with_it_and_the_sweep_continues(tmp_path):
     config = tmp_path / "sweep.yaml"
     config.write_text(

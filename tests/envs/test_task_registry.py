@@ -93,92 +93,53 @@ def package_with_one_more_file(tmp_path_factory):
     return root, env
 
 
-def _run(root, env, *args):
-    done = subprocess.run([sys.executable, *args], cwd=root, env=env, capture_output=True, text=True, timeout=900)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return done
+# One interpreter for the whole walk (a fresh one costs seconds of imports): gymnasium, then the command line as a
+# user types it (click's main, without its exit), each stage reading what the one before wrote.
+WALK = """
+import json, sys
+from pathlib import Path
+import gymnasium as gym, vcrl, vcrl.envs
+from vcrl.cli import main
+
+tmp = Path(sys.argv[1])
+env = gym.make("vcrl/LowReaching-v0")
+obs, _ = env.reset(seed=1)
+print(json.dumps([vcrl.__file__, obs.shape, float(env.unwrapped.batch.raw_state()["target_pos"][0, 2])]))
+env.close()
+print("--- help", flush=True)
+assert main(["rollout", "--help"], standalone_mode=False) == 0
+print("--- end", flush=True)
+quiet = ["--num-envs", "4", "--rerun", "none", "--quiet"]
+main(["rollout", "--task", "low_reaching", "--policy", "scripted", *quiet,
+      "--contact-sheet", str(tmp / "sheet.png"), "--summary", str(tmp / "summary.json")], standalone_mode=False)
+run = tmp / "run"
+main(["ppo", "--task", "low_reaching", "--steps", "500", "--num-envs", "2", "--run", str(run), "--quiet"],
+     standalone_mode=False)
+snapshot = sorted((run / "ppo" / "low_reaching-numeric-seed0" / "snapshots").glob("*.zip"))[-1]
+main(["record", "--task", "low_reaching", "--run", str(run), "--policy", str(snapshot), "--points", "10",
+      "--num-envs", "2", "--val-fraction", "0", "--quiet"], standalone_mode=False)
+"""
 
 
 def test_a_new_task_file_is_all_rollout_ppo_record_and_gymnasium_need(package_with_one_more_file, tmp_path):
     root, env = package_with_one_more_file
-    probe = _run(
-        root,
-        env,
-        "-c",
-        "import json, gymnasium as gym, vcrl, vcrl.envs; env = gym.make('vcrl/LowReaching-v0'); "
-        "obs, _ = env.reset(seed=1); print(json.dumps([vcrl.__file__, obs.shape, "
-        "float(env.unwrapped.batch.raw_state()['target_pos'][0, 2])]))",
+    done = subprocess.run(
+        [sys.executable, "-c", WALK, str(tmp_path)], cwd=root, env=env, capture_output=True, text=True, timeout=900
     )
-    where, shape, height = json.loads(probe.stdout)
+    assert done.returncode == 0, done.stderr[-3000:]
+    probe, rest = done.stdout.split("--- help\n", 1)
+    where, shape, height = json.loads(probe.strip().splitlines()[-1])
     assert where.startswith(str(root)) and shape == [32] and height == pytest.approx(0.3, abs=1e-5)
 
-    help_text = _run(root, env, "-m", "vcrl.cli", "rollout", "--help").stdout.replace("\n", "").replace(" ", "")
+    help_text = rest.split("--- end\n", 1)[0].replace("\n", "").replace(" ", "")
     choices = re.search(r"--task\[([^\]]+)\]", help_text).group(1).split("|")
     assert choices[:2] == ["reaching", "pushing"] and "low_reaching" in choices and choices[-1] == "all"
-    summary = tmp_path / "summary.json"
-    _run(
-        root,
-        env,
-        "-m",
-        "vcrl.cli",
-        "rollout",
-        "--task",
-        "low_reaching",
-        "--policy",
-        "scripted",
-        "--num-envs",
-        "4",
-        "--rerun",
-        "none",
-        "--contact-sheet",
-        str(tmp_path / "sheet.png"),
-        "--summary",
-        str(summary),
-        "--quiet",
-    )
-    (rolled,) = json.loads(summary.read_text())["rollouts"]
+    (rolled,) = json.loads((tmp_path / "summary.json").read_text())["rollouts"]
     assert rolled["task"] == "low_reaching" and rolled["success_rate"] >= 0.75  # reaching's controller solves it
 
     run = tmp_path / "run"
-    _run(
-        root,
-        env,
-        "-m",
-        "vcrl.cli",
-        "ppo",
-        "--task",
-        "low_reaching",
-        "--steps",
-        "500",
-        "--num-envs",
-        "2",
-        "--run",
-        str(run),
-        "--quiet",
-    )
     agent = run / "ppo" / "low_reaching-numeric-seed0"
     assert json.loads((agent / "manifest.json").read_text())["config"]["task"] == "low_reaching"
-    snapshot = sorted((agent / "snapshots").glob("*.zip"))[-1]
-    _run(
-        root,
-        env,
-        "-m",
-        "vcrl.cli",
-        "record",
-        "--task",
-        "low_reaching",
-        "--run",
-        str(run),
-        "--policy",
-        str(snapshot),
-        "--points",
-        "10",
-        "--num-envs",
-        "2",
-        "--val-fraction",
-        "0",
-        "--quiet",
-    )
     data = json.loads((run / "data" / "low_reaching" / "manifest.json").read_text())
     assert data["task"] == "low_reaching" and data["status"] == "finished"
     assert (run / "data" / "low_reaching" / "shard_00000.h5").is_file()
