@@ -325,7 +325,7 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
                     f"{directory} was trained by an earlier vcrl with one log-std for the whole sequence (a log-std "
                     "per position now): use --force to train it again"
                 )
-            if getattr(protection, "pruned_log_stds", False):
+            if protection.pruned_log_stds:
                 raise RunError(
                     f"{directory} was trained by an earlier vcrl whose PackNet pruned the action log-stds as weights "
                     "(reset to 1 at each pruning): use --force to train it again"

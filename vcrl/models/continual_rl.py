@@ -111,6 +111,8 @@ def clear_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
 class Protection:
     """No protection (``finetune``); the base of the others. Its state is tensors only (``state_dict``)."""
 
+    pruned_log_stds = False  # PackNet state of an earlier vcrl that pruned the log-stds as weights: scored, not resumed
+
     def __init__(self, num_tasks: int):
         self.num_tasks = num_tasks
         self.task = 0  # the task being learnt
