@@ -294,6 +294,30 @@ def test_resuming_a_packnet_sequence_whose_log_stds_were_pruned_as_weights_asks_
     assert [step for step, _ in snapshots(copy)] == list(range(0, 2001, 500))
 
 
+def test_the_packnet_retraining_script_scores_a_pruned_snapshot_retrained_and_leaves_the_run_as_it_was(packnet_run):
+    import importlib.util
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    path = Path(__file__).parents[1] / "scripts" / "packnet_retraining.py"
+    spec = importlib.util.spec_from_file_location("packnet_retraining", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    run, config, directory = packnet_run
+    files = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+    args = ["--run", str(run), "--agent", directory.name, "--episodes", "1"]
+    done = CliRunner().invoke(script.main, [*args, "--position", "1", "--schedule", "restart"])
+    assert done.exit_code == 0, done.output
+    out = json.loads(done.output.strip().splitlines()[-1])
+    assert out["position"] == 1 and out["schedule"] == "restart" and out["retraining_steps"] == 500  # the agent's own
+    assert set(out["as_pruned"]) == set(out["retrained"]) == {"success", "distance_m"}
+    assert out["retrained"] != out["as_pruned"]  # the retraining moved the pressing weights
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("*")} == files
+    refused = CliRunner().invoke(script.main, [*args, "--position", "2"])  # the last position is never pruned
+    assert refused.exit_code == 1 and "is not a PackNet agent that prunes position 2" in refused.output
+
+
 def test_the_task_input_is_the_positions_one_hot_and_multitask_spreads_the_instances():
     from vcrl.envs.vec import TaskInputVecEnv, make_vec_env
 
