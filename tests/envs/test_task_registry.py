@@ -109,8 +109,8 @@ env.close()
 print("--- help", flush=True)
 assert main(["rollout", "--help"], standalone_mode=False) == 0
 print("--- end", flush=True)
-quiet = ["--num-envs", "4", "--rerun", "none", "--quiet"]
-main(["rollout", "--task", "low_reaching", "--policy", "scripted", *quiet,
+options = ["--num-envs", "4", "--rerun", "none", "--quiet"]
+main(["rollout", "--task", "low_reaching", "--policy", "scripted", *options,
       "--contact-sheet", str(tmp / "sheet.png"), "--summary", str(tmp / "summary.json")], standalone_mode=False)
 run = tmp / "run"
 main(["ppo", "--task", "low_reaching", "--steps", "500", "--num-envs", "2", "--run", str(run), "--quiet"],
