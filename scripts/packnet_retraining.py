@@ -20,7 +20,13 @@ import click
 @click.command()
 @click.option("--run", "run", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True)
 @click.option("--agent", default="packnet-numeric-seed0", show_default=True, help="RUN/sequence/AGENT.")
-@click.option("--position", default=0, show_default=True, help="The pruned task's position in the sequence.")
+@click.option(
+    "--position",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="The pruned task's position in the sequence.",
+)
 @click.option(
     "--schedule",
     type=click.Choice(["phase", "restart"]),
@@ -29,21 +35,42 @@ import click
     help="phase: the learning rate goes on down the position's decay (vcrl's PackNet); restart: the study's decay "
     "begins again at its initial rate over the retraining steps.",
 )
-@click.option("--steps", default=None, type=int, help="Retraining steps (default: the agent's own, 10 % of a task).")
-@click.option("--episodes", default=100, show_default=True, help="Evaluation episodes before and after.")
+@click.option(
+    "--steps",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Retraining steps (default: the agent's own, 10 % of a task).",
+)
+@click.option(
+    "--episodes",
+    type=click.IntRange(min=1),
+    default=100,
+    show_default=True,
+    help="Evaluation episodes before and after.",
+)
 def main(run: Path, agent: str, position: int, schedule: str, steps: int | None, episodes: int) -> None:
+    from vcrl.checkpoints import RunError
+
+    try:
+        retrain(run, agent, position, schedule, steps, episodes)
+    except RunError as err:  # a missing or corrupt manifest or snapshot: one line
+        raise click.ClickException(str(err)) from None
+
+
+def retrain(run: Path, agent: str, position: int, schedule: str, steps: int | None, episodes: int) -> None:
     from stable_baselines3.common.utils import set_random_seed
 
-    from vcrl.checkpoints import RunError
+    from vcrl.checkpoints import read_manifest
     from vcrl.continual_ppo import PhaseDecay, SequenceConfig, load_sequence_snapshot, sequence_env
     from vcrl.processes import torch_threads
     from vcrl.run_dir import snapshots
     from vcrl.scoring import EVAL_SEED, evaluate_sequence_model
 
     directory = run / "sequence" / agent
-    cfg = json.loads((directory / "manifest.json").read_text())["config"]
+    cfg = read_manifest(directory)["config"]
     config = SequenceConfig(**cfg)
-    phase = config.phases()[position]
+    phases = config.phases()
+    phase = phases[position] if position < len(phases) else {}
     if config.method != "packnet" or "prune_at" not in phase:
         raise click.ClickException(f"{directory} is not a PackNet agent that prunes position {position}")
     at = dict(snapshots(directory)).get(phase["prune_at"])
@@ -51,10 +78,7 @@ def main(run: Path, agent: str, position: int, schedule: str, steps: int | None,
         raise click.ClickException(f"{directory} has no snapshot at its pruning ({phase['prune_at']} steps)")
     steps = steps or phase["end"] - phase["prune_at"]
     env = sequence_env(run, config, [position], "cpu")
-    try:
-        model, protection = load_sequence_snapshot(at, "packnet", len(config.tasks), env=env, config=config)
-    except RunError as err:
-        raise click.ClickException(str(err)) from None
+    model, protection = load_sequence_snapshot(at, "packnet", len(config.tasks), env=env, config=config)
     if not protection.pruned(position):
         raise click.ClickException(f"{at} was taken before its pruning")
 

@@ -316,6 +316,8 @@ def test_the_packnet_retraining_script_scores_a_pruned_snapshot_retrained_and_le
     assert {p: p.stat().st_mtime_ns for p in run.rglob("*")} == files
     refused = CliRunner().invoke(script.main, [*args, "--position", "2"])  # the last position is never pruned
     assert refused.exit_code == 1 and "is not a PackNet agent that prunes position 2" in refused.output
+    missing = CliRunner().invoke(script.main, ["--run", str(run), "--agent", "packnet-numeric-seed9"])
+    assert missing.exit_code == 1 and "is not a vcrl stage directory (no manifest.json)" in missing.output
 
 
 def test_the_task_input_is_the_positions_one_hot_and_multitask_spreads_the_instances():

@@ -241,7 +241,6 @@ class PackNet(Protection):
             }
             self.frozen_rest = False  # biases and log-stds, after the first task
             self.pruned_tasks = 0  # tasks 0 .. pruned_tasks - 1 were pruned
-            self.pruned_log_stds = False
 
     def before_step(self) -> None:
         for name, p in actor_parameters(self.policy):
