@@ -130,3 +130,33 @@ def test_ctrl_c_inside_a_held_block_is_raised_when_it_ends_and_not_before():
     done = subprocess.run([sys.executable, "-c", HELD_BLOCK], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["interrupted after the block", "handler restored True", "still ignored True"]
+
+
+EXTENSION_IMPORT = """
+import abc, os, signal, sys
+from vcrl.processes import hold_interrupts_while_extensions_initialise
+assert "lxml.etree" not in sys.modules
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal
+hold_interrupts_while_extensions_initialise()
+hold_interrupts_while_extensions_initialise()  # a second call changes nothing
+register = abc.ABCMeta.register
+def pressed_while_registering(cls, subclass):  # Ctrl-C while lxml's initialisation calls back into Python
+    abc.ABCMeta.register = register
+    os.kill(os.getpid(), signal.SIGINT)
+    return register(cls, subclass)
+abc.ABCMeta.register = pressed_while_registering
+try:
+    from lxml import etree
+    print("went on", abc.ABCMeta.register is register)
+except KeyboardInterrupt:
+    print("interrupted")
+"""
+
+
+def test_ctrl_c_while_an_extension_initialises_is_raised_when_its_import_ends():
+    # SAPIEN's URDF loader imports lxml the first time a robot is built; lxml's initialisation registers its
+    # classes with collections.abc and drops the KeyboardInterrupt raised there (without the hold the import
+    # goes on and this prints "went on True")
+    done = subprocess.run([sys.executable, "-c", EXTENSION_IMPORT], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["interrupted"]

@@ -1024,6 +1024,7 @@ def run(hard_exit: bool = True) -> None:
     """
     from vcrl.checkpoints import RunError
     from vcrl.envs.robot import VulkanUnavailableError
+    from vcrl.processes import hold_interrupts_while_extensions_initialise
 
     def leave(code: int, message: str) -> None:
         click.echo(message, err=True)
@@ -1033,6 +1034,7 @@ def run(hard_exit: bool = True) -> None:
             os._exit(code)
         sys.exit(code)
 
+    hold_interrupts_while_extensions_initialise()  # Ctrl-C inside an extension's initialisation could be lost
     try:
         code = main(standalone_mode=False)  # click's own mode would turn Ctrl-C into "Aborted!" and exit 1
         sys.exit(code if isinstance(code, int) else 0)

@@ -54,6 +54,33 @@ def interrupts_held() -> Iterator[None]:
         raise KeyboardInterrupt
 
 
+def hold_interrupts_while_extensions_initialise() -> None:
+    """From now on in this process, Ctrl-C pressed while a C extension module initialises is held until its
+    import ends (:func:`interrupts_held`), then raised.
+
+    An extension's initialisation may call back into Python and clear what goes wrong there: lxml's
+    registers its classes with ``collections.abc``, so a ``KeyboardInterrupt`` raised at that moment is lost
+    and the run goes on as if Ctrl-C had never been pressed (seen in ``vcrl run`` when Ctrl-C came while
+    SAPIEN's URDF loader imported lxml, the first time a robot was built). Applies to every later import of
+    an extension module; calling it again does nothing."""
+    from importlib.machinery import ExtensionFileLoader
+
+    if getattr(ExtensionFileLoader, "interrupts_held", False):
+        return
+    create, execute = ExtensionFileLoader.create_module, ExtensionFileLoader.exec_module
+
+    def create_module(self, spec):
+        with interrupts_held():
+            return create(self, spec)
+
+    def exec_module(self, module):
+        with interrupts_held():
+            execute(self, module)
+
+    ExtensionFileLoader.create_module, ExtensionFileLoader.exec_module = create_module, exec_module
+    ExtensionFileLoader.interrupts_held = True
+
+
 # glibc's mallopt parameters (malloc.h)
 M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4
 GLIBC_MMAP_MAX, GLIBC_TRIM_THRESHOLD = 65536, 128 * 1024  # glibc's defaults
@@ -109,6 +136,7 @@ def torch_threads(threads: int) -> Iterator[None]:
 
 def _child(conn, threads: int, fn: Callable, args: tuple) -> None:
     die_with_parent()
+    hold_interrupts_while_extensions_initialise()
     try:
         import torch
 
