@@ -232,17 +232,17 @@ def comparison_bars(report: dict, path: str | os.PathLike) -> list[dict]:
     return drawn
 
 
+def _seeds(count: int) -> str:
+    """A legend's "1 seed", "3 seeds"."""
+    return f"{count} seed{'' if count == 1 else 's'}"
+
+
 def _seed_counts(counts: list[int]) -> str:
     """A legend's seed count: ", 5 seeds", ", 1–2 seeds", or nothing (the random agent)."""
     if not counts:
         return ""
     low, high = min(counts), max(counts)
-    return f", {low} seed{'s' if high > 1 else ''}" if low == high else f", {low}–{high} seeds"
-
-
-def _seeds(count: int) -> str:
-    """A legend's "1 seed", "3 seeds"."""
-    return f"{count} seed{'' if count == 1 else 's'}"
+    return f", {_seeds(low)}" if low == high else f", {low}–{high} seeds"
 
 
 def cl_heatmaps(matrices: dict[str, dict], path: str | os.PathLike, title: str) -> None:
