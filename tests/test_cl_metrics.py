@@ -225,6 +225,37 @@ def test_the_agent_hypernetwork_reports_no_forward_transfer():
         assert entry["reference"] == [value, value] and entry["mean_forgetting"] == 0.0
 
 
+def test_the_agent_hypernetworks_spread_over_fits_is_each_fits_own_metrics():
+    """Two fits of two tasks: success after the sequence 1.0, 0.5 and 0.6, 0.2 (own phases 1.0 and 0.5, 0.8 and
+    0.4): averages 0.75 and 0.4, forgetting (0 + 0) / 2 = 0 and (0.2 + 0) / 2 = 0.1."""
+    from vcrl.cl_metrics import hypernetwork_matrices, sequence_table
+
+    def fit(after_own: list[float], last: list[float], seed: int) -> dict:
+        score = lambda s: {"success_rate": s, "mean_distance_m": 1.0 - s}  # noqa: E731
+        return {
+            "tasks": ["reaching", "pushing"],
+            "obs": "numeric",
+            "regulariser": True,
+            "seed": seed,
+            "scores": {(0, 0): score(after_own[0]), (1, 0): score(last[0]), (1, 1): score(last[1])},
+            "reference": {0: score(1.0), 1: score(0.5)},
+        }
+
+    fits = {"0:numeric-seed0": fit([1.0, 0.5], [1.0, 0.5], 0), "1:numeric-seed0": fit([0.8, 0.2], [0.6, 0.2], 0)}
+    matrices = hypernetwork_matrices(fits)
+    success = matrices["success"]["numeric"]
+    assert success["seeds"] == 2 and success["average_performance"] == pytest.approx((0.75 + 0.4) / 2)
+    over = success["over_seeds"]
+    assert over["seeds"] == list(fits)
+    assert over["average_performance"] == pytest.approx({"mean": 0.575, "std": 0.175})
+    assert over["mean_forgetting"] == pytest.approx({"mean": 0.05, "std": 0.05})
+    assert over["mean_forward_transfer"] is None
+    distance = matrices["distance"]["numeric"]["over_seeds"]
+    assert distance["average_performance"] == pytest.approx({"mean": 0.425, "std": 0.175})
+    row = next(line for line in sequence_table({"hypernetwork": matrices}).splitlines() if "regenerated" in line)
+    assert "| 2 | 0.575 ± 0.175 | 0.050 ± 0.050 | – | 0.425 ± 0.175 | 0.050 ± 0.050 | – |" in row
+
+
 def test_each_seeds_metrics_give_the_mean_and_standard_deviation_over_the_seeds(tmp_path):
     from vcrl.checkpoints import write_csv
     from vcrl.cl_metrics import run_cl_metrics

@@ -177,34 +177,54 @@ def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
     """The agent hypernetworks' matrices from ``evaluate``'s scores of each fit's agents after each task:
     per score (success, distance) and per observation type (``-noreg``: fitted without the regulariser), the K x K
     matrix averaged over the hypernetwork seeds, the scores of the source agents it regenerates (``reference``),
-    and the metrics without forward transfer (see the module docstring)."""
-    groups: dict[str, list[dict]] = {}
-    for fit in fits.values():
+    the metrics without forward transfer (see the module docstring) and, in ``over_seeds``, each fit's own metrics
+    with their mean and standard deviation over the fits (``fits``' keys label them)."""
+    groups: dict[str, list[tuple[str, dict]]] = {}
+    for label, fit in fits.items():
         learner = fit.get("learner", "hypernetwork")
         name = (
             fit["obs"] + ("" if fit["regulariser"] else "-noreg")
             if learner == "hypernetwork"
             else f"{fit['obs']}-{learner}"
         )
-        groups.setdefault(name, []).append(fit)
+        groups.setdefault(name, []).append((label, fit))
     out: dict[str, dict[str, dict]] = {"success": {}, "distance": {}}
     for name, members in groups.items():
-        tasks = members[0]["tasks"]
-        members = [m for m in members if m["tasks"] == tasks]
+        tasks = members[0][1]["tasks"]
+        members = {label: m for label, m in members if m["tasks"] == tasks}
         for key, column, score in (("success", "success_rate", SUCCESS), ("distance", "mean_distance_m", DISTANCE)):
+            own = {label: _fit_matrix(m, column, len(tasks)) for label, m in members.items()}
             matrix = np.full((len(tasks), len(tasks)), np.nan)
-            for k, t in {kt for m in members for kt in m["scores"]}:
-                values = [m["scores"][(k, t)][column] for m in members if (k, t) in m["scores"]]
+            for k, t in {kt for m in members.values() for kt in m["scores"]}:
+                values = [m["scores"][(k, t)][column] for m in members.values() if (k, t) in m["scores"]]
                 matrix[k, t] = float(np.mean(values))
-            reference = [float(np.mean([m["reference"][t][column] for m in members])) for t in range(len(tasks))]
-            out[key][name] = {
-                "tasks": tasks,
-                "learner": members[0].get("learner", "hypernetwork"),
-                "seeds": len(members),
-                "reference": reference,
-                "matrix": _listed(matrix),
-            } | cl_metrics(matrix, score)
+            reference = [
+                float(np.mean([m["reference"][t][column] for m in members.values()])) for t in range(len(tasks))
+            ]
+            out[key][name] = (
+                {
+                    "tasks": tasks,
+                    "learner": next(iter(members.values())).get("learner", "hypernetwork"),
+                    "seeds": len(members),
+                    "reference": reference,
+                    "matrix": _listed(matrix),
+                }
+                | cl_metrics(matrix, score)
+                | {
+                    "over_seeds": _over_seeds(
+                        {"per_seed": {label: {"matrix": m} for label, m in own.items()}}, None, None, score
+                    )
+                }
+            )
     return out
+
+
+def _fit_matrix(fit: dict, column: str, k: int) -> np.ndarray:
+    """One fit's K x K matrix of ``column`` (NaN where it has no score)."""
+    matrix = np.full((k, k), np.nan)
+    for (after, task), row in fit["scores"].items():
+        matrix[after, task] = row[column]
+    return matrix
 
 
 def _listed(matrix: np.ndarray) -> list[list[float | None]]:
