@@ -4,6 +4,7 @@ continual-learning metrics ``vcrl eval`` computes from the scores of every snaps
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -523,3 +524,15 @@ def test_a_run_with_only_a_sequence_agent_is_evaluated_without_single_task_agent
     assert result.exit_code == 0, result.output
     assert "| one agent | l2 | numeric | 1 |" in result.output and "ppo_eval.json" not in result.output
     assert not (tmp_path / "eval" / "ppo" / "ppo_eval.json").exists()  # only the cache of scores is there
+
+
+def test_the_four_task_benchmarks_table_in_the_docs_is_what_vcrl_combine_makes_of_the_stored_scores(tmp_path):
+    """docs/cl-benchmark.md shows the table `vcrl combine` printed from the scores kept beside it: no number in it
+    is typed by hand, and a change to the metrics that would alter it shows here."""
+    from vcrl.scoring import combine_runs
+
+    root = Path(__file__).resolve().parents[1]
+    scores = sorted((root / "docs" / "results" / "cl_rl_baselines").glob("*.json"))
+    table = sequence_table(combine_runs(scores, tmp_path))
+    assert len(table.splitlines()) == 2 + 10  # five one-agent methods, the hypernetwork and four students
+    assert table in (root / "docs" / "cl-benchmark.md").read_text()
