@@ -225,10 +225,13 @@ def test_the_agent_hypernetwork_reports_no_forward_transfer():
         assert entry["reference"] == [value, value] and entry["mean_forgetting"] == 0.0
 
 
-def test_the_agent_hypernetworks_spread_over_fits_is_each_fits_own_metrics():
+def test_the_agent_hypernetworks_spread_over_fits_is_each_fits_own_metrics(tmp_path):
     """Two fits of two tasks: success after the sequence 1.0, 0.5 and 0.6, 0.2 (own phases 1.0 and 0.5, 0.8 and
     0.4): averages 0.75 and 0.4, forgetting (0 + 0) / 2 = 0 and (0.2 + 0) / 2 = 0.1."""
+    from vcrl.checkpoints import write_json
     from vcrl.cl_metrics import hypernetwork_matrices, sequence_table
+    from vcrl.report import _cl_metrics_section
+    from vcrl.scoring import CL_METRICS
 
     def fit(after_own: list[float], last: list[float], seed: int) -> dict:
         score = lambda s: {"success_rate": s, "mean_distance_m": 1.0 - s}  # noqa: E731
@@ -254,6 +257,9 @@ def test_the_agent_hypernetworks_spread_over_fits_is_each_fits_own_metrics():
     assert distance["average_performance"] == pytest.approx({"mean": 0.425, "std": 0.175})
     row = next(line for line in sequence_table({"hypernetwork": matrices}).splitlines() if "regenerated" in line)
     assert "| 2 | 0.575 ± 0.175 | 0.050 ± 0.050 | – | 0.425 ± 0.175 | 0.050 ± 0.050 | – |" in row
+    write_json(tmp_path / "eval" / CL_METRICS, {"srl": {}, "hypernetwork": matrices, "sequence": {}})
+    section = "\n".join(_cl_metrics_section(tmp_path))
+    assert "| numeric | 2 | 0.575 ± 0.1750 | +0.1000, +0.0000 | +0.0500 ± 0.0500 |" in section
 
 
 def test_each_seeds_metrics_give_the_mean_and_standard_deviation_over_the_seeds(tmp_path):

@@ -63,6 +63,14 @@ def _cl_metrics_section(run: Path) -> list[str]:
     def number(value):
         return "–" if value is None or value != value else f"{value:+.4f}"
 
+    def spread(m, name, fmt):
+        """The metric over every seed, ± its standard deviation over the seeds where there are several."""
+        value = m.get(name)
+        if value is None or value != value:
+            return "–"
+        over = (m.get("over_seeds") or {}).get(name)
+        return fmt(value) + (f" ± {over['std']:.4f}" if over and len(m["over_seeds"]["seeds"]) > 1 else "")
+
     parts = ["## Continual-learning metrics (as Continual World defines them)"]
     if metrics.get("srl"):
         first = next(iter(metrics["srl"].values()))
@@ -76,14 +84,6 @@ def _cl_metrics_section(run: Path) -> list[str]:
             "Matrices: `eval/cl_srl_LEARNER.csv`, `eval/cl_metrics.json`."
         )
         kept = (read_manifest_if_any(RunDir(run).encode) or {}).get("kept", {})
-
-        def spread(m, name, fmt):
-            """The metric over every seed, ± its standard deviation over the seeds where there are several."""
-            value = m.get(name)
-            if value is None or value != value:
-                return "–"
-            over = (m.get("over_seeds") or {}).get(name)
-            return fmt(value) + (f" ± {over['std']:.4f}" if over and len(m["over_seeds"]["seeds"]) > 1 else "")
 
         rows = [
             [
@@ -121,15 +121,22 @@ def _cl_metrics_section(run: Path) -> list[str]:
             "task of the fit, every task's agent so far, averaged over the hypernetwork seeds. No forward transfer: "
             "the only reference is the agent the hypernetwork regenerates, so it would measure how faithfully it "
             "regenerates (the ratio tables above show that). `-noreg`: fitted without the regulariser. "
+            + (
+                "`-distill...`: a policy network distilled from the same agents task after task (`vcrl hyperfit "
+                "--learner`), scored in the same way. "
+                if any(m.get("learner", "hypernetwork") != "hypernetwork" for m in fits.values())
+                else ""
+            )
+            + "Mean over the seeds' matrices, ± the standard deviation of the seeds' own metrics. "
             f"Matrices: `eval/cl_hyperfit_INPUT_{key}.csv`."
         )
         rows = [
             [
                 name,
                 str(m["seeds"]),
-                f"{m['average_performance']:.3f}",
+                spread(m, "average_performance", lambda v: f"{v:.3f}"),
                 ", ".join(number(f) for f in m["forgetting"]),
-                number(m["mean_forgetting"]),
+                spread(m, "mean_forgetting", number),
             ]
             for name, m in fits.items()
         ]
