@@ -101,6 +101,26 @@ def test_finished_tasks_are_not_trained_again(encoded):
     assert path.stat().st_mtime_ns == stamp
 
 
+def test_a_task_after_one_finished_before_trains_in_training_mode(encoded, tmp_path):
+    """A run stopped between two tasks goes on from the first task's checkpoint, loaded for evaluation: the next
+    task must train it in training mode (Lightning no longer switches it, and says so in a warning)."""
+    import shutil
+    import warnings
+
+    run, _ = encoded
+    shutil.copytree(run / "data", tmp_path / "data")
+    shutil.copytree(run / "encode", tmp_path / "encode")
+    second = RunDir(tmp_path).encoder_checkpoint("forgetting", 0, 1, "pushing")
+    second.unlink()
+    second.with_suffix(".probe.json").unlink(missing_ok=True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        config = EncodeConfig(learners=["forgetting"], tasks=TASKS, seeds=1, epochs=3)
+        train_encoders(tmp_path, config, progress=False, summary=False)
+    assert second.is_file()
+    assert not [str(w.message) for w in caught if "eval mode" in str(w.message)]
+
+
 @pytest.mark.slow  # ~100 s: CSRL killed and continued; the fast suite's Ctrl-C test (test_cli_errors) resumes encode
 def test_interrupted_task_resumes_from_its_last_epoch(encoded, tmp_path):
     import shutil

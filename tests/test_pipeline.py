@@ -254,3 +254,46 @@ def test_a_three_task_smoke_sequence_runs_every_stage_and_scores_three_by_three_
     assert distance["tasks"] == tasks and distance["matrix"][2][0] is not None
     report = (run / "report.md").read_text()
     assert "reaching → pushing → pressing" in report
+
+
+@pytest.mark.slow
+def test_ctrl_c_at_random_moments_always_stops_the_run_in_one_line_and_the_run_still_finishes(tmp_path):
+    """Six Ctrl-Cs into one smoke run, each at a random moment of its first minute (whatever runs then: an import, a
+    world being built, a PPO update, a shard being written): every one ends that attempt with the one-line message
+    and exit status 130, and the run then finishes from what the attempts left."""
+    import random
+
+    run = tmp_path / "run"
+    args = VCRL + ["run", "--scale", "smoke", "--run", str(run), "--quiet"]
+    moments = random.Random(0).sample(range(0, 60_000, 250), 6)  # ms after the attempt writes its manifest
+    manifest = run / "pipeline.json"
+    for attempt, moment in enumerate(moments):
+        before = manifest.stat().st_mtime_ns if manifest.is_file() else None
+        proc = subprocess.Popen(
+            args,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
+        started = time.time()
+        while proc.poll() is None and time.time() < started + 300:  # until the attempt has started a stage
+            if manifest.is_file() and manifest.stat().st_mtime_ns != before:
+                break
+            time.sleep(0.05)
+        time.sleep(moment / 1000)
+        assert proc.poll() is None, f"attempt {attempt} ended before its Ctrl-C at {moment} ms: {proc.communicate()}"
+        proc.send_signal(signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            pytest.fail(f"attempt {attempt}: the Ctrl-C at {moment} ms was not acted on within 120 s")
+        where = f"attempt {attempt}, Ctrl-C at {moment} ms: exit status {proc.returncode}, stderr {err[-2000:]!r}"
+        assert proc.returncode == 130 and "run the same command again to continue" in err, where
+        assert "Traceback" not in err and err.strip().count("\n") == 0, where
+        json.loads(manifest.read_text())  # written whole, never half
+    done = subprocess.run(args, capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stderr[-3000:]
+    stages = json.loads(manifest.read_text())["stages"]
+    assert [stages[s]["status"] for s in STAGES] == ["finished"] * len(STAGES)
