@@ -18,6 +18,21 @@ def rerun_rows(path: str | Path) -> Counter:
     return rows
 
 
+def start_as_in_a_terminal(args: list[str]):
+    """``args`` started with its output piped and Ctrl-C at the default, as in a terminal (a shell's background
+    jobs, where the suite may run, inherit SIGINT ignored)."""
+    import signal
+    import subprocess
+
+    return subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

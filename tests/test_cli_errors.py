@@ -44,6 +44,8 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
     import sys
     import time
 
+    from tests.conftest import start_as_in_a_terminal
+
     run, _ = encoded
     shutil.copytree(run / "data", tmp_path / "data")
     args = [
@@ -63,14 +65,7 @@ def test_ctrl_c_during_an_encode_epoch_exits_130_and_the_rerun_continues(encoded
         "0",
         "--quiet",
     ]
-    # a shell's background jobs inherit SIGINT ignored: give the command the default, as in a terminal
-    proc = subprocess.Popen(
-        args,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    proc = start_as_in_a_terminal(args)
     last = tmp_path / "encode" / "oracle-seed0" / "task-0-reaching.partial" / "last.ckpt"
     deadline = time.time() + 300
     while not last.exists() and time.time() < deadline:

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from tests.artefacts import artefacts, differences, machine
-from tests.conftest import rerun_rows
+from tests.conftest import rerun_rows, start_as_in_a_terminal
 from vcrl.checkpoints import RunError
 from vcrl.pipeline import run_pipeline
 from vcrl.report import build_report
@@ -32,14 +32,7 @@ def smoke_run(tmp_path_factory):
     """A smoke run killed while its record stage runs, then started again to the end."""
     run = tmp_path_factory.mktemp("smoke") / "run"
     args = VCRL + ["run", "--scale", "smoke", "--run", str(run), "--quiet"]
-    # a shell's background jobs inherit SIGINT ignored: give the run the default, as in a terminal
-    proc = subprocess.Popen(
-        args,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    proc = start_as_in_a_terminal(args)
     marker = run / "data" / "reaching" / "manifest.json"
     deadline = time.time() + 600
     while not marker.is_file() and time.time() < deadline:
@@ -269,13 +262,7 @@ def test_ctrl_c_at_random_moments_always_stops_the_run_in_one_line_and_the_run_s
     manifest = run / "pipeline.json"
     for attempt, moment in enumerate(moments):
         before = manifest.stat().st_mtime_ns if manifest.is_file() else None
-        proc = subprocess.Popen(
-            args,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-        )
+        proc = start_as_in_a_terminal(args)
         started = time.time()
         while proc.poll() is None and time.time() < started + 300:  # until the attempt has started a stage
             if manifest.is_file() and manifest.stat().st_mtime_ns != before:
