@@ -565,7 +565,6 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                     rows += json.loads(rows_path.read_text()) if rows_path.is_file() else []
                     offset += checkpoint_header(path)["global_step"]
                     continue
-                learner.train()  # a finished task's checkpoint is loaded for evaluation; this one trains it
                 learner.set_normalisation(k, datas[task].stats)
                 learner.start_task(k)
                 phase_rows: list[dict] = []

@@ -254,7 +254,7 @@ def _start_or_resume(
         manifest = read_manifest(directory)
         manifest["match"] = [m for m in manifest.get("match", []) if m["after_task_index"] < module.tasks_done]
         manifest["tasks_done"] = module.tasks_done
-        return module.train(), rows, manifest  # loaded for evaluation; it goes on training
+        return module, rows, manifest
     pl.seed_everything(config.seed, verbose=False)
     param_shapes = [(name, list(t.shape)) for name, t in weights[0].items()]
     module = AgentHyperNet(

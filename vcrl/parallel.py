@@ -157,14 +157,17 @@ def _rank_main(local_rank: int, env: dict, errors, function: Callable, args: tup
 
 
 def fit(trainer, module, **kwargs) -> None:
-    """``trainer.fit(module, **kwargs)``, where Ctrl-C stays a KeyboardInterrupt.
+    """``trainer.fit(module, **kwargs)`` in training mode, where Ctrl-C stays a KeyboardInterrupt.
 
+    A module reloaded to go on training (a resumed encode or hypernetwork fit) comes from its checkpoint in eval
+    mode, which Lightning keeps (with a warning) rather than switching; it is put in training mode first.
     Lightning catches the KeyboardInterrupt itself, tears down, ignores SIGINT from then on and
     calls ``sys.exit(1)``, so a stage that Lightning trains would end with exit code 1 and no
     message, unlike every other stage. This turns that exit back into the interrupt (the CLI
     then says what was kept and exits 130) and restores Python's SIGINT handler."""
     import signal
 
+    module.train()
     try:
         trainer.fit(module, **kwargs)
     except SystemExit:
