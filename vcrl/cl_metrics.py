@@ -194,10 +194,7 @@ def hypernetwork_matrices(fits: dict) -> dict[str, dict[str, dict]]:
         members = {label: m for label, m in members if m["tasks"] == tasks}
         for key, column, score in (("success", "success_rate", SUCCESS), ("distance", "mean_distance_m", DISTANCE)):
             own = {label: _fit_matrix(m, column, len(tasks)) for label, m in members.items()}
-            matrix = np.full((len(tasks), len(tasks)), np.nan)
-            for k, t in {kt for m in members.values() for kt in m["scores"]}:
-                values = [m["scores"][(k, t)][column] for m in members.values() if (k, t) in m["scores"]]
-                matrix[k, t] = float(np.mean(values))
+            matrix = _mean_of_scored(list(own.values()))
             reference = [
                 float(np.mean([m["reference"][t][column] for m in members.values()])) for t in range(len(tasks))
             ]
@@ -225,6 +222,16 @@ def _fit_matrix(fit: dict, column: str, k: int) -> np.ndarray:
     for (after, task), row in fit["scores"].items():
         matrix[after, task] = row[column]
     return matrix
+
+
+def _mean_of_scored(matrices: list[np.ndarray]) -> np.ndarray:
+    """Each cell's mean over the matrices that scored it (NaN where none did)."""
+    stack = np.stack(matrices)
+    out = np.full(stack.shape[1:], np.nan)
+    for k, t in zip(*np.nonzero(~np.isnan(stack).all(axis=0))):
+        values = stack[:, k, t]
+        out[k, t] = float(np.mean(values[~np.isnan(values)]))
+    return out
 
 
 def _listed(matrix: np.ndarray) -> list[list[float | None]]:
