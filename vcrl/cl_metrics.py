@@ -110,8 +110,6 @@ def srl_matrices(run) -> dict[str, dict]:
     on each task's validation data (NaN where a task was not learnt yet: the probes of later tasks are
     untrained), and per phase its training curve: (progress through the phase in (0, 1], error on the phase's
     own task averaged over seeds) at each probe evaluation of the phase."""
-    import csv
-
     path = RunDir(run).probe_errors
     if not path.is_file():
         return {}
@@ -127,23 +125,13 @@ def srl_matrices(run) -> dict[str, dict]:
         phases = sorted({phase for _, phase in last_of_phase})
         tasks = [next(r["training_task"] for r in mine if int(r["order"]) // PHASE == p) for p in phases]
         seeds = sorted({seed for seed, _ in last_of_phase}, key=int)
-        at_phase_end: dict[tuple[int, str], list[float]] = {}  # (phase, scored task) -> one error per seed
-        for r in mine:
-            phase = int(r["order"]) // PHASE
-            if int(r["order"]) == last_of_phase[(r["seed"], phase)]:
-                at_phase_end.setdefault((phase, r["eval_task"]), []).append(float(r["mean_abs_error"]))
-        matrix = np.full((len(tasks), len(tasks)), np.nan)
-        for k in phases:
-            for i, task in enumerate(tasks[: k + 1]):
-                values = at_phase_end.get((k, task))
-                if values:
-                    matrix[k, i] = float(np.mean(values))
+        per_seed = {seed: _seed_entry(mine, seed, tasks, last_of_phase) for seed in seeds}
         out[learner] = {
             "tasks": tasks,
             "seeds": len(seeds),
-            "matrix": matrix,
+            "matrix": _mean_of_scored([entry["matrix"] for entry in per_seed.values()]),
             "curves": _phase_curves(mine, tasks),
-            "per_seed": {seed: _seed_entry(mine, seed, tasks, last_of_phase) for seed in seeds},
+            "per_seed": per_seed,
         }
     return out
 
