@@ -192,6 +192,36 @@ def test_eval_refuses_a_task_or_input_the_run_does_not_have(tiny_run):
         evaluate_run(run, EvalConfig(episodes=2, obs=["csrl"]), progress=False)
 
 
+def test_the_evaluation_lists_a_runs_tasks_in_the_order_it_was_given(tmp_path):
+    """A run of reaching -> pressing -> pushing_out -> pulling_in lists its tasks in that order in the PPO table, the
+    learning curves and the comparison tables, not in the registry's (which puts pulling_in before pushing_out); a
+    run made stage by stage, or whose run manifest cannot be read, in the registry's."""
+    from vcrl.checkpoints import write_json
+    from vcrl.run_dir import RunDir
+    from vcrl.scoring import _aggregate, comparison
+
+    sequence = ["reaching", "pressing", "pushing_out", "pulling_in"]
+    run = RunDir(tmp_path)
+    assert run.task_sequence() == []
+    write_json(run.pipeline_manifest, {"config": {"tasks": sequence + ["reaching"]}})  # a task may come back
+    assert run.task_sequence() == sequence
+    rows = [
+        {"task": task, "obs": "numeric", "seed": 0, "step": step, "mean_distance_m": 0.1}
+        | {"success_rate": 1.0, "mean_return": 1.0}
+        for task in sorted(sequence)
+        for step in (0, 100)
+    ]
+    floors = {task: {"mean_distance_m": 1.0} for task in sequence}
+    report = _aggregate(rows, floors, 4, 0, run.task_sequence())
+    assert [r["task"] for r in report["final"]] == sequence
+    assert [key.split("|")[0] for key in report["curves"]] == sequence
+    assert list(comparison(report, [], run.task_sequence())["ratios"]) == sequence
+    registry = ["reaching", "pressing", "pulling_in", "pushing_out"]
+    assert [r["task"] for r in _aggregate(rows, floors, 4, 0)["final"]] == registry
+    run.pipeline_manifest.write_text("{ not json")
+    assert run.task_sequence() == []
+
+
 def test_eval_names_a_corrupt_or_foreign_snapshot(tiny_run, tmp_path):
     import shutil
 

@@ -36,9 +36,7 @@ def learning_curves(report: dict, path: str | os.PathLike) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vcrl.envs.task import task_order
-
-    tasks = sorted({key.split("|")[0] for key in report["curves"]}, key=task_order)
+    tasks = list(dict.fromkeys(key.split("|")[0] for key in report["curves"]))  # in the evaluation's order
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for key, curve in sorted(report["curves"].items()):

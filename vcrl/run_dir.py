@@ -80,6 +80,18 @@ class RunDir:
     def sweep_manifest(self) -> Path:
         return self.path / SWEEP_MANIFEST
 
+    def task_sequence(self) -> list[str]:
+        """The tasks ``vcrl run`` or ``vcrl sweep`` was given, in the order given ([] for a run made stage by stage):
+        the order its evaluation, report and recording list them in."""
+        for name in (PIPELINE_MANIFEST, SWEEP_MANIFEST):
+            try:
+                manifest = read_manifest_if_any(self.path, name)
+            except RunError:  # only an order: the command that reads the manifest for its numbers says it is corrupt
+                return []
+            if manifest is not None:
+                return list(dict.fromkeys(manifest.get("config", {}).get("tasks") or []))
+        return []
+
     @property
     def recording(self) -> Path:
         return self.path / RECORDING

@@ -142,7 +142,8 @@ def _tasks(run: Path) -> list[str]:
         task = read_manifest(directory)["config"]["task"]
         if task not in tasks:
             tasks.append(task)
-    return sorted(tasks, key=task_order)
+    sequence = RunDir(run).task_sequence()
+    return sorted(tasks, key=lambda task: task_order(task, sequence))
 
 
 class _KeepFrames:

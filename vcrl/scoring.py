@@ -236,8 +236,9 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool, workers: int | 
     regenerated = _score_regenerated(scorer, progress)
     sequences = _score_sequences(scorer, progress)
     write_json(cache_path, cache)
-    report = {"config": asdict(config)} | _aggregate(rows, floors, episodes, seed)
-    report |= comparison(report, regenerated)
+    sequence = RunDir(run).task_sequence()
+    report = {"config": asdict(config)} | _aggregate(rows, floors, episodes, seed, sequence)
+    report |= comparison(report, regenerated, sequence)
     if rows:
         _write_outputs(out_dir, rows, report)
         _write_comparison(RunDir(run).eval, report)
@@ -637,7 +638,9 @@ def _score_numeric(
     ]
 
 
-def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int) -> dict:
+def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int, sequence=()) -> dict:
+    """The learning curves and the final snapshots' scores per task and observation type, the tasks in
+    ``sequence``'s order (the run's ``--tasks``), then the registry's."""
     by_group_step = defaultdict(list)
     for row in rows:
         by_group_step[(row["task"], row["obs"], row["step"])].append(row)
@@ -655,7 +658,8 @@ def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int) -> dict
             }
         )
     final = []
-    for task, obs in sorted(curves, key=lambda k: (task_order(k[0]), obs_order(k[1]))):  # as the registry lists
+    order = sorted(curves, key=lambda k: (task_order(k[0], sequence), obs_order(k[1])))
+    for task, obs in order:
         last_step = max(r["step"] for r in rows if r["task"] == task and r["obs"] == obs)
         last = [r for r in rows if r["task"] == task and r["obs"] == obs and r["step"] == last_step]
         d = np.array([r["mean_distance_m"] for r in last])
@@ -678,7 +682,7 @@ def _aggregate(rows: list[dict], floors: dict, episodes: int, seed: int) -> dict
         "eval_seed": seed,
         "final": final,
         "random": floors,
-        "curves": {f"{t}|{o}": c for (t, o), c in curves.items()},
+        "curves": {f"{t}|{o}": curves[(t, o)] for t, o in order},
     }
 
 
@@ -754,14 +758,14 @@ def agent_label(obs: str, kind: str) -> str:
     return obs if kind == "baseline" else f"{obs} {kind}"
 
 
-def comparison(report: dict, regenerated: list[dict]) -> dict:
+def comparison(report: dict, regenerated: list[dict], sequence=()) -> dict:
     """Baselines, hypernetwork agents and the random agent side by side, and the ratio matrices.
 
     ``comparison``: per task, observation type and kind the mean and std distance over seeds (baselines:
     PPO seeds at their final snapshot; hypernetwork agents: hypernetwork seeds, listed in
     ``hyperfit_seeds``), with the number of seeds in ``seeds``. ``ratios``:
     per task, cell [row][col] = distance_col / distance_row (thesis Tables 5.1 and 5.2, so a
-    better row agent gives more than 1).
+    better row agent gives more than 1). Tasks in ``sequence``'s order (the run's ``--tasks``), then the registry's.
     """
     groups = [
         {
@@ -795,9 +799,9 @@ def comparison(report: dict, regenerated: list[dict]) -> dict:
                 "success_rate": float(np.mean([r["success_rate"] for r in rows])),
             }
         )
-    groups.sort(key=lambda g: (task_order(g["task"]), obs_order(g["obs"]), KINDS.index(g["kind"])))
+    groups.sort(key=lambda g: (task_order(g["task"], sequence), obs_order(g["obs"]), KINDS.index(g["kind"])))
     ratios = {}
-    for task in sorted({g["task"] for g in groups}, key=task_order):
+    for task in dict.fromkeys(g["task"] for g in groups):
         mine = [g for g in groups if g["task"] == task]
         d = np.array([g["mean_distance_m"] for g in mine])
         ratios[task] = {

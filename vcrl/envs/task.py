@@ -117,11 +117,14 @@ def task_names() -> list[str]:
     return [t for t in STUDY_TASKS if t in _TASKS] + sorted(t for t in _TASKS if t not in STUDY_TASKS)
 
 
-def task_order(name: str) -> tuple:
-    """Sort key that lists tasks as ``task_names`` does (unknown names last; a position's label, ``reaching@2``,
-    after its task)."""
-    names, task = task_names(), label_task(name)
-    return (names.index(task) if task in names else len(names), task, name)
+def task_order(name: str, sequence=()) -> tuple:
+    """Sort key that lists the tasks of ``sequence`` (a run's ``--tasks``) in its order, then the others as
+    ``task_names`` does (unknown names last; a position's label, ``reaching@2``, after its task)."""
+    task = label_task(name)
+    if task in sequence:
+        return (0, list(sequence).index(task), task, name)
+    names = task_names()
+    return (1, names.index(task) if task in names else len(names), task, name)
 
 
 def check_tasks(tasks, option: str = "--tasks") -> list[str]:
