@@ -87,6 +87,31 @@ def test_eval_scores_every_snapshot_and_writes_its_files(tiny_run):
     assert again["final"] == report["final"]
 
 
+def test_a_run_moved_with_its_files_times_is_not_scored_again(tiny_run, tmp_path, monkeypatch):
+    """Scores are cached by each snapshot's path inside the run: a run copied with its files' times (``cp -a``,
+    ``rsync -a``) takes its scores from the cache, and so does a cache an older vcrl keyed by absolute paths."""
+    import shutil
+
+    import vcrl.scoring
+
+    run, _ = tiny_run
+    before = evaluate_run(run, EvalConfig(episodes=4), progress=False)
+    moved, older = tmp_path / "moved", tmp_path / "older"
+    shutil.copytree(run, moved)  # copy2: the files' times come along
+    shutil.copytree(run, older)
+    cache_path = older / "eval" / "ppo" / "cache.json"
+    cache = json.loads(cache_path.read_text())
+    assert any(key.startswith("ppo/") for key in cache) and not any(str(tmp_path) in key for key in cache)
+    cache_path.write_text(json.dumps({f"{older.resolve()}/{key}": value for key, value in cache.items()}))
+
+    def scored_again(*args, **kwargs):
+        raise AssertionError("a snapshot was scored again")
+
+    monkeypatch.setattr(vcrl.scoring, "evaluate_snapshot", scored_again)
+    for copy in (moved, older):
+        assert evaluate_run(copy, EvalConfig(episodes=4), progress=False)["final"] == before["final"]
+
+
 def test_existing_agent_is_never_overwritten_without_force(tiny_run):
     run, directory = tiny_run
     before = {p: p.stat().st_mtime_ns for p in directory.rglob("*.zip")}

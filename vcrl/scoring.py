@@ -202,7 +202,7 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool, workers: int | 
         )
     out_dir = RunDir(run).ppo_eval_dir
     cache_path = out_dir / "cache.json"
-    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    cache = _relative_keys(json.loads(cache_path.read_text()) if cache_path.is_file() else {}, run)
     rows, floors = [], {}
     configs = {a: read_manifest(a)["config"] for a in agents}
     labels = {a: obs_label(c["obs"], c.get("encoder_learner")) for a, c in configs.items()}  # srl-ewc, ...
@@ -507,10 +507,17 @@ def _score_distilled(scorer: _Scorer, directory: Path, manifest: dict) -> dict:
     return entry
 
 
+def _relative_keys(cache: dict, run: Path) -> dict:
+    """``cache`` with the keys of an older vcrl, which began with the run's absolute path, begun inside the run."""
+    prefix = f"{run.resolve().as_posix()}/"
+    return {key.removeprefix(prefix): value for key, value in cache.items()}
+
+
 @dataclass
 class _Scorer:
     """What every score of one evaluation shares: its settings, the on-disk cache of scores (keyed by the scored
-    file, its size and time, the episode count and the seed) and the loaded observers."""
+    file's path in the run, its size and time, the episode count and the seed: a run moved with its files' times,
+    ``cp -a`` or ``rsync -a``, is not scored again) and the loaded observers."""
 
     run: Path
     config: EvalConfig
@@ -524,8 +531,10 @@ class _Scorer:
         return self.config.episodes if cfg["obs"] == "numeric" or vision is None else vision
 
     def key(self, path: Path, cfg: dict, *key_parts) -> str:
-        n, stat = self.episodes_for(cfg), path.stat()
-        return "|".join(map(str, [path.resolve(), stat.st_size, stat.st_mtime_ns, *key_parts, n, self.config.seed]))
+        n, stat, where = self.episodes_for(cfg), path.stat(), path.resolve()
+        if where.is_relative_to(self.run.resolve()):
+            where = where.relative_to(self.run.resolve()).as_posix()
+        return "|".join(map(str, [where, stat.st_size, stat.st_mtime_ns, *key_parts, n, self.config.seed]))
 
     def cached(self, path: Path, cfg: dict, score, *key_parts) -> dict:
         """``score(episodes)`` of what ``path`` holds (``key_parts`` tell apart several scores of one file), from
