@@ -485,7 +485,13 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     assert set(scored) == {(t, s) for t in ("reaching", "pushing") for s in (0, 1)}
     assert {r["fit"] for r in report["hypernetwork"]} == {"numeric-seed0", "numeric-seed1"}
     cache = json.loads((run / "eval" / "ppo" / "cache.json").read_text())
-    fitted_keys = [key for key in cache if key.startswith("hyperfit/numeric-seed")]
+
+    def of_this_run(key):  # the copied cache also holds the scores of the source run's own fit, by size and time
+        path, size, mtime_ns = key.split("|")[:3]
+        stat = (run / path).stat()
+        return (stat.st_size, stat.st_mtime_ns) == (int(size), int(mtime_ns))
+
+    fitted_keys = [key for key in cache if key.startswith("hyperfit/numeric-seed") and of_this_run(key)]
     assert sum("/agents/" in key for key in fitted_keys) == 4  # one per regenerated agent
     assert sum("/after_task/" in key for key in fitted_keys) == 6  # per fit: reaching after 0; both after 1
     for task in ("reaching", "pushing"):
