@@ -531,9 +531,9 @@ class _Scorer:
         return self.config.episodes if cfg["obs"] == "numeric" or vision is None else vision
 
     def key(self, path: Path, cfg: dict, *key_parts) -> str:
-        n, stat, where = self.episodes_for(cfg), path.stat(), path.resolve()
-        if where.is_relative_to(self.run.resolve()):
-            where = where.relative_to(self.run.resolve()).as_posix()
+        n, stat, where, root = self.episodes_for(cfg), path.stat(), path.resolve(), self.run.resolve()
+        if where.is_relative_to(root):
+            where = where.relative_to(root).as_posix()
         return "|".join(map(str, [where, stat.st_size, stat.st_mtime_ns, *key_parts, n, self.config.seed]))
 
     def cached(self, path: Path, cfg: dict, score, *key_parts) -> dict:
