@@ -46,9 +46,20 @@ want=$(cat pyproject.toml requirements/constraints.txt | sha256sum | cut -c1-16)
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$want" ] && [ -x .venv/bin/vcrl ]; then
   exit 0
 fi
+# A first install peaks at about 8.2 GB on the disk holding the checkout (7.6 GB stay, torch's
+# CUDA libraries most of it); pip's unpacked wheels go there too, not to a possibly small /tmp.
+need_mb=9000
+[ -x .venv/bin/python ] && need_mb=3000
+free_mb=$(df -Pm . | awk 'NR==2 {print $4}')
+if [ "${free_mb:-0}" -lt "$need_mb" ]; then
+  echo "[setup] the disk holding $ROOT has $((free_mb / 1000)).$((free_mb % 1000 / 100)) GB free; installing needs about $((need_mb / 1000)) GB: free some space and run scripts/setup.sh again" >&2
+  exit 1
+fi
 if [ ! -x .venv/bin/python ]; then
   "${PYTHON:-python3}" -m venv .venv
 fi
+mkdir -p .venv/.pip-tmp
+export TMPDIR=$ROOT/.venv/.pip-tmp
 echo "[setup] installing vcrl and its dependencies into .venv (first time: a few minutes)"
 # pip's own noise stays out: local wheel folders it skips, setuptools' note on editable installs
 pip_install() { .venv/bin/python -m pip install -q "$@" 2>&1 | grep -v -e "is ignored: it is neither" -e "^ *$" \
@@ -58,5 +69,6 @@ pip_install --upgrade pip
 pip_install -c requirements/constraints.txt -e ".[test]"
 .venv/bin/python -c "import vcrl, sapien, torch, stable_baselines3, lightning, rerun" \
   || { echo "[setup] the venv at .venv is incomplete; remove it and run scripts/setup.sh again" >&2; exit 1; }
+rm -rf .venv/.pip-tmp
 echo "$want" > "$STAMP"
 echo "[setup] done: $ROOT/.venv"
