@@ -28,7 +28,7 @@ from vcrl.models.policy import StudyActorCritic
 from vcrl.ppo import PPOConfig, train_ppo
 from vcrl.processes import torch_threads
 from vcrl.run_dir import AFTER_TASK, HYPERNET_CHECKPOINT, LOSSES, RunDir, snapshots
-from vcrl.scoring import EvalConfig, evaluate_run, evaluate_snapshot
+from vcrl.scoring import EvalConfig, _digest, evaluate_run, evaluate_snapshot
 
 SMALL = {"hidden": (16, 16)}
 EPISODES = 4
@@ -486,10 +486,9 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     assert {r["fit"] for r in report["hypernetwork"]} == {"numeric-seed0", "numeric-seed1"}
     cache = json.loads((run / "eval" / "ppo" / "cache.json").read_text())
 
-    def of_this_run(key):  # the copied cache also holds the scores of the source run's own fit, by size and time
-        path, size, mtime_ns = key.split("|")[:3]
-        stat = (run / path).stat()
-        return (stat.st_size, stat.st_mtime_ns) == (int(size), int(mtime_ns))
+    def of_this_run(key):  # the copied cache also holds the scores of the source run's own fit, by their content
+        path, size, digest = key.split("|")[:3]
+        return (run / path).stat().st_size == int(size) and _digest(run / path) == digest
 
     fitted_keys = [key for key in cache if key.startswith("hyperfit/numeric-seed") and of_this_run(key)]
     assert sum("/agents/" in key for key in fitted_keys) == 4  # one per regenerated agent

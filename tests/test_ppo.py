@@ -87,29 +87,45 @@ def test_eval_scores_every_snapshot_and_writes_its_files(tiny_run):
     assert again["final"] == report["final"]
 
 
-def test_a_run_moved_with_its_files_times_is_not_scored_again(tiny_run, tmp_path, monkeypatch):
-    """Scores are cached by each snapshot's path inside the run: a run copied with its files' times (``cp -a``,
-    ``rsync -a``) takes its scores from the cache, and so does a cache an older vcrl keyed by absolute paths."""
+def test_a_run_moved_or_copied_is_not_scored_again(tiny_run, tmp_path, monkeypatch):
+    """Scores are cached by each snapshot's path inside the run and its content: a run copied with its files'
+    times (``cp -a``) or without them (``cp -r``, ``scp``) takes its scores from the cache, and so does a cache an
+    older vcrl keyed by absolute paths and files' times; a snapshot whose content changed is scored again."""
     import shutil
 
     import vcrl.scoring
 
-    run, _ = tiny_run
+    run, directory = tiny_run
     before = evaluate_run(run, EvalConfig(episodes=4), progress=False)
-    moved, older = tmp_path / "moved", tmp_path / "older"
+    moved, copied, older = tmp_path / "moved", tmp_path / "copied", tmp_path / "older"
     shutil.copytree(run, moved)  # copy2: the files' times come along
+    shutil.copytree(run, copied, copy_function=shutil.copyfile)  # new times
     shutil.copytree(run, older)
     cache_path = older / "eval" / "ppo" / "cache.json"
     cache = json.loads(cache_path.read_text())
     assert any(key.startswith("ppo/") for key in cache) and not any(str(tmp_path) in key for key in cache)
-    cache_path.write_text(json.dumps({f"{older.resolve()}/{key}": value for key, value in cache.items()}))
+
+    def as_older_vcrl(key):  # absolute path, size, time
+        if key.startswith("random|"):
+            return key
+        path, size, _, *rest = key.split("|")
+        return "|".join([f"{older.resolve()}/{path}", size, str((older / path).stat().st_mtime_ns), *rest])
+
+    cache_path.write_text(json.dumps({as_older_vcrl(key): value for key, value in cache.items()}))
 
     def scored_again(*args, **kwargs):
         raise AssertionError("a snapshot was scored again")
 
-    monkeypatch.setattr(vcrl.scoring, "evaluate_snapshot", scored_again)
-    for copy in (moved, older):
-        assert evaluate_run(copy, EvalConfig(episodes=4), progress=False)["final"] == before["final"]
+    with monkeypatch.context() as patch:
+        patch.setattr(vcrl.scoring, "evaluate_snapshot", scored_again)
+        for copy in (moved, copied, older):
+            assert evaluate_run(copy, EvalConfig(episodes=4), progress=False)["final"] == before["final"]
+    changed = copied / directory.relative_to(run) / "snapshots" / snapshots(directory)[-1][1].name
+    shutil.copyfile(snapshots(directory)[0][1], changed)  # the final snapshot now holds the first one's weights
+    again = evaluate_run(copied, EvalConfig(episodes=4), progress=False)
+    first = before["curves"]["reaching|numeric"][0]
+    assert first["step"] == 0 and first["mean_distance_m"] != before["final"][0]["mean_distance_m"]
+    assert again["final"][0]["mean_distance_m"] == first["mean_distance_m"]
 
 
 def test_existing_agent_is_never_overwritten_without_force(tiny_run):

@@ -17,6 +17,7 @@ mean ± std over the hypernetwork seeds (one fit per seed, each regenerating the
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
@@ -202,7 +203,7 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool, workers: int | 
         )
     out_dir = RunDir(run).ppo_eval_dir
     cache_path = out_dir / "cache.json"
-    cache = _relative_keys(json.loads(cache_path.read_text()) if cache_path.is_file() else {}, run)
+    cache = _current_keys(json.loads(cache_path.read_text()) if cache_path.is_file() else {}, run)
     rows, floors = [], {}
     configs = {a: read_manifest(a)["config"] for a in agents}
     labels = {a: obs_label(c["obs"], c.get("encoder_learner")) for a, c in configs.items()}  # srl-ewc, ...
@@ -507,17 +508,35 @@ def _score_distilled(scorer: _Scorer, directory: Path, manifest: dict) -> dict:
     return entry
 
 
-def _relative_keys(cache: dict, run: Path) -> dict:
-    """``cache`` with the keys of an older vcrl, which began with the run's absolute path, begun inside the run."""
-    prefix = f"{run.resolve().as_posix()}/"
-    return {key.removeprefix(prefix): value for key, value in cache.items()}
+def _digest(path: Path) -> str:
+    """What identifies a scored file's content in the cache: 32 hex digits of its BLAKE2b hash."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, lambda: hashlib.blake2b(digest_size=16)).hexdigest()
+
+
+def _current_keys(cache: dict, run: Path) -> dict:
+    """``cache`` with the keys of an older vcrl made current: begun inside the run (they began with its absolute
+    path) and naming a file's content hash instead of its time (an entry whose file has changed since, by size or
+    time, is dropped: no file can match it any more)."""
+    prefix, current = f"{run.resolve().as_posix()}/", {}
+    for key, value in cache.items():
+        key = key.removeprefix(prefix)
+        parts = key.split("|")
+        if len(parts) > 2 and parts[1].isdigit() and parts[2].isdigit() and len(parts[2]) < 32:  # size and time
+            path = run / parts[0]
+            stat = path.stat() if path.is_file() else None
+            if stat is None or (stat.st_size, stat.st_mtime_ns) != (int(parts[1]), int(parts[2])):
+                continue
+            key = "|".join([parts[0], parts[1], _digest(path), *parts[3:]])
+        current[key] = value
+    return current
 
 
 @dataclass
 class _Scorer:
     """What every score of one evaluation shares: its settings, the on-disk cache of scores (keyed by the scored
-    file's path in the run, its size and time, the episode count and the seed: a run moved with its files' times,
-    ``cp -a`` or ``rsync -a``, is not scored again) and the loaded observers."""
+    file's path in the run, its size and content hash, the episode count and the seed: a run moved or copied,
+    its files' times kept or not, is not scored again) and the loaded observers."""
 
     run: Path
     config: EvalConfig
@@ -525,6 +544,7 @@ class _Scorer:
     cache_path: Path
     workers: int | None = 1  # processes scoring numeric snapshots side by side (``prefetch``; None: as it pays)
     observers: dict = field(default_factory=dict)  # a backbone and encoder per observation source, not per snapshot
+    digests: dict = field(default_factory=dict)  # each file's content hash, by its path, size and time
 
     def episodes_for(self, cfg: dict) -> int:
         vision = self.config.vision_episodes
@@ -532,9 +552,12 @@ class _Scorer:
 
     def key(self, path: Path, cfg: dict, *key_parts) -> str:
         n, stat, where, root = self.episodes_for(cfg), path.stat(), path.resolve(), self.run.resolve()
+        seen = (where, stat.st_size, stat.st_mtime_ns)
+        if seen not in self.digests:
+            self.digests[seen] = _digest(where)
         if where.is_relative_to(root):
             where = where.relative_to(root).as_posix()
-        return "|".join(map(str, [where, stat.st_size, stat.st_mtime_ns, *key_parts, n, self.config.seed]))
+        return "|".join(map(str, [where, stat.st_size, self.digests[seen], *key_parts, n, self.config.seed]))
 
     def cached(self, path: Path, cfg: dict, score, *key_parts) -> dict:
         """``score(episodes)`` of what ``path`` holds (``key_parts`` tell apart several scores of one file), from
