@@ -184,6 +184,40 @@ def test_a_full_disk_keeps_the_last_good_file_and_names_the_problem(smoke_run, m
     assert (run / "report.md").read_text() == before and not partial.exists() and not partial.is_symlink()
 
 
+@pytest.mark.parametrize(
+    "name, command, remedy",
+    [
+        ("eval/ppo/cache.json", ["eval", "--run"], "delete it: the scores it held are computed again"),
+        ("eval/cl_metrics.json", ["report"], "run `vcrl eval --run RUN` again"),
+        (
+            "data/reaching/manifest.json",
+            ["features", "--task", "reaching", "--backbone", "densenet121", "--run"],
+            "record it again with `vcrl record --task reaching --run RUN --force`",
+        ),
+    ],
+)
+def test_a_corrupt_file_of_a_run_is_named_in_one_line_with_what_to_do(
+    smoke_run, monkeypatch, capsys, name, command, remedy
+):
+    """A file cut short (a copy that stopped, a disk's error) is named with what to do, and nothing is written."""
+    from vcrl import cli
+
+    run = smoke_run[0]
+    path, report = run / name, (run / "report.md").read_text()
+    kept = path.read_bytes()
+    path.write_bytes(kept[: len(kept) // 2])
+    try:
+        monkeypatch.setattr(sys, "argv", ["vcrl", *command, str(run)])
+        with pytest.raises(SystemExit) as exit_:
+            cli.run(hard_exit=False)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_.value.code == 2 and len(err) == 1, err
+        assert err[0].startswith(f"error: {path} is corrupt (") and remedy.replace("RUN", str(run)) in err[0]
+        assert (run / "report.md").read_text() == report
+    finally:
+        path.write_bytes(kept)
+
+
 @pytest.mark.parametrize("verbose", [False, True])
 def test_lightning_banners_reach_the_terminal_only_when_asked(verbose):
     """`vcrl run` quiets Lightning's INFO lines (GPU/TPU banners, tips) unless --verbose, and hides the

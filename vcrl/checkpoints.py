@@ -116,17 +116,23 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def read_json(path: str | os.PathLike, remedy: str):
+    """What the JSON file ``path`` holds; RunError naming the file and ``remedy`` (what to do) if it is not JSON
+    (cut short by a copy, edited by hand, a disk's error: vcrl's own writes are atomic)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        where = f"{err.msg} at line {err.lineno}" if isinstance(err, json.JSONDecodeError) else "not text"
+        raise RunError(f"{path} is corrupt ({where}); {remedy}") from err
+
+
 def read_manifest(directory: str | os.PathLike, name: str = "manifest.json") -> dict:
     """The manifest (``name``) of a stage or run directory; RunError if missing or unreadable."""
     path = Path(directory) / name
     if not path.is_file():
         raise RunError(f"{directory} is not a vcrl stage directory (no {name})")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise RunError(
-            f"{path} is corrupt ({err.msg} at line {err.lineno}); delete that directory or rerun with --force"
-        ) from err
+    return read_json(path, "delete that directory or rerun with --force")
 
 
 def read_manifest_if_any(directory: str | os.PathLike, name: str = "manifest.json") -> dict | None:

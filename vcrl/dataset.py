@@ -22,14 +22,13 @@ pair steps of different episodes, and no feature vector is stored twice.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import RunError, atomic_path
+from vcrl.checkpoints import RunError, atomic_path, read_json
 from vcrl.run_dir import MANIFEST, RunDir
 
 SCHEMA_VERSION = 1
@@ -171,7 +170,7 @@ class Dataset:
             raise DatasetError(
                 f"no dataset for {task} in {run} (no {path}): record one with `vcrl record --task {task} --run {run}`"
             )
-        self.manifest = json.loads(path.read_text())
+        self.manifest = read_json(path, f"record it again with `vcrl record --task {task} --run {run} --force`")
         if self.manifest.get("task") != task:
             raise DatasetError(f"{path} holds a {self.manifest.get('task')} dataset, not {task}")
         from vcrl.envs.task import stale_task

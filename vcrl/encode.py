@@ -12,7 +12,6 @@ encoder with ``load_encoder``, which refuses one trained by older SRL maths (``L
 from __future__ import annotations
 
 import contextlib
-import json
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -22,7 +21,15 @@ import numpy as np
 import torch
 
 from vcrl.baselines import EWC_GAMMA, EWC_LAMBDA, FISHER_BATCHES, REPLAY_POINTS, SI_C, SI_DAMPING
-from vcrl.checkpoints import CHECKPOINT_MINUTES, RunError, package_versions, save_weights, write_csv, write_json
+from vcrl.checkpoints import (
+    CHECKPOINT_MINUTES,
+    RunError,
+    package_versions,
+    read_json,
+    save_weights,
+    write_csv,
+    write_json,
+)
 from vcrl.cl_metrics import forgetting_summary
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.envs.task import STUDY_TASKS, check_tasks
@@ -562,7 +569,7 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                 if path.is_file():
                     learner = load_learner(path)  # this task is done: not trained again
                     learner.start_task(k)
-                    rows += json.loads(rows_path.read_text()) if rows_path.is_file() else []
+                    rows += _probe_rows(rows_path, path) if rows_path.is_file() else []
                     offset += checkpoint_header(path)["global_step"]
                     continue
                 learner.set_normalisation(k, datas[task].stats)
@@ -652,8 +659,14 @@ def _finished_rows(run: RunDir, learner: str, seed: int, tasks: list[str]) -> li
             return None
         if checkpoint_header(path)["hyper_parameters"].get("loss_version", 1) != LOSS_VERSION:
             return None
-        rows += json.loads(probe.read_text())
+        rows += _probe_rows(probe, path)
     return rows
+
+
+def _probe_rows(probe: Path, checkpoint: Path) -> list[dict]:
+    """The probe errors kept beside a task's finished checkpoint."""
+    remedy = f"delete it and {checkpoint.name} beside it, then run the same command to train that task again"
+    return read_json(probe, remedy)
 
 
 ENCODING_PREFIXES = ("encoders.", "encoder.", "hnet.")  # what encodes: the encoders or the hypernetwork

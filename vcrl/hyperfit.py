@@ -404,7 +404,7 @@ def fit_summary(directory: str | Path) -> str:
     agents = {t["task"]: t["agent"] for t in manifest["targets"]}
     return "\n".join(
         f"{m['task']}: regenerates {agents[label_task(m['task'])]} within {m['relative_error']:.1e} relative error "
-        f"(largest {m['max_abs_error']:.1e}, in {m['worst_tensor']})"
+        f"(one weight at most {m['max_abs_error']:.1e} off, in {m['worst_tensor']})"
         for m in manifest["match"]
         if m["after_task_index"] == last
     )

@@ -22,7 +22,6 @@ exactly the points of an uninterrupted one.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, replace
@@ -31,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, clear_partials, package_versions, read_manifest_if_any, write_json
+from vcrl.checkpoints import RunError, clear_partials, package_versions, read_json, read_manifest_if_any, write_json
 from vcrl.dataset import (
     PAIRING,
     SCHEMA,
@@ -158,7 +157,7 @@ def _policy(config: RecordConfig):
         )
     agent_manifest = Path(config.policy).parent.parent / MANIFEST
     if agent_manifest.is_file():
-        trained_on = json.loads(agent_manifest.read_text())["config"]["task"]
+        trained_on = read_json(agent_manifest, "record with another --policy")["config"]["task"]
         if trained_on != config.task:
             raise RunError(
                 f"{config.policy} was trained on {trained_on}, not {config.task}: pick a {config.task} agent"

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import mimetypes
 from pathlib import Path
 from xml.etree import ElementTree
@@ -18,7 +17,7 @@ import markdown
 from markdown.extensions import Extension
 from markdown.treeprocessors import Treeprocessor
 
-from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any
+from vcrl.checkpoints import RunError, atomic_path, read_json, read_manifest, read_manifest_if_any
 from vcrl.cl_metrics import POSITION_COLUMNS, forgetting_summary
 from vcrl.run_dir import (
     CL_METRICS,
@@ -58,7 +57,7 @@ def _cl_metrics_section(run: Path) -> list[str]:
     path = RunDir(run).eval / CL_METRICS
     if not path.is_file():
         return []
-    metrics = json.loads(path.read_text())
+    metrics = read_json(path, f"run `vcrl eval --run {run}` again")
 
     def number(value):
         return "–" if value is None or value != value else f"{value:+.4f}"

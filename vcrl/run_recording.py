@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import read_manifest
+from vcrl.checkpoints import read_json, read_manifest
 from vcrl.envs.task import task_order
 from vcrl.rerun_io import RerunSink, open_recording
 from vcrl.run_dir import CL_METRICS, RECORDING, RunDir, snapshots
@@ -101,14 +101,13 @@ def write_run_recording(run: str | Path, sink: RerunSink) -> None:
 def _log_cl_metrics(rec, run: Path) -> None:
     """The continual-learning matrices (RUN/eval/cl_metrics.json): each matrix as a tensor, and per learner
     and task its score after each task of the sequence (timeline ``after_task``), i.e. the matrix's columns."""
-    import json
 
     import rerun as rr
 
     path = RunDir(run).eval / CL_METRICS
     if not path.is_file():
         return
-    metrics = json.loads(path.read_text())
+    metrics = read_json(path, f"run `vcrl eval --run {run}` again")
     for key, fits in (metrics.get("hypernetwork") or {}).items():
         for fit, entry in fits.items():
             for k, row in enumerate(entry["matrix"]):
@@ -243,14 +242,13 @@ def _log_ppo(rec, run: Path) -> None:
 
 
 def _log_eval(rec, run: Path) -> None:
-    import json
 
     import rerun as rr
 
     path = RunDir(run).ppo_eval
     if not path.is_file():
         return
-    for group, curve in json.loads(path.read_text())["curves"].items():
+    for group, curve in read_json(path, f"run `vcrl eval --run {run}` again")["curves"].items():
         task, obs = group.split("|")
         for point in curve:
             rec.set_time("env_step", sequence=int(point["step"]))

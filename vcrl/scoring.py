@@ -18,14 +18,21 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import json
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import RunError, atomic_path, read_manifest, read_manifest_if_any, write_csv, write_json
+from vcrl.checkpoints import (
+    RunError,
+    atomic_path,
+    read_json,
+    read_manifest,
+    read_manifest_if_any,
+    write_csv,
+    write_json,
+)
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.task import task_order
 from vcrl.envs.vec import ACTION_DIM, IiwaBatch
@@ -203,7 +210,8 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool, workers: int | 
         )
     out_dir = RunDir(run).ppo_eval_dir
     cache_path = out_dir / "cache.json"
-    cache = _current_keys(json.loads(cache_path.read_text()) if cache_path.is_file() else {}, run)
+    remedy = "delete it: the scores it held are computed again"
+    cache = _current_keys(read_json(cache_path, remedy) if cache_path.is_file() else {}, run)
     rows, floors = [], {}
     configs = {a: read_manifest(a)["config"] for a in agents}
     labels = {a: obs_label(c["obs"], c.get("encoder_learner")) for a, c in configs.items()}  # srl-ewc, ...
