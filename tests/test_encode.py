@@ -477,3 +477,25 @@ def test_the_baselines_train_beside_the_study_learners_and_nothing_finished_is_t
             assert (last.importance - first.importance).abs().sum() > 0
         own = [r for r in rows if r["learner"] == name and r["training_task"] == "pushing" == r["eval_task"]]
         assert float(own[-1]["mean_abs_error"]) < float(own[0]["mean_abs_error"]), name
+
+
+def test_a_damaged_checkpoint_or_probe_file_of_an_earlier_learner_is_named_in_one_line(encoded, tmp_path):
+    """A summary reads the learners trained before; one whose checkpoint or probe errors were cut short (a copy
+    that stopped) is named with what to do, and nothing of the run is rewritten."""
+    import shutil
+
+    run, _ = encoded
+    for part in ("data", "encode"):
+        shutil.copytree(run / part, tmp_path / part)
+    learner = tmp_path / "encode" / "oracle-seed0"
+    manifest = (tmp_path / "encode" / "manifest.json").read_text()
+    config = EncodeConfig(learners=["forgetting"], tasks=TASKS, seeds=1, epochs=3)
+    for name, problem in (("task-1-pushing.probe.json", "is corrupt"), ("task-1-pushing.ckpt", "is not a readable")):
+        path = learner / name
+        kept = path.read_bytes()
+        path.write_bytes(kept[: len(kept) // 2])
+        with pytest.raises(RunError, match=f"{path} {problem}.*delete it") as caught:
+            train_encoders(tmp_path, config, progress=False)
+        assert "\n" not in str(caught.value)
+        assert (tmp_path / "encode" / "manifest.json").read_text() == manifest
+        path.write_bytes(kept)

@@ -657,7 +657,15 @@ def _finished_rows(run: RunDir, learner: str, seed: int, tasks: list[str]) -> li
         probe = path.with_suffix(".probe.json")
         if not (path.is_file() and probe.is_file()):
             return None
-        if checkpoint_header(path)["hyper_parameters"].get("loss_version", 1) != LOSS_VERSION:
+        try:
+            version = checkpoint_header(path)["hyper_parameters"].get("loss_version", 1)
+        except Exception as err:  # torch raises many kinds for a truncated or foreign file
+            again = f"vcrl encode --run {run.path} --learner {learner} --tasks {','.join(tasks)}"
+            raise RunError(
+                f"{path} is not a readable SRL checkpoint ({type(err).__name__}): delete it and {probe.name}, then "
+                f"train that task again with `{again}`"
+            ) from None
+        if version != LOSS_VERSION:
             return None
         rows += _probe_rows(probe, path)
     return rows
