@@ -101,7 +101,6 @@ def write_run_recording(run: str | Path, sink: RerunSink) -> None:
 def _log_cl_metrics(rec, run: Path) -> None:
     """The continual-learning matrices (RUN/eval/cl_metrics.json): each matrix as a tensor, and per learner
     and task its score after each task of the sequence (timeline ``after_task``), i.e. the matrix's columns."""
-
     import rerun as rr
 
     path = RunDir(run).eval / CL_METRICS
@@ -242,7 +241,6 @@ def _log_ppo(rec, run: Path) -> None:
 
 
 def _log_eval(rec, run: Path) -> None:
-
     import rerun as rr
 
     path = RunDir(run).ppo_eval
