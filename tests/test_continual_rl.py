@@ -1,5 +1,5 @@
-"""One PPO agent through a task sequence (``vcrl ppo --sequence``): the L2 and EWC penalties and the policy's
-Fisher against their formulas, PackNet's frozen outputs, the task input, resuming, the one-line errors, and the
+"""One PPO agent through a task sequence (``vcrl ppo --sequence``): the L2, EWC and cloning penalties and the
+policy's Fisher against their formulas, PackNet's frozen outputs, the task input, resuming, the one-line errors, and the
 continual-learning metrics ``vcrl eval`` computes from the scores of every snapshot on every position."""
 
 import json
@@ -14,7 +14,15 @@ from vcrl.agents import _stub_vec_env, new_model
 from vcrl.checkpoints import RunError
 from vcrl.cl_metrics import sequence_metrics, sequence_table
 from vcrl.continual_ppo import PhaseDecay, SequenceConfig, load_sequence_snapshot, split_instances, train_sequence
-from vcrl.models.continual_rl import EWC, L2, action_means, actor_parameters, gaussian_fisher
+from vcrl.models.continual_rl import (
+    EWC,
+    L2,
+    Cloning,
+    action_means,
+    actor_parameters,
+    gaussian_fisher,
+    gaussian_kl,
+)
 from vcrl.models.regularisers import flat
 from vcrl.run_dir import snapshots
 
@@ -177,6 +185,59 @@ def test_the_learning_rate_decays_over_each_phase_as_over_a_single_task():
     assert split_instances(10, 4) == [3, 3, 2, 2]
 
 
+def test_the_kl_of_two_diagonal_gaussians_is_the_closed_form_summed_over_actions():
+    # N(0, 1) to N(1, 2): log 2 + (1 + 1) / 8 - 1/2; N(0.5, 0.5) to itself: 0
+    kl = gaussian_kl(
+        torch.tensor([[0.0, 0.5]]),
+        torch.log(torch.tensor([[1.0, 0.5]])),
+        torch.tensor([[1.0, 0.5]]),
+        torch.log(torch.tensor([[2.0, 0.5]])),
+    )
+    assert kl.item() == pytest.approx(math.log(2) + 0.25 - 0.5, rel=1e-6)
+
+
+def test_cloning_pays_coef_times_the_kl_from_the_kept_policy_and_adds_its_gradient():
+    policy = _position_policy()  # row 0: sigma 0.5; row 1: sigma 2
+    bc = Cloning(2, coef=3.0, seed=0)
+    bc.attach(policy)
+    bc.end_task(0, _at(0, 16))
+    assert bc.penalty().item() == pytest.approx(0.0, abs=1e-7)  # the kept policy is the current one
+    _moved(policy, "action_net.bias", (1,), 0.5)  # every mean moves by 0.5: KL = 0.25 / (2 sigma^2) = 0.5
+    assert bc.penalty().item() == pytest.approx(3.0 * 0.5, rel=1e-5)
+    for p in policy.parameters():
+        p.grad = torch.zeros_like(p)
+    bc.before_step()  # d/db coef (mu - mu_old)^2 / (2 sigma^2) = coef 0.5 / 0.25, whichever states are drawn
+    grads = dict(policy.named_parameters())
+    assert grads["action_net.bias"].grad[1].item() == pytest.approx(3.0 * 0.5 / 0.25, rel=1e-5)
+    assert grads["action_net.bias"].grad[0].item() == pytest.approx(0.0, abs=1e-6)
+    assert not grads["value_net.weight"].grad.any() and not grads["log_std"].grad[1].any()  # row 1: no kept state
+    again = Cloning(2, coef=3.0, seed=5)
+    again.attach(policy)
+    again.load_state_dict(bc.state_dict())  # a resumed run draws the batches the uninterrupted one would
+    assert torch.equal(again.generator.get_state(), bc.generator.get_state())
+    assert again.penalty().item() == bc.penalty().item()
+
+
+def test_cloning_keeps_an_earlier_tasks_actions_where_fine_tuning_moves_them(tmp_path):
+    """Reaching, then pressing, 1,000 steps each: the actions on reaching's kept states move far less under a
+    strong cloning term than under plain fine-tuning, and the kept states are reaching's, with its one-hot."""
+    small = {"steps_per_task": 1000, "num_envs": 2, "snapshot_every": 500, "device": "cpu"}
+    drift = {}
+    for method in ("bc", "finetune"):
+        config = SequenceConfig(["reaching", "pressing"], method, bc_coef=100.0, **small)
+        directory = train_sequence(tmp_path, config, progress=False)
+        taken = dict(snapshots(directory))
+        after_first, protection = load_sequence_snapshot(taken[1000], method, 2, config=config)
+        if method == "bc":
+            states = protection.kept["states"]
+            assert len(states) == 500 and torch.equal(states[:, -2:], torch.tensor([1.0, 0.0]).expand(500, 2))
+        final, _ = load_sequence_snapshot(taken[2000], method, 2, config=config)
+        with torch.no_grad():
+            before, after = action_means(after_first.policy, states), action_means(final.policy, states)
+        drift[method] = (after - before).abs().mean().item()
+    assert drift["bc"] < 0.5 * drift["finetune"], drift
+
+
 @pytest.fixture(scope="module")
 def packnet_run(tmp_path_factory):
     """PackNet over three positions of two tasks, 2,000 steps each on 2 instances: pruning after the first and
@@ -337,7 +398,7 @@ def test_the_task_input_is_the_positions_one_hot_and_multitask_spreads_the_insta
 @pytest.mark.parametrize(
     "changes, message",
     [
-        ({"method": "pruning"}, "unknown --method 'pruning': choose one of finetune, l2, ewc, packnet, multitask"),
+        ({"method": "pruning"}, "unknown --method 'pruning': choose one of finetune, l2, ewc, packnet, bc, multitask"),
         ({"tasks": ["reaching", "lifting"]}, "unknown task 'lifting' in --sequence"),
         ({"method": "multitask", "num_envs": 1}, "--num-envs must be at least 2"),
         ({"steps_per_task": 700}, "must be a positive multiple of one rollout"),

@@ -28,3 +28,8 @@ FISHER_STATES = 2560  # states the policy's Fisher is averaged over: Continual W
 # PackNet (Mallya & Lazebnik 2018) retrains after pruning; Continual World retrains 100k of its 1M steps a task.
 # Here the retraining is the last tenth of the task's own steps, so that every method takes the same steps
 PACKNET_RETRAIN_FRACTION = 0.1
+# behaviour cloning of the earlier tasks' policies (the cloning term of CLEAR, Rolnick et al. 2019, and of ClonEx,
+# Wolczyk et al. 2022): coef * the mean KL(old policy || new) over a batch of the kept states, each step. 1 is the
+# initial weight of the KL penalty in PPO's own adaptive-KL variant (Schulman et al. 2017), the loss's scale here;
+# the batch is PPO's minibatch (thesis Table 4.5: 250)
+BC_COEF, BC_BATCH = 1.0, 250

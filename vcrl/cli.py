@@ -11,6 +11,7 @@ from pathlib import Path
 import click
 
 from vcrl.baselines import (
+    BC_COEF,
     EWC_GAMMA,
     EWC_LAMBDA,
     EWC_RL_COEF,
@@ -278,7 +279,8 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     default="finetune",
     show_default=True,
     help="--sequence: finetune (no protection), l2 (towards the weights at each task's end), ewc (the policy's "
-    "Fisher), packnet (prune, retrain, freeze), multitask (every task at once, the reference).",
+    "Fisher), packnet (prune, retrain, freeze), bc (clone the earlier tasks' policies on states kept from them), "
+    "multitask (every task at once, the reference).",
 )
 @obs_option(
     "What the agent observes: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
@@ -355,6 +357,13 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     help="--method ewc: the penalty's coefficient (Continual World's).",
 )
 @click.option(
+    "--bc-coef",
+    type=click.FloatRange(min=0),
+    default=BC_COEF,
+    show_default=True,
+    help="--method bc: the cloning term's coefficient (the initial KL weight of PPO's adaptive-KL variant).",
+)
+@click.option(
     "--packnet-retrain",
     type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
     default=PACKNET_RETRAIN_FRACTION,
@@ -384,6 +393,7 @@ def ppo(
     log_std_init,
     l2_coef,
     ewc_coef,
+    bc_coef,
     packnet_retrain,
     resume,
     force,
@@ -411,6 +421,7 @@ def ppo(
             device=device,
             l2_coef=l2_coef,
             ewc_coef=ewc_coef,
+            bc_coef=bc_coef,
             packnet_retrain_fraction=packnet_retrain,
             backbone=backbone,
             backbone_weights=backbone_weights,

@@ -44,7 +44,7 @@ from vcrl.agents import (
     train_unless_finished,
     trained_status,
 )
-from vcrl.baselines import EWC_RL_COEF, FISHER_STATES, L2_COEF, PACKNET_RETRAIN_FRACTION
+from vcrl.baselines import BC_COEF, EWC_RL_COEF, FISHER_STATES, L2_COEF, PACKNET_RETRAIN_FRACTION
 from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, write_json
 from vcrl.devices import resolve_device
 from vcrl.envs.robot import EPISODE_STEPS
@@ -70,7 +70,8 @@ class SequenceConfig:
     l2_coef: float = L2_COEF
     ewc_coef: float = EWC_RL_COEF
     packnet_retrain_fraction: float = PACKNET_RETRAIN_FRACTION
-    fisher_states: int = FISHER_STATES
+    fisher_states: int = FISHER_STATES  # EWC's Fisher and bc's kept states: per task
+    bc_coef: float = BC_COEF
     backbone: str | None = None
     backbone_weights: str | None = None
     backbone_runtime: str = "auto"
@@ -151,7 +152,7 @@ class SequenceConfig:
                 f"packnet retrains {self.retrain_steps} steps after pruning, all of a task's {self.steps_per_task}: "
                 "give each task more --steps"
             )
-        for name in ("l2_coef", "ewc_coef"):
+        for name in ("l2_coef", "ewc_coef", "bc_coef"):
             if not getattr(self, name) >= 0:
                 raise RunError(f"--{name.replace('_', '-')} must be at least 0, got {getattr(self, name)}")
         if not 0 < self.packnet_retrain_fraction < 1:
@@ -170,6 +171,8 @@ class SequenceConfig:
             if stale:
                 return f"{stale}; use --force to train it again"
         keys = ["l2_coef", "ewc_coef", "packnet_retrain_fraction", "fisher_states", "hyperparameters", "log_std_init"]
+        if self.method == "bc":  # added with the method: a manifest of another method has none
+            keys.append("bc_coef")
         if self.obs != "numeric":
             keys += ["backbone", "backbone_weights", "encoder_seed"]
         for key in keys:
@@ -291,7 +294,9 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
     if manifest is not None and manifest.get("status") == "finished" and resume is None:
         return directory
     phases = config.phases()
-    protection = make_protection(config.method, len(config.tasks), config.l2_coef, config.ewc_coef)
+    protection = make_protection(
+        config.method, len(config.tasks), config.l2_coef, config.ewc_coef, config.bc_coef, config.seed
+    )
     first = _phase_at(phases, 0 if manifest is None else snapshots(directory)[-1][0])
     env = sequence_env(run.path, config, phases[first]["positions"], device)
     try:
@@ -397,7 +402,8 @@ def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, di
     learn_until(phase["end"])
     if sequential and protection.finished <= k:
         if prune_at is None:
-            needs_states = config.method == "ewc" and k < len(config.tasks) - 1  # the Fisher of every task but the last
+            # EWC's Fisher and the states bc keeps, of every task but the last
+            needs_states = config.method in ("ewc", "bc") and k < len(config.tasks) - 1
             protection.end_task(k, _task_states(model, env, config) if needs_states else None)
         else:
             protection.end_retrain(k)
@@ -452,8 +458,8 @@ def load_sequence_snapshot(snapshot: Path, method: str, num_tasks: int, device: 
 
     hyper = None if config is None else config.hyperparameters
     model = load_snapshot(snapshot, env=env, device=device, hyperparameters=hyper)
-    l2, ewc = (L2_COEF, EWC_RL_COEF) if config is None else (config.l2_coef, config.ewc_coef)
-    protection = make_protection(method, num_tasks, l2, ewc)
+    coefs = (L2_COEF, EWC_RL_COEF, BC_COEF) if config is None else (config.l2_coef, config.ewc_coef, config.bc_coef)
+    protection = make_protection(method, num_tasks, *coefs)
     protection.attach(model.policy)
     try:
         protection.load_state_dict(load_method_state(snapshot))

@@ -24,6 +24,11 @@ makes it important.
   frozen after the first task; a per-position log-std row learns only during its own task. Task j is scored with
   the entries owned by tasks ``<= j`` and the others at 0, so its actions are bitwise those it had when it was
   frozen.
+- ``bc``: behaviour cloning of the earlier tasks' policies (the cloning term of CLEAR, Rolnick et al. 2019, and
+  ClonEx, Wołczyk et al. 2022). At each task's end (not the last) the states EWC's Fisher would average over are
+  kept with the policy's Gaussian at each, ``N(mu_old(s), sigma_old(s))``; every later step adds the gradient of
+  ``coef * mean_s sum_a [log(sigma_a / sigma_old_a) + (sigma_old_a^2 + (mu_old_a - mu_a)^2) / (2 sigma_a^2) - 1/2]``,
+  the KL from the kept policy to the current one, over a batch of kept states drawn with the agent's seed.
 
 Penalty gradients are added after PPO's gradient is clipped (as the SRL baselines' are,
 ``vcrl.models.regularisers``); frozen entries get no gradient, and Adam's state is cleared at every task change
@@ -37,6 +42,7 @@ import contextlib
 import torch
 from torch import nn
 
+from vcrl.baselines import BC_BATCH, BC_COEF
 from vcrl.models.regularisers import flat, quadratic_penalty
 
 FISHER_FLOOR = 1e-5  # Continual World clips each weight's Fisher from below
@@ -314,8 +320,80 @@ class PackNet(Protection):
         self.owners = {n[len("owner.") :]: o.to(torch.int16) for n, o in state.items() if n.startswith("owner.")}
 
 
-def make_protection(method: str, num_tasks: int, l2_coef: float, ewc_coef: float) -> Protection:
-    """The ``Protection`` of ``method`` (``finetune`` and ``multitask`` have none)."""
+def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q) -> torch.Tensor:
+    """(N,) ``KL(N(mean_p, exp(log_std_p)) || N(mean_q, exp(log_std_q)))`` of diagonal Gaussians, summed over the
+    last dimension."""
+    var_p, var_q = torch.exp(2 * log_std_p), torch.exp(2 * log_std_q)
+    return (log_std_q - log_std_p + (var_p + (mean_p - mean_q) ** 2) / (2 * var_q) - 0.5).sum(-1)
+
+
+class Cloning(Protection):
+    """Behaviour cloning of the earlier tasks' policies on states kept from them (see the module's docstring)."""
+
+    def __init__(self, num_tasks: int, coef: float, seed: int = 0, batch: int = BC_BATCH):
+        super().__init__(num_tasks)
+        self.coef, self.batch = coef, batch
+        self.kept: dict[str, torch.Tensor] = {}  # states, means, log_stds: every earlier task's, one after another
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _log_stds(self, observations: torch.Tensor) -> torch.Tensor:
+        log_std = self.policy.log_std
+        return (
+            self.policy.position_log_std(observations) if log_std.ndim == 2 else log_std.expand(len(observations), -1)
+        )
+
+    def end_task(self, k: int, observations: torch.Tensor | None) -> None:
+        if k >= self.num_tasks - 1:
+            return  # no task comes after the last one to protect it from
+        with torch.no_grad():
+            fresh = {
+                "states": observations,
+                "means": action_means(self.policy, observations),
+                "log_stds": self._log_stds(observations),
+            }
+        self.kept = {n: torch.cat([self.kept[n], t]) if self.kept else t for n, t in fresh.items()}
+
+    def penalty(self, chosen: torch.Tensor | None = None) -> torch.Tensor:
+        """``coef`` times the mean KL from the kept policies to the current one over the kept states (``chosen``:
+        their indices; all of them by default)."""
+        if not self.kept:
+            return torch.zeros(())
+        states, means, log_stds = (t if chosen is None else t[chosen] for t in self.kept.values())
+        now = gaussian_kl(means, log_stds, action_means(self.policy, states), self._log_stds(states))
+        return self.coef * now.mean()
+
+    def before_step(self) -> None:
+        if not self.kept:
+            return
+        count = len(self.kept["states"])
+        chosen = torch.randint(count, (min(self.batch, count),), generator=self.generator)
+        params = _params(self.policy)
+        with torch.enable_grad():
+            grads = torch.autograd.grad(self.penalty(chosen.to(self.kept["states"].device)), params, allow_unused=True)
+        for p, g in zip(params, grads):
+            if g is not None:
+                p.grad = g if p.grad is None else p.grad + g
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return (
+            super().state_dict()
+            | {f"kept.{n}": t for n, t in self.kept.items()}
+            | {"generator": self.generator.get_state()}
+        )
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        super().load_state_dict(state)
+        self.kept = {n[len("kept.") :]: t for n, t in state.items() if n.startswith("kept.")}
+        self.generator.set_state(state["generator"])
+
+
+def make_protection(
+    method: str, num_tasks: int, l2_coef: float, ewc_coef: float, bc_coef: float = BC_COEF, seed: int = 0
+) -> Protection:
+    """The ``Protection`` of ``method`` (``finetune`` and ``multitask`` have none); ``seed`` draws ``bc``'s
+    batches."""
+    if method == "bc":
+        return Cloning(num_tasks, bc_coef, seed)
     if method == "l2":
         return L2(num_tasks, l2_coef)
     if method == "ewc":
