@@ -157,8 +157,9 @@ def _sequence_section(run: Path, metrics: dict) -> list[str]:
         "### Continual RL: one agent through the sequence, beside the agent hypernetworks",
         f"One PPO agent learns {' → '.join(first['tasks'])} in turn, the task's position given as a one-hot input "
         "(Continual World's setting), protected by each method (finetune: nothing; l2 and ewc: a penalty towards "
-        "the weights at each task's end; packnet: pruned, retrained and frozen weights; multitask: every task at "
-        "once, the reference). Every snapshot is scored on every task (100 episodes by default): the average over "
+        "the weights at each task's end; packnet: pruned, retrained and frozen weights; bc: the earlier tasks' "
+        "policies cloned on states kept from them; multitask: every task at once, the reference). Every snapshot "
+        "is scored on every task (100 episodes by default): the average over "
         "every task after the last, the forgetting (at the end of the task's own training minus at the end; "
         "positive: forgotten; for distances the other way round) and the forward transfer from the areas under "
         "each task's own training curve against the single-task agents of `ppo/` (positive: the earlier tasks "
