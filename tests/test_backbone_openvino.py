@@ -62,7 +62,10 @@ def _densenet_weights(tmp_path_factory, frames) -> str:
     return str(path)
 
 
-@pytest.mark.parametrize("name", ["efficientnet-lite0", "densenet121"])
+@pytest.mark.parametrize(
+    "name",
+    ["efficientnet-lite0", pytest.param("densenet121", marks=pytest.mark.slow)],  # densenet: half a minute
+)
 def test_openvino_features_match_torch_fp32_on_camera_frames(name, camera_frames, tmp_path_factory):
     weights = _densenet_weights(tmp_path_factory, camera_frames) if name == "densenet121" else None
     reference, ov32, ov16 = _pair(name, weights)

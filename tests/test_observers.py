@@ -57,6 +57,7 @@ def test_csrl_and_srl_latents_differ_per_task(encoded_run):
         assert not all(np.allclose(a.numpy(), b.numpy()) for a, b in zip(reaching.weights, pushing.weights))
 
 
+@pytest.mark.slow  # the smoke pipeline trains and scores image agents in the default run too
 def test_image_agents_train_and_evaluate(encoded_run):
     config = PPOConfig(task="reaching", obs="srl", steps=500, num_envs=2, seed=0, snapshot_every=500)
     directory = train_ppo(encoded_run, config, progress=False)

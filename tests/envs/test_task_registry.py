@@ -121,6 +121,7 @@ main(["record", "--task", "low_reaching", "--run", str(run), "--policy", str(sna
 """
 
 
+@pytest.mark.slow  # a minute: rollout, PPO and record of the new task in a fresh interpreter
 def test_a_new_task_file_is_all_rollout_ppo_record_and_gymnasium_need(package_with_one_more_file, tmp_path):
     root, env = package_with_one_more_file
     done = subprocess.run(
