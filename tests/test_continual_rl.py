@@ -597,3 +597,20 @@ def test_the_four_task_benchmarks_table_in_the_docs_is_what_vcrl_combine_makes_o
     table = sequence_table(combine_runs(scores, tmp_path))
     assert len(table.splitlines()) == 2 + 10  # five one-agent methods, the hypernetwork and four students
     assert table in (root / "docs" / "cl-benchmark.md").read_text()
+
+
+@pytest.mark.parametrize("coef", ["1", "10"])
+def test_the_two_task_bc_rows_in_the_docs_are_what_vcrl_combine_makes_of_the_stored_scores(coef, tmp_path):
+    """The bc rows under the reaching -> pressing table are `vcrl combine` of the stored run and the seed-0
+    single-task agents, the coefficient added to the method cell."""
+    from vcrl.scoring import combine_runs
+
+    root = Path(__file__).resolve().parents[1]
+    stored = root / "docs" / "results" / "cl_rl_two_tasks_bc"
+    table = sequence_table(combine_runs([stored / f"bc-coef{coef}.json", stored / "single-task-seed0.json"], tmp_path))
+    (row,) = [line for line in table.splitlines() if line.startswith("| one agent | bc |")]
+    assert json.loads((stored / f"bc-coef{coef}.json").read_text())["sequences"]["bc-numeric-seed0"]["config"][
+        "bc_coef"
+    ] == float(coef)
+    documented = row.replace("| bc |", f"| bc, `--bc-coef {coef}` |")
+    assert documented in (root / "docs" / "cl-benchmark.md").read_text()
