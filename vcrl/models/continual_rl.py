@@ -67,6 +67,13 @@ def action_means(policy: nn.Module, observations: torch.Tensor) -> torch.Tensor:
     return policy.action_net(policy.mlp_extractor.forward_actor(features))
 
 
+def action_log_stds(policy: nn.Module, observations: torch.Tensor) -> torch.Tensor:
+    """(N, 3) each state's action log-stds: the row of its position for a ``PositionStdActorCritic``, else the one
+    shared log-std."""
+    log_std = policy.log_std
+    return policy.position_log_std(observations) if log_std.ndim == 2 else log_std.expand(len(observations), -1)
+
+
 class _ActionMeans(nn.Module):
     """A policy whose forward is its action means: what ``gaussian_fisher`` differentiates."""
 
@@ -97,7 +104,7 @@ def gaussian_fisher(policy: nn.Module, observations: torch.Tensor, chunk: int = 
     for batch in observations.split(chunk):
         jac = vmap(jacrev(mu), in_dims=(None, 0))(means, batch)  # name -> (B, 3, *shape)
         with torch.no_grad():  # (B, 3): each state's sigma_a^2
-            sigma2 = torch.exp(2 * (policy.position_log_std(batch) if per_position else log_std.expand(len(batch), -1)))
+            sigma2 = torch.exp(2 * action_log_stds(policy, batch))
         for n, g in jac.items():
             total[n] += (g**2 / sigma2.reshape(sigma2.shape + (1,) * (g.ndim - 2))).sum(dim=(0, 1))
     per_name = {n: t / len(observations) for n, t in total.items()}
@@ -336,12 +343,6 @@ class Cloning(Protection):
         self.kept: dict[str, torch.Tensor] = {}  # states, means, log_stds: every earlier task's, one after another
         self.generator = torch.Generator().manual_seed(seed)
 
-    def _log_stds(self, observations: torch.Tensor) -> torch.Tensor:
-        log_std = self.policy.log_std
-        return (
-            self.policy.position_log_std(observations) if log_std.ndim == 2 else log_std.expand(len(observations), -1)
-        )
-
     def end_task(self, k: int, observations: torch.Tensor | None) -> None:
         if k >= self.num_tasks - 1:
             return  # no task comes after the last one to protect it from
@@ -349,7 +350,7 @@ class Cloning(Protection):
             fresh = {
                 "states": observations,
                 "means": action_means(self.policy, observations),
-                "log_stds": self._log_stds(observations),
+                "log_stds": action_log_stds(self.policy, observations),
             }
         self.kept = {n: torch.cat([self.kept[n], t]) if self.kept else t for n, t in fresh.items()}
 
@@ -359,7 +360,7 @@ class Cloning(Protection):
         if not self.kept:
             return torch.zeros(())
         states, means, log_stds = (t if chosen is None else t[chosen] for t in self.kept.values())
-        now = gaussian_kl(means, log_stds, action_means(self.policy, states), self._log_stds(states))
+        now = gaussian_kl(means, log_stds, action_means(self.policy, states), action_log_stds(self.policy, states))
         return self.coef * now.mean()
 
     def before_step(self) -> None:
