@@ -8,6 +8,7 @@ import torch
 
 from tests.conftest import TASKS
 from vcrl.encode import BATCH_SIZE, TaskData, _EpochLoader, rehearsal_sources
+from vcrl.learners import make_learner
 from vcrl.models.learners import SRLLearner
 from vcrl.models.regularisers import (
     diagonal_fisher,
@@ -33,7 +34,7 @@ def test_the_fisher_is_the_mean_squared_gradient_and_online_ewc_adds_it_to_the_d
 
 
 def test_the_ewc_penalty_is_half_lambda_times_the_fisher_weighted_squared_distance_to_the_anchor():
-    learner = SRLLearner(5, TASKS, "ewc", ewc_lambda=4.0)
+    learner = SRLLearner(5, TASKS, "ewc", options={"lambda_": 4.0})
     size = learner.encoder.num_params
     theta = flat(learner.encoder.weights)
     anchor = theta.clone()
@@ -98,7 +99,8 @@ def test_a_coreset_keeps_same_action_partners_together_and_replay_batches_mix_ev
         data.coreset(data.points + 1, np.random.default_rng(0))
     # replay at the third position: a batch of BATCH_SIZE anchors split over the two earlier positions
     labels = ["reaching", "pushing", "reaching@2"]
-    sources = rehearsal_sources("replay", 2, labels, datas, 300, seed=0)
+    replay = make_learner("replay", {"points": 300})
+    sources = rehearsal_sources(replay, 2, labels, datas, seed=0)
     assert [(j, size) for j, _, size in sources] == [(0, BATCH_SIZE // 2), (1, BATCH_SIZE // 2)]
     assert all(d.points == 300 for _, d, _ in sources)
     batch = next(iter(_EpochLoader(datas["reaching"], np.random.default_rng(0), 1, sources)))
@@ -108,13 +110,13 @@ def test_a_coreset_keeps_same_action_partners_together_and_replay_batches_mix_ev
         assert len(replayed["reward"]) == size + len(a) and len(a) > 0
         # a partner is a stored point of the same action: the same previous action and features' source
         torch.testing.assert_close(replayed["prev_action"][a], replayed["prev_action"][b])
-    multitask = rehearsal_sources("multitask", 2, labels, datas, 300, seed=0)
+    multitask = rehearsal_sources(make_learner("multitask"), 2, labels, datas, seed=0)
     assert [(j, d.points, size) for j, d, size in multitask] == [
         (0, datas["reaching"].points, BATCH_SIZE),
         (1, datas["pushing"].points, BATCH_SIZE),
     ]
     assert (
-        rehearsal_sources("ewc", 2, labels, datas, 300, seed=0)
+        rehearsal_sources(make_learner("ewc"), 2, labels, datas, seed=0)
         == []
-        == rehearsal_sources("replay", 0, labels, datas, 300, 0)
+        == rehearsal_sources(replay, 0, labels, datas, 0)
     )

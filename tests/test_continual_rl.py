@@ -14,15 +14,10 @@ from vcrl.agents import _stub_vec_env, new_model
 from vcrl.checkpoints import RunError
 from vcrl.cl_metrics import sequence_metrics, sequence_table
 from vcrl.continual_ppo import PhaseDecay, SequenceConfig, load_sequence_snapshot, split_instances, train_sequence
-from vcrl.models.continual_rl import (
-    EWC,
-    L2,
-    Cloning,
-    action_means,
-    actor_parameters,
-    gaussian_fisher,
-    gaussian_kl,
-)
+from vcrl.methods._actor import action_means, actor_parameters
+from vcrl.methods.bc import Cloning, gaussian_kl
+from vcrl.methods.ewc import EWC, gaussian_fisher
+from vcrl.methods.l2 import L2
 from vcrl.models.regularisers import flat
 from vcrl.run_dir import snapshots
 
@@ -94,7 +89,7 @@ def _moved(policy, name: str, index: tuple, by: float) -> None:
 
 def test_l2_pays_coef_times_tasks_so_far_times_the_squared_move_since_the_last_task_and_adds_its_gradient():
     policy = _policy()
-    l2 = L2(4, coef=10.0)
+    l2 = L2(4, L2.Options(coef=10.0))
     l2.attach(policy)
     l2.end_task(0, None)
     _moved(policy, "action_net.bias", (1,), 0.5)
@@ -113,7 +108,7 @@ def test_l2_pays_coef_times_tasks_so_far_times_the_squared_move_since_the_last_t
 
 def test_ewc_pays_coef_times_the_summed_fishers_times_the_squared_move():
     policy = _policy(math.log(0.5))
-    ewc = EWC(3, coef=3.0)
+    ewc = EWC(3, EWC.Options(coef=3.0))
     ewc.attach(policy)
     states = torch.rand(8, WIDTH) * 2 - 1
     ewc.end_task(0, states)
@@ -166,7 +161,7 @@ def test_the_fisher_of_a_per_position_log_std_is_twice_the_share_of_its_states_a
 
 def test_l2_protects_an_earlier_tasks_log_std_row_and_leaves_the_next_tasks_free():
     policy = _position_policy()
-    l2 = L2(2, coef=10.0)
+    l2 = L2(2, L2.Options(coef=10.0))
     l2.attach(policy)
     l2.end_task(0, None)
     _moved(policy, "log_std", (1, 2), 0.5)  # the next task's row: no earlier task acts through it
@@ -198,7 +193,7 @@ def test_the_kl_of_two_diagonal_gaussians_is_the_closed_form_summed_over_actions
 
 def test_cloning_pays_coef_times_the_kl_from_the_kept_policy_and_adds_its_gradient():
     policy = _position_policy()  # row 0: sigma 0.5; row 1: sigma 2
-    bc = Cloning(2, coef=3.0, seed=0)
+    bc = Cloning(2, Cloning.Options(coef=3.0), seed=0)
     bc.attach(policy)
     bc.end_task(0, _at(0, 16))
     assert bc.penalty().item() == pytest.approx(0.0, abs=1e-7)  # the kept policy is the current one
@@ -211,7 +206,7 @@ def test_cloning_pays_coef_times_the_kl_from_the_kept_policy_and_adds_its_gradie
     assert grads["action_net.bias"].grad[1].item() == pytest.approx(3.0 * 0.5 / 0.25, rel=1e-5)
     assert grads["action_net.bias"].grad[0].item() == pytest.approx(0.0, abs=1e-6)
     assert not grads["value_net.weight"].grad.any() and not grads["log_std"].grad[1].any()  # row 1: no kept state
-    again = Cloning(2, coef=3.0, seed=5)
+    again = Cloning(2, Cloning.Options(coef=3.0), seed=5)
     again.attach(policy)
     again.load_state_dict(bc.state_dict())  # a resumed run draws the batches the uninterrupted one would
     assert torch.equal(again.generator.get_state(), bc.generator.get_state())
@@ -224,7 +219,9 @@ def test_cloning_keeps_an_earlier_tasks_actions_where_fine_tuning_moves_them(tmp
     small = {"steps_per_task": 1000, "num_envs": 2, "snapshot_every": 500, "device": "cpu"}
     drift = {}
     for method in ("bc", "finetune"):
-        config = SequenceConfig(["reaching", "pressing"], method, bc_coef=100.0, **small)
+        config = SequenceConfig(
+            ["reaching", "pressing"], method, options={"coef": 100.0} if method == "bc" else {}, **small
+        )
         directory = train_sequence(tmp_path, config, progress=False)
         taken = dict(snapshots(directory))
         after_first, protection = load_sequence_snapshot(taken[1000], method, 2, config=config)
@@ -251,7 +248,7 @@ def packnet_run(tmp_path_factory):
         num_envs=2,
         snapshot_every=500,
         device="cpu",
-        packnet_retrain_fraction=0.25,
+        options={"retrain": 0.25},
         log_std_init=-0.5,
     )
     return run, config, train_sequence(run, config, progress=False)
@@ -419,7 +416,9 @@ def test_resuming_with_another_sequence_or_method_names_it_and_deletes_nothing(p
     with pytest.raises(RunError, match=r"was trained with tasks \['reaching', 'pressing', 'reaching'\]"):
         train_sequence(run, other, resume=True, progress=False)
     with pytest.raises(RunError, match="nothing to resume: .*l2-numeric-seed0 holds no sequence agent"):
-        train_sequence(run, SequenceConfig(**{**config.record(), "method": "l2"}), resume=True, progress=False)
+        train_sequence(
+            run, SequenceConfig(**{**config.record(), "method": "l2", "options": {}}), resume=True, progress=False
+        )
     assert sorted(p.name for p in (directory / "snapshots").iterdir()) == before
 
 

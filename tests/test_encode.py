@@ -312,11 +312,13 @@ def test_run_and_sweep_train_the_srl_learners_on_the_device_of_the_run(tmp_path,
         ({"strategy": "ring"}, "unknown --strategy 'ring': choose one of auto, ddp, ddp_spawn"),
         ({"accelerator": "tpu"}, "unknown --accelerator 'tpu': choose one of auto, cpu, gpu"),
         ({"learners": ["ewc", "ewc"]}, "--learner names a learner twice: ewc,ewc"),
-        ({"ewc_lambda": -1.0}, "--ewc-lambda must be a number in \\[0, inf\\), got -1.0"),
-        ({"ewc_gamma": 0.0}, "--ewc-gamma must be a number in \\(0, 1\\], got 0.0"),
-        ({"si_c": -0.5}, "--si-c must be a number in \\[0, inf\\)"),
-        ({"si_damping": 0}, "--si-damping must be a number in \\(0, inf\\), got 0"),
-        ({"replay_points": 0}, "--replay-points must be a positive number of points per task, got 0"),
+        ({"options": {"ewc": {"lambda_": -1.0}}}, "--learner ewc's option lambda must be at least 0, got -1.0"),
+        ({"options": {"ewc": {"gamma": 0.0}}}, "--learner ewc's option gamma must be above 0, got 0.0"),
+        ({"options": {"si": {"c": -0.5}}}, "--learner si's option c must be at least 0"),
+        ({"options": {"si": {"damping": 0}}}, "--learner si's option damping must be above 0, got 0"),
+        ({"options": {"replay": {"points": 0}}}, "--learner replay's option points must be at least 1, got 0"),
+        ({"options": {"replay": {"coef": 1}}}, "--learner replay has no option 'coef' \\(its options: points\\)"),
+        ({"options": {"lifting": {}}}, "unknown --learner 'lifting'"),
     ],
 )
 def test_bad_encode_config_values_are_one_line_errors(tmp_path, change, message):
@@ -450,10 +452,19 @@ def test_the_baselines_train_beside_the_study_learners_and_nothing_finished_is_t
     shutil.copytree(run / "encode", tmp_path / "encode")
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "encode").glob("*-seed0/task-*.ckpt")}
     baselines = ["ewc", "si", "replay", "multitask"]
-    with pytest.raises(RunError, match="--replay-points 100000 is more than reaching's .* training points: choose 1.."):
-        train_encoders(tmp_path, EncodeConfig(learners=["replay"], tasks=TASKS, epochs=1, replay_points=100_000))
+    capped = tmp_path / "capped"  # more replay points than a dataset holds: all of it, with a warning
+    shutil.copytree(run / "data", capped / "data")
+    small = EncodeConfig(learners=["replay"], tasks=TASKS, epochs=1, options={"replay": {"points": 100_000}})
+    with pytest.warns(
+        UserWarning, match=r"replay keeps 100000 points .* than reaching's \d+ training points: it keeps all"
+    ):
+        out = train_encoders(capped, small, progress=False)
+    every = sum(TaskData.load(capped, task).points for task in TASKS)  # each kept whole
+    assert json.loads((out / "manifest.json").read_text())["kept"]["replay"]["stored_points"] == every
     out = train_encoders(
-        tmp_path, EncodeConfig(learners=baselines, tasks=TASKS, epochs=3, replay_points=300), progress=False
+        tmp_path,
+        EncodeConfig(learners=baselines, tasks=TASKS, epochs=3, options={"replay": {"points": 300}}),
+        progress=False,
     )
     assert {p: p.stat().st_mtime_ns for p in before} == before  # the study's learners: loaded, not trained
     manifest = json.loads((out / "manifest.json").read_text())

@@ -308,6 +308,7 @@ def _sequence_entry(members: list[dict], column: str, score: Metric, single_rows
     cfg = members[0]["config"]
     tasks, labels, k = cfg["tasks"], members[0]["labels"], len(cfg["tasks"])
     total = cfg["steps_per_task"] * k
+    joint = k > 1 and len(members[0]["phases"]) == 1  # every position at once (multitask): only a final average
     entry: dict = {
         "tasks": labels,
         "method": cfg["method"],
@@ -323,7 +324,7 @@ def _sequence_entry(members: list[dict], column: str, score: Metric, single_rows
             for j in range(k):
                 if (step, j) in scores:
                     through.setdefault(j, {}).setdefault(step, []).append(scores[(step, j)][column])
-        if cfg["method"] == "multitask":
+        if joint:
             if steps and steps[-1] == total:
                 finals.append([scores[(total, j)][column] for j in range(k)])
                 per_seed[seed] = {"average_performance": float(np.mean(finals[-1]))}
@@ -347,7 +348,7 @@ def _sequence_entry(members: list[dict], column: str, score: Metric, single_rows
         for j in range(k)
     ]
     reference, reference_curves = _single_task_reference(tasks, cfg["obs"], column, single_rows)
-    if cfg["method"] == "multitask":
+    if joint:
         final = np.mean(finals, axis=0) if finals else None
         entry |= {
             "seeds": len(finals),
@@ -463,10 +464,9 @@ def sequence_table(metrics: dict) -> str:
 
 
 def _method_order(entry: dict) -> tuple:
-    from vcrl.names import CL_METHODS
+    from vcrl.methods import method_order
 
-    method = entry["method"]
-    return (CL_METHODS.index(method) if method in CL_METHODS else len(CL_METHODS), method, entry["obs"])
+    return method_order(entry["method"]) + (entry["obs"],)
 
 
 POSITION_COLUMNS = {"ee_pos_mean_m": "end effector", "target_pos_mean_m": "target", "object_pos_mean_m": "object"}

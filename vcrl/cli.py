@@ -10,19 +10,9 @@ from pathlib import Path
 
 import click
 
-from vcrl.baselines import (
-    BC_COEF,
-    EWC_GAMMA,
-    EWC_LAMBDA,
-    EWC_RL_COEF,
-    L2_COEF,
-    PACKNET_RETRAIN_FRACTION,
-    REPLAY_POINTS,
-    SI_C,
-    SI_DAMPING,
-)
+from vcrl import learners, methods
 from vcrl.checkpoints import CHECKPOINT_MINUTES, write_json
-from vcrl.names import CL_METHODS, HYPERFIT_LEARNERS, LEARNER_GROUPS, LEARNERS, OBS_TYPES
+from vcrl.names import HYPERFIT_LEARNERS, OBS_TYPES
 from vcrl.rerun_io import SINK_HELP, parse_sink
 from vcrl.run_dir import DEFAULT_RUNS_DIR, RECORDING, REPORT_HTML, REPORT_MD, RunDir
 
@@ -103,7 +93,7 @@ def parse_learners(text: str) -> list[str]:
     """``--learner``'s names, comma-separated, a group word (study, baselines, all) standing for its learners."""
     names: list[str] = []
     for word in (w.strip() for w in text.split(",") if w.strip()):
-        names += list(LEARNER_GROUPS.get(word, (word,)))
+        names += list(learners.learner_groups().get(word, (word,)))
     return list(dict.fromkeys(names))  # EncodeConfig.validate names an unknown one
 
 
@@ -144,6 +134,17 @@ def rerun_option(what: str, default: str | None = "none") -> Decorator:
         show_default=True,
         help=f"{what}: {SINK_HELP}.",
     )
+
+
+def with_options(options: list[Decorator]) -> Decorator:
+    """Apply ``options`` (click.option decorators), the first listed first in ``--help``."""
+
+    def decorate(f):
+        for option in reversed(options):
+            f = option(f)
+        return f
+
+    return decorate
 
 
 def resume_option(help: str) -> Decorator:
@@ -275,12 +276,12 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 )
 @click.option(
     "--method",
-    type=click.Choice(CL_METHODS),
+    type=click.Choice(methods.method_names()),
     default="finetune",
     show_default=True,
-    help="--sequence: finetune (no protection), l2 (towards the weights at each task's end), ewc (the policy's "
-    "Fisher), packnet (prune, retrain, freeze), bc (clone the earlier tasks' policies on states kept from them), "
-    "multitask (every task at once, the reference).",
+    help="--sequence: what protects the earlier tasks (one file each in vcrl/methods/): "
+    + ", ".join(f"{name} ({methods.method_class(name).summary})" for name in methods.method_names())
+    + ". Its options are the --METHOD-... options below.",
 )
 @obs_option(
     "What the agent observes: the 32-entry numeric state, backbone features of the camera frame, or the latent of "
@@ -319,7 +320,7 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
 )
 @click.option(
     "--encoder-learner",
-    type=click.Choice(LEARNERS),
+    type=click.Choice(learners.learner_names()),
     default=None,
     help="srl: the SRL learner whose latents the agent observes (default: the oracle, as the thesis; e.g. ewc "
     "for the EWC baseline's encoder). The agent is then RUN/ppo/TASK-srl-LEARNER-seedS.",
@@ -342,34 +343,7 @@ def rollout(task, policy, episodes, num_envs, seed, rerun_sink, contact_sheet, s
     "standard deviation of 1 in the [-1, 1] action range); --sequence: each position's task's own, a log-std per "
     "position (given: every position's). Recorded in the manifest unless it is SB3's default.",
 )
-@click.option(
-    "--l2-coef",
-    type=click.FloatRange(min=0),
-    default=L2_COEF,
-    show_default=True,
-    help="--method l2: the penalty's coefficient (Continual World's).",
-)
-@click.option(
-    "--ewc-coef",
-    type=click.FloatRange(min=0),
-    default=EWC_RL_COEF,
-    show_default=True,
-    help="--method ewc: the penalty's coefficient (Continual World's).",
-)
-@click.option(
-    "--bc-coef",
-    type=click.FloatRange(min=0),
-    default=BC_COEF,
-    show_default=True,
-    help="--method bc: the cloning term's coefficient (the initial KL weight of PPO's adaptive-KL variant).",
-)
-@click.option(
-    "--packnet-retrain",
-    type=click.FloatRange(min=0, max=1, min_open=True, max_open=True),
-    default=PACKNET_RETRAIN_FRACTION,
-    show_default=True,
-    help="--method packnet: the fraction of each task's steps spent retraining after its pruning.",
-)
+@with_options(methods.click_options())
 @resume_option("Continue an interrupted agent from its last snapshot.")
 @force_option("Delete an existing agent of the same task, obs and seed and start over.")
 @quiet_option()
@@ -391,13 +365,10 @@ def ppo(
     encoder_learner,
     env_workers,
     log_std_init,
-    l2_coef,
-    ewc_coef,
-    bc_coef,
-    packnet_retrain,
     resume,
     force,
     quiet,
+    **method_flags,
 ) -> None:
     """Train a PPO agent with the study's network and hyperparameters (thesis Table 4.5), on one task or through
     a task sequence."""
@@ -419,10 +390,7 @@ def ppo(
             seed=seed,
             snapshot_every=snapshot_every,
             device=device,
-            l2_coef=l2_coef,
-            ewc_coef=ewc_coef,
-            bc_coef=bc_coef,
-            packnet_retrain_fraction=packnet_retrain,
+            options=methods.options_from_flags(method, method_flags),
             backbone=backbone,
             backbone_weights=backbone_weights,
             backbone_runtime=backbone_runtime,
@@ -433,6 +401,9 @@ def ppo(
         click.echo(f"sequence agent: {directory}  (snapshots in {directory / 'snapshots'})")
         return
 
+    given = [flag for flag, value in method_flags.items() if value is not None]
+    if given:
+        raise click.UsageError(f"--{given[0].replace('_', '-')} is an option of a --method, for --sequence agents")
     config = PPOConfig(
         task=task,
         obs=obs,
@@ -780,9 +751,11 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     "learner",
     default="study",
     show_default=True,
-    help=f"Which SRL learners to train, comma-separated: {', '.join(LEARNERS)}; or study (the thesis's oracle, "
-    "forgetting and csrl), baselines (ewc, si, replay, multitask: docs/cl-benchmark.md) or all. Learners "
-    "trained before over the same tasks and seeds stay in the summary (--mode: the option's older name).",
+    help="Which SRL learners to train, comma-separated (one file each in vcrl/learners/): "
+    + ", ".join(f"{name} ({learners.learner_class(name).summary})" for name in learners.learner_names())
+    + "; or study (the thesis's three), baselines (the others: docs/cl-benchmark.md) or all. A learner's options are "
+    "the --LEARNER-... options below. Learners trained before over the same tasks and seeds stay in the summary "
+    "(--mode: the option's older name).",
 )
 @tasks_option(
     "Task sequence, comma-separated, learnt in this order; a task may come back (its second position is "
@@ -805,31 +778,7 @@ def features(task, run_dir, backbone, backbone_weights, untrained_backbone, back
     default=None,
     help="Feature set of the datasets to train on (default: the one they were recorded with).",
 )
-@click.option(
-    "--ewc-lambda",
-    type=float,
-    default=EWC_LAMBDA,
-    show_default=True,
-    help="ewc: the penalty's strength lambda (>= 0), lambda/2 sum_i F_i (theta_i - theta*_i)^2.",
-)
-@click.option(
-    "--ewc-gamma",
-    type=float,
-    default=EWC_GAMMA,
-    show_default=True,
-    help="ewc: online EWC's decay of the earlier tasks' Fisher, in (0, 1] (1: every task at full weight).",
-)
-@click.option("--si-c", type=float, default=SI_C, show_default=True, help="si: the penalty's strength c (>= 0).")
-@click.option(
-    "--si-damping", type=float, default=SI_DAMPING, show_default=True, help="si: the importance's damping xi (> 0)."
-)
-@click.option(
-    "--replay-points",
-    type=int,
-    default=REPLAY_POINTS,
-    show_default=True,
-    help="replay: stored training points of each earlier task (at most a task's training points).",
-)
+@with_options(learners.LEARNERS.click_options())
 @click.option(
     "--checkpoint-minutes",
     type=click.FloatRange(min=0),
@@ -863,11 +812,6 @@ def encode(
     epochs,
     probe_steps,
     backbone,
-    ewc_lambda,
-    ewc_gamma,
-    si_c,
-    si_damping,
-    replay_points,
     checkpoint_minutes,
     force,
     rerun_sink,
@@ -875,19 +819,18 @@ def encode(
     strategy,
     accelerator,
     quiet,
+    **learner_flags,
 ) -> None:
     """Train SRL learners over the task sequence: the study's oracle, forgetting model and hypernetwork CSRL
     (thesis 4.2), and the continual-learning baselines EWC, SI, replay and multitask."""
     from vcrl.encode import EncodeConfig, train_encoders
     from vcrl.parallel import is_rank_zero
 
+    chosen = parse_learners(learner)
+    known = [name for name in chosen if name in learners.learner_names()]  # an unknown one: validate names it
     config = EncodeConfig(
-        learners=parse_learners(learner),
-        ewc_lambda=ewc_lambda,
-        ewc_gamma=ewc_gamma,
-        si_c=si_c,
-        si_damping=si_damping,
-        replay_points=replay_points,
+        learners=chosen,
+        options=learners.LEARNERS.options_from_flags(known, learner_flags),
         tasks=tasks,
         seeds=seeds,
         epochs=epochs,
@@ -933,7 +876,15 @@ def encode(
     "the scale's, the study's reaching,pushing).",
     default=None,
 )
-def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbose, tasks) -> None:
+@click.option(
+    "--method",
+    "methods",
+    multiple=True,
+    type=click.Choice(methods.method_names()),
+    help="Also train one numeric PPO agent through the task sequence per seed with this continual-RL method, at its "
+    "default options (repeatable; as `vcrl ppo --sequence --method`), scored beside the study's agents.",
+)
+def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbose, tasks, methods) -> None:
     """Run the whole study: ppo-numeric -> record -> encode -> ppo-vision -> hyperfit -> eval -> rerun -> report.
 
     Finished stages are skipped, so an interrupted run continues where it stopped.
@@ -941,6 +892,8 @@ def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbo
     if dry_run:
         from vcrl.pipeline import dry_run as run_dry
 
+        if methods:
+            raise click.UsageError("--method is not measured by --dry-run (a sequence agent steps as a numeric agent)")
         run_dry(scale, device=device, tasks=tasks, echo=click.echo)
         return
     from vcrl.pipeline import run_pipeline
@@ -955,6 +908,7 @@ def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbo
         echo=click.echo,
         verbose=verbose,
         tasks=tasks,
+        methods=list(methods),
     )
     click.echo(f"report:    {run_dir / REPORT_MD}  and  {run_dir / REPORT_HTML}")
     if (run_dir / RECORDING).is_file():

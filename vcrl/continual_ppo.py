@@ -7,8 +7,8 @@ position is the agent's input as a one-hot after the observation (Continual Worl
 head: the study's network has one, and with a head per task the fine-tuning baseline would already keep part of
 each task apart, so that what a method adds would not show. ``multitask`` is the reference: one agent on every
 position at once, the instances spread over them, for as many steps as the whole sequence. What protects an
-earlier position (L2, EWC, PackNet) is ``vcrl.models.continual_rl``; its defaults, and their sources, are in
-``vcrl.baselines``.
+earlier position is the method's, one file of ``vcrl.methods`` each with its options' defaults and their sources;
+the trainer calls its hooks.
 
     RUN/sequence/METHOD-OBS-seedS/
         manifest.json            config (the sequence among it), the positions' step ranges, status
@@ -44,12 +44,12 @@ from vcrl.agents import (
     train_unless_finished,
     trained_status,
 )
-from vcrl.baselines import BC_COEF, EWC_RL_COEF, FISHER_STATES, L2_COEF, PACKNET_RETRAIN_FRACTION
 from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, write_json
 from vcrl.devices import resolve_device
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.task import check_tasks, initial_log_std, stale_task, task_version
-from vcrl.names import CL_METHODS, OBS_TYPES, sequence_labels
+from vcrl.methods import make_method, method_class, parse_options, recorded_options
+from vcrl.names import OBS_TYPES, sequence_labels
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 
 METHOD_STATE = ".method.pt"  # beside step_N.zip: step_N.method.pt
@@ -67,11 +67,7 @@ class SequenceConfig:
     seed: int = 0
     snapshot_every: int = SNAPSHOT_EVERY
     device: str = "auto"
-    l2_coef: float = L2_COEF
-    ewc_coef: float = EWC_RL_COEF
-    packnet_retrain_fraction: float = PACKNET_RETRAIN_FRACTION
-    fisher_states: int = FISHER_STATES  # EWC's Fisher and bc's kept states: per task
-    bc_coef: float = BC_COEF
+    options: dict = field(default_factory=dict)  # the method's options (``vcrl.methods``); its defaults where not given
     backbone: str | None = None
     backbone_weights: str | None = None
     backbone_runtime: str = "auto"
@@ -83,6 +79,12 @@ class SequenceConfig:
     def __post_init__(self):
         if self.task_versions is None:
             self.task_versions = [task_version(task) for task in self.tasks]
+        self.options = parse_options(self.method, self.options)
+
+    @property
+    def method_options(self):
+        """The method's options as its ``Options`` dataclass."""
+        return method_class(self.method).Options(**self.options)
 
     @property
     def position_log_stds(self) -> list[float]:
@@ -105,38 +107,19 @@ class SequenceConfig:
     def rollout_steps(self) -> int:
         return self.num_envs * self.hyperparameters["n_steps"]
 
-    @property
-    def retrain_steps(self) -> int:
-        """PackNet: the steps of a position after its pruning (a whole number of rollouts, at least one)."""
-        rollouts = self.steps_per_task // self.rollout_steps
-        return self.rollout_steps * max(1, round(rollouts * self.packnet_retrain_fraction))
-
     def phases(self) -> list[dict]:
-        """Each training phase: the position(s) it trains, its step range and, for PackNet, where it prunes."""
-        if self.method == "multitask":
-            return [{"positions": list(range(len(self.tasks))), "start": 0, "end": self.steps}]
-        out = []
-        for k in range(len(self.tasks)):
-            phase = {"positions": [k], "start": k * self.steps_per_task, "end": (k + 1) * self.steps_per_task}
-            if self.method == "packnet" and k < len(self.tasks) - 1:
-                phase["prune_at"] = phase["end"] - self.retrain_steps
-            out.append(phase)
-        return out
+        """Each training phase, as the method plans them: the position(s) it trains, its step range and where a
+        consolidation falls inside it (``prune_at``: PackNet's pruning)."""
+        return method_class(self.method).phases(self)
 
     def record(self) -> dict:
         return asdict(self)
 
     def validate(self) -> None:
         check_tasks(self.tasks, "--sequence")
-        if self.method not in CL_METHODS:
-            raise RunError(f"unknown --method {self.method!r}: choose one of {', '.join(CL_METHODS)}")
+        method = method_class(self.method)
         if self.obs not in OBS_TYPES:
             raise RunError(f"--obs {self.obs!r} is not available: choose one of {', '.join(OBS_TYPES)}")
-        if self.method == "multitask" and self.num_envs < len(self.tasks):
-            raise RunError(
-                f"multitask spreads its instances over the {len(self.tasks)} positions: --num-envs must be at "
-                f"least {len(self.tasks)}, got {self.num_envs}"
-            )
         if self.steps_per_task < self.rollout_steps or self.steps_per_task % self.rollout_steps:
             raise RunError(
                 f"--steps {self.steps_per_task} (per task) must be a positive multiple of one rollout "
@@ -147,16 +130,9 @@ class SequenceConfig:
                 f"--snapshot-every {self.snapshot_every} must be a positive multiple of one rollout "
                 f"({self.rollout_steps} steps)"
             )
-        if self.method == "packnet" and self.retrain_steps >= self.steps_per_task:
-            raise RunError(
-                f"packnet retrains {self.retrain_steps} steps after pruning, all of a task's {self.steps_per_task}: "
-                "give each task more --steps"
-            )
-        for name in ("l2_coef", "ewc_coef", "bc_coef"):
-            if not getattr(self, name) >= 0:
-                raise RunError(f"--{name.replace('_', '-')} must be at least 0, got {getattr(self, name)}")
-        if not 0 < self.packnet_retrain_fraction < 1:
-            raise RunError(f"--packnet-retrain must lie in (0, 1), got {self.packnet_retrain_fraction}")
+        problem = method.check(self)
+        if problem:
+            raise RunError(problem)
 
     def same_run_as(self, other: dict) -> str | None:
         """Why a run made with ``other`` (a manifest's config) is not this one (None where it is)."""
@@ -170,9 +146,14 @@ class SequenceConfig:
             stale = stale_task(task, recorded)
             if stale:
                 return f"{stale}; use --force to train it again"
-        keys = ["l2_coef", "ewc_coef", "packnet_retrain_fraction", "fisher_states", "hyperparameters", "log_std_init"]
-        if self.method == "bc":  # added with the method: a manifest of another method has none
-            keys.append("bc_coef")
+        recorded = recorded_options(other)
+        if recorded != self.options:
+            changed = next(k for k in self.options if recorded.get(k) != self.options[k])
+            return (
+                f"was trained with {self.method}'s {changed} {recorded.get(changed)!r}, not {self.options[changed]!r}: "
+                "resume it with the same options, or use --force to start over"
+            )
+        keys = ["hyperparameters", "log_std_init"]
         if self.obs != "numeric":
             keys += ["backbone", "backbone_weights", "encoder_seed"]
         for key in keys:
@@ -196,10 +177,12 @@ class SequenceConfig:
 
 
 def config_for_scale(scale, method: str, seed: int, device: str = "cpu") -> SequenceConfig:
-    """The ``SequenceConfig`` of a scale's numeric agent through its task sequence (a single task's numbers)."""
+    """The ``SequenceConfig`` of a scale's numeric agent through its task sequence (a single task's numbers), with
+    the options the scale gives the method (``Scale.sequence_options``)."""
     return SequenceConfig(
         tasks=list(scale.tasks),
         method=method,
+        options=dict(scale.sequence_options.get(method, {})),
         steps_per_task=scale.numeric_steps,
         num_envs=scale.numeric_envs,
         seed=seed,
@@ -280,8 +263,6 @@ def train_sequence_agent(run: str | Path, config: SequenceConfig, progress: bool
 def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, resume, force, progress) -> Path:
     from stable_baselines3.common.logger import configure
 
-    from vcrl.models.continual_rl import make_protection
-
     def problem(manifest: dict) -> str | None:
         return config.same_run_as(manifest.get("config", {}))
 
@@ -294,9 +275,7 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
     if manifest is not None and manifest.get("status") == "finished" and resume is None:
         return directory
     phases = config.phases()
-    protection = make_protection(
-        config.method, len(config.tasks), config.l2_coef, config.ewc_coef, config.bc_coef, config.seed
-    )
+    protection = make_method(config.method, len(config.tasks), config.options, config.seed)
     first = _phase_at(phases, 0 if manifest is None else snapshots(directory)[-1][0])
     env = sequence_env(run.path, config, phases[first]["positions"], device)
     try:
@@ -330,11 +309,9 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
                     f"{directory} was trained by an earlier vcrl with one log-std for the whole sequence (a log-std "
                     "per position now): use --force to train it again"
                 )
-            if protection.pruned_log_stds:
-                raise RunError(
-                    f"{directory} was trained by an earlier vcrl whose PackNet pruned the action log-stds as weights "
-                    "(reset to 1 at each pruning): use --force to train it again"
-                )
+            stale = protection.resume_problem()
+            if stale:
+                raise RunError(f"{directory} {stale}: use --force to train it again")
             if _phase_at(phases, model.num_timesteps) != first:  # the newest snapshot did not read: an earlier one
                 first = _phase_at(phases, model.num_timesteps)
                 env.close()
@@ -368,7 +345,7 @@ def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, di
     from vcrl.agents import snapshots_and_progress
 
     k = phase["positions"][0]
-    sequential = config.method != "multitask"
+    sequential = len(phase["positions"]) == 1  # one position a phase: it starts and ends a task
     if sequential and protection.task < k:
         protection.start_task(k)
     labels = "+".join(config.labels[p] for p in phase["positions"])
@@ -402,9 +379,8 @@ def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, di
     learn_until(phase["end"])
     if sequential and protection.finished <= k:
         if prune_at is None:
-            # EWC's Fisher and the states bc keeps, of every task but the last
-            needs_states = config.method in ("ewc", "bc") and k < len(config.tasks) - 1
-            protection.end_task(k, _task_states(model, env, config) if needs_states else None)
+            wanted = protection.task_states(k)  # EWC's Fisher's states, the states bc keeps
+            protection.end_task(k, _task_states(model, env, wanted, config.seed) if wanted else None)
         else:
             protection.end_retrain(k)
         protection.finished = k + 1
@@ -413,9 +389,9 @@ def _train_phase(model, env, protection, config: SequenceConfig, phase: dict, di
         _save(model, protection, directory)
 
 
-def _task_states(model, env, config: SequenceConfig) -> torch.Tensor:
-    """``config.fisher_states`` observations of one fresh episode of every instance under the current policy
-    (sampled actions, as in training), drawn uniformly: the states EWC's Fisher averages over."""
+def _task_states(model, env, count: int, seed: int) -> torch.Tensor:
+    """``count`` observations of one fresh episode of every instance under the current policy (sampled actions, as
+    in training), drawn uniformly with ``seed``: the states EWC's Fisher averages over."""
     observations = []
     obs = env.reset()
     for _ in range(EPISODE_STEPS):
@@ -423,8 +399,8 @@ def _task_states(model, env, config: SequenceConfig) -> torch.Tensor:
         actions, _ = model.predict(obs, deterministic=False)
         obs, _, _, _ = env.step(actions)
     states = np.concatenate(observations)
-    rng = np.random.default_rng(config.seed)
-    chosen = rng.choice(len(states), min(config.fisher_states, len(states)), replace=False)
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(len(states), min(count, len(states)), replace=False)
     model._last_obs = None  # the next learn call starts fresh episodes
     return torch.as_tensor(states[np.sort(chosen)], dtype=torch.float32, device=model.device)
 
@@ -453,13 +429,12 @@ def load_method_state(snapshot: Path) -> dict[str, torch.Tensor]:
 
 
 def load_sequence_snapshot(snapshot: Path, method: str, num_tasks: int, device: str = "cpu", env=None, config=None):
-    """(model, protection) of one snapshot of a sequence agent: its weights and its method's state."""
-    from vcrl.models.continual_rl import make_protection
-
+    """(model, method) of one snapshot of a sequence agent: its weights and its method's state (``config``: the
+    options it trains on with; its method's defaults for scoring)."""
     hyper = None if config is None else config.hyperparameters
     model = load_snapshot(snapshot, env=env, device=device, hyperparameters=hyper)
-    coefs = (L2_COEF, EWC_RL_COEF, BC_COEF) if config is None else (config.l2_coef, config.ewc_coef, config.bc_coef)
-    protection = make_protection(method, num_tasks, *coefs)
+    seed = 0 if config is None else config.seed
+    protection = make_method(method, num_tasks, None if config is None else config.options, seed)
     protection.attach(model.policy)
     try:
         protection.load_state_dict(load_method_state(snapshot))

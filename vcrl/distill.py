@@ -11,7 +11,7 @@ same epochs as the hypernetwork (``vcrl.models.agent_hypernet``: epochs of 25 st
 every 5 epochs, gradient clip 5), a batch of 256 states a step:
 
 - ``distill``: each task in turn, nothing protecting the earlier ones (fine-tuning);
-- ``distill-ewc``: with Continual World's EWC (``vcrl.models.continual_rl.EWC``: the policy's Fisher on each task's
+- ``distill-ewc``: with Continual World's EWC (``vcrl.methods.ewc.EWC``: the policy's Fisher on each task's
   states, coefficient 1e4);
 - ``distill-replay``: with a coreset of each earlier task's states and their agent's actions (2,000 per task, as
   the SRL replay keeps), a batch of 256 stored states split over the earlier tasks beside each batch of the
@@ -35,12 +35,14 @@ import numpy as np
 import torch
 
 from vcrl.agents import Target, _stub_vec_env, load_snapshot, new_model
-from vcrl.baselines import EWC_RL_COEF, FISHER_STATES, REPLAY_POINTS
 from vcrl.checkpoints import RunError, atomic_path, package_versions, read_manifest, write_json
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.vec import IiwaBatch, with_task_input
+from vcrl.learners import LEARNERS
+from vcrl.methods import Method, default_options
+from vcrl.methods._actor import action_means
+from vcrl.methods.ewc import EWC
 from vcrl.models.agent_hypernet import EPOCHS, GRADIENT_CLIP, LEARNING_RATE, STEP_EPOCHS, STEP_GAMMA, STEPS_PER_EPOCH
-from vcrl.models.continual_rl import EWC, Protection, action_means
 from vcrl.names import DISTILL_LEARNERS, sequence_labels
 from vcrl.run_dir import AFTER_TASK, MANIFEST
 
@@ -59,8 +61,8 @@ class DistillConfig:
     learner: str = "distill"
     epochs: int = EPOCHS
     steps_per_epoch: int = STEPS_PER_EPOCH
-    ewc_coef: float = EWC_RL_COEF
-    replay_points: int = REPLAY_POINTS
+    ewc_coef: float = default_options("ewc")["coef"]  # vcrl.methods.ewc's
+    replay_points: int = LEARNERS.default_options("replay")["points"]  # as the SRL replay's (vcrl.learners)
     teacher_instances: int = TEACHER_INSTANCES  # one episode of each: the states of each task
     device: str = "cpu"
 
@@ -142,7 +144,10 @@ def _fit(run: Path, config: DistillConfig, targets: list[Target], directory: Pat
     torch.manual_seed(config.seed)
     student = new_model(_stub_vec_env(data[0][0].shape[1]), seed=config.seed).policy
     student.optimizer = torch.optim.Adam(student.parameters(), lr=LEARNING_RATE)
-    protection = EWC(k_all, config.ewc_coef) if config.learner == "distill-ewc" else Protection(k_all)
+    if config.learner == "distill-ewc":
+        protection = EWC(k_all, EWC.Options(coef=config.ewc_coef))
+    else:
+        protection = Method(k_all)
     protection.attach(student)
     manifest = _manifest(directory, config, targets)
     done = manifest["tasks_done"]
@@ -173,7 +178,9 @@ def _fit(run: Path, config: DistillConfig, targets: list[Target], directory: Pat
             last = float(losses[-1].detach())
         if config.learner == "distill-ewc" and k < k_all - 1:  # the Fisher of every task but the last
             x, _ = data[k]
-            protection.end_task(k, x[torch.as_tensor(rng.choice(len(x), min(FISHER_STATES, len(x)), replace=False))])
+            protection.end_task(
+                k, x[torch.as_tensor(rng.choice(len(x), min(protection.options.states, len(x)), replace=False))]
+            )
         protection.finished = k + 1
         with atomic_path(directory / AFTER_TASK / f"{k}.pt") as tmp:
             torch.save(

@@ -66,6 +66,7 @@ import numpy as np
 
 from vcrl.checkpoints import RunError
 from vcrl.envs.robot import EPISODE_STEPS, STATE_DIM
+from vcrl.learners import learner_class
 from vcrl.names import ENCODER_OF, unique_tasks
 from vcrl.run_dir import RunDir
 from vcrl.scales import Scale
@@ -73,11 +74,9 @@ from vcrl.stages import Estimate, Measured, Stage, peak_bytes, pipeline_stages, 
 
 IMAGE_ROLLOUT_STEPS = 4  # image-based PPO steps timed (after as many to warm up): ~0.8 s each at 100 instances
 RECORD_STEPS = 3  # control steps of the recording timed, after one to warm up
-ENCODE_STEPS = {"csrl": 3}  # SRL steps timed per learner and task, after one (csrl: ~1 s each on 2 cores) ...
-OTHER_ENCODE_STEPS = 10  # ... and for every other learner (tens of ms each)
 HYPERFIT_STEPS = 3  # hypernetwork steps timed per agent width and task, after one
 EVAL_STEPS = {"numeric": 25, "image": 3}  # scored steps timed, after one
-ANCHORS = 256  # an SRL batch's anchors (encode.BATCH_SIZE, thesis Table 4.3); each with a same-action partner
+ANCHORS = 256  # an SRL batch's anchors (vcrl.models.srl.BATCH_SIZE, thesis Table 4.3); each with a same-action partner
 
 
 @dataclass(frozen=True)
@@ -339,7 +338,7 @@ def _training_points(record) -> int:
 
 def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> Measured:
     from vcrl.models.backbone import FEATURE_DIMS
-    from vcrl.models.learners import PENALISED, REHEARSING, SRLLearner
+    from vcrl.models.learners import SRLLearner
     from vcrl.parallel import resolve_devices
     from vcrl.processes import freed_memory_kept
     from vcrl.record import STAGE as RECORD_STAGE
@@ -359,11 +358,12 @@ def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> 
             learner = SRLLearner(
                 feature_dim, list(config.tasks), name, backbone={"name": "dry-run"}, probe_steps=config.probe_steps
             )
-            protected = name in ("csrl",) + PENALISED + REHEARSING  # a later task's step costs more
+            protected = bool(learner.method.later_step)  # a later task's step costs more
             for k in [0, last] if protected and last > 0 else [0]:
                 learner.start_task(k)
-                steps = ENCODE_STEPS.get(name, OTHER_ENCODE_STEPS)
-                some = dict(batch, rehearsal=_rehearsal(name, k, feature_dim)) if name in REHEARSING else batch
+                steps = learner.method.timed_steps
+                rehearsal = _rehearsal(learner.method, k, feature_dim)
+                some = dict(batch, rehearsal=rehearsal) if learner.method.rehearses else batch
                 step_s[(name, k > 0)] = _lightning_steps(learner, [some] * (steps + 1), where, scratch)
             del learner
     projected = iterations = 0
@@ -374,12 +374,16 @@ def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> 
             projected += steps * step_s[(name, k > 0 and (name, True) in step_s)]
     each = ", ".join(
         f"{name} {_short(step_s[(name, False)])}"
-        + (f" (first task), {_short(step_s[(name, True)])} (later tasks{LATER[name]})" if later else "")
+        + (
+            f" (first task), {_short(step_s[(name, True)])} (later tasks{learner_class(name).later_step})"
+            if later
+            else ""
+        )
         for name, later in [(name, (name, True) in step_s) for name in config.learners]
     )
     return Measured(
         projected / iterations,
-        min(ENCODE_STEPS.get(name, OTHER_ENCODE_STEPS) for name in config.learners),
+        min(learner_class(name).timed_steps for name in config.learners),
         iterations,
         peak_bytes(),
         f"one SRL step of {ANCHORS} anchors and {ANCHORS} same-action partners ({feature_dim}-d features): {each}; "
@@ -387,21 +391,10 @@ def _measure_encode(stage, config, scale: Scale, device: str, scratch: Path) -> 
     )
 
 
-LATER = {
-    "csrl": ", with the look-ahead",
-    "ewc": ", with the penalty",
-    "si": ", with the penalty",
-    "replay": ", with the stored points",
-    "multitask": ", at the last: every task so far",
-}
-
-
-def _rehearsal(name: str, k: int, feature_dim: int) -> list[dict]:
-    """The earlier positions' batches a replay or multitask step at position ``k`` carries, as many anchors
-    of each as ``vcrl encode`` gives (``vcrl.encode.rehearsal_sizes``)."""
-    from vcrl.encode import rehearsal_sizes
-
-    return [dict(_srl_batch(feature_dim, size), position=j) for j, size in enumerate(rehearsal_sizes(name, k))]
+def _rehearsal(method, k: int, feature_dim: int) -> list[dict]:
+    """The earlier positions' batches a step of learner ``method`` at position ``k`` carries (replay's, multitask's),
+    as many anchors of each as ``vcrl encode`` gives (``Learner.rehearsal_sizes``)."""
+    return [dict(_srl_batch(feature_dim, size), position=j) for j, size in enumerate(method.rehearsal_sizes(k))]
 
 
 def _srl_batch(feature_dim: int, anchors: int) -> dict:

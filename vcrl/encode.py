@@ -14,13 +14,13 @@ from __future__ import annotations
 import contextlib
 import shutil
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from vcrl.baselines import EWC_GAMMA, EWC_LAMBDA, FISHER_BATCHES, REPLAY_POINTS, SI_C, SI_DAMPING
 from vcrl.checkpoints import (
     CHECKPOINT_MINUTES,
     RunError,
@@ -33,11 +33,13 @@ from vcrl.checkpoints import (
 from vcrl.cl_metrics import forgetting_summary
 from vcrl.dataset import Dataset, DatasetError
 from vcrl.envs.task import STUDY_TASKS, check_tasks
-from vcrl.models.learners import PENALISED, REHEARSING, SRLLearner, check_loss_version, checkpoint_header, load_learner
+from vcrl.learners import LEARNERS, STUDY, learner_class, learner_groups, learner_names, make_learner
+from vcrl.learners.ewc import FISHER_BATCHES
+from vcrl.models.learners import SRLLearner, check_loss_version, checkpoint_header, load_learner
 from vcrl.models.priors import PairSampler
 from vcrl.models.probe import per_entry_error
-from vcrl.models.srl import LOSS_VERSION
-from vcrl.names import LEARNER_GROUPS, LEARNERS, STUDY_LEARNERS, label_task, sequence_labels, unique_tasks
+from vcrl.models.srl import BATCH_SIZE, LOSS_VERSION
+from vcrl.names import label_task, sequence_labels, unique_tasks
 from vcrl.parallel import (
     ACCELERATORS,
     STRATEGIES,
@@ -56,7 +58,6 @@ from vcrl.scales import CSRL_STEP_S, ENCODER_STEP_S, Scale
 from vcrl.stages import FINISHED, NEW, PARTIAL, Estimate, StageContext
 from vcrl.state_layout import ENTRY_NAMES, FIGURE_GROUPS, denormalise_state, group_column, group_errors
 
-BATCH_SIZE = 256  # thesis Table 4.3
 EPOCHS = 50
 PROBE_EVALS_PER_TASK = 10
 MAX_VAL_POINTS = 4096  # probe scoring uses at most this many validation points per task ...
@@ -68,7 +69,7 @@ FISHER_SEED = 7  # EWC's Fisher batches come from their own generator: the same 
 class EncodeConfig:
     """Everything that decides ``vcrl encode``'s learners and where they train; stored in its manifest."""
 
-    learners: list[str] = field(default_factory=lambda: list(STUDY_LEARNERS))
+    learners: list[str] = field(default_factory=lambda: list(STUDY))
     tasks: list[str] = field(default_factory=lambda: list(STUDY_TASKS))
     seeds: int | list[int] = 1  # a count (seeds 0 .. seeds-1) or the seeds themselves
     epochs: int = EPOCHS  # per task
@@ -77,41 +78,31 @@ class EncodeConfig:
     strategy: str = "auto"  # auto, ddp or ddp_spawn
     accelerator: str = "cpu"  # cpu, gpu or auto
     probe_steps: int = 1  # probe updates per batch (SRLLearner); more where a short run leaves the probe unfit
-    ewc_lambda: float = EWC_LAMBDA  # online EWC's strength (vcrl.models.regularisers)
-    ewc_gamma: float = EWC_GAMMA  # online EWC's decay of the earlier tasks' Fisher, in (0, 1]
-    si_c: float = SI_C  # SI's strength
-    si_damping: float = SI_DAMPING  # SI's xi, > 0
-    replay_points: int = REPLAY_POINTS  # replay: stored training points of each earlier task
+    options: dict = field(default_factory=dict)  # {learner: {option: value}} beside its defaults (vcrl.learners)
 
     @property
     def seed_list(self) -> list[int]:
         return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
 
+    def options_of(self, learner: str) -> dict:
+        """Learner ``learner``'s options: its defaults with this config's over them."""
+        return LEARNERS.parse_options(learner, self.options.get(learner, {}))
+
     def validate(self) -> None:
         """RunError, in one line naming the option, for a value no learner can be trained with."""
-        words = ", ".join(LEARNER_GROUPS)
+        words, names = ", ".join(learner_groups()), ", ".join(learner_names())
         for learner in self.learners:
-            if learner not in LEARNERS:
-                raise RunError(f"unknown --learner {learner!r}: choose from {', '.join(LEARNERS)} (or {words})")
+            if learner not in learner_names():
+                raise RunError(f"unknown --learner {learner!r}: choose from {names} (or {words})")
         if not self.learners:
-            raise RunError(f"--learner must name at least one learner ({', '.join(LEARNERS)}, or {words})")
+            raise RunError(f"--learner must name at least one learner ({names}, or {words})")
         if len(set(self.learners)) != len(self.learners):
             raise RunError(f"--learner names a learner twice: {','.join(self.learners)}")
-        for name, value, low, high, low_open in (
-            ("--ewc-lambda", self.ewc_lambda, 0.0, float("inf"), False),
-            ("--ewc-gamma", self.ewc_gamma, 0.0, 1.0, True),
-            ("--si-c", self.si_c, 0.0, float("inf"), False),
-            ("--si-damping", self.si_damping, 0.0, float("inf"), True),
-        ):
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, (int, float))
-                or not ((low < value if low_open else low <= value) and value <= high)
-            ):
-                span = f"{'(' if low_open else '['}{low:g}, {high:g}{']' if high < float('inf') else ')'}"
-                raise RunError(f"{name} must be a number in {span}, got {value!r}")
-        if isinstance(self.replay_points, bool) or not isinstance(self.replay_points, int) or self.replay_points < 1:
-            raise RunError(f"--replay-points must be a positive number of points per task, got {self.replay_points!r}")
+        if not isinstance(self.options, dict):
+            raise RunError(f"a learner's options must map learners to their options, got {self.options!r}")
+        for learner in self.options:
+            learner_class(learner)  # an unknown one is named
+            self.options_of(learner)
         check_tasks(self.tasks)  # a task may come back (its positions are told apart by sequence_labels)
         if isinstance(self.seeds, bool) or (isinstance(self.seeds, int) and self.seeds < 1):
             raise RunError(f"--seeds must be a positive number of seeds, got {self.seeds!r}")
@@ -299,30 +290,16 @@ def _spaced_checkpoint(dirpath: Path, every_s: float):
 
 
 def rehearsal_sources(
-    learner: str, k: int, labels: list[str], datas: dict[str, TaskData], replay_points: int, seed: int
+    method, k: int, labels: list[str], datas: dict[str, TaskData], seed: int
 ) -> list[tuple[int, TaskData, int]]:
-    """What comes back in every batch of position ``k``: for ``replay`` a coreset of ``replay_points`` of each
-    earlier position (drawn with the learner's seed and the position, so a resumed task draws the same), a
-    batch of BATCH_SIZE anchors split evenly over them (experience replay's batch as large as the current
-    one); for ``multitask`` every earlier position's whole training data, a full batch of each; else
-    nothing."""
-    sizes = rehearsal_sizes(learner, k)
-    if learner == "multitask":
-        return [(j, datas[label_task(labels[j])], size) for j, size in enumerate(sizes)]
+    """What comes back in every batch of position ``k`` for learner ``method`` (a ``vcrl.learners.Learner``): each
+    earlier position's points it keeps (replay's coreset, drawn with the learner's seed and the position, so a
+    resumed task draws the same; multitask's whole training data) and the anchors of it per batch (replay's
+    BATCH_SIZE split evenly over them, multitask's a full batch of each); nothing for the other learners."""
     return [
-        (j, datas[label_task(labels[j])].coreset(replay_points, np.random.default_rng([seed, j])), size)
-        for j, size in enumerate(sizes)
+        (j, method.rehearsal_data(datas[label_task(labels[j])], j, seed), size)
+        for j, size in enumerate(method.rehearsal_sizes(k))
     ]
-
-
-def rehearsal_sizes(learner: str, k: int) -> list[int]:
-    """Anchors per batch of each earlier position at position ``k``: replay's BATCH_SIZE split evenly over them,
-    multitask's BATCH_SIZE each; none for the other learners or at the first position."""
-    if learner not in REHEARSING or k == 0:
-        return []
-    if learner == "multitask":
-        return [BATCH_SIZE] * k
-    return [len(part) for part in np.array_split(np.arange(BATCH_SIZE), k)]
 
 
 def fisher_batches(data: TaskData, seed: int, k: int, epoch_steps: int) -> list[dict]:
@@ -450,7 +427,7 @@ def config_for_scale(
         seeds=scale.encode_seeds if seeds is None else seeds,
         epochs=scale.encode_epochs,
         probe_steps=scale.probe_steps,
-        replay_points=scale.replay_points,
+        options={"replay": {"points": scale.replay_points}},
         accelerator=ACCELERATOR_OF_DEVICE[device],
     )
 
@@ -533,13 +510,11 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
     if len(set(backbones.values())) > 1:
         raise RunError(f"the datasets hold features of different backbones ({backbones}): pass --backbone to pick one")
     backbone_info = datas[tasks[0]].backbone
-    if "replay" in config.learners and len(tasks) > 1:
-        smallest = min(unique_tasks(tasks[:-1]), key=lambda t: datas[t].points)
-        if config.replay_points > datas[smallest].points:
-            raise RunError(
-                f"--replay-points {config.replay_points} is more than {smallest}'s {datas[smallest].points} training "
-                f"points: choose 1..{datas[smallest].points}"
-            )
+    earlier = {task: datas[task].points for task in unique_tasks(tasks[:-1])}
+    for name in config.learners:  # an option that does not fit the data (replay's points of a small dataset)
+        problem = make_learner(name, config.options_of(name)).data_warning(earlier)
+        if problem:
+            warnings.warn(problem, stacklevel=2)
     out = RunDir(run).encode
     rows: list[dict] = []
     started = time.perf_counter()
@@ -553,10 +528,7 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                 seed=seed,
                 backbone=backbone_info,  # carries LOSS_VERSION
                 probe_steps=config.probe_steps,
-                ewc_lambda=config.ewc_lambda,
-                ewc_gamma=config.ewc_gamma,
-                si_c=config.si_c,
-                si_damping=config.si_damping,
+                options=config.options_of(name),
             )
             rng = _batch_rng(seed, where)
             offset = (
@@ -575,7 +547,7 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                 learner.set_normalisation(k, datas[task].stats)
                 learner.start_task(k)
                 phase_rows: list[dict] = []
-                rehearsal = rehearsal_sources(name, k, learner.labels, datas, config.replay_points, seed)
+                rehearsal = rehearsal_sources(learner.method, k, learner.labels, datas, seed)
                 loader = _EpochLoader(datas[task], rng, where.count, rehearsal)
                 steps_per_epoch = len(loader)
                 every = max(1, steps_per_epoch * epochs // PROBE_EVALS_PER_TASK)
@@ -599,9 +571,9 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                     ckpt_path=last if last.is_file() else None,
                     weights_only=True,
                 )
-                if name in PENALISED:  # the task's end: EWC's Fisher, SI's importance, the anchor weights
-                    ewc = name == "ewc"
-                    learner.consolidate(fisher_batches(datas[task], seed, k, steps_per_epoch) if ewc else None)
+                # the task's end: EWC's Fisher (of the task's batches), SI's importance, the anchor weights
+                wanted = learner.method.wants_batches
+                learner.consolidate(fisher_batches(datas[task], seed, k, steps_per_epoch) if wanted else None)
                 save_weights(trainer, path)
                 if trainer.is_global_zero:
                     write_json(rows_path, phase_rows)
@@ -612,7 +584,7 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
         return out
     labels = sequence_labels(tasks)
     summarised = list(config.learners)
-    for other in LEARNERS:  # learners trained here before, over the same sequence and seeds, stay in the summary
+    for other in learner_names():  # learners trained here before, over the same sequence and seeds, stay in the summary
         found = [_finished_rows(RunDir(run), other, seed, tasks) for seed in config.seed_list]
         if other not in summarised and all(f is not None for f in found):
             summarised.append(other)
@@ -690,11 +662,7 @@ def kept(checkpoint: Path, learner: str, positions: list[TaskData], config: Enco
     weights = sum(v.numel() for key, v in state["state_dict"].items() if key.startswith(ENCODING_PREFIXES))
     protection = sum(v.numel() for key, v in state["state_dict"].items() if key in PROTECTION_KEYS)
     protection += sum(v.numel() for v in (state.get("csrl_targets") or {}).values())
-    stored = 0
-    if learner == "replay":
-        stored = sum(min(config.replay_points, d.points) for d in positions)
-    elif learner == "multitask":
-        stored = sum(d.points for d in {id(d): d for d in positions}.values())  # a task met again: its one dataset
+    stored = make_learner(learner, config.options_of(learner)).stored_points(positions)
     point_bytes = sum(v[0].numel() * v.element_size() for v in positions[0].train.values())
     return {
         "parameters": int(weights),
@@ -792,8 +760,8 @@ class EncodeStage:
         csrl, plain = CSRL_STEP_S[where], ENCODER_STEP_S[where]
         batches = scale.record_points * 0.8 / BATCH_SIZE  # training points: the validation split is a fifth
         k = len(config.tasks)
-        per_task = {"csrl": csrl, "replay": plain * (2 * k - 1) / k, "multitask": plain * (k + 1) / 2}
-        step = sum(per_task.get(learner, plain) for learner in config.learners)  # one step of each, on average
+        # one step of each learner, on average over the positions
+        step = sum(make_learner(name, config.options_of(name)).step_cost(plain, csrl, k) for name in config.learners)
         seconds = step * len(config.seed_list) * k * config.epochs * batches
         return Estimate(seconds, basis=f"{csrl} s a full-size CSRL step, {plain} s another learner's")
 

@@ -1,13 +1,9 @@
-"""The names vcrl's stages share, each list defined once (the tasks have their registry: ``vcrl/envs/task.py``;
-the positions of a task sequence their labels, ``sequence_labels``)."""
+"""The names vcrl's stages share, each list defined once (the tasks, the SRL learners and the continual-RL methods
+have their registries: ``vcrl/envs/task.py``, ``vcrl/learners/``, ``vcrl/methods/``; the positions of a task
+sequence their labels, ``sequence_labels``)."""
 
 OBS_TYPES = ("numeric", "features", "srl", "csrl")  # what a PPO agent observes, ``--obs`` (thesis 4.1.3), in its order
 IMAGE_OBS_TYPES = OBS_TYPES[1:]  # rendered, then turned into vectors by a ``vcrl.observers.VisionObserver``
-STUDY_LEARNERS = ("oracle", "forgetting", "csrl")  # the SRL learners of the study (thesis 4.2)
-BASELINE_LEARNERS = ("ewc", "si", "replay", "multitask")  # the continual-learning baselines the field compares with
-LEARNERS = STUDY_LEARNERS + BASELINE_LEARNERS  # every learner of ``vcrl encode``
-LEARNER_GROUPS = {"study": STUDY_LEARNERS, "baselines": BASELINE_LEARNERS, "all": LEARNERS}  # ``--learner`` words
-CL_METHODS = ("finetune", "l2", "ewc", "packnet", "bc", "multitask")  # ``vcrl ppo --sequence --method``
 DISTILL_LEARNERS = ("distill", "distill-ewc", "distill-replay", "distill-joint")  # beside the agent hypernetwork
 HYPERFIT_LEARNERS = ("hypernetwork",) + DISTILL_LEARNERS  # ``vcrl hyperfit --learner``: the study's setting
 ENCODER_OF = {"srl": "oracle", "csrl": "csrl"}  # the learner whose encoder an image-based observation comes through
@@ -22,11 +18,6 @@ def obs_label(obs: str, learner: str | None = None) -> str:
 def obs_order(obs: str) -> tuple:
     """Sort key that lists observation types in the thesis's order (unknown names last)."""
     return (OBS_TYPES.index(obs) if obs in OBS_TYPES else len(OBS_TYPES), obs)
-
-
-def learner_order(learner: str) -> tuple:
-    """Sort key that lists the SRL learners in the thesis's order (unknown names last)."""
-    return (LEARNERS.index(learner) if learner in LEARNERS else len(LEARNERS), learner)
 
 
 REPEAT_MARK = "@"  # a task's second time in a sequence is NAME@2, its third NAME@3 (sequence_labels)

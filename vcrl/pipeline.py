@@ -29,12 +29,19 @@ from vcrl.scales import SCALES, Scale
 from vcrl.stages import StageContext, pipeline_stages
 
 
-def scale_named(scale_name: str, tasks: list[str] | None = None) -> Scale:
-    """The scale ``scale_name``, with another task sequence than its own where ``tasks`` names one."""
+def scale_named(scale_name: str, tasks: list[str] | None = None, methods: list[str] | None = None) -> Scale:
+    """The scale ``scale_name``, with another task sequence than its own where ``tasks`` names one, and one numeric
+    agent through the sequence per seed with each of ``methods`` (``vcrl.methods``) where given."""
+    from vcrl.methods import method_class
+
     if scale_name not in SCALES:
         raise RunError(f"unknown --scale {scale_name!r}: choose one of {', '.join(SCALES)}")
     scale = SCALES[scale_name]
-    return scale if tasks is None else replace(scale, tasks=tuple(check_tasks(tasks)))
+    if tasks is not None:
+        scale = replace(scale, tasks=tuple(check_tasks(tasks)))
+    if methods:
+        scale = replace(scale, sequence_methods=tuple(method_class(m).name for m in dict.fromkeys(methods)))
+    return scale
 
 
 def estimated_cost(scale: Scale, gpu: bool) -> dict[str, float]:
@@ -75,13 +82,15 @@ def run_pipeline(
     echo=print,
     verbose: bool = False,
     tasks: list[str] | None = None,
+    methods: list[str] | None = None,
 ) -> dict:
     """Run (or continue) every stage of ``scale_name`` in ``run``; returns the pipeline manifest. ``progress``:
     a bar per agent, dataset and evaluation; ``verbose``: also Lightning's banners and per-epoch bars;
-    ``tasks``: another task sequence than the scale's (any registered tasks, in order)."""
+    ``tasks``: another task sequence than the scale's (any registered tasks, in order); ``methods``: continual-RL
+    methods whose agents go through the sequence beside the study's (``vcrl ppo --sequence``)."""
     from vcrl.devices import resolve_device
 
-    scale = scale_named(scale_name, tasks)
+    scale = scale_named(scale_name, tasks, methods)
     device = resolve_device(device)
     stages = pipeline_stages()
     configs = {stage.name: stage.config(scale, device) for stage in stages}

@@ -82,7 +82,7 @@ def forgetting_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vcrl.names import learner_order
+    from vcrl.learners import learner_order
     from vcrl.state_layout import FIGURE_GROUPS, group_column
 
     columns = (

@@ -32,7 +32,8 @@ from vcrl.checkpoints import RunError, clear_partials, package_versions, write_j
 from vcrl.devices import resolve_device
 from vcrl.envs.task import check_tasks, initial_log_std, stale_task, task_version
 from vcrl.envs.vec import make_vec_env
-from vcrl.names import ENCODER_OF, LEARNERS, OBS_TYPES, obs_label, unique_tasks
+from vcrl.learners import learner_names
+from vcrl.names import ENCODER_OF, OBS_TYPES, obs_label, unique_tasks
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
 from vcrl.scales import IMAGE_FRAMES_PER_S_CPU, IMAGE_FRAMES_PER_S_GPU, NUMERIC_STEPS_PER_S_CPU, Scale
 from vcrl.stages import Estimate, StageContext, combined_status
@@ -90,9 +91,9 @@ class PPOConfig:
         if self.obs not in OBS_TYPES:
             raise RunError(f"--obs {self.obs!r} is not available yet: choose one of {', '.join(OBS_TYPES)}")
         if self.encoder_learner is not None:
-            if self.encoder_learner not in LEARNERS:
+            if self.encoder_learner not in learner_names():
                 raise RunError(
-                    f"unknown --encoder-learner {self.encoder_learner!r}: choose one of {', '.join(LEARNERS)}"
+                    f"unknown --encoder-learner {self.encoder_learner!r}: choose one of {', '.join(learner_names())}"
                 )
             if self.obs != "srl" and self.encoder_learner != ENCODER_OF.get(self.obs):
                 raise RunError(
@@ -321,15 +322,28 @@ def _has_tensorboard() -> bool:
 # --- the stages: numeric agents, then image-based ones ---------------------------------------------------------
 @dataclass(frozen=True)
 class PPOStageConfig:
-    """The PPO agents of one stage; ``side_by_side``: numeric agents on the CPU, one spawned process per core."""
+    """The PPO agents of one stage; ``side_by_side``: numeric agents on the CPU, one spawned process per core.
+    ``sequences``: the numeric stage's agents through the whole task sequence, one per method the scale names
+    (``Scale.sequence_methods``) and seed (``vcrl.continual_ppo.SequenceConfig``), after the single-task ones."""
 
     agents: tuple[PPOConfig, ...]
     side_by_side: bool = False
+    sequences: tuple = ()
 
     @property
     def at_once(self) -> int:
         """How many agents train at a time: one per torch thread side by side, else one."""
-        return max(1, min(torch.get_num_threads(), len(self.agents))) if self.side_by_side else 1
+        count = len(self.agents) + len(self.sequences)
+        return max(1, min(torch.get_num_threads(), count)) if self.side_by_side else 1
+
+
+def _train_part(run: Path, config, progress: bool, bar_position: int) -> dict:
+    """One agent of a PPO stage: a single-task agent (``PPOConfig``) or one through the task sequence."""
+    if isinstance(config, PPOConfig):
+        return train_agent(run, config, progress, bar_position)
+    from vcrl.continual_ppo import train_sequence_agent
+
+    return train_sequence_agent(run, config, progress)
 
 
 class PPOStage:
@@ -350,26 +364,39 @@ class PPOStage:
             for task in unique_tasks(scale.tasks)
             for seed in range(seeds)
         )
-        return PPOStageConfig(agents, side_by_side=not self.vision and device == "cpu")
+        sequences = ()
+        if not self.vision:
+            from vcrl.continual_ppo import config_for_scale as sequence_config
+
+            sequences = tuple(
+                sequence_config(scale, method, seed, device)
+                for method in scale.sequence_methods
+                for seed in range(scale.seeds)
+            )
+        return PPOStageConfig(agents, side_by_side=not self.vision and device == "cpu", sequences=sequences)
 
     def status(self, run: RunDir, config: PPOStageConfig) -> str:
-        return combined_status(agent_status(run.path, agent) for agent in config.agents)
+        from vcrl.continual_ppo import sequence_status
+
+        statuses = [agent_status(run.path, agent) for agent in config.agents]
+        return combined_status(statuses + [sequence_status(run.path, s) for s in config.sequences])
 
     def run(self, run: RunDir, config: PPOStageConfig, ctx: StageContext) -> None:
         from vcrl.processes import side_by_side
 
+        parts = config.agents + config.sequences
         at_once = config.at_once
         if at_once < 2:
-            for agent in config.agents:
-                train_agent(run.path, agent, ctx.progress)
+            for part in parts:
+                _train_part(run.path, part, ctx.progress, 0)
             return
         # numeric agents step and update on one thread each: one process per core trains them side by side (the
         # same agents as one after another, in a fraction of the time)
-        calls = [(run.path, agent, ctx.progress, i % at_once) for i, agent in enumerate(config.agents)]
-        side_by_side(train_agent, calls, at_once)
+        calls = [(run.path, part, ctx.progress, i % at_once) for i, part in enumerate(parts)]
+        side_by_side(_train_part, calls, at_once)
 
     def estimate(self, config: PPOStageConfig, scale: Scale, gpu: bool) -> Estimate:
-        steps = sum(agent.steps for agent in config.agents)
+        steps = sum(agent.steps for agent in config.agents + config.sequences)
         if not self.vision:
             return Estimate(
                 steps / NUMERIC_STEPS_PER_S_CPU / config.at_once, basis=f"{NUMERIC_STEPS_PER_S_CPU} steps/s a core"

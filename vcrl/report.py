@@ -52,7 +52,7 @@ def _nested(text: str) -> str:
 
 def _cl_metrics_section(run: Path) -> list[str]:
     """The continual-learning metrics of RUN/eval/cl_metrics.json (vcrl.cl_metrics), with their heat maps."""
-    from vcrl.names import learner_order
+    from vcrl.learners import learner_order
 
     path = RunDir(run).eval / CL_METRICS
     if not path.is_file():
@@ -156,9 +156,7 @@ def _sequence_section(run: Path, metrics: dict) -> list[str]:
     return [
         "### Continual RL: one agent through the sequence, beside the agent hypernetworks",
         f"One PPO agent learns {' → '.join(first['tasks'])} in turn, the task's position given as a one-hot input "
-        "(Continual World's setting), protected by each method (finetune: nothing; l2 and ewc: a penalty towards "
-        "the weights at each task's end; packnet: pruned, retrained and frozen weights; bc: the earlier tasks' "
-        "policies cloned on states kept from them; multitask: every task at once, the reference). Every snapshot "
+        f"(Continual World's setting), protected by each method ({_methods_described(success)}). Every snapshot "
         "is scored on every task (100 episodes by default): the average over "
         "every task after the last, the forgetting (at the end of the task's own training minus at the end; "
         "positive: forgotten; for distances the other way round) and the forward transfer from the areas under "
@@ -169,6 +167,20 @@ def _sequence_section(run: Path, metrics: dict) -> list[str]:
         _image(run, "eval/cl_sequence_curves.png", "each task's success through the sequence, per method") or "",
         _image(run, "eval/cl_sequence_success.png", "success after each task, on each task") or "",
     ]
+
+
+def _methods_described(entries: dict) -> str:
+    """``finetune: no protection; l2: ...``: each method of the table's rows, in its order, with its summary."""
+    from vcrl.methods import method_class, method_order
+
+    names = sorted({entry["method"] for entry in entries.values()}, key=method_order)
+    described = []
+    for name in names:
+        try:
+            described.append(f"{name}: {method_class(name).summary}")
+        except RunError:  # a method of another vcrl's run, not registered here
+            described.append(name)
+    return "; ".join(described)
 
 
 def _kept(entry: dict | None) -> str:
@@ -298,6 +310,8 @@ def report_markdown(run: str | Path) -> str:
     def shown(value):
         if isinstance(value, list):
             return ", ".join(map(str, value))
+        if isinstance(value, dict):  # a method's options: {method: {option: value}}
+            return "; ".join(f"{k} {shown(v)}" for k, v in value.items()) or "none"
         return (
             f"{value:,}"
             if isinstance(value, int) and not isinstance(value, bool)

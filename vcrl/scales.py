@@ -6,11 +6,12 @@ the thesis's values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from vcrl.baselines import REPLAY_POINTS
 from vcrl.envs.task import STUDY_TASKS
-from vcrl.names import LEARNERS, STUDY_LEARNERS
+from vcrl.learners import LEARNERS as LEARNER_REGISTRY
+from vcrl.learners import ORDER as LEARNERS
+from vcrl.learners import STUDY as STUDY_LEARNERS
 
 
 @dataclass(frozen=True)
@@ -30,8 +31,9 @@ class Scale:
     record_envs: int = 100
     encode_epochs: int = 50
     encode_seeds: int = 5
-    learners: tuple[str, ...] = STUDY_LEARNERS  # the SRL learners of the encode stage (vcrl.names.LEARNERS)
-    replay_points: int = REPLAY_POINTS  # replay: stored training points of each earlier task (vcrl.baselines)
+    learners: tuple[str, ...] = STUDY_LEARNERS  # the SRL learners of the encode stage (vcrl.learners)
+    # replay: stored training points of each earlier task (vcrl/learners/replay.py's default)
+    replay_points: int = LEARNER_REGISTRY.default_options("replay")["points"]
     probe_steps: int = 1  # ground-truth probe updates per SRL batch (EncodeConfig)
     vision_obs: tuple[str, ...] = ("features", "srl", "csrl")
     vision_steps: int = 1_000_000
@@ -41,6 +43,7 @@ class Scale:
     hyperfit_epochs: int | None = None  # per task; None: the hyperfit stage's default
     hyperfit_seeds: int = 5  # hypernetwork seeds per observation type (thesis Figure 5.3: "over 5 training seeds")
     sequence_methods: tuple[str, ...] = ()  # one numeric agent through the task sequence per method and seed
+    sequence_options: dict = field(default_factory=dict)  # {method: {option: value}} beside its defaults (vcrl.methods)
     distill_learners: tuple[str, ...] = ()  # students distilled from the agents beside each hypernetwork fit
     eval_episodes: int = 100
     vision_eval_episodes: int = 100

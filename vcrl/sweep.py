@@ -10,6 +10,7 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
     seeds: 5                     # PPO seeds per task and observation type: a count, or a list of seeds
     learners: [oracle, forgetting, csrl, ewc]              # SRL learners (default: those the obs need)
     methods: [finetune, l2, ewc, packnet, multitask]       # one numeric agent through the tasks per method and seed
+    method_options: {l2: {coef: 1000}}                     # a method's options beside its defaults (vcrl ppo --help)
     distill: [distill, distill-ewc, distill-replay, distill-joint]   # students distilled beside each hyperfit
     encode_seeds: 1
     hyperfit: [numeric, csrl]    # observation types whose agents a hypernetwork regenerates
@@ -48,7 +49,9 @@ from pathlib import Path
 
 from vcrl.checkpoints import RunError, changed_numbers, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
-from vcrl.names import CL_METHODS, DISTILL_LEARNERS, ENCODER_OF, LEARNERS, OBS_TYPES, unique_tasks
+from vcrl.learners import learner_names
+from vcrl.methods import method_names, parse_options
+from vcrl.names import DISTILL_LEARNERS, ENCODER_OF, OBS_TYPES, unique_tasks
 from vcrl.run_dir import SWEEP_MANIFEST, RunDir
 from vcrl.scales import SCALES, Scale
 from vcrl.stages import pipeline_stages
@@ -72,6 +75,7 @@ KEYS = (
     "encode_seeds",
     "hyperfit",
     "methods",
+    "method_options",
     "distill",
     "resources",
     "retries",
@@ -228,7 +232,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     overrides = source.get("overrides") or {}
     if not isinstance(overrides, dict):
         _fail(f"sweep key 'overrides' must map scale numbers to values, got {overrides!r}")
-    numbers = {f.name: f for f in fields(Scale) if f.name not in GRID_FIELDS}
+    numbers = {f.name: f for f in fields(Scale) if f.name not in GRID_FIELDS + ("sequence_options",)}
     for key, value in overrides.items():
         if key in GRID_FIELDS:
             _fail(
@@ -261,7 +265,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     else:
         seeds = list(range(_count(seeds_value, "seeds", 1)))
     needed = [ENCODER_OF[o] for o in observed if o in ENCODER_OF]
-    learners = _names(source["learners"], "learners", LEARNERS) if "learners" in source else needed
+    learners = _names(source["learners"], "learners", tuple(learner_names())) if "learners" in source else needed
     for obs in observed:
         if obs in ENCODER_OF and ENCODER_OF[obs] not in learners:
             _fail(
@@ -279,7 +283,16 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         if obs not in observed:
             _fail(f"hyperfit of {obs!r} needs {obs!r} agents, which 'obs' leaves out: add it to obs")
 
-    methods = _names(source["methods"], "methods", CL_METHODS) if source.get("methods") else []
+    methods = _names(source["methods"], "methods", tuple(method_names())) if source.get("methods") else []
+    given_options = source.get("method_options") or {}
+    if not isinstance(given_options, dict):
+        _fail(f"sweep key 'method_options' must map methods to their options, got {given_options!r}")
+    sequence_options = {}
+    for method, values in given_options.items():
+        if method not in methods:
+            _fail(f"sweep key 'method_options' names {method!r}, which 'methods' does not list: add it there")
+        parsed = parse_options(method, values, "sweep key 'method_options':")
+        sequence_options[method] = {k: parsed[k] for k in values}
     distill = _names(source["distill"], "distill", DISTILL_LEARNERS) if source.get("distill") else []
     if distill and not fits:
         _fail("'distill' trains students beside each hypernetwork fit, on its agents: name their obs in 'hyperfit'")
@@ -316,6 +329,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         encode_seeds=encode_seeds,
         learners=tuple(learners),
         sequence_methods=tuple(methods),
+        sequence_options=sequence_options,
         distill_learners=tuple(distill),
     )
     from vcrl.continual_ppo import config_for_scale as sequence_config_for_scale

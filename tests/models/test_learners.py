@@ -4,7 +4,7 @@ import lightning.pytorch as pl
 import pytest
 import torch
 
-from vcrl.models import learners as learners_module
+from vcrl.models import hypernet as hypernet_module
 from vcrl.models.learners import GRADIENT_CLIP, SRLLearner
 from vcrl.models.srl import srl_loss
 
@@ -105,14 +105,14 @@ def test_training_the_probes_leaves_the_encoder_bitwise_unchanged(learner, task)
 def test_the_lookahead_step_comes_from_the_clipped_gradient(monkeypatch):
     """dTheta must be Adam's step on the gradient the optimiser applies: clipped to norm 5 first."""
     seen = []
-    original = learners_module.adam_candidate_step
+    original = hypernet_module.adam_candidate_step
 
     def spy(optimizer, params, into=None):
         grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
         seen.append(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])).item())
         return original(optimizer, params, into)
 
-    monkeypatch.setattr(learners_module, "adam_candidate_step", spy)
+    monkeypatch.setattr(hypernet_module, "adam_candidate_step", spy)  # CSRL's look-ahead calls it from there
     learner = _learner("csrl", 1, train_probes=True)
     learner.hnet.net[-1].weight.data.mul_(1e3)  # large latents: an SRL gradient far above the clip
     _fit(learner, _batches(2, scale=50.0))

@@ -58,7 +58,7 @@ def _fit(hnet, optimizer, task, target_fn, steps, targets=None, lookahead=True):
         if targets:
             loss.backward(retain_graph=True)
             delta = adam_candidate_step(optimizer, hnet.theta()) if lookahead else None
-            output_regulariser(hnet, targets, delta).backward()
+            output_regulariser(hnet, targets, delta, beta=1.0).backward()
         else:
             loss.backward()
         optimizer.step()

@@ -23,7 +23,6 @@ from vcrl.checkpoints import RunError
 
 EMBEDDING_DIM = 32  # thesis Table 4.4
 HIDDEN = (256, 256)
-BETA = 1.0  # thesis 4.2.6: beta_output of eq. 4.10
 CANDIDATE_CHUNK = 1 << 16  # entries per chunk of the candidate step: 256 kB of float32, within a core's L2
 
 
@@ -149,8 +148,8 @@ def adam_candidate_step(
 def output_regulariser(
     hnet: HyperNetwork,
     targets: dict[int, torch.Tensor],
-    delta: dict[str, torch.Tensor] | None = None,
-    beta: float = BETA,
+    delta: dict[str, torch.Tensor] | None,
+    beta: float,
 ) -> torch.Tensor:
     """beta / (T-1) * sum_t ||h*(e_t) - h(e_t; Theta + dTheta)||^2 over the earlier tasks in ``targets``."""
     if not targets:

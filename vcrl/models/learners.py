@@ -1,15 +1,6 @@
 """The SRL learners over a task sequence, as one Lightning module: the study's three (thesis 4.2) and the
-continual-learning baselines the field compares with.
-
-- ``oracle``: a separate encoder per task, frozen after its task;
-- ``forgetting``: one encoder trained on every task in turn, unprotected;
-- ``csrl``: a hypernetwork generates the encoder from the task's embedding, and the output
-  regulariser with look-ahead protects the earlier tasks;
-- ``ewc``, ``si``: one encoder, with online EWC's or synaptic intelligence's quadratic penalty towards the
-  weights after each earlier task (``vcrl.models.regularisers``);
-- ``replay``: one encoder; every batch of the current task comes with a batch of the earlier tasks' stored
-  points (a coreset per task, ``vcrl.encode.TaskData.coreset``), each scored by its own task's SRL loss;
-- ``multitask``: one encoder trained on every task so far at once, a full batch of each per step.
+continual-learning baselines the field compares with, each one file of ``vcrl.learners`` (the oracle, the
+forgetting model, CSRL, online EWC, SI, replay and multitask training) whose hooks this module calls.
 
 All share the maths (``srl_loss``), networks, batches, epochs and step decay, and differ only in where
 the encoder's weights come from (``encoder_weights``) and what protects the earlier tasks. Each task gets
@@ -33,22 +24,13 @@ from pathlib import Path
 
 import lightning.pytorch as pl
 import torch
-from lightning.pytorch.utilities import move_data_to_device
 from torch import nn
 from torch.nn import functional as F
 
-from vcrl.baselines import EWC_GAMMA, EWC_LAMBDA, SI_C, SI_DAMPING
 from vcrl.checkpoints import RunError, load_module
-from vcrl.models.hypernet import BETA, HyperNetwork, adam_candidate_step, output_regulariser, task_position
+from vcrl.learners import LEARNERS, learner_class
+from vcrl.models.hypernet import task_position
 from vcrl.models.probe import Probe
-from vcrl.models.regularisers import (
-    diagonal_fisher,
-    flat,
-    online_fisher,
-    quadratic_penalty,
-    si_importance,
-    si_path_step,
-)
 from vcrl.models.srl import (
     INVERSE_WEIGHT_DECAY,
     LOSS_VERSION,
@@ -58,21 +40,19 @@ from vcrl.models.srl import (
     RewardModel,
     srl_loss,
 )
-from vcrl.names import LEARNERS, sequence_labels
+from vcrl.names import sequence_labels
 
 LEARNING_RATE = 3e-3
 STEP_EPOCHS, STEP_GAMMA = 5, 0.25
 GRADIENT_CLIP = 5.0
 PROBE_LEARNING_RATE = 3e-3  # ours (the thesis does not say how its ground-truth models are trained); constant
 PROBE_GRADIENT_CLIP = 1.0
-ONE_ENCODER = ("forgetting", "ewc", "si", "replay", "multitask")  # one encoder over the whole sequence
-PENALISED = ("ewc", "si")  # a quadratic penalty towards the weights after the earlier tasks
-REHEARSING = ("replay", "multitask")  # earlier tasks' points in every batch: their inverse and reward models train
 
 
 class SRLLearner(pl.LightningModule):
-    """An SRL learner (one of ``vcrl.names.LEARNERS``: ``learner``, kept as ``name``) over ``tasks``;
-    ``start_task(k)`` moves it to the k-th task, ``consolidate`` ends it (EWC's Fisher, SI's importance)."""
+    """An SRL learner (``learner``, one of ``vcrl.learners``', kept as ``name``; its hooks are ``method``) over
+    ``tasks``; ``start_task(k)`` moves it to the k-th task, ``consolidate`` ends it (EWC's Fisher, SI's
+    importance)."""
 
     def __init__(
         self,
@@ -80,16 +60,13 @@ class SRLLearner(pl.LightningModule):
         tasks: list[str],
         learner: str,
         lr: float = LEARNING_RATE,
-        beta: float = BETA,
         seed: int = 0,
         backbone: dict | None = None,
         train_probes: bool = True,
         loss_version: int = LOSS_VERSION,
         probe_steps: int = 1,
-        ewc_lambda: float = EWC_LAMBDA,
-        ewc_gamma: float = EWC_GAMMA,
-        si_c: float = SI_C,
-        si_damping: float = SI_DAMPING,
+        options: dict | None = None,
+        **recorded,
     ):
         """``backbone``: the description (name, weights, ...) of the backbone whose features the
         datasets hold, so an environment can check it renders through the same one.
@@ -97,26 +74,23 @@ class SRLLearner(pl.LightningModule):
         ``loss_version``: what the learner computes (``srl.LOSS_VERSION``), kept in its checkpoints.
         ``probe_steps``: probe updates per training batch, on the batch's detached latents (a short
         run gives the probe too few steps to read what the latent holds; the encoder never sees them).
-        ``ewc_lambda``, ``ewc_gamma``: online EWC's strength and decay; ``si_c``, ``si_damping``: SI's strength
-        and its xi (``vcrl.models.regularisers``)."""
+        ``options``: the learner's options (``vcrl.learners``; its defaults where not given); ``recorded``: a
+        checkpoint's hyperparameters from before learners had ``options`` (``beta``, ``ewc_lambda``, ...), read
+        as the options they were."""
         super().__init__()
-        if learner not in LEARNERS:
-            raise RunError(f"unknown SRL learner {learner!r}: choose one of {', '.join(LEARNERS)}")
-        self.save_hyperparameters()
+        cls = learner_class(learner)
+        if options is None:
+            options = LEARNERS.recorded_options(learner, recorded)
+        options = LEARNERS.parse_options(learner, options)
+        self.save_hyperparameters(ignore=list(recorded))
+        self.hparams["options"] = options  # in full, as the checkpoint reloads them
+        self.method = cls(cls.Options(**options))
         self.automatic_optimization = False
         self.tasks, self.name = list(tasks), learner
         self.labels = sequence_labels(self.tasks)  # a name per position (reaching@2 where a task comes back)
         n = len(self.tasks)
         self.shell = Encoder(feature_dim, own_weights=False)
-        if learner == "oracle":
-            self.encoders = nn.ModuleList([Encoder(feature_dim) for _ in range(n)])
-        elif learner in ONE_ENCODER:
-            self.encoder = Encoder(feature_dim)
-        else:
-            generator = torch.Generator().manual_seed(seed)
-            self.hnet = HyperNetwork(self.shell.param_shapes, target_init=self.shell.initial_flat(generator))
-            for _ in range(n):
-                self.hnet.add_task(generator)
+        self.method.build(self, feature_dim, n, seed)
         self.inverse = nn.ModuleList([InverseModel() for _ in range(n)])
         self.reward_models = nn.ModuleList([RewardModel() for _ in range(n)])
         self.probes = nn.ModuleList([Probe() for _ in range(n)])
@@ -128,16 +102,7 @@ class SRLLearner(pl.LightningModule):
             self.register_buffer(f"action_scale_{k}", torch.ones(3))
             self.register_buffer(f"reward_mean_{k}", torch.zeros(()))
             self.register_buffer(f"reward_scale_{k}", torch.ones(()))
-        if learner in PENALISED:  # the weights after the last task, and how much each matters to the earlier ones
-            size = self.encoder.num_params
-            self.register_buffer("anchor", torch.zeros(size))
-            self.register_buffer("importance", torch.zeros(size))
-            if learner == "si":  # the running task's path integral, and where its path started
-                self.register_buffer("si_omega", torch.zeros(size))
-                self.register_buffer("si_start", torch.zeros(size))
         self.current = 0
-        self.targets: dict[int, torch.Tensor] = {}  # h*(e_t) for t < current (csrl)
-        self._candidate: dict[str, torch.Tensor] = {}  # the look-ahead's candidate step, reused (not saved)
 
     # --- weights and encoding ----------------------------------------------------------
     def task_index(self, task: str | int) -> int:
@@ -145,12 +110,7 @@ class SRLLearner(pl.LightningModule):
 
     def encoder_weights(self, task: str | int) -> list[torch.Tensor]:
         """The encoder weights used for ``task`` (generated for csrl)."""
-        k = self.task_index(task)
-        if self.name == "oracle":
-            return list(self.encoders[k].weights)
-        if self.name in ONE_ENCODER:
-            return list(self.encoder.weights)
-        return self.hnet(k)
+        return self.method.encoder_weights(self, self.task_index(task))
 
     def normalise(self, k: int, features: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         f = (features - getattr(self, f"feature_mean_{k}")) / getattr(self, f"feature_scale_{k}")
@@ -182,71 +142,41 @@ class SRLLearner(pl.LightningModule):
             getattr(self, f"{name}_{k}").copy_(value)
 
     def start_task(self, k: int) -> None:
-        """Move to task ``k``: freeze what belongs to earlier tasks, take h* for csrl."""
+        """Move to task ``k``: freeze what belongs to earlier tasks (the learner's own start: CSRL's h*)."""
         self.current = k
         trained = self.trained_positions()
         for j in range(len(self.tasks)):
-            train = j == k
-            self.probes[j].requires_grad_(train)
+            self.probes[j].requires_grad_(j == k)
             for module in (self.inverse[j], self.reward_models[j]):
                 module.requires_grad_(j in trained)
-            if self.name == "oracle":
-                self.encoders[j].requires_grad_(train)
-        if self.name == "si":
-            self.si_start.copy_(flat(self.encoder.weights))
-            self.si_omega.zero_()
-        if self.name == "csrl":
-            for j, embedding in enumerate(self.hnet.embeddings):
-                embedding.requires_grad_(j == k)
-            self.targets = self.hnet.frozen_targets(range(k))
+        self.method.start_task(self, k)
 
     def trained_positions(self) -> list[int]:
-        """The positions of the sequence whose SRL loss trains now: the current one, and for ``replay`` and
-        ``multitask`` every earlier one too (their points come back in every batch)."""
-        return list(range(self.current + 1)) if self.name in REHEARSING else [self.current]
+        """The positions of the sequence whose SRL loss trains now: the current one, and for a learner that
+        rehearses (replay, multitask) every earlier one too (their points come back in every batch)."""
+        return list(range(self.current + 1)) if self.method.rehearses else [self.current]
 
     def consolidate(self, batches: list[dict] | None = None) -> None:
-        """End the current task: EWC's Fisher of its SRL loss over ``batches`` (its training data) joins the
-        running importance, SI's path integral becomes importance; both anchor at the weights now."""
-        if self.name not in PENALISED:
-            return
-        params = list(self.encoder.weights)
-        if self.name == "ewc":
-            if not batches:
-                raise ValueError("EWC's Fisher needs the task's training batches")
-            moved = [move_data_to_device(batch, self.device) for batch in batches]
-            losses = [lambda b=b: self.srl_task_loss(b, self.current)[0] for b in moved]
-            fisher = diagonal_fisher(params, losses)
-            self.importance.copy_(online_fisher(self.importance, fisher, self.hparams.ewc_gamma))
-        else:
-            theta = flat(params)
-            update = si_importance(self.importance, self.si_omega, self.si_start, theta, self.hparams.si_damping)
-            self.importance.copy_(update)
-            self.si_omega.zero_()
-        self.anchor.copy_(flat(params))
+        """End the current task (EWC's Fisher of its SRL loss over ``batches``, its training data; SI's path
+        integral becomes importance)."""
+        self.method.consolidate(self, batches)
 
     def penalty_gradient(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(the EWC or SI penalty, its gradient in the encoder's flat weights)."""
-        strength = self.hparams.ewc_lambda / 2 if self.name == "ewc" else self.hparams.si_c
-        return quadratic_penalty(flat(self.encoder.weights), self.anchor, self.importance, strength)
+        return self.method.penalty_gradient(self)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["srl_current_task"] = self.current
-        checkpoint["csrl_targets"] = {t: v.cpu() for t, v in self.targets.items()}
+        self.method.on_save_checkpoint(self, checkpoint)
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         self.current = checkpoint.get("srl_current_task", 0)
-        self.targets = dict(checkpoint.get("csrl_targets", {}))
+        self.method.on_load_checkpoint(self, checkpoint)
 
     # --- training ----------------------------------------------------------------------
     def configure_optimizers(self):
         k = self.current
-        if self.name == "oracle":
-            encoder_params = list(self.encoders[k].parameters())
-        elif self.name in ONE_ENCODER:
-            encoder_params = list(self.encoder.parameters())
-        else:
-            encoder_params = list(self.hnet.net.parameters()) + [self.hnet.embeddings[k]]
+        encoder_params = self.method.trained_encoder(self, k)
         heads = self.trained_positions()
         groups = [
             {"params": encoder_params + [p for j in heads for p in self.reward_models[j].parameters()]},
@@ -275,16 +205,12 @@ class SRLLearner(pl.LightningModule):
 
     def rehearsed_loss(self, loss: torch.Tensor, rehearsal: list[dict], terms: dict) -> torch.Tensor:
         """The loss of a batch with earlier positions' points (``rehearsal``: one batch per position, its
-        ``position`` given): ``replay``'s ``(L_k + mean_j L_j) / 2``, the current batch and the stored ones
-        weighing alike (experience replay's batch of two equal halves); ``multitask``'s ``mean_{j<=k} L_j``,
-        every task so far weighing alike."""
+        ``position`` given), as the learner weighs them (replay's two halves, multitask's every task alike)."""
         if not rehearsal:
             return loss
         earlier = torch.stack([self.srl_task_loss(b, int(b["position"]))[0] for b in rehearsal])
         terms["rehearsal"] = earlier.mean().detach()
-        if self.name == "replay":
-            return (loss + earlier.mean()) / 2
-        return (loss + earlier.sum()) / (len(rehearsal) + 1)
+        return self.method.rehearsed_loss(loss, earlier)
 
     def task_loss(self, batch: dict[str, torch.Tensor], weights: list[torch.Tensor] | None = None):
         """(SRL loss, probe loss, terms, detached latents) of one batch of the current task."""
@@ -308,31 +234,18 @@ class SRLLearner(pl.LightningModule):
                 f"{self.tasks[self.current]} step {self.global_step} (epoch {self.current_epoch}, "
                 f"batch {batch_idx}): {err}"
             ) from None
-        if self.name in REHEARSING:
+        if self.method.rehearses:
             loss = self.rehearsed_loss(loss, batch.get("rehearsal") or [], terms)
-        lookahead = self.name == "csrl" and bool(self.targets)
         probe_optimizer.zero_grad()
         # one backward pass (one DDP reduction); the probe reads detached latents, so its loss reaches
         # the probe's weights alone and the two gradients are disjoint
-        self.manual_backward(loss + probe_loss if self.hparams.train_probes else loss, retain_graph=lookahead)
-        if self.name == "si":  # where this step starts, and the task loss's gradient there
-            start, srl_grad = flat(self.encoder.weights), flat(p.grad for p in self.encoder.weights)
+        total = loss + probe_loss if self.hparams.train_probes else loss
+        self.manual_backward(total, retain_graph=self.method.keeps_graph(self))
+        before = self.method.before_clip(self)
         self.clip_gradients(optimizer, gradient_clip_val=GRADIENT_CLIP, gradient_clip_algorithm="norm")
-        if self.name in PENALISED:  # like CSRL's regulariser: added to the clipped SRL gradient
-            penalty, grad = self.penalty_gradient()
-            for p, g in zip(self.encoder.weights, self.encoder.unflatten(grad)):
-                p.grad.add_(g)
-            terms["penalty"] = penalty.detach()
-        if lookahead:
-            theta = self.hnet.theta()
-            # from the clipped gradient the step applies, into the same memory every step
-            delta = adam_candidate_step(optimizer.optimizer, theta, into=self._candidate)
-            regulariser = output_regulariser(self.hnet, self.targets, delta, self.hparams.beta)
-            self.backward_averaged(regulariser, list(theta.values()))
-            terms["regulariser"] = regulariser.detach()
+        self.method.after_clip(self, optimizer, terms)  # a penalty's gradient, CSRL's look-ahead
         optimizer.step()
-        if self.name == "si":
-            self.si_omega.copy_(si_path_step(self.si_omega, srl_grad, flat(self.encoder.weights) - start))
+        self.method.after_step(self, before)
         if self.hparams.train_probes:
             probe_params = list(self.probes[self.current].parameters())
             for update in range(self.hparams.probe_steps):
@@ -366,7 +279,7 @@ class SRLLearner(pl.LightningModule):
                 p.grad.add_(grad)
 
     def on_fit_start(self) -> None:
-        self.targets = {t: v.to(self.device) for t, v in self.targets.items()}  # h* follows the module to its device
+        self.method.to_device(self)
 
     def on_train_epoch_end(self) -> None:
         self.lr_schedulers().step()

@@ -23,6 +23,7 @@ LATENT = 128
 LEAKY_SLOPE = 0.01  # thesis Table 4.3
 LOSS_WEIGHTS = {"priors": 1.0, "inverse": 10.0, "reward": 5.0}  # thesis eq. 4.7
 INVERSE_WEIGHT_DECAY = 0.08  # thesis Table 4.3, inverse model only
+BATCH_SIZE = 256  # thesis Table 4.3: anchors per SRL batch, each with a same-action partner
 # Bumped whenever what a learner computes changes (priors, pairs, probe training), so that an encoder
 # trained by older maths is refused rather than silently mixed with new results. 1: until 2026-12;
 # 2: repeatability and causality compare the states at which the shared action was taken, probes
