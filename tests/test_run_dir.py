@@ -197,4 +197,3 @@ def test_every_stage_follows_the_protocol():
         config = stage.config(SCALES["demo"], "cpu")
         assert stage.status(empty, config) == NEW, stage.name
         assert stage.estimate(config, SCALES["demo"], gpu=False).seconds > 0, stage.name
-        assert stage.writes, stage.name

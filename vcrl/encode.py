@@ -727,8 +727,6 @@ class EncodeStage:
     sequence, with their probe curves."""
 
     name = "encode"
-    reads = ("data/TASK/",)
-    writes = ("encode/LEARNER-seedS/", "encode/manifest.json", "encode/probe_errors.csv", "encode/forgetting.png")
 
     def config(self, scale: Scale, device: str) -> EncodeConfig:
         return config_for_scale(scale, device)

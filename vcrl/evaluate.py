@@ -22,8 +22,6 @@ class EvalStage:
     tables and figures and the continual-learning matrices."""
 
     name = "eval"
-    reads = ("ppo/", "hyperfit/", "encode/probe_errors.csv")
-    writes = ("eval/",)
 
     def config(self, scale: Scale, device: str) -> EvalConfig:
         return config_for_scale(scale)

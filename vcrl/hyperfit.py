@@ -530,8 +530,6 @@ class HyperfitStage:
     regenerates every task's best agent, and its regenerated agents."""
 
     name = "hyperfit"
-    reads = ("ppo/", "eval/ppo/ppo_eval.json")
-    writes = ("hyperfit/OBS-seedS/", "eval/")
 
     def config(self, scale: Scale, device: str) -> HyperfitStageConfig:
         fits = tuple(

@@ -352,8 +352,6 @@ class PPOStage:
 
     def __init__(self, name: str, vision: bool):
         self.name, self.vision = name, vision
-        self.reads = ("data/*/", "encode/*-seed*/") if vision else ()
-        self.writes = ("ppo/TASK-OBS-seedS/",)
 
     def config(self, scale: Scale, device: str) -> PPOStageConfig:
         observed = scale.vision_obs if self.vision else ("numeric",)

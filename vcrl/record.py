@@ -393,8 +393,6 @@ class RecordStage:
     """``record``: the SRL dataset of every task, sampled from the task's numeric agent of seed 0."""
 
     name = "record"
-    reads = ("ppo/TASK-numeric-seed0/",)
-    writes = ("data/TASK/",)
 
     def config(self, scale: Scale, device: str) -> tuple[RecordConfig, ...]:
         """One dataset per task; each config's policy is set when the stage runs (its agent's last snapshot)."""

@@ -23,8 +23,6 @@ from vcrl.run_dir import (
     CL_METRICS,
     PIPELINE_MANIFEST,
     RECORDING,
-    REPORT_HTML,
-    REPORT_MD,
     SWEEP_MANIFEST,
     RunDir,
 )
@@ -421,8 +419,6 @@ class ReportStage:
     """``report``: report.md and report.html from what the run holds."""
 
     name = "report"
-    reads = ("pipeline.json", "ppo/", "encode/", "hyperfit/", "eval/")
-    writes = (REPORT_MD, REPORT_HTML)
 
     def config(self, scale: Scale, device: str) -> None:
         return None

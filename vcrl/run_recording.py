@@ -19,7 +19,7 @@ import numpy as np
 from vcrl.checkpoints import read_json, read_manifest
 from vcrl.envs.task import task_order
 from vcrl.rerun_io import RerunSink, open_recording
-from vcrl.run_dir import CL_METRICS, RECORDING, RunDir, snapshots
+from vcrl.run_dir import CL_METRICS, RunDir, snapshots
 from vcrl.scales import Scale
 from vcrl.stages import FINISHED, NEW, Estimate, StageContext
 from vcrl.state_layout import FIGURE_GROUPS, group_column
@@ -257,8 +257,6 @@ class RecordingStage:
     """``rerun``: the run's Rerun recording (RUN/run.rrd unless ``vcrl run --rerun`` says otherwise)."""
 
     name = "rerun"
-    reads = ("ppo/", "encode/", "eval/")
-    writes = (RECORDING,)
 
     def config(self, scale: Scale, device: str) -> None:
         return None

@@ -1,8 +1,8 @@
 """One protocol for vcrl's stages, and the one list of them.
 
 A stage is a module of its own (``vcrl/ppo.py``, ``record.py``, ...) that exports one object following
-``Stage``: its name, what it reads and writes in a run directory, its typed config derived from a scale,
-its status in a run directory, ``run`` and ``estimate`` (time and peak memory from assumed rates).
+``Stage``: its name, its typed config derived from a scale, its status in a run directory, ``run`` and
+``estimate`` (time and peak memory from assumed rates).
 ``vcrl run`` runs the stages of ``PIPELINE`` in order, ``vcrl sweep`` runs their parts as jobs, and
 ``vcrl run --dry-run`` measures each at its real sizes (``vcrl.dry_run``). No stage imports another:
 they meet in the run directory (``vcrl.run_dir``) and share the parts below them (agents on disk,
@@ -85,8 +85,6 @@ class Stage(Protocol):
     """One stage of the study over a run directory."""
 
     name: str  # as `vcrl run` prints it and pipeline.json records it
-    reads: tuple[str, ...]  # the parts of the layout it reads (RUN-relative patterns)
-    writes: tuple[str, ...]  # ... and those it writes
 
     def config(self, scale: Scale, device: str) -> Any:
         """The stage's typed config at ``scale`` on ``device`` (cpu or cuda)."""
