@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from vcrl.agents import load_student
 from vcrl.checkpoints import RunError
-from vcrl.distill import DistillConfig, _pool, _tasks_in_step, load_student, mse, step_loss, teacher_data
+from vcrl.distill import DistillConfig, _pool, _tasks_in_step, mse, step_loss, teacher_data
 from vcrl.hyperfit import HyperfitConfig, fit_hypernetwork
 from vcrl.ppo import PPOConfig, train_ppo
 from vcrl.run_dir import AFTER_TASK

@@ -177,6 +177,14 @@ def test_no_stage_imports_another_stage_and_no_shared_part_imports_a_stage():
         assert not (_imports(path) & ORCHESTRATORS) or name in ORCHESTRATORS, f"{name} imports an orchestrator"
 
 
+def test_scoring_imports_no_training_code():
+    """Scoring loads agents through the agents on disk (vcrl.agents), not through the code that trains them."""
+    training = STAGE_MODULES | {"vcrl.continual_ppo", "vcrl.distill"}
+    for name, path in _modules().items():
+        if name.startswith("vcrl.scoring") or name == "vcrl.cl_metrics":
+            assert not (_imports(path) & training), f"{name} imports {sorted(_imports(path) & training)}"
+
+
 def test_every_stage_follows_the_protocol():
     from vcrl.scales import SCALES
     from vcrl.stages import NEW, pipeline_stages

@@ -380,3 +380,71 @@ def best_agents(run: str | Path, obs: str, tasks: list[str]) -> list[Target]:
             Target(task, best["agent"], best["seed"], best["step"], str(path.relative_to(run)), best["mean_distance_m"])
         )
     return targets
+
+
+# --- agents through a task sequence (vcrl.continual_ppo) and students distilled from agents (vcrl.distill) -------
+METHOD_STATE = ".method.pt"  # beside step_N.zip: step_N.method.pt
+
+
+def method_state_path(snapshot: Path) -> Path:
+    return snapshot.with_suffix(METHOD_STATE)
+
+
+def position_config(sequence: dict, k: int) -> dict:
+    """A single-task agent's config (``vcrl.ppo.PPOConfig``'s fields that say what it observes) for position ``k``
+    of a sequence agent whose manifest's config is ``sequence``: what its environment and observer are built
+    from, and what scoring reads."""
+    return {
+        "task": sequence["tasks"][k],
+        "obs": sequence["obs"],
+        "seed": sequence["seed"],
+        "backbone": sequence.get("backbone"),
+        "backbone_weights": sequence.get("backbone_weights"),
+        "backbone_runtime": sequence.get("backbone_runtime", "auto"),
+        "encoder_seed": sequence.get("encoder_seed", 0),
+        "encoder_learner": None,
+    }
+
+
+def load_method_state(snapshot: Path) -> dict[str, torch.Tensor]:
+    """A snapshot's method state, read weights-only; RunError naming it when missing or unreadable."""
+    path = method_state_path(snapshot)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise RunError(f"{path} is missing: the snapshot {snapshot.name} cannot be resumed or scored") from None
+    except Exception as err:
+        raise RunError(f"{path} is not readable ({type(err).__name__}); delete the snapshot beside it") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise RunError(f"{path} is not a method state (a dict of tensors)")
+    return state
+
+
+def load_sequence_snapshot(snapshot: Path, method: str, num_tasks: int, device: str = "cpu", env=None, config=None):
+    """(model, method) of one snapshot of a sequence agent (``vcrl.continual_ppo``): its weights and its method's
+    state (``config``: the ``SequenceConfig`` it trains on with; its method's defaults for scoring)."""
+    from vcrl.methods import make_method
+
+    hyper = None if config is None else config.hyperparameters
+    model = load_snapshot(snapshot, env=env, device=device, hyperparameters=hyper)
+    seed = 0 if config is None else config.seed
+    protection = make_method(method, num_tasks, None if config is None else config.options, seed)
+    protection.attach(model.policy)
+    try:
+        protection.load_state_dict(load_method_state(snapshot))
+    except (KeyError, RuntimeError) as err:
+        raise RunError(f"{method_state_path(snapshot)} is not a {method} state ({err})") from None
+    return model, protection
+
+
+def load_student(path: Path):
+    """(the student's model, its position count) from an ``after_task/K.pt`` of a distillation fit, weights-only."""
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        state = saved["student"]
+        width = int(state["mlp_extractor.shared.0.weight"].shape[1])
+    except Exception as err:
+        raise RunError(f"{path} is not a distilled student ({type(err).__name__}): fit again with --force") from None
+    model = new_model(_stub_vec_env(width), device="cpu")
+    model.policy.load_state_dict(state)
+    return model, saved["tasks"]

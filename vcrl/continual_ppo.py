@@ -36,9 +36,11 @@ from vcrl.agents import (
     SNAPSHOT_EVERY,
     STUDY_HYPERPARAMETERS,
     TOTAL_STEPS,
-    load_snapshot,
+    load_sequence_snapshot,
+    method_state_path,
     new_model,
     newest_readable,
+    position_config,
     record_finished,
     save_snapshot,
     train_unless_finished,
@@ -51,8 +53,6 @@ from vcrl.envs.task import check_tasks, initial_log_std, stale_task, task_versio
 from vcrl.methods import make_method, method_class, parse_options, recorded_options
 from vcrl.names import OBS_TYPES, sequence_labels
 from vcrl.run_dir import MANIFEST, SNAPSHOT_DIR, RunDir, snapshot_path, snapshots
-
-METHOD_STATE = ".method.pt"  # beside step_N.zip: step_N.method.pt
 
 
 @dataclass
@@ -162,18 +162,8 @@ class SequenceConfig:
         return None
 
     def position_config(self, k: int) -> dict:
-        """A single-task agent's config (``vcrl.ppo.PPOConfig``'s fields that say what it observes) for position
-        ``k``: what its environment and observer are built from, and what scoring reads."""
-        return {
-            "task": self.tasks[k],
-            "obs": self.obs,
-            "seed": self.seed,
-            "backbone": self.backbone,
-            "backbone_weights": self.backbone_weights,
-            "backbone_runtime": self.backbone_runtime,
-            "encoder_seed": self.encoder_seed,
-            "encoder_learner": None,
-        }
+        """A single-task agent's config for position ``k`` (``vcrl.agents.position_config``)."""
+        return position_config(self.record(), k)
 
 
 def config_for_scale(scale, method: str, seed: int, device: str = "cpu") -> SequenceConfig:
@@ -229,10 +219,6 @@ def sequence_env(run: Path, config: SequenceConfig, positions: list[int], device
         env = make_vec_env(config.tasks[k], count, config.obs, seed=config.seed + 1009 * k, observer=observer)
         parts.append((env, k))
     return VecMonitor(TaskInputVecEnv(parts, len(config.tasks)))
-
-
-def method_state_path(snapshot: Path) -> Path:
-    return snapshot.with_suffix(METHOD_STATE)
 
 
 def train_sequence(
@@ -412,35 +398,6 @@ def _save(model, protection, directory: Path) -> Path:
     with atomic_path(method_state_path(path)) as tmp:
         torch.save(protection.state_dict(), tmp)
     return save_snapshot(model, directory)
-
-
-def load_method_state(snapshot: Path) -> dict[str, torch.Tensor]:
-    """A snapshot's method state, read weights-only; RunError naming it when missing or unreadable."""
-    path = method_state_path(snapshot)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise RunError(f"{path} is missing: the snapshot {snapshot.name} cannot be resumed or scored") from None
-    except Exception as err:
-        raise RunError(f"{path} is not readable ({type(err).__name__}); delete the snapshot beside it") from None
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise RunError(f"{path} is not a method state (a dict of tensors)")
-    return state
-
-
-def load_sequence_snapshot(snapshot: Path, method: str, num_tasks: int, device: str = "cpu", env=None, config=None):
-    """(model, method) of one snapshot of a sequence agent: its weights and its method's state (``config``: the
-    options it trains on with; its method's defaults for scoring)."""
-    hyper = None if config is None else config.hyperparameters
-    model = load_snapshot(snapshot, env=env, device=device, hyperparameters=hyper)
-    seed = 0 if config is None else config.seed
-    protection = make_method(method, num_tasks, None if config is None else config.options, seed)
-    protection.attach(model.policy)
-    try:
-        protection.load_state_dict(load_method_state(snapshot))
-    except (KeyError, RuntimeError) as err:
-        raise RunError(f"{method_state_path(snapshot)} is not a {method} state ({err})") from None
-    return model, protection
 
 
 def _newest_readable(directory: Path, env, device: str, config: SequenceConfig):

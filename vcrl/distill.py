@@ -251,16 +251,3 @@ def _manifest(directory: Path, config: DistillConfig, targets: list[Target]) -> 
     }
     write_json(path, manifest)
     return manifest
-
-
-def load_student(path: Path):
-    """(the student's model, its position count) from an ``after_task/K.pt`` of a distillation fit, weights-only."""
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        state = saved["student"]
-        width = int(state["mlp_extractor.shared.0.weight"].shape[1])
-    except Exception as err:
-        raise RunError(f"{path} is not a distilled student ({type(err).__name__}): fit again with --force") from None
-    model = new_model(_stub_vec_env(width), device="cpu")
-    model.policy.load_state_dict(state)
-    return model, saved["tasks"]

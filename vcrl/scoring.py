@@ -432,10 +432,9 @@ def evaluate_sequence_model(
 ):
     """Score a sequence agent (``model`` and its method's ``protection``) on position ``position`` of its sequence:
     that position's one-hot after each observation, the weights ``protection.view`` gives it."""
-    from vcrl.continual_ppo import SequenceConfig
+    from vcrl.agents import position_config
 
-    config = SequenceConfig(**cfg)
-    single, num = config.position_config(position), len(config.tasks)
+    single, num = position_config(cfg, position), len(cfg["tasks"])
     with protection.view(position):
         act = task_input_actor(model, position, num)
         return evaluate_actor(run, single, act, model, path, episodes, seed, observers, extra=num)
@@ -453,7 +452,7 @@ def _score_sequences(scorer: _Scorer, progress: bool) -> dict:
     sequence: {agent: {"config", "labels", "phases", "scores": {(step, position): Result as a dict}}}."""
     from tqdm import tqdm
 
-    from vcrl.continual_ppo import load_sequence_snapshot
+    from vcrl.agents import load_sequence_snapshot
 
     out, work = {}, []
     for directory in RunDir(scorer.run).sequence_agents():
@@ -491,7 +490,7 @@ def _score_sequences(scorer: _Scorer, progress: bool) -> dict:
 def _score_distilled(scorer: _Scorer, directory: Path, manifest: dict) -> dict:
     """A distilled student (``vcrl.distill``) right after each task k of its fit, scored on every task t <= k with
     t's one-hot, and the agents it learnt from (the reference): an entry as for a hypernetwork fit."""
-    from vcrl.distill import load_student
+    from vcrl.agents import load_student
 
     fit, num = manifest["config"], len(manifest["config"]["tasks"])
     entry = {"tasks": fit["tasks"], "obs": fit["obs"], "regulariser": False, "learner": fit["learner"]}
@@ -670,7 +669,7 @@ def _score_numeric(
         return [_floor(cfg["task"], episodes, seed)]
     if positions is None:
         return [asdict(evaluate_snapshot(run, cfg, path, episodes, seed))]
-    from vcrl.continual_ppo import load_sequence_snapshot
+    from vcrl.agents import load_sequence_snapshot
 
     model, protection = load_sequence_snapshot(Path(path), cfg["method"], len(cfg["tasks"]))
     return [
