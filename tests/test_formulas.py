@@ -147,9 +147,9 @@ def test_an_evaluation_scores_the_mean_distance_over_every_step_and_success_at_t
     """Thesis 5.1's metric on episodes whose distances are known: with zero actions the arm holds still, so the
     mean distance over the 250 steps is the start's distance; with the scripted controller that reaches the target
     and then leaves it, the mean of the distances after each step, and success is judged at the last step only."""
-    from vcrl import scoring
     from vcrl.envs.robot import EPISODE_STEPS
     from vcrl.envs.vec import ACTION_DIM, IiwaBatch
+    from vcrl.scoring import episodes as scoring  # where evaluate_policy builds its world
     from vcrl.scoring import evaluate_policy
 
     seed, n, leave_at = 7, 3, 200

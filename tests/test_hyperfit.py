@@ -28,7 +28,8 @@ from vcrl.models.policy import StudyActorCritic
 from vcrl.ppo import PPOConfig, train_ppo
 from vcrl.processes import torch_threads
 from vcrl.run_dir import AFTER_TASK, HYPERNET_CHECKPOINT, LOSSES, RunDir, snapshots
-from vcrl.scoring import EvalConfig, _digest, evaluate_run, evaluate_snapshot
+from vcrl.scoring import EvalConfig, evaluate_run, evaluate_snapshot
+from vcrl.scoring.cache import digest
 
 SMALL = {"hidden": (16, 16)}
 EPISODES = 4
@@ -385,7 +386,7 @@ def test_comparison_is_mean_and_std_over_the_hypernetwork_seeds(tmp_path):
     """Known per-seed scores in, their mean and (population, as for the PPO seeds) std out: in the
     report, comparison.csv/.md, the ratio tables and the bars of the figure."""
     from vcrl.plots import comparison_bars
-    from vcrl.scoring import _write_comparison, comparison, comparison_table
+    from vcrl.scoring.tables import comparison, comparison_table, write_comparison
 
     report = {
         "episodes": 4,
@@ -418,7 +419,7 @@ def test_comparison_is_mean_and_std_over_the_hypernetwork_seeds(tmp_path):
     assert ratios["seeds"] == [2, 2, 1] and ratios["std_distance_m"] == pytest.approx([0.05, 0.1, 0.0])
     assert ratios["matrix"][0][1] == pytest.approx(0.2 / 0.25)
 
-    _write_comparison(tmp_path, report)
+    write_comparison(tmp_path, report)
     with open(tmp_path / "comparison.csv", newline="") as f:
         rows = {r["kind"]: r for r in csv.DictReader(f)}
     assert (rows["hypernetwork"]["seeds"], rows["hypernetwork"]["hyperfit_seeds"]) == ("2", "0 1")
@@ -487,8 +488,8 @@ def test_the_hyperfit_stage_fits_and_regenerates_every_seed(fitted, tmp_path, mo
     cache = json.loads((run / "eval" / "ppo" / "cache.json").read_text())
 
     def of_this_run(key):  # the copied cache also holds the scores of the source run's own fit, by their content
-        path, size, digest = key.split("|")[:3]
-        return (run / path).stat().st_size == int(size) and _digest(run / path) == digest
+        path, size, content = key.split("|")[:3]
+        return (run / path).stat().st_size == int(size) and digest(run / path) == content
 
     fitted_keys = [key for key in cache if key.startswith("hyperfit/numeric-seed") and of_this_run(key)]
     assert sum("/agents/" in key for key in fitted_keys) == 4  # one per regenerated agent

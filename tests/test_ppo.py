@@ -239,7 +239,7 @@ def test_the_evaluation_lists_a_runs_tasks_in_the_order_it_was_given(tmp_path):
     run made stage by stage, or whose run manifest cannot be read, in the registry's."""
     from vcrl.checkpoints import write_json
     from vcrl.run_dir import RunDir
-    from vcrl.scoring import _aggregate, comparison
+    from vcrl.scoring.tables import aggregate, comparison
 
     sequence = ["reaching", "pressing", "pushing_out", "pulling_in"]
     run = RunDir(tmp_path)
@@ -253,12 +253,12 @@ def test_the_evaluation_lists_a_runs_tasks_in_the_order_it_was_given(tmp_path):
         for step in (0, 100)
     ]
     floors = {task: {"mean_distance_m": 1.0} for task in sequence}
-    report = _aggregate(rows, floors, 4, 0, run.task_sequence())
+    report = aggregate(rows, floors, 4, 0, run.task_sequence())
     assert [r["task"] for r in report["final"]] == sequence
     assert [key.split("|")[0] for key in report["curves"]] == sequence
     assert list(comparison(report, [], run.task_sequence())["ratios"]) == sequence
     registry = ["reaching", "pressing", "pulling_in", "pushing_out"]
-    assert [r["task"] for r in _aggregate(rows, floors, 4, 0)["final"]] == registry
+    assert [r["task"] for r in aggregate(rows, floors, 4, 0)["final"]] == registry
     run.pipeline_manifest.write_text("{ not json")
     assert run.task_sequence() == []
 
