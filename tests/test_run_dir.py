@@ -185,6 +185,30 @@ def test_scoring_imports_no_training_code():
             assert not (_imports(path) & training), f"{name} imports {sorted(_imports(path) & training)}"
 
 
+def test_no_method_or_learner_name_is_tested_outside_its_own_file():
+    """What a continual-RL method or an SRL learner does is in its file (vcrl/methods/, vcrl/learners/): no other
+    module compares a name with one of theirs (``method == "packnet"``, ``name in ("ewc", "si")``). CSRL's name is
+    also an observation type's, which the stages may test."""
+    from vcrl.learners import learner_names
+    from vcrl.methods import method_names
+    from vcrl.names import OBS_TYPES
+
+    names = (set(method_names()) | set(learner_names())) - set(OBS_TYPES)
+    found = []
+    for name, path in _modules().items():
+        if name.startswith(("vcrl.methods", "vcrl.learners")):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Compare):
+                operands = [node.left, *node.comparators]
+                constants = [
+                    c for o in operands for c in ([o] if isinstance(o, ast.Constant) else getattr(o, "elts", []))
+                ]
+                hits = {c.value for c in constants if isinstance(c, ast.Constant) and c.value in names}
+                found += [f"{name}:{node.lineno} {sorted(hits)}"] if hits else []
+    assert found == []
+
+
 def test_every_stage_follows_the_protocol():
     from vcrl.scales import SCALES
     from vcrl.stages import NEW, pipeline_stages
