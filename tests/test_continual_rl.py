@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import vcrl
 from vcrl.agents import _stub_vec_env, new_model
 from vcrl.checkpoints import RunError
 from vcrl.cl_metrics import sequence_metrics, sequence_table
@@ -484,8 +485,11 @@ def test_the_scores_are_the_same_whichever_number_of_workers_took_them(ewc_score
     for part in ("ppo", "sequence"):
         shutil.copytree(ewc_scored_run / part, tmp_path / part)
     evaluate_run(tmp_path, EvalConfig(episodes=2), progress=False, workers=1)
-    for name in ("cl_scores.json", "ppo/ppo_eval.csv", "ppo/ppo_eval.json"):
+    for name in ("ppo/ppo_eval.csv", "ppo/ppo_eval.json"):
         assert (tmp_path / "eval" / name).read_text() == (ewc_scored_run / "eval" / name).read_text(), name
+    here, there = (json.loads((r / "eval" / "cl_scores.json").read_text()) for r in (tmp_path, ewc_scored_run))
+    assert here.pop("provenance")["made"] and there.pop("provenance")  # when each was scored differs, nothing else
+    assert here == there
 
 
 def test_vcrl_eval_scores_a_sequence_agent_on_every_position_and_writes_its_matrix_table_and_curves(ewc_scored_run):
@@ -552,6 +556,19 @@ def test_vcrl_combine_makes_one_table_over_the_seeds_of_runs_scored_apart(ewc_sc
 
     same = refused(ewc_scored_run, ewc_scored_run / "eval" / "cl_scores.json")
     assert "both hold the sequence agent ewc-numeric-seed0: combine runs of different seeds" in same
+    made = scores["provenance"]  # what made the scores: vcrl's version and commit, the agents' configurations
+    assert made["vcrl_version"] == vcrl.__version__ and made["versions"]["torch"] and "commit" in made
+    assert scores["sequences"]["ewc-numeric-seed0"]["config"]["method"] == "ewc"
+    assert {c["task"] for c in scores["single_configs"].values()} == {"reaching", "pressing"}
+    older = tmp_path / "older.json"
+    older.write_text(json.dumps(_as_another_seed(scores, 2.0) | {"provenance": {"vcrl_version": "0.1.0"}}))
+    mixed = refused(ewc_scored_run, older)
+    assert f"different vcrl versions (cl_scores.json: {vcrl.__version__}, older.json: 0.1.0)" in mixed
+    assert "pass --mixed-versions" in mixed
+    result = CliRunner().invoke(
+        main, ["combine", str(ewc_scored_run), str(older), "--out", str(out), "--mixed-versions"]
+    )
+    assert result.exit_code == 0, result.output
     other.write_text(json.dumps(json.loads(other.read_text()) | {"episodes": 1}))
     assert "different numbers of episodes ([1, 2])" in refused(ewc_scored_run, other)
     other.write_text("{not json")

@@ -116,6 +116,42 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def source_commit() -> dict:
+    """The git commit of the vcrl source that runs (``{"commit": SHA or None, "dirty": bool or None}``): None where
+    vcrl is not run from a git checkout (an installed wheel, a copied tree)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        changed = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", "vcrl"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": sha or None, "dirty": bool(changed)}
+
+
+def provenance() -> dict:
+    """What made a result: vcrl's version, the commit of its source (``source_commit``), the packages' versions
+    and when."""
+    import time
+
+    import vcrl
+
+    return (
+        {"vcrl_version": vcrl.__version__}
+        | source_commit()
+        | {"versions": package_versions(), "made": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    )
+
+
 def read_json(path: str | os.PathLike, remedy: str):
     """What the JSON file ``path`` holds; RunError naming the file and ``remedy`` (what to do) if it is not JSON
     (cut short by a copy, edited by hand, a disk's error: vcrl's own writes are atomic)."""

@@ -518,14 +518,27 @@ def forgetting_summary(run: Path) -> list[dict]:
 SCORES_FORMAT = 1  # cl_scores.json's layout
 
 
-def portable_scores(hypernetwork: dict, sequences: dict, single_rows: list[dict], episodes: int, seed: int) -> dict:
+def portable_scores(
+    hypernetwork: dict,
+    sequences: dict,
+    single_rows: list[dict],
+    episodes: int,
+    seed: int,
+    single_configs: dict | None = None,
+) -> dict:
     """What the continual-RL metrics of a run are computed from (``vcrl eval``'s scores of its sequence agents, its
-    single-task agents' snapshots and its hypernetwork fits and distilled students), as JSON: RUN/eval/cl_scores.json.
-    Runs made apart (one seed a machine) are combined from these files (``merged_scores``)."""
+    single-task agents' snapshots and its hypernetwork fits and distilled students), as JSON: RUN/eval/cl_scores.json,
+    with its provenance (vcrl's version and commit, the packages, when) and every agent's configuration (the
+    sequence agents' in their entries, the single-task agents' in ``single_configs``). Runs made apart (one seed a
+    machine) are combined from these files (``merged_scores``)."""
+    from vcrl.checkpoints import provenance
+
     return {
         "format": SCORES_FORMAT,
+        "provenance": provenance(),
         "episodes": episodes,
         "eval_seed": seed,
+        "single_configs": single_configs or {},
         "sequences": {
             name: {k: v for k, v in entry.items() if k != "scores"}
             | {"scores": [{"step": s, "position": p} | r for (s, p), r in sorted(entry["scores"].items())]}
@@ -587,19 +600,33 @@ def read_scores(source: str | Path) -> dict:
         "sequences": sequences,
         "hypernetwork": hypernetwork,
         "single_rows": rows,
+        "provenance": data.get("provenance") if isinstance(data.get("provenance"), dict) else None,
     }
 
 
-def merged_scores(sources: list[str | Path]) -> tuple[dict, dict, list[dict]]:
+def made_by(part: dict) -> str:
+    """The vcrl version a scores file records (``unrecorded`` for one written before files recorded it)."""
+    return (part.get("provenance") or {}).get("vcrl_version") or "unrecorded"
+
+
+def merged_scores(sources: list[str | Path], mixed_versions: bool = False) -> tuple[dict, dict, list[dict]]:
     """(hypernetwork, sequences, single_rows) of several runs' scores files, for one table over all their seeds.
-    The runs must have been scored alike (the same episodes) and must not hold the same agent twice (a seed run
-    on two machines); each run's hypernetwork fits count as seeds of their own."""
+    The runs must have been scored alike (the same episodes), made by one vcrl version (``mixed_versions``: or not)
+    and must not hold the same agent twice (a seed run on two machines); each run's hypernetwork fits count as
+    seeds of their own."""
     parts = [read_scores(s) for s in sources]
     if not parts:
         raise RunError("give at least one run (or scores file) to combine")
     episodes = {p["episodes"] for p in parts}
     if len(episodes) > 1:
         raise RunError(f"the runs were scored on different numbers of episodes ({sorted(episodes)}): score them alike")
+    versions = {made_by(p) for p in parts}
+    if len(versions) > 1 and not mixed_versions:
+        named = ", ".join(f"{Path(p['path']).name}: {made_by(p)}" for p in parts)
+        raise RunError(
+            f"the runs were made by different vcrl versions ({named}): score them with one version, or pass "
+            "--mixed-versions to combine them anyway"
+        )
     hypernetwork, sequences, rows, owner = {}, {}, [], {}
     for index, part in enumerate(parts):
         for name, entry in part["sequences"].items():

@@ -485,7 +485,12 @@ def evaluate(run_dir, episodes, seed, tasks, obs, vision_episodes, vision_final_
     required=True,
     help="Directory the combined table, matrices and figures are written to (created where missing).",
 )
-def combine(sources, out_dir) -> None:
+@click.option(
+    "--mixed-versions",
+    is_flag=True,
+    help="Combine runs that different vcrl versions made (each scores file records its version); refused without.",
+)
+def combine(sources, out_dir, mixed_versions) -> None:
     """Combine the continual-RL scores of several runs into one table, e.g. seeds trained on different machines.
 
     SOURCES: run directories that `vcrl eval` scored (their eval/cl_scores.json) or such files themselves. The
@@ -495,7 +500,7 @@ def combine(sources, out_dir) -> None:
     """
     from vcrl.scoring import combine_runs
 
-    combine_runs(list(sources), out_dir)
+    combine_runs(list(sources), out_dir, mixed_versions)
     table = out_dir / "cl_sequence.md"
     if table.is_file():
         click.echo(table.read_text().rstrip())

@@ -147,9 +147,9 @@ def _evaluate_run(run: Path, config: EvalConfig, progress: bool, workers: int | 
     if sequences or hypernetwork_matrices:  # what the continual-RL table comes from, for combining runs made apart
         from vcrl.cl_metrics import SCORES_FILE, portable_scores
 
-        write_json(
-            RunDir(run).eval / SCORES_FILE, portable_scores(hypernetwork_matrices, sequences, rows, episodes, seed)
-        )
+        singles = {a.name: c for a, c in configs.items()}  # the single-task agents' configurations
+        scores = portable_scores(hypernetwork_matrices, sequences, rows, episodes, seed, singles)
+        write_json(RunDir(run).eval / SCORES_FILE, scores)
     return report
 
 

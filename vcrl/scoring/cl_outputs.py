@@ -26,13 +26,14 @@ def write_cl_metrics(
     return _write_cl_outputs(RunDir(run).eval, metrics, run)
 
 
-def combine_runs(sources: list[str | Path], out: str | Path) -> dict:
+def combine_runs(sources: list[str | Path], out: str | Path, mixed_versions: bool = False) -> dict:
     """The continual-RL table, matrices and figures of several runs together (``sources``: run directories or their
     eval/cl_scores.json, e.g. one seed a machine), written to ``out`` as ``vcrl eval`` writes them to RUN/eval;
-    returns the metrics. RunError where the runs cannot be combined or hold no continual-RL scores."""
+    returns the metrics. RunError where the runs cannot be combined (``mixed_versions``: runs of different vcrl
+    versions may be) or hold no continual-RL scores."""
     from vcrl.cl_metrics import hypernetwork_matrices, merged_scores, sequence_metrics
 
-    hypernetwork, sequences, rows = merged_scores(sources)
+    hypernetwork, sequences, rows = merged_scores(sources, mixed_versions)
     metrics = {
         "srl": {},
         "hypernetwork": hypernetwork_matrices(hypernetwork) if hypernetwork else {},
