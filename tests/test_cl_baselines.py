@@ -33,7 +33,7 @@ def test_the_fisher_is_the_mean_squared_gradient_and_online_ewc_adds_it_to_the_d
     np.testing.assert_allclose(online_fisher(torch.tensor([1.0, 4.0]), fisher, 0.5).numpy(), [0.5, 2.0] + by_hand)
 
 
-def test_the_ewc_penalty_is_half_lambda_times_the_fisher_weighted_squared_distance_to_the_anchor():
+def test_the_ewc_penalty_is_lambda_times_the_fisher_weighted_squared_distance_to_the_anchor():
     learner = SRLLearner(5, TASKS, "ewc", options={"lambda_": 4.0})
     size = learner.encoder.num_params
     theta = flat(learner.encoder.weights)
@@ -44,10 +44,10 @@ def test_the_ewc_penalty_is_half_lambda_times_the_fisher_weighted_squared_distan
     learner.anchor.copy_(anchor)
     learner.importance.copy_(fisher)
     penalty, grad = learner.penalty_gradient()
-    # lambda / 2 * (2 * 1^2 + 0.25 * 2^2 + 0 * 0.5^2 + 9 * 0^2) = 2 * 3
-    assert penalty.item() == pytest.approx(6.0, rel=1e-5)
+    # lambda * (2 * 1^2 + 0.25 * 2^2 + 0 * 0.5^2 + 9 * 0^2) = 4 * 3: Continual World's form, no 1/2
+    assert penalty.item() == pytest.approx(12.0, rel=1e-5)
     expected = torch.zeros(size)
-    expected[:3] = 4.0 * torch.tensor([2.0 * 1.0, 0.25 * -2.0, 0.0])  # lambda F (theta - theta*)
+    expected[:3] = 2 * 4.0 * torch.tensor([2.0 * 1.0, 0.25 * -2.0, 0.0])  # 2 lambda F (theta - theta*)
     torch.testing.assert_close(grad, expected, rtol=1e-5, atol=1e-6)
     value, gradient = quadratic_penalty(torch.tensor([1.0, 2.0]), torch.zeros(2), torch.tensor([3.0, 0.5]), 0.5)
     assert value.item() == pytest.approx(0.5 * (3 * 1 + 0.5 * 4)) and gradient.tolist() == [3.0, 1.0]
@@ -71,6 +71,9 @@ def test_si_importance_on_a_quadratic_is_the_path_integral_of_gradient_descent_o
     torch.testing.assert_close(
         importance, torch.tensor([0.5, 0.0]) + by_hand / ((end - t0) ** 2 + xi), rtol=1e-5, atol=0
     )
+    # a weight whose path went up the loss (omega < 0) beyond what it had: clamped at 0, as Zenke et al.'s code does
+    uphill = si_importance(torch.tensor([0.5, 0.5]), torch.tensor([-2.0, -0.1]), torch.zeros(2), torch.ones(2), 0.0)
+    torch.testing.assert_close(uphill, torch.tensor([0.0, 0.4]))
 
 
 def test_replay_and_multitask_weigh_the_earlier_tasks_as_their_formulas_say(monkeypatch):

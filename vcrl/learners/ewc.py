@@ -3,8 +3,8 @@
 
 At each task's end the empirical diagonal Fisher of the task's SRL loss over ``FISHER_BATCHES`` of its training
 batches joins the running importance, ``gamma * F_running + F_task``, and the anchor moves to the weights then;
-every later step adds the gradient of ``lambda / 2 * sum_i F_i (theta_i - theta*_i)^2`` to the clipped SRL
-gradient (``vcrl.models.regularisers``).
+every later step adds the gradient of ``lambda * sum_i F_i (theta_i - theta*_i)^2`` to the clipped SRL
+gradient (Continual World's form, as the continual-RL EWC's; the Fisher's scale: ``vcrl.models.regularisers``).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class EWC(Penalised):
         )
 
     def strength(self) -> float:
-        return self.options.lambda_ / 2
+        return self.options.lambda_
 
     def consolidate(self, module, batches) -> None:
         from lightning.pytorch.utilities import move_data_to_device

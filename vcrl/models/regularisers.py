@@ -3,7 +3,10 @@
 - **EWC** (Kirkpatrick et al. 2017, "Overcoming catastrophic forgetting in neural networks"), in its online
   form (Schwarz et al. 2018, "Progress & Compress"): after each task the diagonal Fisher ``F`` of the task's
   loss at the task's final weights ``theta*``; the running importance is ``F* = gamma F* + F`` and later
-  tasks pay ``lambda / 2 * sum_i F*_i (theta_i - theta*_i)^2``.
+  tasks pay ``lambda * sum_i F*_i (theta_i - theta*_i)^2`` (Continual World's form, no 1/2, as the continual-RL
+  EWC of ``vcrl.methods.ewc``). The SRL loss is one of pairs of points (the robotic priors), so it has no per-point
+  loss: ``F`` is the squared gradient of each mini-batch's mean loss, averaged over the batches, about 1/B of a
+  per-point empirical Fisher (B = 256 anchors) where the mean gradient is near 0; lambda is searched on that scale.
 - **SI** (Zenke et al. 2017, "Continual learning through synaptic intelligence"): while a task trains, each
   weight's path integral ``omega_i = -sum_t g_i(t) dtheta_i(t)`` (the loss decrease it caused; ``g`` the
   task loss's gradient, ``dtheta`` the step taken); at the task's end its importance grows by
@@ -44,7 +47,7 @@ def quadratic_penalty(
     theta: torch.Tensor, anchor: torch.Tensor, importance: torch.Tensor, strength: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(strength * sum_i importance_i (theta_i - anchor_i)^2, its gradient in theta)``: EWC's penalty with
-    ``strength = lambda / 2``, SI's with ``strength = c``."""
+    ``strength = lambda``, SI's with ``strength = c``."""
     gap = theta - anchor
     weighted = importance * gap
     return strength * torch.dot(weighted, gap), 2 * strength * weighted
@@ -65,5 +68,6 @@ def si_importance(
     importance: torch.Tensor, omega: torch.Tensor, start: torch.Tensor, end: torch.Tensor, damping: float
 ) -> torch.Tensor:
     """SI's importance after a task that moved the weights from ``start`` to ``end`` along a path whose
-    integral is ``omega``: ``importance + omega / ((end - start)^2 + damping)``."""
-    return importance + omega / ((end - start) ** 2 + damping)
+    integral is ``omega``: ``max(0, importance + omega / ((end - start)^2 + damping))``, clamped at 0 as Zenke et
+    al.'s code clamps it (a weight whose path went up the loss, omega < 0, is not pulled away from its anchor)."""
+    return (importance + omega / ((end - start) ** 2 + damping)).clamp_min(0.0)
