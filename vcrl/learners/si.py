@@ -3,8 +3,8 @@ encoder.
 
 During a task each weight's path integral ``omega -= g * dtheta`` sums the SRL loss's gradient at each step's start
 times the step; at the task's end the importance grows by ``omega / ((theta_end - theta_start)^2 + xi)``, clamped
-at 0 as the authors' code clamps it, and the anchor moves to the weights then; every later step adds the gradient of ``c * sum_i importance_i (theta_i -
-theta*_i)^2`` to the clipped SRL gradient (``vcrl.models.regularisers``).
+at 0 as the authors' code clamps it, and the anchor moves to the weights then; every later step adds the gradient
+of ``c * sum_i importance_i (theta_i - theta*_i)^2`` to the clipped SRL gradient (``vcrl.models.regularisers``).
 """
 
 from __future__ import annotations
