@@ -123,3 +123,36 @@ def test_a_coreset_keeps_same_action_partners_together_and_replay_batches_mix_ev
         == []
         == rehearsal_sources(replay, 0, labels, datas, 0)
     )
+
+
+def test_a_refitted_probe_tells_a_task_forgotten_from_one_whose_latent_only_moved(encoded):
+    """The forgetting model after reaching, its latent units then permuted (every bit of information kept, moved to
+    other units): the probe frozen after reaching reads the moved latent far worse, a probe refitted with the same
+    budget reads it as well as before; and the metrics of a refitted probe on a hand-made case."""
+    from vcrl.encode import error_columns, probe_errors, refit_probe_errors
+    from vcrl.models.learners import load_learner
+
+    run, _ = encoded
+    learner = load_learner(run / "encode" / "forgetting-seed0" / "task-0-reaching.ckpt")
+    datas = {task: TaskData.load(run, task) for task in TASKS}
+    learner.labels, learner.tasks = learner.labels[:1], learner.tasks[:1]  # the sequence so far: reaching
+    frozen_before = error_columns(probe_errors(learner, datas, 0)["reaching"][0])["mean_abs_error"]
+    (refit_before,) = refit_probe_errors(learner, datas, epochs=3, probe_steps=1)
+    permutation = torch.randperm(128, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        weight, bias = learner.encoder.weights[-2], learner.encoder.weights[-1]  # the 256 -> 128 layer
+        weight.copy_(weight[permutation]), bias.copy_(bias[permutation])
+    frozen_after = error_columns(probe_errors(learner, datas, 0)["reaching"][0])["mean_abs_error"]
+    (refit_after,) = refit_probe_errors(learner, datas, epochs=3, probe_steps=1)
+    assert refit_after["updates"] == max(1, datas["reaching"].points // BATCH_SIZE) * 3
+    # measured: frozen 0.124 -> 0.190, refitted 0.119 -> 0.111
+    assert frozen_after > 1.3 * frozen_before, (frozen_before, frozen_after)
+    assert refit_after["mean_abs_error"] < 0.7 * frozen_after
+    assert refit_after["mean_abs_error"] == pytest.approx(refit_before["mean_abs_error"], rel=0.15)
+
+    from vcrl.cl_metrics import refit_metrics
+
+    matrix = np.array([[0.1, np.nan, np.nan], [0.3, 0.2, np.nan], [0.4, 0.5, 0.25]])
+    metrics = refit_metrics(matrix, np.array([0.15, 0.2, 0.3]))
+    assert metrics["forgetting"] == pytest.approx([0.05, 0.0, 0.05])
+    assert metrics["mean_forgetting"] == pytest.approx(0.025) and metrics["average"] == pytest.approx(0.65 / 3)

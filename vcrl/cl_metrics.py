@@ -126,6 +126,8 @@ def srl_matrices(run) -> dict[str, dict]:
         tasks = [next(r["training_task"] for r in mine if int(r["order"]) // PHASE == p) for p in phases]
         seeds = sorted({seed for seed, _ in last_of_phase}, key=int)
         per_seed = {seed: _seed_entry(mine, seed, tasks, last_of_phase) for seed in seeds}
+        for seed, entry in per_seed.items():
+            entry["refit"] = _refit_errors(RunDir(run).refit_errors(learner, int(seed)), tasks)
         out[learner] = {
             "tasks": tasks,
             "seeds": len(seeds),
@@ -134,6 +136,34 @@ def srl_matrices(run) -> dict[str, dict]:
             "per_seed": per_seed,
         }
     return out
+
+
+def _refit_errors(path: Path, tasks: list[str]) -> np.ndarray | None:
+    """(K,) the error of a probe refitted on the learner's final encoder for each position (``vcrl.encode``'s
+    refit_errors.json), or None where the learner has none (trained by an earlier vcrl, or not finished)."""
+    from vcrl.checkpoints import read_json
+
+    if not path.is_file():
+        return None
+    found = {
+        r["eval_task"]: float(r["mean_abs_error"]) for r in read_json(path, "delete it: `vcrl encode` fits it again")
+    }
+    return np.array([found[t] for t in tasks]) if all(t in found for t in tasks) else None
+
+
+def refit_metrics(matrix: np.ndarray, refit: np.ndarray) -> dict:
+    """A refitted probe beside the frozen one (lower error is better): each task's error read from the final encoder
+    by a probe fitted anew (``final``), its forgetting against the frozen probe's error at the end of the task's own
+    training (``forgetting``: ``refit_j - M[j, j]``; positive: the information is lost, not only moved) and their
+    means over the tasks (the last task's forgetting, 0 by construction for the frozen probe, left out)."""
+    own = np.diag(matrix)
+    forgetting = refit - own
+    return {
+        "final": [float(v) for v in refit],
+        "average": float(refit.mean()),
+        "forgetting": [float(v) for v in forgetting],
+        "mean_forgetting": float(forgetting[:-1].mean()) if len(refit) > 1 else 0.0,
+    }
 
 
 def _seed_entry(rows: list[dict], seed: str, tasks: list[str], last_of_phase: dict) -> dict:
@@ -247,6 +277,15 @@ def run_cl_metrics(run, hypernetwork: dict | None = None) -> dict:
             "matrix": _listed(entry["matrix"]),
         } | metrics
         out["srl"][learner]["over_seeds"] = _over_seeds(entry, reference, reference_curves)
+        refits = {s: p["refit"] for s, p in entry["per_seed"].items() if p.get("refit") is not None}
+        if refits and len(refits) == entry["seeds"]:  # every seed's final encoder read by a refitted probe
+            out["srl"][learner]["refit"] = refit_metrics(entry["matrix"], np.mean(list(refits.values()), axis=0))
+            per_seed = {s: refit_metrics(entry["per_seed"][s]["matrix"], r) for s, r in refits.items()}
+            out["srl"][learner]["refit"]["over_seeds"] = {"seeds": list(per_seed)} | {
+                name: {"mean": float(np.mean(v)), "std": float(np.std(v))}
+                for name in ("average", "mean_forgetting")
+                for v in [[m[name] for m in per_seed.values()]]
+            }
     return out
 
 

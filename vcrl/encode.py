@@ -332,6 +332,48 @@ def probe_errors(
     return out
 
 
+REFIT_SEED = 11  # the refitted probes' initial weights and batches come from a generator of their own
+
+
+def refit_probe_errors(learner: SRLLearner, datas: dict[str, TaskData], epochs: int, probe_steps: int) -> list[dict]:
+    """Per position of the sequence, by its label: the validation error of a probe fitted anew on the final encoder's
+    latents of the position's training data, with the budget its own probe had (an update per training batch and
+    probe step: ``points // BATCH_SIZE * epochs * probe_steps`` updates of as many points as a batch holds, anchors
+    and partners), the same optimiser and clip. Beside the probe frozen after its task it tells a latent that lost
+    the task's information from one that only moved (a frozen probe counts both as forgotten)."""
+    from torch.nn import functional as F
+
+    from vcrl.models.learners import PROBE_GRADIENT_CLIP, PROBE_LEARNING_RATE
+    from vcrl.models.probe import Probe
+
+    rows = []
+    learner.eval()
+    for k, label in enumerate(learner.labels):
+        data = datas[label_task(label)]
+        with torch.no_grad():
+            train = {n: data.train[n].to(learner.device) for n in ("features", "prev_action", "state")}
+            parts = zip(train["features"].split(4096), train["prev_action"].split(4096))
+            latent = torch.cat([learner.encode(f, a, k) for f, a in parts])
+            val = {n: v.to(learner.device) for n, v in data.val.items()}
+            val_latent = learner.encode(val["features"], val["prev_action"], k)
+        generator = torch.Generator().manual_seed(REFIT_SEED * 1000 + k)
+        with torch.random.fork_rng():
+            torch.manual_seed(REFIT_SEED * 1000 + k)
+            probe = Probe().to(learner.device)
+        optimizer = torch.optim.Adam(probe.parameters(), lr=PROBE_LEARNING_RATE)
+        updates = max(1, data.points // BATCH_SIZE) * epochs * probe_steps
+        for _ in range(updates):
+            chosen = torch.randint(len(latent), (2 * BATCH_SIZE,), generator=generator).to(latent.device)
+            optimizer.zero_grad()
+            F.l1_loss(probe(latent[chosen]), train["state"][chosen]).backward()
+            torch.nn.utils.clip_grad_norm_(probe.parameters(), PROBE_GRADIENT_CLIP)
+            optimizer.step()
+        error = per_entry_error(probe, val_latent, val["state"]).cpu().numpy()
+        rows.append({"eval_task": label, "updates": updates} | error_columns(error))
+    learner.train()
+    return rows
+
+
 def error_columns(normalised_error: np.ndarray) -> dict[str, float]:
     """A (32,) per-entry absolute error of the normalised state as the columns of probe_errors.csv:
     ``mean_abs_error`` (normalised, over all 32 entries), each group's mean in its physical unit
@@ -580,6 +622,9 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
                     shutil.rmtree(partial, ignore_errors=True)
                 rows += phase_rows
                 offset += trainer.global_step
+            refit = RunDir(run).refit_errors(name, seed)
+            if is_rank_zero() and not refit.is_file():  # the final encoder, read by probes fitted anew
+                write_json(refit, refit_probe_errors(learner, datas, epochs, config.probe_steps))
     if not summary or not is_rank_zero():
         return out
     labels = sequence_labels(tasks)

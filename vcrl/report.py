@@ -90,12 +90,19 @@ def _cl_metrics_section(run: Path) -> list[str]:
                 ", ".join(number(f) for f in m["forgetting"]),
                 spread(m, "mean_forgetting", number),
                 spread(m, "mean_forward_transfer", number),
+                spread(m["refit"], "mean_forgetting", number) if m.get("refit") else "–",
                 _kept(kept.get(learner)),
             ]
             for learner, m in sorted(metrics["srl"].items(), key=lambda item: learner_order(item[0]))
         ]
         header = ["learner", "seeds", "average error", "forgetting per task", "mean forgetting", "forward transfer"]
-        parts.append(_table(header + ["what it keeps"], rows))
+        parts.append(_table(header + ["mean forgetting, refitted probe", "what it keeps"], rows))
+        parts.append(
+            "The refitted probe's forgetting: each earlier task's error read from the final encoder by a probe fitted "
+            "anew with its own probe's budget, minus the frozen probe's at the end of the task's phase: where it "
+            "stays near 0 while the frozen probe's grows, the latent moved but kept what it holds of the task "
+            "(`encode/LEARNER-seedS/refit_errors.json`)."
+        )
         parts.append(
             "Mean over the seeds' matrices, ± the standard deviation of the seeds' own metrics. What each keeps to go "
             "on learning (`encode/manifest.json`): the weights that encode, the protection of the earlier tasks "

@@ -160,6 +160,11 @@ class RunDir:
         """One SRL learner's per-task checkpoints: RUN/encode/LEARNER-seedS."""
         return self.encode / f"{learner}-seed{seed}"
 
+    def refit_errors(self, learner: str, seed: int) -> Path:
+        """The learner's final encoder read by probes fitted anew, one per position:
+        RUN/encode/LEARNER-seedS/refit_errors.json."""
+        return self.learner(learner, seed) / "refit_errors.json"
+
     def encoder_checkpoint(self, learner: str, seed: int, k: int, task: str) -> Path:
         """The SRL learner ``learner``'s checkpoint after task ``k`` (``task``) of its sequence:
         RUN/encode/LEARNER-seedS/task-K-TASK.ckpt (its probe rows beside it, ``.probe.json``)."""
