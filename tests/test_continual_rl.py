@@ -618,15 +618,23 @@ def test_the_four_task_benchmarks_table_in_the_docs_is_what_vcrl_combine_makes_o
 @pytest.mark.parametrize("coef", ["1", "10"])
 def test_the_two_task_bc_rows_in_the_docs_are_what_vcrl_combine_makes_of_the_stored_scores(coef, tmp_path):
     """The bc rows under the reaching -> pressing table are `vcrl combine` of the stored run and the seed-0
-    single-task agents, the coefficient added to the method cell."""
+    single-task agents; a coefficient other than the default is in the method's cell."""
     from vcrl.scoring import combine_runs
 
     root = Path(__file__).resolve().parents[1]
     stored = root / "docs" / "results" / "cl_rl_two_tasks_bc"
     table = sequence_table(combine_runs([stored / f"bc-coef{coef}.json", stored / "single-task-seed0.json"], tmp_path))
-    (row,) = [line for line in table.splitlines() if line.startswith("| one agent | bc |")]
-    assert json.loads((stored / f"bc-coef{coef}.json").read_text())["sequences"]["bc-numeric-seed0"]["config"][
-        "bc_coef"
-    ] == float(coef)
-    documented = row.replace("| bc |", f"| bc, `--bc-coef {coef}` |")
-    assert documented in (root / "docs" / "cl-benchmark.md").read_text()
+    (row,) = [line for line in table.splitlines() if line.startswith("| one agent | bc")]
+    assert row.startswith("| one agent | bc |" if coef == "1" else f"| one agent | bc, coef {coef} |")
+    assert row in (root / "docs" / "cl-benchmark.md").read_text()
+
+
+def test_two_strengths_of_one_method_are_two_rows_of_one_combined_table(tmp_path):
+    """The same method and seed at two coefficients (a coefficient search) are two agents, named by their options."""
+    from vcrl.scoring import combine_runs
+
+    stored = Path(__file__).resolve().parents[1] / "docs" / "results" / "cl_rl_two_tasks_bc"
+    metrics = combine_runs([stored / "bc-coef1.json", stored / "bc-coef10.json"], tmp_path)
+    assert sorted(metrics["sequence"]["success"]) == ["bc-coef10-numeric", "bc-numeric"]
+    rows = [line for line in sequence_table(metrics).splitlines() if line.startswith("| one agent")]
+    assert [row.split(" | ")[1] for row in rows] == ["bc", "bc, coef 10"]

@@ -333,7 +333,7 @@ def sequence_metrics(sequences: dict, single_rows: list[dict]) -> dict[str, dict
     groups: dict[str, list[dict]] = {}
     for agent in sequences.values():
         cfg = agent["config"]
-        groups.setdefault(f"{cfg['method']}-{cfg['obs']}", []).append(agent)
+        groups.setdefault(f"{method_label(cfg)}-{cfg['obs']}", []).append(agent)
     out: dict[str, dict[str, dict]] = {"success": {}, "distance": {}}
     for name, members in groups.items():
         tasks = members[0]["config"]["tasks"]
@@ -351,6 +351,7 @@ def _sequence_entry(members: list[dict], column: str, score: Metric, single_rows
     entry: dict = {
         "tasks": labels,
         "method": cfg["method"],
+        "options": changed_options(cfg),
         "obs": cfg["obs"],
         "score": score.name,
         "total_steps": total,
@@ -446,6 +447,32 @@ def _single_task_reference(tasks: list[str], obs: str, column: str, rows: list[d
     return np.array(finals), curves
 
 
+def changed_options(cfg: dict) -> dict:
+    """The options a sequence agent's ``cfg`` (its manifest's config) gives its method beside the method's defaults
+    (``vcrl.methods``; every recorded option where the method is not registered here)."""
+    from vcrl.checkpoints import RunError
+    from vcrl.methods import default_options, recorded_options
+
+    try:
+        defaults = default_options(cfg["method"])
+    except RunError:
+        return dict(cfg.get("options") or {})
+    given = recorded_options(cfg)
+    return {k: v for k, v in given.items() if defaults.get(k) != v}
+
+
+def method_label(cfg: dict) -> str:
+    """A sequence agent's method as its rows and files name it: ``bc``, or with options other than the defaults
+    ``bc-coef0.1`` (so that two strengths of one method are two rows)."""
+    return cfg["method"] + "".join(f"-{k.rstrip('_')}{v:g}" for k, v in sorted(changed_options(cfg).items()))
+
+
+def _method_cell(entry: dict) -> str:
+    """``bc``, or ``bc, coef 0.1`` where the agents had other options than the method's defaults."""
+    options = entry.get("options") or {}
+    return entry["method"] + "".join(f", {k.rstrip('_')} {v:g}" for k, v in sorted(options.items()))
+
+
 def _cell(value: dict | float | None, digits: int = 3) -> str:
     """A table cell: a number, a mean ± std over seeds, or a dash where there is none."""
     if isinstance(value, dict):
@@ -476,7 +503,7 @@ def sequence_table(metrics: dict) -> str:
     for name in sorted(success, key=lambda n: _method_order(success[n])):
         entry = success[name]
         lines.append(
-            f"| one agent | {entry['method']} | {entry['obs']} | {entry.get('seeds', 0)} | {cells(entry)} "
+            f"| one agent | {_method_cell(entry)} | {entry['obs']} | {entry.get('seeds', 0)} | {cells(entry)} "
             f"| {cells(distance.get(name, {}))} |"
         )
     hyper = metrics.get("hypernetwork", {})
@@ -669,6 +696,8 @@ def merged_scores(sources: list[str | Path], mixed_versions: bool = False) -> tu
     hypernetwork, sequences, rows, owner = {}, {}, [], {}
     for index, part in enumerate(parts):
         for name, entry in part["sequences"].items():
+            label = method_label(entry["config"])
+            name = name if label == entry["config"]["method"] else name.replace(entry["config"]["method"], label, 1)
             if name in sequences:
                 raise RunError(
                     f"{owner[name]} and {part['path']} both hold the sequence agent {name}: combine runs of "
