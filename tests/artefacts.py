@@ -35,6 +35,9 @@ VOLATILE_KEYS = {
     "encoder",
     "cache",
     "timings",
+    "source",  # the commit of the code that made it
+    "provenance",
+    "trained_by",
 }
 _TIMESTAMP = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d")
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")

@@ -46,7 +46,7 @@ from vcrl.agents import (
     train_unless_finished,
     trained_status,
 )
-from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, write_json
+from vcrl.checkpoints import RunError, atomic_path, clear_partials, package_versions, source_commit, write_json
 from vcrl.devices import resolve_device
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.task import check_tasks, initial_log_std, stale_task, task_version
@@ -282,6 +282,7 @@ def _train(run: RunDir, directory: Path, config: SequenceConfig, device: str, re
                 "position_log_stds": config.position_log_stds,
                 "phases": phases,
                 "versions": package_versions(),
+                "source": source_commit(),
                 "status": "running",
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
             }

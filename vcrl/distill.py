@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from vcrl.agents import Target, _stub_vec_env, load_snapshot, new_model
-from vcrl.checkpoints import RunError, atomic_path, package_versions, read_manifest, write_json
+from vcrl.checkpoints import RunError, atomic_path, package_versions, read_manifest, source_commit, write_json
 from vcrl.envs.robot import EPISODE_STEPS
 from vcrl.envs.vec import IiwaBatch, with_task_input
 from vcrl.learners import LEARNERS
@@ -247,6 +247,7 @@ def _manifest(directory: Path, config: DistillConfig, targets: list[Target]) -> 
             "teacher_states": config.teacher_instances * EPISODE_STEPS,
         },
         "versions": package_versions(),
+        "source": source_commit(),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     write_json(path, manifest)

@@ -27,6 +27,7 @@ from vcrl.checkpoints import (
     package_versions,
     read_json,
     save_weights,
+    source_commit,
     write_csv,
     write_json,
 )
@@ -656,6 +657,7 @@ def _train_learners(run, config: EncodeConfig, progress, rec, where: Devices, su
             "feature_dim": feature_dim,
             "backbone": backbone_info,
             "versions": package_versions(),
+            "source": source_commit(),
             "devices": where.count,
             "batch_size": BATCH_SIZE * where.count,
             "probe_points": {t: len(d.val_indices) for t, d in datas.items()},

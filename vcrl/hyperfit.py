@@ -43,6 +43,7 @@ from vcrl.checkpoints import (
     read_manifest,
     read_manifest_if_any,
     save_weights,
+    source_commit,
     write_csv,
     write_json,
 )
@@ -282,6 +283,7 @@ def _start_or_resume(
         "num_parameters": sum(p.numel() for p in module.parameters()),
         "num_outputs": module.hnet.num_outputs,
         "versions": package_versions(),
+        "source": source_commit(),
         "timings": {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "fit_seconds": {}},
     }
     if is_rank_zero():
@@ -499,6 +501,7 @@ def _regenerate(run: Path, directory: Path, obs: str, seed: int, regulariser: bo
                     "weight_match": weight_match(generated, original),
                 },
                 "versions": package_versions(),
+                "source": source_commit(),
                 "written": time.strftime("%Y-%m-%dT%H:%M:%S"),
             },
         )

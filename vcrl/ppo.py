@@ -28,7 +28,7 @@ from vcrl.agents import (
     train_unless_finished,
     trained_status,
 )
-from vcrl.checkpoints import RunError, clear_partials, package_versions, write_json
+from vcrl.checkpoints import RunError, clear_partials, package_versions, source_commit, write_json
 from vcrl.devices import resolve_device
 from vcrl.envs.task import check_tasks, initial_log_std, stale_task, task_version
 from vcrl.envs.vec import make_vec_env
@@ -268,6 +268,7 @@ def _train_ppo(
                 "stage": "ppo",
                 "config": config.record(),
                 "versions": package_versions(),
+                "source": source_commit(),
                 "status": "running",
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
             }

@@ -30,7 +30,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vcrl.checkpoints import RunError, clear_partials, package_versions, read_json, read_manifest_if_any, write_json
+from vcrl.checkpoints import (
+    RunError,
+    clear_partials,
+    package_versions,
+    read_json,
+    read_manifest_if_any,
+    source_commit,
+    write_json,
+)
 from vcrl.dataset import (
     PAIRING,
     SCHEMA,
@@ -216,6 +224,7 @@ def record(
                 "backbone": backbone.describe(),
                 "feature_sets": {config.backbone: backbone.describe()},
                 "versions": package_versions(),
+                "source": source_commit(),
                 "shards": [],
                 "status": "recording",
             }

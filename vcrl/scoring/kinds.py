@@ -86,6 +86,7 @@ def score_sequences(scorer: Scorer, progress: bool) -> dict:
         if scorer.config.tasks and not set(cfg["tasks"]) <= set(scorer.config.tasks):
             continue
         out[directory.name] = {"config": cfg, "labels": manifest["labels"], "phases": manifest["phases"], "scores": {}}
+        out[directory.name]["trained_by"] = {"versions": manifest.get("versions"), **(manifest.get("source") or {})}
         ends = {phase["end"] for phase in manifest["phases"]}
         only_ends = scorer.config.vision_final_only and cfg["obs"] != "numeric"  # the matrix, not the curves
         work += [(directory, step, path) for step, path in snapshots(directory) if not only_ends or step in ends]
