@@ -897,9 +897,7 @@ def run_command(scale, dry_run, run_dir, rerun_sink, device, force, quiet, verbo
     if dry_run:
         from vcrl.pipeline import dry_run as run_dry
 
-        if methods:
-            raise click.UsageError("--method is not measured by --dry-run (a sequence agent steps as a numeric agent)")
-        run_dry(scale, device=device, tasks=tasks, echo=click.echo)
+        run_dry(scale, device=device, tasks=tasks, methods=list(methods), echo=click.echo)
         return
     from vcrl.pipeline import run_pipeline
 

@@ -174,6 +174,14 @@ def _measure_ppo(stage, config, scale: Scale, device: str, scratch: Path) -> Mea
     projected = sum(
         costs[charged[a.obs]]["build"] + updates[id(a)] * costs[charged[a.obs]]["iteration"] for a in agents
     )
+    # the agents through the task sequence step and update as the numeric agents do: charged at their cost (a
+    # method's own term in the update, a penalty's or cloning's gradient, is not measured)
+    sequences = list(config.sequences)[:: max(1, at_once)]
+    numeric = costs.get("numeric")
+    if sequences and numeric is not None:
+        extra = [math.ceil(s.steps / s.rollout_steps) for s in sequences]
+        projected += sum(numeric["build"] + n * numeric["iteration"] for n in extra)
+        updates |= {id(s): n for s, n in zip(sequences, extra)}
     iterations = sum(updates.values())
     first = agents[0]
     n_steps = first.hyperparameters["n_steps"]
@@ -182,6 +190,9 @@ def _measure_ppo(stage, config, scale: Scale, device: str, scratch: Path) -> Mea
     update = ", ".join(f"{parts[o]}{_short(c['update'])}" for o, c in costs.items())
     build = ", ".join(f"{parts[o]}{_short(c['build'])}" for o, c in costs.items())
     side = f"; {at_once} agents side by side, one core each" if at_once > 1 else ""
+    if sequences and numeric is not None:
+        count = len(config.sequences)
+        side += f"; {count} agent{'s' * (count != 1)} through the task sequence charged as numeric ones"
     like = [f"{obs} as {measured}" for obs, measured in charged.items() if obs != measured]
     return Measured(
         projected / iterations,

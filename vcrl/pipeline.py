@@ -59,6 +59,7 @@ def dry_run(
     tasks: list[str] | None = None,
     echo=print,
     stages: list[str] | None = None,
+    methods: list[str] | None = None,
 ) -> list:
     """``vcrl run --dry-run``: every stage of ``scale_name`` (or those named in ``stages``) at its real sizes for a
     few iterations, in a scratch directory deleted afterwards (``vcrl.dry_run``); echoes the measured, projected
@@ -66,7 +67,7 @@ def dry_run(
     from vcrl.devices import resolve_device
     from vcrl.dry_run import cost_table, measure_stages
 
-    scale, device = scale_named(scale_name, tasks), resolve_device(device)
+    scale, device = scale_named(scale_name, tasks, methods), resolve_device(device)
     costs = measure_stages(scale, device, stages, echo)
     echo(cost_table(costs, scale, device))
     return costs
