@@ -275,4 +275,4 @@ def test_a_new_method_file_is_all_the_command_line_the_trainer_and_the_scoring_n
     kept = torch.load(agent / "snapshots" / "step_000001000.method.pt", weights_only=True)
     assert kept["finished"].item() == 2 and kept["importance"].shape == kept["anchor"].shape
     table = (tmp_path / "run" / "eval" / "cl_sequence.md").read_text()
-    assert "| one agent | mas | numeric | 1 |" in table
+    assert "| one agent | mas, coef 100, states 300 | numeric | 1 |" in table  # its options beside the defaults
