@@ -530,9 +530,15 @@ def sequence_table(metrics: dict) -> str:
 
 
 def _method_order(entry: dict) -> tuple:
-    from vcrl.methods import method_order
+    """The registry's order of methods, then the observation, then (a coefficient search) the options' values."""
+    from vcrl.checkpoints import RunError
+    from vcrl.methods import default_options, method_order
 
-    return method_order(entry["method"]) + (entry["obs"],)
+    try:
+        options = default_options(entry["method"]) | (entry.get("options") or {})
+    except RunError:  # a method of another vcrl's run
+        options = entry.get("options") or {}
+    return method_order(entry["method"]) + (entry["obs"], tuple(sorted(options.items())))
 
 
 POSITION_COLUMNS = {"ee_pos_mean_m": "end effector", "target_pos_mean_m": "target", "object_pos_mean_m": "object"}
