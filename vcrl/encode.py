@@ -470,7 +470,7 @@ def config_for_scale(
         seeds=scale.encode_seeds if seeds is None else seeds,
         epochs=scale.encode_epochs,
         probe_steps=scale.probe_steps,
-        options={"replay": {"points": scale.replay_points}},
+        options={"replay": {"points": scale.replay_points}} | dict(scale.learner_options),
         accelerator=ACCELERATOR_OF_DEVICE[device],
     )
 

@@ -44,6 +44,9 @@ class Scale:
     hyperfit_seeds: int = 5  # hypernetwork seeds per observation type (thesis Figure 5.3: "over 5 training seeds")
     sequence_methods: tuple[str, ...] = ()  # one numeric agent through the task sequence per method and seed
     sequence_options: dict = field(default_factory=dict)  # {method: {option: value}} beside its defaults (vcrl.methods)
+    learner_options: dict = field(
+        default_factory=dict
+    )  # {learner: {option: value}} beside replay_points (vcrl.learners)
     distill_learners: tuple[str, ...] = ()  # students distilled from the agents beside each hypernetwork fit
     eval_episodes: int = 100
     vision_eval_episodes: int = 100

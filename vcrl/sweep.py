@@ -11,6 +11,7 @@ A sweep file (YAML) names a base scale of ``vcrl run``, overrides of its numbers
     learners: [oracle, forgetting, csrl, ewc]              # SRL learners (default: those the obs need)
     methods: [finetune, l2, ewc, packnet, multitask]       # one numeric agent through the tasks per method and seed
     method_options: {l2: {coef: 1000}}                     # a method's options beside its defaults (vcrl ppo --help)
+    learner_options: {si: {c: 0.1}}                        # a learner's options beside its defaults (encode --help)
     distill: [distill, distill-ewc, distill-replay, distill-joint]   # students distilled beside each hyperfit
     encode_seeds: 1
     hyperfit: [numeric, csrl]    # observation types whose agents a hypernetwork regenerates
@@ -49,7 +50,7 @@ from pathlib import Path
 
 from vcrl.checkpoints import RunError, changed_numbers, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
-from vcrl.learners import learner_names
+from vcrl.learners import LEARNERS, learner_names
 from vcrl.methods import method_names, parse_options
 from vcrl.names import DISTILL_LEARNERS, ENCODER_OF, OBS_TYPES, unique_tasks
 from vcrl.run_dir import SWEEP_MANIFEST, RunDir
@@ -76,6 +77,7 @@ KEYS = (
     "hyperfit",
     "methods",
     "method_options",
+    "learner_options",
     "distill",
     "resources",
     "retries",
@@ -232,7 +234,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
     overrides = source.get("overrides") or {}
     if not isinstance(overrides, dict):
         _fail(f"sweep key 'overrides' must map scale numbers to values, got {overrides!r}")
-    numbers = {f.name: f for f in fields(Scale) if f.name not in GRID_FIELDS + ("sequence_options",)}
+    numbers = {f.name: f for f in fields(Scale) if f.name not in GRID_FIELDS + ("sequence_options", "learner_options")}
     for key, value in overrides.items():
         if key in GRID_FIELDS:
             _fail(
@@ -293,6 +295,15 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             _fail(f"sweep key 'method_options' names {method!r}, which 'methods' does not list: add it there")
         parsed = parse_options(method, values, "sweep key 'method_options':")
         sequence_options[method] = {k: parsed[k] for k in values}
+    given_learner_options = source.get("learner_options") or {}
+    if not isinstance(given_learner_options, dict):
+        _fail(f"sweep key 'learner_options' must map learners to their options, got {given_learner_options!r}")
+    learner_options = {}
+    for name, values in given_learner_options.items():
+        if name not in learners:
+            _fail(f"sweep key 'learner_options' names {name!r}, which 'learners' does not list: add it there")
+        parsed = LEARNERS.parse_options(name, values, "sweep key 'learner_options':")
+        learner_options[name] = {k: parsed[k] for k in values}
     distill = _names(source["distill"], "distill", DISTILL_LEARNERS) if source.get("distill") else []
     if distill and not fits:
         _fail("'distill' trains students beside each hypernetwork fit, on its agents: name their obs in 'hyperfit'")
@@ -330,6 +341,7 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
         learners=tuple(learners),
         sequence_methods=tuple(methods),
         sequence_options=sequence_options,
+        learner_options=learner_options,
         distill_learners=tuple(distill),
     )
     from vcrl.continual_ppo import config_for_scale as sequence_config_for_scale

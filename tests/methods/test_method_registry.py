@@ -276,3 +276,18 @@ def test_a_new_method_file_is_all_the_command_line_the_trainer_and_the_scoring_n
     assert kept["finished"].item() == 2 and kept["importance"].shape == kept["anchor"].shape
     table = (tmp_path / "run" / "eval" / "cl_sequence.md").read_text()
     assert "| one agent | mas, coef 100, states 300 | numeric | 1 |" in table  # its options beside the defaults
+
+
+def test_a_sweep_gives_a_learner_its_options_and_the_encode_stage_trains_with_them(tmp_path):
+    from vcrl.encode import config_for_scale
+    from vcrl.sweep import parse_sweep
+
+    source = {"directory": str(tmp_path), "tasks": ["reaching", "pressing"], "learners": ["oracle", "si", "replay"]}
+    sweep = parse_sweep({**source, "learner_options": {"si": {"c": 0.1}}})
+    config = config_for_scale(sweep.scale)
+    assert config.options_of("si") == {"c": 0.1, "damping": 1e-3}
+    assert config.options_of("replay") == {"points": sweep.scale.replay_points}
+    with pytest.raises(RunError, match="sweep key 'learner_options': si has no option 'coef'"):
+        parse_sweep({**source, "learner_options": {"si": {"coef": 0.5}}})
+    with pytest.raises(RunError, match="names 'ewc', which 'learners' does not list"):
+        parse_sweep({**source, "learner_options": {"ewc": {"lambda_": 1.0}}})
