@@ -638,3 +638,20 @@ def test_two_strengths_of_one_method_are_two_rows_of_one_combined_table(tmp_path
     assert sorted(metrics["sequence"]["success"]) == ["bc-coef10-numeric", "bc-numeric"]
     rows = [line for line in sequence_table(metrics).splitlines() if line.startswith("| one agent")]
     assert [row.split(" | ")[1] for row in rows] == ["bc", "bc, coef 10"]
+
+
+def test_the_coefficient_search_table_in_the_docs_is_what_vcrl_combine_makes_of_the_stored_scores(tmp_path):
+    """Every strength of L2, EWC and bc searched over reaching -> pressing, one row each, as the docs show it."""
+    from vcrl.scoring import combine_runs
+
+    results = Path(__file__).resolve().parents[1] / "docs" / "results"
+    grid = sorted((results / "cl_rl_two_tasks_grid").glob("*.json"))
+    bc = [
+        results / "cl_rl_two_tasks_bc" / name for name in ("bc-coef1.json", "bc-coef10.json", "single-task-seed0.json")
+    ]
+    assert all(json.loads(p.read_text())["provenance"]["vcrl_version"] for p in grid)  # each records what made it
+    with pytest.raises(RunError, match="different vcrl versions"):
+        combine_runs(grid + bc, tmp_path)
+    table = sequence_table(combine_runs(grid + bc, tmp_path, mixed_versions=True))
+    assert len(table.splitlines()) == 2 + 12  # four strengths of each of the three methods
+    assert table in (Path(__file__).resolve().parents[1] / "docs" / "cl-benchmark.md").read_text()
