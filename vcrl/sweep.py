@@ -51,7 +51,7 @@ from pathlib import Path
 from vcrl.checkpoints import RunError, changed_numbers, jsonable, package_versions, write_json
 from vcrl.envs.task import task_names
 from vcrl.learners import LEARNERS, learner_names
-from vcrl.methods import method_names, parse_options
+from vcrl.methods import METHODS, method_names
 from vcrl.names import DISTILL_LEARNERS, ENCODER_OF, OBS_TYPES, unique_tasks
 from vcrl.run_dir import SWEEP_MANIFEST, RunDir
 from vcrl.scales import SCALES, Scale
@@ -211,6 +211,21 @@ def _names(value, key: str, allowed: tuple[str, ...], repeats: bool = False) -> 
     return items
 
 
+def _part_options(source: dict, key: str, listing: str, listed: list[str], registry) -> dict[str, dict]:
+    """The sweep's ``key`` (``method_options``, ``learner_options``): ``{part: {option: value}}`` for parts the
+    sweep's ``listing`` key lists, each option checked by the part's ``registry`` (``vcrl.registry.Registry``)."""
+    given = source.get(key) or {}
+    if not isinstance(given, dict):
+        _fail(f"sweep key {key!r} must map {listing} to their options, got {given!r}")
+    out = {}
+    for name, values in given.items():
+        if name not in listed:
+            _fail(f"sweep key {key!r} names {name!r}, which {listing!r} does not list: add it there")
+        parsed = registry.parse_options(name, values, f"sweep key {key!r}:")
+        out[name] = {k: parsed[k] for k in values}
+    return out
+
+
 def _count(value, key: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         _fail(f"sweep key {key!r} must be an integer >= {minimum}, got {value!r}")
@@ -286,24 +301,8 @@ def parse_sweep(source: dict, directory: str | Path | None = None) -> Sweep:
             _fail(f"hyperfit of {obs!r} needs {obs!r} agents, which 'obs' leaves out: add it to obs")
 
     methods = _names(source["methods"], "methods", tuple(method_names())) if source.get("methods") else []
-    given_options = source.get("method_options") or {}
-    if not isinstance(given_options, dict):
-        _fail(f"sweep key 'method_options' must map methods to their options, got {given_options!r}")
-    sequence_options = {}
-    for method, values in given_options.items():
-        if method not in methods:
-            _fail(f"sweep key 'method_options' names {method!r}, which 'methods' does not list: add it there")
-        parsed = parse_options(method, values, "sweep key 'method_options':")
-        sequence_options[method] = {k: parsed[k] for k in values}
-    given_learner_options = source.get("learner_options") or {}
-    if not isinstance(given_learner_options, dict):
-        _fail(f"sweep key 'learner_options' must map learners to their options, got {given_learner_options!r}")
-    learner_options = {}
-    for name, values in given_learner_options.items():
-        if name not in learners:
-            _fail(f"sweep key 'learner_options' names {name!r}, which 'learners' does not list: add it there")
-        parsed = LEARNERS.parse_options(name, values, "sweep key 'learner_options':")
-        learner_options[name] = {k: parsed[k] for k in values}
+    sequence_options = _part_options(source, "method_options", "methods", methods, METHODS)
+    learner_options = _part_options(source, "learner_options", "learners", learners, LEARNERS)
     distill = _names(source["distill"], "distill", DISTILL_LEARNERS) if source.get("distill") else []
     if distill and not fits:
         _fail("'distill' trains students beside each hypernetwork fit, on its agents: name their obs in 'hyperfit'")
