@@ -610,8 +610,8 @@ def test_the_four_task_benchmarks_table_in_the_docs_is_what_vcrl_combine_makes_o
 
     root = Path(__file__).resolve().parents[1]
     scores = sorted((root / "docs" / "results" / "cl_rl_baselines").glob("*.json"))
-    table = sequence_table(combine_runs(scores, tmp_path))
-    assert len(table.splitlines()) == 2 + 10  # five one-agent methods, the hypernetwork and four students
+    table = sequence_table(combine_runs(scores, tmp_path, mixed_versions=True))  # bc's files record their version
+    assert len(table.splitlines()) == 2 + 11  # six one-agent methods, the hypernetwork and four students
     assert table in (root / "docs" / "cl-benchmark.md").read_text()
 
 
