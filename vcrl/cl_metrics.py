@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vcrl.checkpoints import RunError
+from vcrl.checkpoints import RunError, provenance, read_json
 from vcrl.run_dir import RunDir
 
 SCORES_FILE = "cl_scores.json"  # RUN/eval/: the scores the continual-RL metrics come from (``portable_scores``)
@@ -141,8 +141,6 @@ def srl_matrices(run) -> dict[str, dict]:
 def _refit_errors(path: Path, tasks: list[str]) -> np.ndarray | None:
     """(K,) the error of a probe refitted on the learner's final encoder for each position (``vcrl.encode``'s
     refit_errors.json), or None where the learner has none (trained by an earlier vcrl, or not finished)."""
-    from vcrl.checkpoints import read_json
-
     if not path.is_file():
         return None
     found = {
@@ -450,7 +448,6 @@ def _single_task_reference(tasks: list[str], obs: str, column: str, rows: list[d
 def changed_options(cfg: dict) -> dict:
     """The options a sequence agent's ``cfg`` (its manifest's config) gives its method beside the method's defaults
     (``vcrl.methods``; every recorded option where the method is not registered here)."""
-    from vcrl.checkpoints import RunError
     from vcrl.methods import default_options, recorded_options
 
     try:
@@ -531,7 +528,6 @@ def sequence_table(metrics: dict) -> str:
 
 def _method_order(entry: dict) -> tuple:
     """The registry's order of methods, then the observation, then (a coefficient search) the options' values."""
-    from vcrl.checkpoints import RunError
     from vcrl.methods import default_options, method_order
 
     try:
@@ -603,8 +599,6 @@ def portable_scores(
     with its provenance (vcrl's version and commit, the packages, when) and every agent's configuration (the
     sequence agents' in their entries, the single-task agents' in ``single_configs``). Runs made apart (one seed a
     machine) are combined from these files (``merged_scores``)."""
-    from vcrl.checkpoints import provenance
-
     return {
         "format": SCORES_FORMAT,
         "provenance": provenance(),

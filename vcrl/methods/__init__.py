@@ -41,12 +41,12 @@ class Method:
     name: ClassVar[str]
     summary: ClassVar[str]
     Options: ClassVar[type] = NoOptions
-    joint: ClassVar[bool] = False  # every position at once in one phase: no forgetting or forward transfer to score
 
     def __init__(self, num_tasks: int, options: Any = None, seed: int = 0):
+        """``options``: an instance of ``Options`` (its defaults where None); ``seed``: the agent's, for what a
+        method draws at random (bc's batches of kept states)."""
         self.num_tasks = num_tasks
         self.options = self.Options() if options is None else options
-        self.seed = seed  # what a method draws at random (a batch of kept states) is drawn with the agent's seed
         self.task = 0  # the task being learnt
         self.finished = 0  # tasks whose training is over and consolidated (``end_task``, ``end_retrain``)
         self._hooks: list = []
@@ -130,15 +130,10 @@ register_method = METHODS.register  # class decorator: add a method to the regis
 method_names = METHODS.names  # every registered method, in the tables' order (ORDER), then the others
 method_order = METHODS.order_key
 method_class = METHODS.get  # the registered method NAME; RunError naming the choices if there is none
-option_fields = METHODS.option_fields
 default_options = METHODS.default_options
 option_flag = METHODS.option_flag
 click_options = METHODS.click_options
-
-
-def parse_options(name: str, given: dict, where: str | None = None) -> dict:
-    """Method ``name``'s options: its defaults with ``given`` over them, each checked (RunError otherwise)."""
-    return METHODS.parse_options(name, given, where)
+parse_options = METHODS.parse_options  # a method's options, its defaults under the given ones, each checked
 
 
 def recorded_options(config: dict) -> dict:

@@ -12,7 +12,6 @@ class Multitask(Method):
 
     name = "multitask"
     summary = "every task at once, the reference"
-    joint = True
 
     @classmethod
     def phases(cls, config) -> list[dict]:

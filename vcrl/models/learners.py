@@ -20,6 +20,7 @@ before the step, so the task part the optimiser applies is the gradient dTheta w
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -28,7 +29,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from vcrl.checkpoints import RunError, load_module
-from vcrl.learners import LEARNERS, learner_class
+from vcrl.learners import LEARNERS, make_learner
 from vcrl.models.hypernet import task_position
 from vcrl.models.probe import Probe
 from vcrl.models.srl import (
@@ -78,13 +79,11 @@ class SRLLearner(pl.LightningModule):
         checkpoint's hyperparameters from before learners had ``options`` (``beta``, ``ewc_lambda``, ...), read
         as the options they were."""
         super().__init__()
-        cls = learner_class(learner)
         if options is None:
             options = LEARNERS.recorded_options(learner, recorded)
-        options = LEARNERS.parse_options(learner, options)
+        self.method = make_learner(learner, options)
         self.save_hyperparameters(ignore=list(recorded))
-        self.hparams["options"] = options  # in full, as the checkpoint reloads them
-        self.method = cls(cls.Options(**options))
+        self.hparams["options"] = asdict(self.method.options)  # in full, as the checkpoint reloads them
         self.automatic_optimization = False
         self.tasks, self.name = list(tasks), learner
         self.labels = sequence_labels(self.tasks)  # a name per position (reaching@2 where a task comes back)
